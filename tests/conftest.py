@@ -1,0 +1,23 @@
+import pytest
+import torch
+
+
+@pytest.fixture(autouse=True)
+def float64_default():
+    """Tests run in float64 unless they ask for float32 explicitly."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    torch.manual_seed(0)
+    yield
+    torch.set_default_dtype(previous)
+
+
+def random_drift_states(n, generator=None):
+    """``[n, 3]`` states around drift equilibria and ``[n, 2]`` inputs."""
+    g = generator or torch.Generator().manual_seed(1)
+    x = torch.stack((8 + 12 * torch.rand(n, generator=g),
+                     -0.7 + 0.8 * torch.rand(n, generator=g),
+                     -0.2 + 1.2 * torch.rand(n, generator=g)), -1)
+    u = torch.stack((-0.5 + 0.6 * torch.rand(n, generator=g),
+                     -1000 + 6000 * torch.rand(n, generator=g)), -1)
+    return x, u

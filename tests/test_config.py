@@ -1,0 +1,31 @@
+import pytest
+
+from torchdrift.config import from_mapping, load_toml
+from torchdrift.dynamics import ForceActuatedPlantParams, NominalParams
+from torchdrift.errors import ConfigError
+
+
+def test_nested_mapping_and_defaults():
+    p = from_mapping(NominalParams, {"mu": 0.9, "vehicle": {"m": 1200.0}})
+    assert p.mu == 0.9 and p.vehicle.m == 1200.0 and p.vehicle.a == 1.165
+
+
+def test_unknown_key_is_named():
+    with pytest.raises(ConfigError, match=r"unknown config key 'vehicle\.mass'"):
+        from_mapping(NominalParams, {"vehicle": {"mass": 1.0}})
+
+
+def test_impossible_value_is_a_config_error():
+    with pytest.raises(ConfigError, match="cg_height"):
+        from_mapping(ForceActuatedPlantParams, {"cg_height": -1.0})
+
+
+def test_toml_file(tmp_path):
+    f = tmp_path / "p.toml"
+    f.write_text("mu = 1.05\n[vehicle]\nI_z = 1100.0\n")
+    assert load_toml(NominalParams, f).vehicle.I_z == 1100.0
+    f.write_text("mu = \n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_toml(NominalParams, f)
+    with pytest.raises(ConfigError, match="not found"):
+        load_toml(NominalParams, tmp_path / "missing.toml")

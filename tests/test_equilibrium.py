@@ -1,0 +1,68 @@
+import math
+
+import pytest
+import torch
+
+from torchdrift.dynamics import NominalModel
+from torchdrift.equilibrium import solve_drift_equilibrium
+from torchdrift.errors import ParameterError
+
+DELTA = math.radians(-20.0)
+
+
+def test_paper_equilibrium_at_20_m():
+    res = solve_drift_equilibrium(torch.tensor([1 / 20.0]), DELTA)
+    assert bool(res.converged[0])
+    V, beta, r = res.x[0].tolist()
+    assert V == pytest.approx(13.7, abs=0.05)
+    assert beta == pytest.approx(-0.478, abs=1e-3)
+    assert r == pytest.approx(0.686, abs=1e-3)
+    assert float(res.u[0, 1]) == pytest.approx(3200, abs=50)
+    assert V / r == pytest.approx(20.0, rel=1e-12)
+
+
+def test_equilibrium_is_a_fixed_point_of_the_nominal_model():
+    R = torch.linspace(20, 45, 6)
+    res = solve_drift_equilibrium(1 / R, DELTA)
+    assert res.converged.all()
+    torch.testing.assert_close(NominalModel().step(res.x, res.u), res.x, rtol=0, atol=1e-9)
+
+
+def test_batched_equals_stacked():
+    k = 1 / torch.tensor([20.0, 27.0, 45.0])
+    batched = solve_drift_equilibrium(k, DELTA)
+    for i in range(3):
+        single = solve_drift_equilibrium(k[i:i + 1], DELTA)
+        torch.testing.assert_close(batched.x[i], single.x[0], rtol=0, atol=1e-8)
+        torch.testing.assert_close(batched.u[i], single.u[0], rtol=0, atol=1e-6)
+
+
+def test_residual_aware_equilibrium():
+    """x = f_n(x, u) + g(x, u) with a known differentiable g."""
+    def g(x, u):
+        return torch.stack((0.01 * torch.ones_like(x[..., 0]), 0.004 * x[..., 1],
+                            -0.002 * x[..., 0] / 10), -1)
+
+    k = 1 / torch.tensor([25.0, 35.0])
+    res = solve_drift_equilibrium(k, DELTA, residual=g)
+    nominal = solve_drift_equilibrium(k, DELTA)
+    assert res.converged.all()
+    torch.testing.assert_close(NominalModel().step(res.x, res.u) + g(res.x, res.u), res.x,
+                               rtol=0, atol=1e-9)
+    assert (res.x - nominal.x).abs().max() > 1e-3
+
+
+def test_no_equilibrium_is_flagged_not_raised():
+    res = solve_drift_equilibrium(torch.tensor([0.0, 1.0, 1 / 30.0]), DELTA)
+    assert res.converged.tolist() == [False, False, True]
+
+
+def test_bad_inputs_raise():
+    with pytest.raises(ParameterError, match="finite"):
+        solve_drift_equilibrium(torch.tensor([float("nan")]), DELTA)
+
+
+def test_float32():
+    res = solve_drift_equilibrium(torch.tensor([1 / 20.0], dtype=torch.float32), DELTA)
+    assert res.x.dtype == torch.float32 and bool(res.converged[0])
+    assert float(res.x[0, 0]) == pytest.approx(13.715, abs=5e-3)

@@ -1,0 +1,108 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+from conftest import random_drift_states
+
+from torchdrift.dynamics import NominalModel, NominalParams, VehicleParams, euler, rk4
+from torchdrift.errors import ParameterError, ShapeError, StateError
+
+
+def paper_equations_numpy(x, u, mu=1.0, m=1140.0, a=1.165, b=1.165, Iz=1020.0,
+                          B=12.55, C=1.494, g=9.81):
+    """Eqs. 13-17 written out independently in numpy, one state at a time."""
+    V, beta, r = x
+    delta, Fx = u
+    Fzf, Fzr = m * g * b / (a + b), m * g * a / (a + b)
+    af = math.atan((V * math.sin(beta) + a * r) / (V * math.cos(beta))) - delta
+    ar = math.atan((V * math.sin(beta) - b * r) / (V * math.cos(beta)))
+    Fyf = -mu * Fzf * math.sin(C * math.atan(B * af))
+    Fyr = -mu * Fzr * math.sin(C * math.atan(B * ar))
+    dV = (-Fyf * math.sin(delta - beta) + Fyr * math.sin(beta) + Fx * math.cos(beta)) / m
+    db = (Fyf * math.cos(delta - beta) + Fyr * math.cos(beta) - Fx * math.sin(beta)) / (m * V) - r
+    dr = (a * Fyf * math.cos(delta) - b * Fyr) / Iz
+    return np.array([dV, db, dr])
+
+
+def test_derivatives_match_the_paper_equations():
+    x, u = random_drift_states(50)
+    model = NominalModel()
+    ours = model.derivatives(x, u).numpy()
+    ref = np.stack([paper_equations_numpy(xi, ui) for xi, ui in zip(x.numpy(), u.numpy())])
+    np.testing.assert_allclose(ours, ref, rtol=1e-12, atol=1e-12)
+
+
+def test_discrete_model_is_euler_with_paper_sampling_time():
+    x, u = random_drift_states(5)
+    model = NominalModel()
+    assert model.dt == 0.1
+    torch.testing.assert_close(model.step(x, u), x + 0.1 * model.derivatives(x, u))
+    torch.testing.assert_close(model.step(x, u), euler(model.derivatives, 0.1)(x, u))
+
+
+def test_autograd_jacobians_match_finite_differences():
+    x, u = random_drift_states(4)
+    model = NominalModel()
+    assert torch.autograd.gradcheck(model.step, (x.requires_grad_(), u.requires_grad_()),
+                                    eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_batched_equals_stacked_and_any_leading_dims():
+    x, u = random_drift_states(12)
+    model = NominalModel()
+    batched = model.step(x, u)
+    stacked = torch.stack([model.step(xi, ui) for xi, ui in zip(x, u)])
+    torch.testing.assert_close(batched, stacked, rtol=0, atol=1e-14)
+    grid = model.step(x.reshape(3, 4, 3), u.reshape(3, 4, 2))
+    torch.testing.assert_close(grid.reshape(12, 3), batched, rtol=0, atol=0)
+
+
+def test_per_scenario_friction():
+    x, u = random_drift_states(3)
+    mu = torch.tensor([0.9, 1.0, 1.1])
+    per = NominalModel(mu=mu).derivatives(x, u)
+    for i in range(3):
+        single = NominalModel(NominalParams(mu=float(mu[i]))).derivatives(x[i], u[i])
+        torch.testing.assert_close(per[i], single, rtol=1e-13, atol=1e-13)
+    ref = paper_equations_numpy(x[2].numpy(), u[2].numpy(), mu=1.1)
+    np.testing.assert_allclose(per[2].numpy(), ref, rtol=1e-12)
+
+
+def test_float32_follows_the_inputs():
+    x, u = random_drift_states(6)
+    out32 = NominalModel().step(x.float(), u.float())
+    assert out32.dtype == torch.float32
+    torch.testing.assert_close(out32.double(), NominalModel().step(x, u), rtol=1e-4, atol=1e-4)
+
+
+def test_rk4_integrates_a_linear_system_to_fourth_order():
+    f = lambda x, u: -x + u  # noqa: E731
+    x0, u = torch.tensor([1.0]), torch.tensor([0.0])
+    exact = math.exp(-1.0)
+    err10 = abs(float(rk4(f, 1.0, 10)(x0, u)) - exact)
+    err20 = abs(float(rk4(f, 1.0, 20)(x0, u)) - exact)
+    assert 14 < err10 / err20 < 18  # halving h divides the error by ~2^4
+
+
+@pytest.mark.parametrize("field, value", [("m", -1140.0), ("I_z", 0.0), ("a", float("nan"))])
+def test_bad_vehicle_parameters_raise(field, value):
+    with pytest.raises(ParameterError, match=field):
+        VehicleParams(**{field: value})
+
+
+def test_bad_friction_raises():
+    with pytest.raises(ParameterError, match="mu"):
+        NominalParams(mu=0.0)
+    with pytest.raises(ParameterError, match="mu"):
+        NominalModel(mu=torch.tensor([1.0, -0.5]))
+
+
+def test_zero_speed_and_bad_shapes_raise_in_checked_step():
+    model = NominalModel()
+    with pytest.raises(StateError, match="speed"):
+        model.checked_step(torch.tensor([[0.0, 0.1, 0.2]]), torch.zeros(1, 2))
+    with pytest.raises(StateError, match="NaN"):
+        model.checked_step(torch.tensor([[10.0, float("nan"), 0.2]]), torch.zeros(1, 2))
+    with pytest.raises(ShapeError, match=r"\[\*B, 2\]"):
+        model.checked_step(torch.tensor([[10.0, 0.1, 0.2]]), torch.zeros(1, 3))

@@ -1,0 +1,88 @@
+"""Settings as dataclasses, loaded from mappings or TOML files.
+
+Every settings dataclass in torchdrift has defaults equal to the paper's values.
+:func:`from_mapping` builds one (recursively, for nested dataclasses) from a plain
+mapping and rejects unknown keys with a :class:`~torchdrift.errors.ConfigError`
+that names the full dotted key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import typing
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+from torchdrift.errors import ConfigError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python 3.10 only
+    import tomli as tomllib
+
+T = TypeVar("T")
+
+
+def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
+    """Build the dataclass ``cls`` from ``data``, recursing into nested dataclasses.
+
+    Args:
+        cls: A dataclass type.
+        data: Mapping of field names to values; missing fields keep their defaults.
+        prefix: Dotted path of ``data`` inside a larger config (for error messages).
+
+    Returns:
+        An instance of ``cls``; its ``__post_init__`` validation runs as usual.
+
+    Raises:
+        ConfigError: ``data`` names a key that ``cls`` does not have, a nested
+            section is not a table, or a value is rejected by the dataclass.
+    """
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"config section '{prefix or cls.__name__}' must be a table")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    hints = typing.get_type_hints(cls)
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        dotted = f"{prefix}{key}"
+        if key not in fields:
+            known = ", ".join(sorted(fields))
+            raise ConfigError(f"unknown config key '{dotted}' (known keys here: {known})")
+        hint = hints[key]
+        if dataclasses.is_dataclass(hint):
+            kwargs[key] = from_mapping(hint, value, prefix=f"{dotted}.")
+        elif isinstance(value, list):
+            kwargs[key] = tuple(value)
+        else:
+            kwargs[key] = value
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as exc:
+        section = prefix or cls.__name__
+        raise ConfigError(f"invalid value in config section '{section}': {exc}") from exc
+
+
+def load_toml(cls: type[T], path: str | Path) -> T:
+    """Load the dataclass ``cls`` from the TOML file at ``path``.
+
+    Raises:
+        ConfigError: The file is missing, is not valid TOML, or names an unknown key.
+    """
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise ConfigError(f"config file not found: {path}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from exc
+    return from_mapping(cls, data)
+
+
+def to_mapping(obj: Any) -> dict[str, Any]:
+    """Plain-dict (JSON/TOML friendly) view of a settings dataclass."""
+    out = dataclasses.asdict(obj)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}

@@ -1,0 +1,155 @@
+"""Nominal single-track drift model (paper Sec. III-A, eqs. 13-18).
+
+State ``x = [V, beta, r]`` (m/s, rad, rad/s), input ``u = [delta, F_xr]`` (rad, N)::
+
+    dV/dt    = (-F_yf sin(delta - beta) + F_yr sin(beta) + F_xr cos(beta)) / m
+    dbeta/dt = ( F_yf cos(delta - beta) + F_yr cos(beta) - F_xr sin(beta)) / (m V) - r
+    dr/dt    = (a F_yf cos(delta) - b F_yr) / I_z
+
+with ``F_y{f,r} = -mu F_z{f,r} sin(C atan(B alpha_{f,r}))`` and static axle loads
+``F_zf = m g b / (a + b)``, ``F_zr = m g a / (a + b)``. The discrete model
+``f_n`` (eq. 18) is explicit Euler with ``T_s = 0.1 s``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from torchdrift._checks import (
+    require_drift_state,
+    require_last_dim,
+    require_positive,
+    require_positive_tensor,
+)
+from torchdrift.dynamics.tires import simplified_pacejka, slip_angles
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Rigid-body parameters of the car (paper Sec. III-C).
+
+    Attributes:
+        m: Mass in kg.
+        a: CG to front axle in m.
+        b: CG to rear axle in m.
+        I_z: Yaw moment of inertia in kg m^2.
+        g: Gravity in m/s^2.
+    """
+
+    m: float = 1140.0
+    a: float = 1.165
+    b: float = 1.165
+    I_z: float = 1020.0
+    g: float = 9.81
+
+    def __post_init__(self):
+        for name in ("m", "a", "b", "I_z", "g"):
+            require_positive(f"VehicleParams.{name}", getattr(self, name))
+
+    @property
+    def wheelbase(self) -> float:
+        return self.a + self.b
+
+    def static_axle_loads(self) -> tuple[float, float]:
+        """Static vertical loads ``(F_zf, F_zr)`` in N."""
+        L = self.wheelbase
+        return self.m * self.g * self.b / L, self.m * self.g * self.a / L
+
+
+@dataclass(frozen=True)
+class NominalParams:
+    """Parameters of the nominal model (defaults: the paper's).
+
+    Attributes:
+        vehicle: Mass, geometry and inertia.
+        mu: Friction coefficient ``mu_f`` assumed by the model.
+        B, C: Simplified-Pacejka stiffness and shape factors.
+        dt: Sampling time ``T_s`` of the discrete model in s.
+    """
+
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    mu: float = 1.0
+    B: float = 12.55
+    C: float = 1.494
+    dt: float = 0.1
+
+    def __post_init__(self):
+        for name in ("mu", "B", "C", "dt"):
+            require_positive(f"NominalParams.{name}", getattr(self, name))
+
+
+def lateral_forces(x, delta, mu, F_zf, F_zr, vehicle: VehicleParams, B: float, C: float):
+    """Front and rear lateral forces ``(F_yf, F_yr)`` in N of the simplified-Pacejka model."""
+    alpha_f, alpha_r = slip_angles(x, delta, vehicle.a, vehicle.b)
+    return simplified_pacejka(alpha_f, F_zf, mu, B, C), simplified_pacejka(alpha_r, F_zr, mu, B, C)
+
+
+def single_track_derivatives(x, delta, F_xr, F_yf, F_yr, vehicle: VehicleParams):
+    """Rigid-body equations (eqs. 13-15) given the tire forces.
+
+    Args:
+        x: ``[*B, 3]`` state ``[V, beta, r]``.
+        delta, F_xr, F_yf, F_yr: ``[*B]`` steering (rad) and forces (N).
+
+    Returns:
+        ``dx/dt`` of shape ``[*B, 3]``.
+    """
+    V, beta, r = x.unbind(-1)
+    m = vehicle.m
+    dV = (-F_yf * torch.sin(delta - beta) + F_yr * torch.sin(beta) + F_xr * torch.cos(beta)) / m
+    dbeta = (F_yf * torch.cos(delta - beta) + F_yr * torch.cos(beta)
+             - F_xr * torch.sin(beta)) / (m * V) - r
+    dr = (vehicle.a * F_yf * torch.cos(delta) - vehicle.b * F_yr) / vehicle.I_z
+    return torch.stack((dV, dbeta, dr), dim=-1)
+
+
+class NominalModel:
+    """The nominal drift model, batched over any leading dimensions.
+
+    Args:
+        params: Model parameters.
+        mu: Optional per-scenario friction ``[*B]`` (tensor) overriding ``params.mu``;
+            it broadcasts against the leading dimensions of ``x``.
+
+    Example:
+        >>> model = NominalModel()
+        >>> x_next = model.step(x, u)          # x [B, 3], u [B, 2]
+    """
+
+    state_dim = 3
+    input_dim = 2
+
+    def __init__(self, params: NominalParams | None = None, mu: torch.Tensor | None = None):
+        self.params = params or NominalParams()
+        if mu is not None:
+            require_positive_tensor("mu", torch.as_tensor(mu))
+        self.mu = mu
+        self.dt = self.params.dt
+
+    def _mu(self, like: torch.Tensor):
+        return self.params.mu if self.mu is None else self.mu.to(like)
+
+    def derivatives(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Continuous dynamics ``dx/dt [*B, 3]`` for ``x [*B, 3]``, ``u [*B, 2]`` (no checks)."""
+        p = self.params
+        delta, F_xr = u.unbind(-1)
+        F_zf, F_zr = p.vehicle.static_axle_loads()
+        F_yf, F_yr = lateral_forces(x, delta, self._mu(x), F_zf, F_zr, p.vehicle, p.B, p.C)
+        return single_track_derivatives(x, delta, F_xr, F_yf, F_yr, p.vehicle)
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Discrete nominal model ``f_n`` (Euler, eq. 18): ``x + T_s dx/dt``, shape ``[*B, 3]``."""
+        return x + self.dt * self.derivatives(x, u)
+
+    def checked_step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """:meth:`step` after validating shapes and the state's domain (``V > 0``, finite).
+
+        Raises:
+            ShapeError: ``x`` is not ``[*B, 3]`` or ``u`` not ``[*B, 2]``.
+            StateError: NaN/inf entries or a non-positive speed.
+        """
+        require_drift_state("x", x)
+        require_last_dim("u", u, 2)
+        return self.step(x, u)

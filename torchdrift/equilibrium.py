@@ -1,0 +1,147 @@
+"""Drift equilibria (paper Sec. III-C).
+
+For a fixed steering angle ``delta_eq`` and path curvature ``k = 1/R`` the drift
+equilibrium solves, for the unknowns ``z = (V, beta, F_xr)`` with ``r = V k``,
+
+    x_eq = f_n(x_eq, u_eq) + g(x_eq, u_eq),   x_eq = [V, beta, V k], u_eq = [delta_eq, F_xr],
+
+i.e. ``T_s dx/dt(x_eq, u_eq) + g(x_eq, u_eq) = 0`` for the Euler model ``f_n``. ``g`` is
+an optional differentiable residual (the GP mean, one-step, ``[*B, 3]``). The system
+is solved by a batched damped Newton method with autograd Jacobians; each scenario
+has its own convergence flag.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from torchdrift._checks import require_positive
+from torchdrift.dynamics.nominal import NominalModel, NominalParams
+from torchdrift.errors import ParameterError
+
+Residual = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+# Newton works on (V, beta, F_xr / FORCE_SCALE) so that all unknowns are O(1).
+FORCE_SCALE = 1000.0
+
+
+@dataclass
+class EquilibriumResult:
+    """Drift equilibria of a batch.
+
+    Attributes:
+        x: ``[B, 3]`` equilibrium state ``[V, beta, r]``.
+        u: ``[B, 2]`` equilibrium input ``[delta_eq, F_xr]``.
+        converged: ``[B]`` bool, residual below tolerance with ``V > 0``.
+        residual_norm: ``[B]`` final residual ``||x_eq - f(x_eq, u_eq)||``.
+        iterations: Newton iterations run.
+    """
+
+    x: torch.Tensor
+    u: torch.Tensor
+    converged: torch.Tensor
+    residual_norm: torch.Tensor
+    iterations: int
+
+
+def solve_drift_equilibrium(
+    curvature,
+    steering,
+    params: NominalParams | None = None,
+    residual: Residual | None = None,
+    initial_guess: torch.Tensor | None = None,
+    mu: torch.Tensor | None = None,
+    tol: float | None = None,
+    max_iterations: int = 50,
+) -> EquilibriumResult:
+    """Batched drift equilibria for curvatures ``k = 1/R`` and a fixed steering angle.
+
+    Args:
+        curvature: ``[B]`` (or scalar) path curvature in 1/m; its sign is the turning
+            direction (positive: left, with negative ``steering``, i.e. counter-steer).
+        steering: ``delta_eq`` in rad, scalar or ``[B]``.
+        params: Nominal model parameters (paper defaults).
+        residual: Optional one-step residual ``g(x [B,3], u [B,2]) -> [B, 3]``.
+        initial_guess: Optional ``[B, 3]`` starting ``(V, beta, F_xr)``; by default a
+            guess from the steady-state geometry (or the previous solution in a loop).
+        mu: Optional per-scenario friction ``[B]`` of the nominal model.
+        tol: Convergence tolerance on the residual norm (default 1e-10 in float64,
+            1e-5 in float32).
+        max_iterations: Newton iteration limit.
+
+    Returns:
+        :class:`EquilibriumResult`; scenarios without an equilibrium (e.g. ``k = 0``,
+        or a curvature the tires cannot sustain) have ``converged = False``.
+
+    Raises:
+        ParameterError: Non-finite curvature or steering.
+    """
+    params = params or NominalParams()
+    dtype = torch.get_default_dtype() if not isinstance(curvature, torch.Tensor) else None
+    k = torch.as_tensor(curvature, dtype=dtype).reshape(-1)
+    tol = (1e-10 if k.dtype == torch.float64 else 1e-5) if tol is None else tol
+    require_positive("tol", tol)
+    delta = torch.as_tensor(steering, dtype=k.dtype).expand_as(k).clone()
+    if not (torch.isfinite(k).all() and torch.isfinite(delta).all()):
+        raise ParameterError("curvature and steering must be finite")
+    model = NominalModel(params, mu=mu)
+    dt = params.dt
+
+    def equations(z):
+        V, beta, F = z.unbind(-1)
+        x = torch.stack((V, beta, V * k), dim=-1)
+        u = torch.stack((delta, F * FORCE_SCALE), dim=-1)
+        out = dt * model.derivatives(x, u)
+        if residual is not None:
+            out = out + residual(x, u)
+        return out
+
+    if initial_guess is None:
+        # Geometric guess: a speed whose lateral acceleration V^2 k is ~0.9 g at R = 20 m
+        # and falls slowly with R; body slip ~ counter-steer; drive force ~ 3 kN.
+        k_abs = k.abs().clamp(min=1e-3)
+        V0 = torch.sqrt(0.9 * 9.81 / k_abs) * (20.0 * k_abs) ** 0.1
+        z = torch.stack((V0.clamp(3.0, 40.0), -torch.sign(k) * 0.45,
+                         torch.full_like(k, 3.0)), dim=-1)
+    else:
+        z = initial_guess.to(k).clone()
+        z[..., 2] = z[..., 2] / FORCE_SCALE
+
+    active = torch.ones_like(k, dtype=torch.bool)
+    iterations = 0
+    for _ in range(max_iterations):
+        iterations += 1
+        zr = z.detach().requires_grad_(True)
+        F = equations(zr)
+        rows = [torch.autograd.grad(F[..., i].sum(), zr, retain_graph=i < 2)[0] for i in range(3)]
+        J = torch.stack(rows, dim=-2)
+        F = F.detach()
+        norm = F.norm(dim=-1)
+        active = ~(norm < tol)
+        if not active.any():
+            break
+        step = torch.linalg.lstsq(J, -F.unsqueeze(-1)).solution.squeeze(-1)
+        step = torch.nan_to_num(step)
+        # Damped step: halve until the residual norm falls (per scenario).
+        alpha = torch.ones_like(k)
+        for _ in range(10):
+            trial = z + alpha.unsqueeze(-1) * step
+            with torch.no_grad():
+                better = equations(trial).norm(dim=-1) < norm
+            if better.all():
+                break
+            alpha = torch.where(better, alpha, 0.5 * alpha)
+        z = torch.where(active.unsqueeze(-1), z + alpha.unsqueeze(-1) * step, z)
+    with torch.no_grad():
+        norm = equations(z).norm(dim=-1)
+    V, beta, F = z.unbind(-1)
+    converged = ((norm < tol) & (V > 0) & torch.isfinite(z).all(-1)
+                 & (beta.abs() < math.pi / 2))
+    x = torch.stack((V, beta, V * k), dim=-1)
+    u = torch.stack((delta, F * FORCE_SCALE), dim=-1)
+    return EquilibriumResult(x=x, u=u, converged=converged, residual_norm=norm,
+                             iterations=iterations)

@@ -1,0 +1,29 @@
+"""Named exceptions raised at torchdrift's public boundary.
+
+Every error that a user can provoke with bad input is one of these, with a
+message that says what is wrong and which value caused it.
+"""
+
+
+class TorchDriftError(Exception):
+    """Base class of all torchdrift errors."""
+
+
+class ParameterError(TorchDriftError, ValueError):
+    """A physical or algorithmic parameter is out of its valid range."""
+
+
+class ShapeError(TorchDriftError, ValueError):
+    """A tensor argument does not have the documented shape."""
+
+
+class StateError(TorchDriftError, ValueError):
+    """A state is outside the domain of the model (e.g. zero speed, NaN)."""
+
+
+class ConfigError(TorchDriftError, ValueError):
+    """A configuration file or mapping names an unknown key or an impossible value."""
+
+
+class CheckpointError(TorchDriftError):
+    """A checkpoint is corrupt, truncated or incompatible with this version."""

@@ -1,0 +1,110 @@
+"""Frenet projection of a batch of poses onto a :class:`~torchdrift.path.track.Track`.
+
+For a position ``p`` the nearest table segment ``[q_i, q_{i+1}]`` gives the foot point
+``q = q_i + t (q_{i+1} - q_i)``, the progress ``s = s_i + t ds``, the path angle
+``phi_p`` and curvature ``k_p`` (interpolated), and the signed lateral error
+``e = n(phi_p) . (p - q)`` with ``n = [-sin phi_p, cos phi_p]`` (positive: left of the path).
+The search is global (any start point works); :class:`FrenetTracker` unwraps the
+progress across the start line and counts laps.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from torchdrift._checks import require_last_dim
+from torchdrift.path.track import Track
+
+
+@dataclass
+class FrenetState:
+    """Projection of ``B`` positions.
+
+    Attributes:
+        s: ``[B]`` progress along the lap in m, in ``[0, L)``.
+        e: ``[B]`` signed lateral error in m (positive: left of the path).
+        phi_p: ``[B]`` path angle in rad at the foot point, wrapped to ``(-pi, pi]``.
+        k_p: ``[B]`` path curvature in 1/m at the foot point.
+    """
+
+    s: torch.Tensor
+    e: torch.Tensor
+    phi_p: torch.Tensor
+    k_p: torch.Tensor
+
+
+def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
+    """Angle wrapped to ``(-pi, pi]``."""
+    return math.pi - torch.remainder(math.pi - angle, 2 * math.pi)
+
+
+def project(track: Track, xy: torch.Tensor) -> FrenetState:
+    """Project positions ``xy [B, 2]`` (m) onto ``track``.
+
+    Raises:
+        ShapeError: ``xy`` is not ``[B, 2]``.
+    """
+    require_last_dim("xy", xy, 2)
+    p = xy.to(torch.float64)
+    table = track.xy
+    nxt = torch.cat((table[1:], track.end_xy[None]), 0)
+    seg = nxt - table                                       # [M, 2]
+    seg_len2 = (seg * seg).sum(-1)
+    rel = p[:, None, :] - table[None]                       # [B, M, 2]
+    t = ((rel * seg[None]).sum(-1) / seg_len2).clamp(0.0, 1.0)
+    foot = table[None] + t[..., None] * seg[None]
+    dist2 = ((p[:, None, :] - foot) ** 2).sum(-1)
+    i = dist2.argmin(dim=1)
+    s = track.s[i] + t.gather(1, i[:, None])[:, 0] * track.ds
+    # Newton steps on the interpolated path for the foot point where p - q is normal to
+    # the path (not to the chord): ds = t.(p - q) / (1 - k e).
+    for _ in range(3):
+        foot_xy, phi_p, k_p = track.at(s)
+        d = p - foot_xy
+        tangent = torch.stack((torch.cos(phi_p), torch.sin(phi_p)), -1)
+        normal = torch.stack((-torch.sin(phi_p), torch.cos(phi_p)), -1)
+        s = s + (d * tangent).sum(-1) / (1 - k_p * (d * normal).sum(-1)).clamp(min=0.1)
+    foot_xy, phi_p, k_p = track.at(s)
+    normal = torch.stack((-torch.sin(phi_p), torch.cos(phi_p)), -1)
+    e = ((p - foot_xy) * normal).sum(-1)
+    s = torch.remainder(s, track.length)
+    return FrenetState(s=s.to(xy.dtype), e=e.to(xy.dtype), phi_p=wrap_angle(phi_p).to(xy.dtype),
+                       k_p=k_p.to(xy.dtype))
+
+
+class FrenetTracker:
+    """Stateful projection that unwraps progress over laps for a batch of vehicles.
+
+    Args:
+        track: The reference path.
+        xy0: ``[B, 2]`` start positions (anywhere on or near the track).
+
+    Attributes:
+        distance: ``[B]`` distance travelled along the path since the start in m
+            (negative when driving backwards).
+    """
+
+    def __init__(self, track: Track, xy0: torch.Tensor):
+        self.track = track
+        first = project(track, xy0)
+        self._s_prev = first.s
+        self.distance = torch.zeros_like(first.s)
+        self.last = first
+
+    def update(self, xy: torch.Tensor) -> FrenetState:
+        """Project ``xy [B, 2]`` and advance the unwrapped distance (moves < L/2 per call)."""
+        state = project(self.track, xy)
+        L = self.track.length
+        ds = torch.remainder(state.s - self._s_prev + L / 2, L) - L / 2
+        self.distance = self.distance + ds
+        self._s_prev = state.s
+        self.last = state
+        return state
+
+    @property
+    def laps(self) -> torch.Tensor:
+        """``[B]`` completed laps (integer-valued tensor)."""
+        return torch.floor(self.distance / self.track.length)

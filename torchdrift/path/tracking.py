@@ -1,0 +1,87 @@
+"""Look-ahead-error path tracking (paper Sec. IV-A).
+
+The look-ahead error ``e_la = e + x_la sin(phi + beta - phi_p)`` (``x_la = 30 m``) feeds a
+PID whose output is a curvature correction ``dk``; the reference curvature for the
+drift equilibrium is ``k_eq = k_p + dk``. The sign convention (``e > 0``: left of the
+path) makes a positive ``e_la`` call for a smaller curvature, so ``dk = -PID(e_la)``.
+The integrator has conditional anti-windup: it is frozen while ``dk`` is saturated and
+the error would drive it further into saturation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from torchdrift._checks import require_nonnegative, require_positive
+from torchdrift.path.frenet import FrenetState, wrap_angle
+
+
+@dataclass(frozen=True)
+class PathTrackingParams:
+    """Look-ahead PID settings.
+
+    Attributes:
+        look_ahead: ``x_la`` in m.
+        kp: Proportional gain in 1/m^2 (curvature per metre of look-ahead error).
+        ki: Integral gain in 1/(m^2 s).
+        kd: Derivative gain in s/m^2.
+        dk_max: Saturation of ``|dk|`` in 1/m.
+    """
+
+    look_ahead: float = 30.0
+    kp: float = 0.002
+    ki: float = 0.0002
+    kd: float = 0.0
+    dk_max: float = 0.02
+
+    def __post_init__(self):
+        require_positive("PathTrackingParams.dk_max", self.dk_max)
+        for name in ("look_ahead", "kp", "ki", "kd"):
+            require_nonnegative(f"PathTrackingParams.{name}", getattr(self, name))
+
+
+def look_ahead_error(frenet: FrenetState, psi: torch.Tensor, beta: torch.Tensor,
+                     look_ahead: float) -> torch.Tensor:
+    """``e_la = e + x_la sin(psi + beta - phi_p)`` in m, ``[B]``."""
+    return frenet.e + look_ahead * torch.sin(wrap_angle(psi + beta - frenet.phi_p))
+
+
+class LookAheadPID:
+    """Batched PID from the look-ahead error to a curvature correction ``dk``.
+
+    Args:
+        params: Gains and limits.
+        batch_shape: Leading shape of the scenarios, e.g. ``(B,)``.
+        dtype: Tensor dtype of the internal state.
+    """
+
+    def __init__(self, params: PathTrackingParams, batch_shape=(1,), dtype=torch.float64):
+        self.params = params
+        self.integral = torch.zeros(batch_shape, dtype=dtype)
+        self.previous = None
+
+    def __call__(self, e_la: torch.Tensor, dt: float) -> torch.Tensor:
+        """Curvature correction ``dk [B]`` in 1/m for the look-ahead error ``e_la [B]`` (m)."""
+        p = self.params
+        if self.previous is None:
+            derivative = torch.zeros_like(e_la)
+        else:
+            derivative = (e_la - self.previous) / dt
+        self.previous = e_la
+        trial = self.integral + e_la * dt
+        raw = -(p.kp * e_la + p.ki * trial + p.kd * derivative)
+        saturated = raw.abs() > p.dk_max
+        winding = saturated & (torch.sign(raw) == torch.sign(-e_la))
+        self.integral = torch.where(winding, self.integral, trial)
+        dk = -(p.kp * e_la + p.ki * self.integral + p.kd * derivative)
+        return dk.clamp(-p.dk_max, p.dk_max)
+
+    def reset(self, mask: torch.Tensor | None = None):
+        """Zero the integrator (for all scenarios, or where ``mask [B]`` is true)."""
+        if mask is None:
+            self.integral = torch.zeros_like(self.integral)
+            self.previous = None
+        else:
+            self.integral = torch.where(mask, torch.zeros_like(self.integral), self.integral)
