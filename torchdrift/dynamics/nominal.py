@@ -80,29 +80,39 @@ class NominalParams:
             require_positive(f"NominalParams.{name}", getattr(self, name))
 
 
-def lateral_forces(x, delta, mu, F_zf, F_zr, vehicle: VehicleParams, B: float, C: float):
-    """Front and rear lateral forces ``(F_yf, F_yr)`` in N of the simplified-Pacejka model."""
-    alpha_f, alpha_r = slip_angles(x, delta, vehicle.a, vehicle.b)
-    return simplified_pacejka(alpha_f, F_zf, mu, B, C), simplified_pacejka(alpha_r, F_zr, mu, B, C)
+def single_track_rates(V, beta, r, delta, F_xr, F_yf, F_yr, vehicle: VehicleParams, xp=torch):
+    """Rigid-body equations (eqs. 13-15) given the tire forces, component-wise.
+
+    Args:
+        V, beta, r: ``[*B]`` state components (m/s, rad, rad/s).
+        delta, F_xr, F_yf, F_yr: ``[*B]`` steering (rad) and forces (N).
+        xp: Math namespace (``torch`` or ``casadi``).
+
+    Returns:
+        ``(dV/dt, dbeta/dt, dr/dt)``.
+    """
+    m = vehicle.m
+    dV = (-F_yf * xp.sin(delta - beta) + F_yr * xp.sin(beta) + F_xr * xp.cos(beta)) / m
+    dbeta = (F_yf * xp.cos(delta - beta) + F_yr * xp.cos(beta)
+             - F_xr * xp.sin(beta)) / (m * V) - r
+    dr = (vehicle.a * F_yf * xp.cos(delta) - vehicle.b * F_yr) / vehicle.I_z
+    return dV, dbeta, dr
 
 
 def single_track_derivatives(x, delta, F_xr, F_yf, F_yr, vehicle: VehicleParams):
-    """Rigid-body equations (eqs. 13-15) given the tire forces.
+    """:func:`single_track_rates` on a state tensor ``x [*B, 3]``; returns ``[*B, 3]``."""
+    return torch.stack(single_track_rates(*x.unbind(-1), delta, F_xr, F_yf, F_yr, vehicle),
+                       dim=-1)
 
-    Args:
-        x: ``[*B, 3]`` state ``[V, beta, r]``.
-        delta, F_xr, F_yf, F_yr: ``[*B]`` steering (rad) and forces (N).
 
-    Returns:
-        ``dx/dt`` of shape ``[*B, 3]``.
-    """
-    V, beta, r = x.unbind(-1)
-    m = vehicle.m
-    dV = (-F_yf * torch.sin(delta - beta) + F_yr * torch.sin(beta) + F_xr * torch.cos(beta)) / m
-    dbeta = (F_yf * torch.cos(delta - beta) + F_yr * torch.cos(beta)
-             - F_xr * torch.sin(beta)) / (m * V) - r
-    dr = (vehicle.a * F_yf * torch.cos(delta) - vehicle.b * F_yr) / vehicle.I_z
-    return torch.stack((dV, dbeta, dr), dim=-1)
+def nominal_rates(V, beta, r, delta, F_xr, params: NominalParams, mu, xp=torch):
+    """Nominal continuous dynamics component-wise (eqs. 13-17), for any math namespace."""
+    veh = params.vehicle
+    F_zf, F_zr = veh.static_axle_loads()
+    alpha_f, alpha_r = slip_angles(V, beta, r, delta, veh.a, veh.b, xp)
+    F_yf = simplified_pacejka(alpha_f, F_zf, mu, params.B, params.C, xp)
+    F_yr = simplified_pacejka(alpha_r, F_zr, mu, params.B, params.C, xp)
+    return single_track_rates(V, beta, r, delta, F_xr, F_yf, F_yr, veh, xp)
 
 
 class NominalModel:
@@ -133,11 +143,8 @@ class NominalModel:
 
     def derivatives(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Continuous dynamics ``dx/dt [*B, 3]`` for ``x [*B, 3]``, ``u [*B, 2]`` (no checks)."""
-        p = self.params
-        delta, F_xr = u.unbind(-1)
-        F_zf, F_zr = p.vehicle.static_axle_loads()
-        F_yf, F_yr = lateral_forces(x, delta, self._mu(x), F_zf, F_zr, p.vehicle, p.B, p.C)
-        return single_track_derivatives(x, delta, F_xr, F_yf, F_yr, p.vehicle)
+        return torch.stack(nominal_rates(*x.unbind(-1), *u.unbind(-1), self.params, self._mu(x)),
+                           dim=-1)
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Discrete nominal model ``f_n`` (Euler, eq. 18): ``x + T_s dx/dt``, shape ``[*B, 3]``."""

@@ -270,7 +270,7 @@ class ForceActuatedPlant(Plant):
         F_zf = veh.m * (veh.g * veh.b - p.cg_height * a_x) / L
         F_zr = veh.m * (veh.g * veh.a + p.cg_height * a_x) / L
 
-        alpha_f, alpha_r = slip_angles(x, delta, veh.a, veh.b)
+        alpha_f, alpha_r = slip_angles(V, beta, r, delta, veh.a, veh.b)
         F_yf = magic_formula_lateral(alpha_f, F_zf, mu, p.B, p.C, E=p.E)
         F_yr = magic_formula_lateral(alpha_r, F_zr, mu, p.B, p.C, E=p.E)
         F_x = F_drive

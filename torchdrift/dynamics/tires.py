@@ -17,28 +17,28 @@ from dataclasses import dataclass
 import torch
 
 
-def slip_angles(x: torch.Tensor, delta: torch.Tensor, a: float, b: float):
+def slip_angles(V, beta, r, delta, a: float, b: float, xp=torch):
     """Front and rear slip angles of the single-track model (paper eq. 17).
 
     Args:
-        x: State ``[*B, 3] = [V (m/s), beta (rad), r (rad/s)]`` with ``V cos(beta) > 0``.
+        V, beta, r: Speed (m/s), body slip (rad), yaw rate (rad/s), each ``[*B]``,
+            with ``V cos(beta) > 0``.
         delta: Front steering angle ``[*B]`` in rad.
         a, b: Distances CG-front axle and CG-rear axle in m.
+        xp: Math namespace with ``sin, cos, atan`` (``torch``, or ``casadi`` for the
+            symbolic baseline).
 
     Returns:
         ``(alpha_f, alpha_r)``, each ``[*B]`` in rad.
     """
-    V, beta, r = x.unbind(-1)
-    vx = V * torch.cos(beta)
-    vy = V * torch.sin(beta)
-    alpha_f = torch.atan((vy + a * r) / vx) - delta
-    alpha_r = torch.atan((vy - b * r) / vx)
-    return alpha_f, alpha_r
+    vx = V * xp.cos(beta)
+    vy = V * xp.sin(beta)
+    return xp.atan((vy + a * r) / vx) - delta, xp.atan((vy - b * r) / vx)
 
 
-def simplified_pacejka(alpha, F_z, mu, B: float, C: float):
+def simplified_pacejka(alpha, F_z, mu, B: float, C: float, xp=torch):
     """Nominal lateral tire force ``-mu F_z sin(C atan(B alpha))`` in N (paper eq. 16)."""
-    return -mu * F_z * torch.sin(C * torch.atan(B * alpha))
+    return -mu * F_z * xp.sin(C * xp.atan(B * alpha))
 
 
 def magic_formula_lateral(alpha, F_z, mu, B: float, C: float, D: float = 1.0, E: float = 0.0):

@@ -1,0 +1,224 @@
+import math
+
+import numpy as np
+import pytest
+import qpsolvers
+import torch
+
+from torchdrift.control import (
+    ILQR,
+    MPC,
+    ADMMiLQR,
+    ADMMSettings,
+    DriftOCP,
+    OCPSettings,
+    QuadraticCost,
+    SolverStatus,
+)
+from torchdrift.control.qp import SmoothingQP
+from torchdrift.dynamics.belief import BeliefDynamics
+from torchdrift.equilibrium import solve_drift_equilibrium
+from torchdrift.errors import ParameterError, ShapeError, StateError
+
+casadi = pytest.importorskip("casadi")
+from torchdrift.control.ipopt import IpoptSolver  # noqa: E402
+
+DELTA = math.radians(-20)
+TIGHT = ADMMSettings(eps_primal=1e-4, eps_dual=1e-4, max_iterations=500)
+
+
+def scenarios(radii=(20.0, 30.0, 45.0, 25.0), seed=0):
+    eq = solve_drift_equilibrium(1 / torch.tensor(radii), DELTA)
+    g = torch.Generator().manual_seed(seed)
+    x0 = eq.x + torch.randn(len(radii), 3, generator=g) * torch.tensor([0.5, 0.05, 0.05])
+    return x0, eq.x, eq.u
+
+
+class LinearDynamics:
+    def __init__(self, A, B):
+        self.A, self.B = A, B
+
+    def step(self, x, u):
+        return x @ self.A.T + u @ self.B.T
+
+    def linearize(self, x, u):
+        return (self.A.expand(*x.shape[:-1], *self.A.shape),
+                self.B.expand(*x.shape[:-1], *self.B.shape))
+
+
+def test_ilqr_on_linear_quadratic_problem_equals_the_exact_solution():
+    g = torch.Generator().manual_seed(0)
+    n, m, N, B = 4, 2, 15, 3
+    A = torch.eye(n) + 0.1 * torch.randn(n, n, generator=g)
+    Bm = torch.randn(n, m, generator=g)
+    Q, R = torch.rand(n, generator=g) + 0.1, torch.rand(m, generator=g) + 0.1
+    xt, ut = torch.randn(B, n, generator=g), torch.randn(B, m, generator=g)
+    x0 = torch.randn(B, n, generator=g)
+    cost = QuadraticCost(Q, torch.zeros(n), 2 * Q, torch.zeros(n), xt, R, ut)
+    res, _ = ILQR(LinearDynamics(A, Bm)).solve(x0, torch.zeros(B, N, m), cost)
+    assert res.statuses() == [SolverStatus.CONVERGED] * B
+    # Independent reference: the LQ problem as one dense least-squares solve (the Riccati
+    # recursion's optimum), u = argmin ||M u + c - x_t||^2_W + ||u - u_t||^2_R.
+    for b in range(B):
+        M = np.zeros(((N + 1) * n, N * m))
+        c = np.zeros((N + 1) * n)
+        c[:n] = x0[b].numpy()
+        for i in range(N):
+            c[(i + 1) * n:(i + 2) * n] = A.numpy() @ c[i * n:(i + 1) * n]
+            M[(i + 1) * n:(i + 2) * n] = A.numpy() @ M[i * n:(i + 1) * n]
+            M[(i + 1) * n:(i + 2) * n, i * m:(i + 1) * m] += Bm.numpy()
+        W = np.concatenate((np.tile(Q.numpy(), N), 2 * Q.numpy()))
+        H = 2 * (M.T * W) @ M + 2 * np.kron(np.eye(N), np.diag(R.numpy()))
+        grad = 2 * (M.T * W) @ (c - np.tile(xt[b].numpy(), N + 1)) - 2 * np.tile(
+            R.numpy() * ut[b].numpy(), N)
+        np.testing.assert_allclose(res.u[b].numpy().ravel(), np.linalg.solve(H, -grad),
+                                   atol=1e-10)
+
+
+def test_belief_jacobians_match_finite_differences():
+    x0, _, u_ref = scenarios()
+    dyn = BeliefDynamics()
+    xbar = torch.cat((x0, torch.rand(4, 3) * 0.01), -1)[:, None]
+    u = u_ref[:, None] + torch.tensor([0.02, 100.0])
+    A, Bm = dyn.linearize(xbar, u)
+    eps = 1e-6
+    for j in range(6):
+        d = torch.zeros(6)
+        d[j] = eps
+        fd = (dyn.step(xbar + d, u) - dyn.step(xbar - d, u)) / (2 * eps)
+        torch.testing.assert_close(A[..., j], fd, rtol=1e-6, atol=1e-7)
+    for j, h in ((0, 1e-7), (1, 1e-2)):
+        d = torch.zeros(2)
+        d[j] = h
+        fd = (dyn.step(xbar, u + d) - dyn.step(xbar, u - d)) / (2 * h)
+        torch.testing.assert_close(Bm[..., j], fd, rtol=1e-5, atol=1e-9)
+
+
+def test_qp_step_matches_an_independent_qp_solver():
+    N = 20
+    lower, upper = torch.tensor([-1.0, -0.8]), torch.tensor([1.0, 1.2])
+    qp = SmoothingQP(N, torch.tensor([3.6, 4.9]), 10.0, lower, upper)
+    g = torch.Generator().manual_seed(2)
+    target = torch.randn(5, N, 2, generator=g) * 1.2      # many bounds active
+    target[0] *= 0.1                                     # one scenario with none active
+    v = qp.solve(target)
+    assert qp.proxsuite_solves > 0
+    for b in range(5):
+        for j in range(2):
+            H = qp.H[j].numpy()
+            q = -10.0 * target[b, :, j].numpy()
+            ref = qpsolvers.solve_qp(H, q, lb=np.full(N, float(lower[j])),
+                                     ub=np.full(N, float(upper[j])), solver="quadprog")
+            np.testing.assert_allclose(v[b, :, j].numpy(), ref, atol=1e-7)
+    # the warm-started second solve agrees too
+    v2 = qp.solve(target + 0.01)
+    ref = qpsolvers.solve_qp(qp.H[0].numpy(), -10.0 * (target[1, :, 0] + 0.01).numpy(),
+                             lb=np.full(N, -1.0), ub=np.full(N, 1.0), solver="quadprog")
+    np.testing.assert_allclose(v2[1, :, 0].numpy(), ref, atol=1e-7)
+
+
+@pytest.mark.parametrize("settings", [OCPSettings(), OCPSettings(u_min=(-0.6, -6000.0),
+                                                                 u_max=(0.6, 2600.0))])
+def test_admm_ilqr_matches_ipopt_on_the_nominal_ocp(settings):
+    x0, x_ref, u_ref = scenarios()
+    ocp = DriftOCP(settings=settings)
+    ours = ADMMiLQR(ocp, TIGHT).solve(x0, x_ref, u_ref)
+    ref = IpoptSolver(ocp).solve(x0, x_ref, u_ref)
+    assert ref.statuses() == [SolverStatus.CONVERGED] * 4
+    assert ours.statuses() == [SolverStatus.CONVERGED] * 4
+    gap = (ours.cost - ref.cost) / ref.cost
+    assert gap.abs().max() < 1e-3, gap
+    lo, hi = torch.tensor(settings.u_min), torch.tensor(settings.u_max)
+    assert ((ours.u >= lo) & (ours.u <= hi)).all()
+    if settings.u_max[1] < 3000:  # the force bound binds: the bound case was exercised
+        assert ((ours.u[..., 1] - 2600.0).abs() < 1e-6).any()
+
+
+class AnalyticResidual:
+    """A smooth known residual with torch and CasADi forms (stands in for a GP here)."""
+
+    def __init__(self, scale):
+        self.scale = scale  # [B]
+
+    def __call__(self, x, u):
+        s = self.scale.reshape(-1, *([1] * (x.ndim - 1)))
+        mean = s * torch.stack((0.02 * torch.tanh(x[..., 1] + 0.4), 0.01 * torch.sin(u[..., 0]),
+                                -0.005 * (x[..., 2] - 0.5)), -1)
+        var = 1e-4 * (1 + torch.stack((x[..., 1] ** 2, u[..., 0] ** 2, x[..., 2] ** 2), -1))
+        return mean, var
+
+    def casadi_export(self):
+        x, u, th = casadi.SX.sym("x", 3), casadi.SX.sym("u", 2), casadi.SX.sym("th", 1)
+        mean = th[0] * casadi.vertcat(0.02 * casadi.tanh(x[1] + 0.4), 0.01 * casadi.sin(u[0]),
+                                      -0.005 * (x[2] - 0.5))
+        var = 1e-4 * (1 + casadi.vertcat(x[1] ** 2, u[0] ** 2, x[2] ** 2))
+        return casadi.Function("g", [x, u, th], [mean, var]), self.scale[:, None].numpy()
+
+
+def test_admm_ilqr_matches_ipopt_with_a_residual_model():
+    x0, x_ref, u_ref = scenarios()
+    residual = AnalyticResidual(torch.tensor([1.0, -1.0, 0.5, 2.0]))
+    ocp = DriftOCP(BeliefDynamics(residual=residual))
+    ours = ADMMiLQR(ocp, TIGHT).solve(x0, x_ref, u_ref)
+    ref = IpoptSolver(ocp).solve(x0, x_ref, u_ref)
+    assert ours.statuses() == [SolverStatus.CONVERGED] * 4
+    gap = (ours.cost - ref.cost) / ref.cost
+    assert gap.abs().max() < 1e-3, gap
+    assert (ours.x[:, -1, 3:] > 0).all()  # the variance grows along the horizon
+
+
+def test_batch_equals_stacked_single_solves():
+    x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0))
+    solver = ADMMiLQR(DriftOCP(), TIGHT)
+    batched = solver.solve(x0, x_ref, u_ref)
+    for b in range(3):
+        single = ADMMiLQR(DriftOCP(), TIGHT).solve(
+            x0[b:b + 1], x_ref[b:b + 1], u_ref[b:b + 1])
+        torch.testing.assert_close(batched.u[b], single.u[0], rtol=1e-9, atol=1e-9)
+
+
+def test_bad_initial_states_raise_clear_errors():
+    x0, x_ref, u_ref = scenarios((20.0,))
+    solver = ADMMiLQR()
+    with pytest.raises(StateError, match="NaN"):
+        solver.solve(torch.tensor([[float("nan"), 0.0, 0.0]]), x_ref, u_ref)
+    with pytest.raises(StateError, match="speed"):
+        solver.solve(torch.tensor([[-1.0, 0.0, 0.0]]), x_ref, u_ref)
+    with pytest.raises(ShapeError):
+        solver.solve(x0[:, :2], x_ref, u_ref)
+    with pytest.raises(ParameterError):
+        OCPSettings(u_min=(0.6, 0.0), u_max=(-0.6, 1.0))
+
+
+class BreakingResidual:
+    """Returns NaN for scenario 1 once the yaw rate leaves a band: a model that breaks."""
+
+    def __call__(self, x, u):
+        mean = torch.zeros_like(x)
+        bad = torch.zeros(x.shape[:-1], dtype=torch.bool)
+        bad[1] = True
+        mean = torch.where(bad[..., None], torch.full_like(x, float("nan")), mean)
+        return mean, torch.zeros_like(x)
+
+
+def test_a_breaking_scenario_fails_alone_and_never_returns_nan():
+    x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0))
+    res = ADMMiLQR(DriftOCP(BeliefDynamics(residual=BreakingResidual()))).solve(x0, x_ref, u_ref)
+    assert res.status[1] == SolverStatus.FAILED
+    assert res.status[0] != SolverStatus.FAILED and res.status[2] != SolverStatus.FAILED
+    assert torch.isfinite(res.u).all()
+
+
+def test_mpc_warm_starts_and_swaps_residual():
+    x0, x_ref, u_ref = scenarios((25.0, 35.0))
+    mpc = MPC()
+    first = mpc.step(x0, x_ref, u_ref)
+    x1 = mpc.solver.ocp.dynamics.step(first.x[:, 0], first.u[:, 0])[:, :3]
+    second = mpc.step(x1, x_ref, u_ref)
+    assert second.iterations < first.iterations  # the shifted warm start helps
+    mpc.set_residual(AnalyticResidual(torch.tensor([1.0, 1.0])))
+    third = mpc.step(x1, x_ref, u_ref)
+    assert isinstance(mpc.residual, AnalyticResidual)
+    assert (third.x[:, -1, 3:] > 0).all()
+    with pytest.raises(ShapeError, match="batch size"):
+        mpc.step(x0[:1], x_ref[:1], u_ref[:1])

@@ -1,0 +1,208 @@
+"""ADMM-based iLQR (paper Sec. IV-B, eqs. 27-33), batched over scenarios.
+
+With the consensus copy ``w`` of the controls, scaled controls ``(.)/s`` and the
+scaled dual ``y = lambda / rho``, each iteration does
+
+    w-step  (eq. 32)  iLQR on  L + rho/2 ||(w - u)/s + y||^2         (dynamics only)
+    u-step  (eq. 33)  min sum ||u_{i+1} - u_i||^2_P + rho/2 ||(w - u)/s + y||^2  s.t. box
+    y-step  (eq. 31)  y += (w - u)/s
+
+and stops when the primal residual ``||(w - u)/s||_inf`` and the dual residual
+``rho ||(u - u_prev)/s||_inf`` fall below their tolerances. The returned controls are
+the ``u`` iterate (inside the box by construction, then clamped exactly), the returned
+states are their rollout.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from torchdrift._checks import require_last_dim, require_positive
+from torchdrift.control.ilqr import ILQR, ILQRSettings, QuadraticCost
+from torchdrift.control.ocp import DriftOCP
+from torchdrift.control.qp import SmoothingQP
+from torchdrift.control.result import SolverResult, SolverStatus
+from torchdrift.errors import StateError
+
+
+@dataclass(frozen=True)
+class ADMMSettings:
+    """ADMM-iLQR settings.
+
+    Attributes:
+        rho: Penalty on the scaled consensus ``(w - u)/s``.
+        max_iterations: ADMM iteration limit.
+        ilqr_iterations: iLQR iterations per w-step (an inexact, warm-started w-step).
+        eps_primal, eps_dual: Residual tolerances (scaled controls, inf-norm).
+        ilqr: Settings of the inner iLQR.
+    """
+
+    rho: float = 10.0
+    max_iterations: int = 100
+    ilqr_iterations: int = 1
+    eps_primal: float = 1e-3
+    eps_dual: float = 1e-3
+    ilqr: ILQRSettings = field(default_factory=ILQRSettings)
+
+    def __post_init__(self):
+        for name in ("rho", "eps_primal", "eps_dual"):
+            require_positive(f"ADMMSettings.{name}", getattr(self, name))
+
+
+@dataclass
+class WarmStart:
+    """ADMM state to restart from.
+
+    Attributes:
+        x: ``[B, N+1, 6]`` predicted beliefs of ``u`` (the trajectory the guess tracks).
+        u, w: ``[B, N, 2]`` controls and their consensus copy (physical units).
+        y: ``[B, N, 2]`` scaled duals.
+    """
+
+    x: torch.Tensor
+    u: torch.Tensor
+    w: torch.Tensor
+    y: torch.Tensor
+
+    def shifted(self) -> WarmStart:
+        """Shift by one step, repeating the last (the MPC warm start of the paper)."""
+        sh = lambda t: torch.cat((t[:, 1:], t[:, -1:]), dim=1)  # noqa: E731
+        return WarmStart(sh(self.x), sh(self.u), sh(self.w), sh(self.y))
+
+
+class ADMMiLQR:
+    """Batched ADMM-iLQR solver of a :class:`~torchdrift.control.ocp.DriftOCP`.
+
+    Example:
+        >>> solver = ADMMiLQR(DriftOCP(), ADMMSettings())
+        >>> res = solver.solve(x0, x_ref, u_ref)           # [B,3], [B,3], [B,2]
+        >>> res.u[:, 0]                                    # first controls [B, 2]
+    """
+
+    def __init__(self, ocp: DriftOCP | None = None, settings: ADMMSettings | None = None):
+        self.ocp = ocp or DriftOCP()
+        self.settings = settings or ADMMSettings()
+        self.ilqr = ILQR(self.ocp.dynamics, self.settings.ilqr)
+        self._qp: SmoothingQP | None = None
+        self.last_warm_start: WarmStart | None = None
+
+    def _smoothing_qp(self, w: dict[str, torch.Tensor]) -> SmoothingQP:
+        if self._qp is None:
+            s = w["scale"]
+            self._qp = SmoothingQP(self.ocp.horizon, w["P"] * s**2, self.settings.rho,
+                                   w["u_min"] / s, w["u_max"] / s)
+        return self._qp
+
+    def _stabilized_guess(self, xbar0, warm: WarmStart, cost, x_ref, u_ref):
+        """Initial w: the warm-start trajectory tracked in closed loop by LQR gains.
+
+        The drift equilibrium is a saddle, so an open-loop rollout of the warm start from a
+        new ``x0`` can leave the drift; the time-varying LQR gains of the OCP linearized at
+        ``(x_ref, u_ref)`` keep the rollout near the warm-start beliefs ``warm.x``.
+        """
+        w_warm, x_warm = warm.w, warm.x
+        B, N = w_warm.shape[:2]
+        xbar_ref = torch.cat((x_ref, torch.zeros_like(x_ref)), -1)
+        A, Bm = self.ocp.dynamics.linearize(xbar_ref[:, None], u_ref[:, None])
+        A, Bm = A.expand(B, N, 6, 6), Bm.expand(B, N, 6, 2)
+        x_lin = xbar_ref[:, None].expand(B, N + 1, 6)
+        u_lin = u_ref[:, None].expand(B, N, 2)
+        mu = xbar0.new_full((B,), self.settings.ilqr.mu_init)
+        _, K, _, _, _ = self.ilqr.backward(A, Bm, cost, x_lin, u_lin, mu)
+        xs, us = [xbar0], []
+        for i in range(N):
+            ui = w_warm[:, i] + (K[:, i] @ (xs[-1] - x_warm[:, i]).unsqueeze(-1)).squeeze(-1)
+            us.append(self.ocp.clamp(ui))
+            xs.append(self.ocp.dynamics.step(xs[-1], us[-1]))
+        return torch.stack(us, 1)
+
+    def solve(self, x0: torch.Tensor, x_ref: torch.Tensor, u_ref: torch.Tensor,
+              warm_start: WarmStart | None = None,
+              sigma0: torch.Tensor | None = None) -> SolverResult:
+        """Solve the OCP for a batch.
+
+        Args:
+            x0: ``[B, 3]`` initial state ``[V, beta, r]`` (``V > 0``).
+            x_ref: ``[B, 3]`` state reference (the drift equilibrium).
+            u_ref: ``[B, 2]`` input reference.
+            warm_start: Previous :class:`WarmStart` (e.g. ``self.last_warm_start.shifted()``);
+                by default ``u_ref`` over the horizon.
+            sigma0: Optional ``[B, 3]`` initial variance (zeros by default).
+
+        Returns:
+            :class:`SolverResult`; a scenario whose iterates break down is ``FAILED`` and
+            returns its best feasible iterate: its controls are never NaN (its predicted
+            beliefs are NaN only where the model itself returns NaN).
+
+        Raises:
+            ShapeError: Wrong shapes.
+            StateError: Non-finite ``x0``/references or a non-positive speed.
+        """
+        t0 = time.perf_counter()
+        for name, t, n in (("x0", x0, 3), ("x_ref", x_ref, 3), ("u_ref", u_ref, 2)):
+            require_last_dim(name, t, n)
+            if not torch.isfinite(t).all():
+                raise StateError(f"{name} contains NaN or infinite entries")
+        if (x0[:, 0] <= 0).any():
+            raise StateError("x0: speed V must be > 0 m/s")
+        ocp, st = self.ocp, self.settings
+        N, B = ocp.horizon, x0.shape[0]
+        wts = ocp.weights(x0)
+        s = wts["scale"]
+        xbar0 = torch.cat((x0, x0.new_zeros(B, 3) if sigma0 is None else sigma0), -1)
+        zeros3 = x0.new_zeros(3)
+        cost = QuadraticCost(
+            Q=torch.cat((wts["Q"], zeros3)), q=torch.cat((zeros3, wts["Q"])),
+            Qf=torch.cat((wts["Qf"], zeros3)), qf=torch.cat((zeros3, wts["Qf"])),
+            x_target=torch.cat((x_ref, x0.new_zeros(B, 3)), -1), R=wts["R"], u_target=u_ref)
+        if warm_start is None:
+            u0 = ocp.clamp(u_ref[:, None].expand(B, N, 2))
+            xr = torch.cat((x_ref, torch.zeros_like(x_ref)), -1)[:, None].expand(B, N + 1, 6)
+            warm_start = WarmStart(xr, u0, u0.clone(), torch.zeros_like(u0))
+        w = self._stabilized_guess(xbar0, warm_start, cost, x_ref, u_ref)
+        u, y = ocp.clamp(warm_start.u), warm_start.y.clone()
+        qp = self._smoothing_qp(wts)
+        cost.penalty = st.rho / (2 * s**2)
+        best_u = u.clone()
+        mu = None
+        converged = torch.zeros(B, dtype=torch.bool)
+        failed = torch.zeros(B, dtype=torch.bool)
+        r_prim = r_dual = x0.new_full((B,), float("inf"))
+        it = 0
+        for it in range(1, st.max_iterations + 1):                    # noqa: B007
+            cost.penalty_target = u - y * s
+            inner, mu = self.ilqr.solve(xbar0, w, cost, max_iterations=st.ilqr_iterations,
+                                        mu=mu)
+            # Scenarios that converged or failed stay frozen: a batch equals its single solves.
+            active = (~converged & ~failed)[:, None, None]
+            broke = ~torch.isfinite(inner.u).all(-1).all(-1) | ~torch.isfinite(inner.cost)
+            failed |= broke & active[:, 0, 0]
+            w = torch.where(active & ~broke[:, None, None], inner.u, w)
+            u_new = qp.solve(w / s + y) * s
+            ok = torch.isfinite(u_new).all(-1).all(-1)
+            failed |= ~ok & active[:, 0, 0]
+            active = active & ok[:, None, None]
+            u_prev = u
+            u = torch.where(active, u_new, u)
+            y = torch.where(active, y + (w - u) / s, y)
+            r_prim = torch.where(active[:, 0, 0], ((w - u) / s).abs().amax((-1, -2)), r_prim)
+            r_dual = torch.where(active[:, 0, 0],
+                                 st.rho * ((u - u_prev) / s).abs().amax((-1, -2)), r_dual)
+            best_u = torch.where(active, u, best_u)
+            converged |= (r_prim < st.eps_primal) & (r_dual < st.eps_dual) & ~failed
+            if bool((converged | failed).all()):
+                break
+        u = ocp.clamp(best_u)
+        x = ocp.rollout(xbar0, u)
+        J = ocp.cost(x, u, x_ref, u_ref)
+        status = torch.full((B,), int(SolverStatus.MAX_ITERATIONS), dtype=torch.long)
+        status[converged] = int(SolverStatus.CONVERGED)
+        status[failed] = int(SolverStatus.FAILED)
+        self.last_warm_start = WarmStart(x, u.clone(), w, torch.where(failed[:, None, None],
+                                                                      torch.zeros_like(y), y))
+        return SolverResult(x=x, u=u, cost=J, status=status, iterations=it,
+                            primal_residual=r_prim, dual_residual=r_dual,
+                            solve_time=time.perf_counter() - t0)

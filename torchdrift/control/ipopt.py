@@ -1,0 +1,135 @@
+"""Baseline: the same belief-space OCP solved by CasADi + IPOPT (optional dependency).
+
+Multiple shooting: decision variables ``U [N, 2]`` and ``X [N+1, 6]``, equality
+constraints ``X_0 = xbar_0``, ``X_{i+1} = F(X_i, U_i)`` with the same nominal equations
+(:func:`~torchdrift.dynamics.nominal.nominal_rates` evaluated on CasADi symbols), the
+same cost and bounds. A residual that offers ``casadi_export()`` (the GP posterior) enters
+as a CasADi function of ``(x, u, theta)`` whose data ``theta`` (dictionary, weights,
+hyperparameters) are NLP parameters, so one NLP serves every scenario. Warm start: the
+previous solution of the same scenario, shifted by one step.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from torchdrift.control.ocp import DriftOCP
+from torchdrift.control.result import SolverResult, SolverStatus
+from torchdrift.dynamics.nominal import nominal_rates
+
+IPOPT_OPTIONS = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+                 "expand": True, "record_time": True}
+
+
+class IpoptSolver:
+    """CasADi/IPOPT solver of a :class:`DriftOCP`, one scenario at a time.
+
+    Args:
+        ocp: The OCP (its dynamics' residual may provide ``casadi_export()``).
+        options: IPOPT/CasADi options (quiet defaults).
+    """
+
+    def __init__(self, ocp: DriftOCP, options: dict | None = None):
+        import casadi as ca
+
+        self.ca, self.ocp = ca, ocp
+        st = ocp.settings
+        N = ocp.horizon
+        dyn = ocp.dynamics
+        export = getattr(dyn.residual, "casadi_export", None)
+        self.gp_function, self.theta = export() if export is not None else (None, None)
+        n_theta = 0 if self.theta is None else self.theta.shape[1]
+
+        X = ca.SX.sym("X", 6, N + 1)
+        U = ca.SX.sym("U", 2, N)
+        x0 = ca.SX.sym("x0", 6)
+        x_ref = ca.SX.sym("x_ref", 3)
+        u_ref = ca.SX.sym("u_ref", 2)
+        mu = ca.SX.sym("mu")
+        theta = ca.SX.sym("theta", n_theta)
+        Q, Qf, R, P = (ca.DM(list(v)) for v in (st.Q, st.Qf, st.R, st.P))
+        params = dyn.nominal.params
+
+        def step(xb, u):
+            rates = nominal_rates(xb[0], xb[1], xb[2], u[0], u[1], params, mu, xp=ca)
+            mean = xb[:3] + dyn.dt * ca.vertcat(*rates)
+            var = ca.DM.zeros(3)
+            if self.gp_function is not None:
+                g_mean, g_var = self.gp_function(xb[:3], u, theta)
+                mean, var = mean + g_mean, g_var
+            return ca.vertcat(mean, xb[3:] + var)
+
+        J = 0
+        g = [X[:, 0] - x0]
+        for i in range(N):
+            dx = X[:3, i] - x_ref
+            J += ca.dot(Q, dx**2 + X[3:, i]) + ca.dot(R, (U[:, i] - u_ref) ** 2)
+            if i < N - 1:
+                J += ca.dot(P, (U[:, i + 1] - U[:, i]) ** 2)
+            g.append(X[:, i + 1] - step(X[:, i], U[:, i]))
+        dxN = X[:3, N] - x_ref
+        J += ca.dot(Qf, dxN**2 + X[3:, N])
+        w = ca.vertcat(ca.vec(X), ca.vec(U))
+        p = ca.vertcat(x0, x_ref, u_ref, mu, theta)
+        nlp = {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}
+        self.solver = ca.nlpsol("drift_ocp", "ipopt", nlp, {**IPOPT_OPTIONS, **(options or {})})
+        n_x = 6 * (N + 1)
+        inf = np.inf
+        self.lbw = np.concatenate((np.full(n_x, -inf), np.tile(st.u_min, N)))
+        self.ubw = np.concatenate((np.full(n_x, inf), np.tile(st.u_max, N)))
+        self.n_x, self.N = n_x, N
+        self._previous: dict[int, np.ndarray] = {}
+
+    def _mu(self, b: int) -> float:
+        mu = self.ocp.dynamics.nominal.mu
+        return float(self.ocp.dynamics.nominal.params.mu if mu is None else mu[b])
+
+    def solve(self, x0: torch.Tensor, x_ref: torch.Tensor, u_ref: torch.Tensor,
+              warm_start: bool = True) -> SolverResult:
+        """Solve every scenario of the batch (``x0 [B,3]``, ``x_ref [B,3]``, ``u_ref [B,2]``).
+
+        Returns:
+            :class:`SolverResult`; ``solve_time`` is the total IPOPT wall time (CasADi's
+            ``t_wall_total``) summed over scenarios, ``iterations`` the largest count.
+        """
+        t0 = time.perf_counter()
+        B, N = x0.shape[0], self.N
+        xs, us, costs, status, iters = [], [], [], [], []
+        wall = 0.0
+        for b in range(B):
+            xbar0 = np.concatenate((x0[b].tolist(), [0.0, 0.0, 0.0]))
+            if warm_start and b in self._previous:
+                prev = self._previous[b]
+                X = prev[: self.n_x].reshape(N + 1, 6)
+                U = prev[self.n_x:].reshape(N, 2)
+                X = np.concatenate((X[1:], X[-1:]))
+                U = np.concatenate((U[1:], U[-1:]))
+                X[0] = xbar0
+                w0 = np.concatenate((X.ravel(), U.ravel()))
+            else:
+                X = np.tile(xbar0, (N + 1, 1))
+                U = np.tile(np.clip(u_ref[b].tolist(), self.lbw[-2:], self.ubw[-2:]), (N, 1))
+                w0 = np.concatenate((X.ravel(), U.ravel()))
+            theta = [] if self.theta is None else self.theta[b].tolist()
+            p = np.concatenate((xbar0, x_ref[b].tolist(), u_ref[b].tolist(), [self._mu(b)],
+                                theta))
+            sol = self.solver(x0=w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0, ubg=0)
+            stats = self.solver.stats()
+            wall += stats.get("t_wall_total", 0.0)
+            wopt = np.asarray(sol["x"]).ravel()
+            self._previous[b] = wopt
+            xs.append(wopt[: self.n_x].reshape(N + 1, 6))
+            us.append(np.clip(wopt[self.n_x:].reshape(N, 2), self.lbw[-2:], self.ubw[-2:]))
+            costs.append(float(sol["f"]))
+            ok = stats.get("success", False)
+            status.append(int(SolverStatus.CONVERGED if ok else SolverStatus.FAILED))
+            iters.append(int(stats.get("iter_count", 0)))
+        t = lambda a: torch.as_tensor(np.stack(a), dtype=x0.dtype)  # noqa: E731
+        zeros = x0.new_zeros(B)
+        return SolverResult(x=t(xs), u=t(us), cost=torch.tensor(costs, dtype=x0.dtype),
+                            status=torch.tensor(status), iterations=max(iters),
+                            primal_residual=zeros, dual_residual=zeros,
+                            solve_time=wall if wall > 0 else time.perf_counter() - t0)

@@ -1,0 +1,70 @@
+"""The online controller: receding-horizon ADMM-iLQR with warm starts and a swappable residual.
+
+Each :meth:`MPC.step` solves the belief-space OCP for the whole batch from the measured
+state, returns the first controls, and keeps the solution shifted by one step as the
+next warm start (paper Sec. V-A). :meth:`MPC.set_residual` swaps in a new residual model
+(a GP reloaded from a checkpoint between laps) without losing the warm start.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torchdrift.control.admm import ADMMiLQR, ADMMSettings, WarmStart
+from torchdrift.control.ocp import DriftOCP, OCPSettings
+from torchdrift.control.result import SolverResult
+from torchdrift.dynamics.belief import BeliefDynamics, Residual
+from torchdrift.dynamics.nominal import NominalModel
+from torchdrift.errors import ShapeError
+
+
+class MPC:
+    """Batched drift MPC.
+
+    Args:
+        nominal: Nominal model of the controller (paper parameters by default).
+        residual: Learned residual (``None``: nominal model only).
+        ocp_settings: OCP weights, horizon and bounds.
+        solver_settings: ADMM-iLQR settings.
+
+    Example:
+        >>> mpc = MPC()
+        >>> result = mpc.step(x, x_ref, u_ref)        # [B,3], [B,3], [B,2]
+        >>> u0 = result.u[:, 0]                        # apply, then step again
+    """
+
+    def __init__(self, nominal: NominalModel | None = None, residual: Residual | None = None,
+                 ocp_settings: OCPSettings | None = None,
+                 solver_settings: ADMMSettings | None = None):
+        self.nominal = nominal or NominalModel()
+        self.ocp_settings = ocp_settings or OCPSettings()
+        self.solver_settings = solver_settings or ADMMSettings()
+        self._warm: WarmStart | None = None
+        self.set_residual(residual)
+
+    @property
+    def residual(self):
+        return self.solver.ocp.dynamics.residual
+
+    def set_residual(self, residual: Residual | None) -> None:
+        """Use ``residual`` from the next step on (the warm start is kept)."""
+        ocp = DriftOCP(BeliefDynamics(self.nominal, residual), self.ocp_settings)
+        self.solver = ADMMiLQR(ocp, self.solver_settings)
+
+    def reset(self) -> None:
+        """Forget the warm start (e.g. after a scenario restarts)."""
+        self._warm = None
+
+    def step(self, x: torch.Tensor, x_ref: torch.Tensor, u_ref: torch.Tensor) -> SolverResult:
+        """Solve from the measured ``x [B, 3]`` toward ``(x_ref [B, 3], u_ref [B, 2])``.
+
+        Raises:
+            ShapeError: The batch size changed without :meth:`reset`.
+            StateError: Non-finite or zero-speed state (from the solver).
+        """
+        if self._warm is not None and self._warm.u.shape[0] != x.shape[0]:
+            raise ShapeError(f"batch size changed from {self._warm.u.shape[0]} to "
+                             f"{x.shape[0]}: call reset() first")
+        result = self.solver.solve(x, x_ref, u_ref, warm_start=self._warm)
+        self._warm = self.solver.last_warm_start.shifted()
+        return result
