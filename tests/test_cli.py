@@ -9,3 +9,27 @@ def test_equilibria_command_writes_csv_and_figure(tmp_path):
     assert len(rows) == 6 and all(r["converged"] == "True" for r in rows)
     assert float(rows[0]["V_mps"]) == __import__("pytest").approx(13.715, abs=1e-3)
     assert (tmp_path / "equilibria.png").stat().st_size > 10_000
+
+
+def test_refit_command_trains_from_lap_logs(tmp_path):
+    import torch
+
+    from torchdrift.gp import load_checkpoint
+    from torchdrift.sim.logs import LapLog, load_laps
+    from torchdrift.sim.synthetic import lqr_lap
+
+    for lap in (1, 2):
+        lqr_lap(torch.tensor([25.0, 35.0]), steps=60, lap=lap, seed=lap).save(
+            tmp_path / "logs" / f"lap_{lap:02d}.npz")
+    assert [lg.lap for lg in load_laps(tmp_path / "logs")] == [1, 2]
+    assert isinstance(LapLog.load(tmp_path / "logs" / "lap_01.npz"), LapLog)
+    out = tmp_path / "gp.pt"
+    assert main(["refit", str(tmp_path / "logs"), "--out", str(out), "--iterations", "30"]) == 0
+    trainer = load_checkpoint(out)
+    assert trainer.updates == 2 and (trainer.dictionary.count == 50).all()
+
+
+def test_refit_reports_bad_logs_as_an_error(tmp_path, capsys):
+    (tmp_path / "lap_01.npz").write_bytes(b"garbage")
+    assert main(["refit", str(tmp_path), "--out", str(tmp_path / "gp.pt")]) == 2
+    assert "cannot read lap log" in capsys.readouterr().err

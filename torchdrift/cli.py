@@ -46,6 +46,22 @@ def cmd_equilibria(args: argparse.Namespace) -> int:
     return 0 if bool(res.converged.all()) else 1
 
 
+def cmd_refit(args: argparse.Namespace) -> int:
+    """Refit the residual GPs from lap logs and write a checkpoint."""
+    from torchdrift.gp.refit import refit_from_logs
+    from torchdrift.gp.trainer import TrainerSettings
+
+    settings = TrainerSettings(capacity=args.capacity, iterations=args.iterations)
+    trainer, reports = refit_from_logs(args.logs, args.out, start=args.start,
+                                       settings=settings, laps=args.laps)
+    for report in reports:
+        state = "accepted" if report.accepted else f"rolled back ({report.reason})"
+        print(f"update: {state}; points {report.points.tolist()}")
+    print(f"wrote {args.out} ({trainer.num_scenarios} scenarios, "
+          f"{trainer.dictionary.count.tolist()} dictionary points)")
+    return 0 if all(r.accepted for r in reports) else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="torchdrift", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -58,6 +74,15 @@ def build_parser() -> argparse.ArgumentParser:
     eq.add_argument("--steering", type=float, default=-20.0, help="delta_eq in deg")
     eq.add_argument("--out", default="out/equilibria", help="output folder")
     eq.set_defaults(func=cmd_equilibria)
+
+    rf = sub.add_parser("refit", help="refit the residual GPs from lap logs to a checkpoint")
+    rf.add_argument("logs", help="folder with lap_*.npz logs")
+    rf.add_argument("--out", required=True, help="checkpoint file to write")
+    rf.add_argument("--start", help="checkpoint to continue from")
+    rf.add_argument("--laps", type=int, nargs="+", help="lap numbers to use (default: all)")
+    rf.add_argument("--capacity", type=int, default=50, help="dictionary points per scenario")
+    rf.add_argument("--iterations", type=int, default=120, help="Adam iterations per refit")
+    rf.set_defaults(func=cmd_refit)
     return parser
 
 

@@ -27,3 +27,7 @@ class ConfigError(TorchDriftError, ValueError):
 
 class CheckpointError(TorchDriftError):
     """A checkpoint is corrupt, truncated or incompatible with this version."""
+
+
+class DataError(TorchDriftError, ValueError):
+    """Logged data is malformed, non-finite or of the wrong layout."""

@@ -18,18 +18,11 @@ import math
 from pathlib import Path
 
 import numpy as np
-import scipy.linalg
 import torch
 
+from torchdrift.control.lqr import drift_lqr_gains
 from torchdrift.dynamics import NominalModel, make_plant
 from torchdrift.equilibrium import solve_drift_equilibrium
-
-
-def lqr_gain(model, x_eq, u_eq, Q, R):
-    A, B = torch.autograd.functional.jacobian(model.step, (x_eq, u_eq))
-    A, B = A.numpy(), B.numpy()
-    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
-    return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
 
 
 def run(kind: str, mu: float, seconds: float, radius: float) -> dict:
@@ -37,7 +30,7 @@ def run(kind: str, mu: float, seconds: float, radius: float) -> dict:
     model = NominalModel()
     eq = solve_drift_equilibrium(torch.tensor([1.0 / radius]), math.radians(-20.0))
     x_eq, u_eq = eq.x[0], eq.u[0]
-    K = torch.as_tensor(lqr_gain(model, x_eq, u_eq, np.diag([0.1, 1, 1]), np.diag([1, 1e-7])))
+    K = drift_lqr_gains(model, x_eq[None], u_eq[None])[0]
     plant = make_plant(kind, mu=torch.tensor([mu]))
     state = plant.initial_state(x_eq[None], u0=u_eq[None])
     errors, xs = [], []

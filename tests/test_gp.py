@@ -1,0 +1,199 @@
+import math
+
+import pytest
+import torch
+
+from torchdrift.control import MPC, SolverStatus
+from torchdrift.equilibrium import solve_drift_equilibrium
+from torchdrift.errors import CheckpointError, ParameterError
+from torchdrift.gp import (
+    BatchResidualGP,
+    DistanceDictionary,
+    GPPosterior,
+    GPTrainer,
+    Normalization,
+    TrainerSettings,
+    load_checkpoint,
+    load_posterior,
+    save_checkpoint,
+)
+from torchdrift.sim.synthetic import lqr_lap
+
+FAST = TrainerSettings(iterations=60, restarts=0)
+
+
+def known_residual(x, u):
+    return torch.stack((0.03 * torch.tanh(5 * (x[..., 1] + 0.45)), 0.01 * torch.sin(4 * u[..., 0]),
+                        -0.02 * (x[..., 2] - 0.55) + 0.001 * (x[..., 0] - 15)), -1)
+
+
+def random_transitions(B, T, seed):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(B, T, 3, generator=g) * torch.tensor([1.5, 0.06, 0.06]) + torch.tensor(
+        [15.0, -0.45, 0.55])
+    u = torch.randn(B, T, 2, generator=g) * torch.tensor([0.04, 400.0]) + torch.tensor(
+        [-0.35, 3000.0])
+    return x, u
+
+
+def trainer_on_known_residual(B, T, seed=0, settings=FAST):
+    trainer = GPTrainer(B, settings)
+    x, u = random_transitions(B, T, seed)
+    x_next = trainer.nominal.step(x, u) + known_residual(x, u)
+    return trainer, trainer.update(x, u, x_next), (x, u, x_next)
+
+
+def test_gp_recovers_a_known_residual_and_error_falls_with_data():
+    xt, ut = random_transitions(1, 300, seed=9)
+    truth = known_residual(xt, ut)
+    errors = []
+    for capacity in (10, 50):
+        trainer, report, _ = trainer_on_known_residual(
+            1, 400, settings=TrainerSettings(capacity=capacity, iterations=80, restarts=0))
+        assert report.accepted
+        mean, _ = trainer.posterior()(xt, ut)
+        errors.append(float((mean - truth).norm(dim=-1).mean()))
+    assert errors[1] < 0.6 * errors[0]
+    assert errors[1] < 0.2 * float(truth.norm(dim=-1).mean())
+
+
+def test_posterior_matches_gpytorch_and_finite_differences():
+    trainer, _, (x, u, _) = trainer_on_known_residual(2, 80)
+    post = trainer.posterior()
+    xt, ut = x[:, :9] + 0.01, u[:, :9]
+    mean, var = post(xt, ut)
+    z = trainer.normalization.inputs(torch.cat((xt, ut), -1))
+    g_mean, g_var = trainer.model.predict(z)
+    ys = trainer.normalization.y_scale
+    torch.testing.assert_close(mean, g_mean * ys, rtol=0, atol=1e-10)
+    torch.testing.assert_close(var, g_var * ys**2, rtol=0, atol=1e-10)
+    assert (var > 0).all()
+
+    def f(zz):
+        m, v = post(zz[..., :3], zz[..., 3:])
+        return torch.cat((m, v), -1)
+
+    z0 = torch.cat((xt[:, :2], ut[:, :2]), -1).requires_grad_(True)
+    out = f(z0)
+    J = torch.stack([torch.autograd.grad(out[..., i].sum(), z0, retain_graph=True)[0]
+                     for i in range(6)], -2)
+    step = torch.tensor([1e-4, 1e-6, 1e-6, 1e-6, 1e-2])
+    for j in range(5):
+        d = torch.zeros(5)
+        d[j] = step[j]
+        fd = (f(z0.detach() + d) - f(z0.detach() - d)) / (2 * step[j])
+        torch.testing.assert_close(J[..., j], fd, rtol=1e-5, atol=1e-9)
+
+
+def test_batch_of_scenario_gps_equals_stacked_single_gps():
+    trainer, _, (x, u, _x_next) = trainer_on_known_residual(3, 60)
+    batched_mean, batched_var = trainer.posterior()(x[:, :5], u[:, :5])
+    for b in range(3):
+        single = GPTrainer(1, FAST)
+        single.normalization = trainer.normalization
+        single.dictionary.load_state({k: v[b:b + 1] for k, v in trainer.dictionary.state().items()})
+        model = single._new_model()
+        model.load_state_dict({k: v[b:b + 1] if v.ndim and v.shape[0] == 3 else v
+                               for k, v in trainer.model.state_dict().items()})
+        single.model = model
+        m, v = single.posterior()(x[b:b + 1, :5], u[b:b + 1, :5])
+        torch.testing.assert_close(m[0], batched_mean[b], rtol=0, atol=1e-12)
+        torch.testing.assert_close(v[0], batched_var[b], rtol=0, atol=1e-12)
+
+
+def test_dictionary_invariants():
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(3, 300, 5, generator=g)
+    y = torch.randn(3, 300, 3, generator=g)
+    z[0, 10:20] = z[0, 9]                      # duplicates
+    z[1, 5] = float("nan")                     # garbage
+    d1, d2 = DistanceDictionary(3, capacity=20), DistanceDictionary(3, capacity=20)
+    for t in range(0, 300, 50):                # offered in chunks, as laps
+        d1.offer(z[:, t:t + 50], y[:, t:t + 50])
+    d2.offer(z, y)
+    assert (d1.count == 20).all()
+    for b in range(3):
+        held = d1.z[b, :20]
+        assert torch.pdist(held).min() > 1e-6                          # no duplicates
+        assert torch.isfinite(held).all()
+        assert torch.pdist(held).min() > torch.pdist(z[b, :20].nan_to_num(0)).min()  # spread
+    for key, value in d1.state().items():                              # deterministic
+        assert torch.equal(value, d2.state()[key])
+    with pytest.raises(ParameterError):
+        DistanceDictionary(1, capacity=1)
+
+
+def test_trainer_rolls_back_on_a_poisoned_lap():
+    trainer, _, (_x, _u, _x_next) = trainer_on_known_residual(2, 60)
+    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    dict_before = trainer.dictionary.state()
+    x2, u2 = random_transitions(2, 40, seed=5)
+    poisoned = trainer.nominal.step(x2, u2) + known_residual(x2, u2)
+    poisoned[1, 7, 2] = float("nan")
+    report = trainer.update(x2, u2, poisoned)
+    assert not report.accepted and "NaN" in report.reason
+    for k, v in trainer.model.state_dict().items():
+        assert torch.equal(v, before[k])
+    for k, v in trainer.dictionary.state().items():
+        assert torch.equal(v, dict_before[k])
+    # invalid (masked) NaN samples are fine: a stopped scenario's tail
+    valid = torch.ones(2, 40, dtype=torch.bool)
+    valid[1, 7:] = False
+    assert trainer.update(x2, u2, poisoned, valid).accepted
+
+
+def test_checkpoint_round_trip_is_bit_exact(tmp_path):
+    trainer, _, (x, u, _) = trainer_on_known_residual(2, 60)
+    path = save_checkpoint(trainer, tmp_path / "gp.pt", config={"mu": [1.0, 0.9]})
+    restored = load_checkpoint(path)
+    for k, v in trainer.model.state_dict().items():
+        assert torch.equal(v, restored.model.state_dict()[k])
+    a, av = trainer.posterior()(x, u)
+    b, bv = load_posterior(path)(x, u)
+    assert torch.equal(a, b) and torch.equal(av, bv)
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_corrupt_checkpoints_raise_the_named_error(tmp_path):
+    trainer, _, _ = trainer_on_known_residual(1, 40)
+    good = save_checkpoint(trainer, tmp_path / "gp.pt")
+    data = good.read_bytes()
+    (tmp_path / "truncated.pt").write_bytes(data[: len(data) // 2])
+    (tmp_path / "garbage.pt").write_bytes(b"not a checkpoint at all")
+    torch.save({"format": "something-else"}, tmp_path / "foreign.pt")
+    payload = torch.load(good, weights_only=True)
+    payload["format_version"] = 99
+    torch.save(payload, tmp_path / "future.pt")
+    payload["format_version"] = 1
+    payload["model"] = {k: v[..., :1] if v.ndim else v for k, v in payload["model"].items()}
+    torch.save(payload, tmp_path / "shapes.pt")
+    for name, match in (("truncated", "corrupt or truncated"), ("garbage", "corrupt"),
+                        ("foreign", "not a torchdrift"), ("future", "format version 99"),
+                        ("shapes", "incompatible"), ("missing", "not found")):
+        with pytest.raises(CheckpointError, match=match):
+            load_checkpoint(tmp_path / f"{name}.pt")
+
+
+def test_checkpoint_loads_into_the_mpc_and_the_equilibrium_solver(tmp_path):
+    log = lqr_lap(torch.tensor([25.0, 35.0]), steps=80)
+    trainer = GPTrainer(2, FAST)
+    assert trainer.update(log.x, log.u, log.x_next, log.valid).accepted
+    residual = load_posterior(save_checkpoint(trainer, tmp_path / "gp.pt"))
+    k = 1 / torch.tensor([25.0, 35.0])
+    eq_nom = solve_drift_equilibrium(k, math.radians(-20))
+    eq_gp = solve_drift_equilibrium(k, math.radians(-20), residual=lambda x, u: residual(x, u)[0])
+    assert eq_gp.converged.all()
+    assert (eq_gp.x - eq_nom.x).abs().max() > 1e-3
+    mpc = MPC(residual=residual)
+    res = mpc.step(log.x[:, 0], eq_gp.x, eq_gp.u)
+    assert (res.status != SolverStatus.FAILED).all()
+    assert (res.x[:, -1, 3:] > res.x[:, 1, 3:]).all()  # the GP variance accumulates
+
+
+def test_normalization_and_model_shapes():
+    z = torch.randn(4, 10, 5)
+    with pytest.raises(Exception, match=r"\[B, M, 3\]"):
+        BatchResidualGP(z, torch.randn(4, 10, 2))
+    nm = Normalization.from_data(z, torch.randn(4, 10, 3))
+    assert nm.offset.shape == (5,) and nm.y_scale.shape == (3,)
+    assert isinstance(GPPosterior, type)

@@ -1,0 +1,102 @@
+"""GP checkpoints: dictionary, normalization, hyperparameters, settings and version.
+
+Written atomically (temporary file in the same folder, then ``os.replace``) with
+``torch.save``; read with ``torch.load(weights_only=True)`` (tensors, numbers, strings
+and containers only). Every way a file can be wrong — missing, truncated, not a
+checkpoint, another format version, inconsistent shapes — raises
+:class:`~torchdrift.errors.CheckpointError` saying which.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+import torchdrift
+from torchdrift.errors import CheckpointError
+from torchdrift.gp.posterior import GPPosterior
+from torchdrift.gp.residual import Normalization
+from torchdrift.gp.trainer import GPTrainer, TrainerSettings
+
+FORMAT = "torchdrift-gp"
+FORMAT_VERSION = 1
+
+
+def save_checkpoint(trainer: GPTrainer, path: str | Path, config: dict | None = None) -> Path:
+    """Write ``trainer``'s state to ``path`` atomically.
+
+    Args:
+        trainer: A trainer that has fitted at least once.
+        path: Target file.
+        config: Optional plain-data run configuration stored beside the GP.
+    """
+    if trainer.model is None:
+        raise CheckpointError("nothing to save: the trainer has not fitted a GP yet")
+    nm = trainer.normalization
+    payload = {
+        "format": FORMAT, "format_version": FORMAT_VERSION,
+        "package_version": torchdrift.__version__,
+        "settings": dataclasses.asdict(trainer.settings),
+        "config": config or {},
+        "updates": trainer.updates,
+        "normalization": {"offset": nm.offset, "scale": nm.scale, "y_scale": nm.y_scale},
+        "dictionary": trainer.dictionary.state(),
+        "model": trainer.model.state_dict(),
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".pt.tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            torch.save(payload, fh)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_checkpoint(path: str | Path) -> GPTrainer:
+    """Restore a :class:`GPTrainer` (dictionary, normalization, fitted model).
+
+    Raises:
+        CheckpointError: The file is missing, corrupt, truncated or incompatible.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise CheckpointError(f"checkpoint {path} is corrupt or truncated: {exc}") from exc
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not a torchdrift GP checkpoint")
+    if payload.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{path} has format version {payload.get('format_version')}; "
+                              f"this torchdrift reads version {FORMAT_VERSION}")
+    try:
+        settings = TrainerSettings(**payload["settings"])
+        d = payload["dictionary"]
+        trainer = GPTrainer(d["z"].shape[0], settings)
+        trainer.dictionary.load_state(d)
+        nm = payload["normalization"]
+        trainer.normalization = Normalization(nm["offset"], nm["scale"], nm["y_scale"])
+        trainer.updates = int(payload["updates"])
+        model = trainer._new_model()
+        model.load_state_dict(payload["model"])
+    except CheckpointError:
+        raise
+    except Exception as exc:
+        raise CheckpointError(f"checkpoint {path} is incompatible or inconsistent: {exc}") from exc
+    trainer.model = model
+    return trainer
+
+
+def load_posterior(path: str | Path) -> GPPosterior:
+    """The controller-ready residual of a checkpoint (for :class:`~torchdrift.control.MPC`
+    and :func:`~torchdrift.equilibrium.solve_drift_equilibrium`)."""
+    return load_checkpoint(path).posterior()

@@ -1,0 +1,120 @@
+"""Distance-based data dictionary (paper Sec. III-B; Kabzan et al. 2019, Hewing et al. 2019).
+
+Each scenario keeps at most ``capacity`` points ``(z, y)``; the three output GPs of the
+scenario share them. Distances are Euclidean in the GP's normalized input space. The
+rule for an offered point ``p`` with nearest-member distance ``d_p``:
+
+1. non-finite points and points closer than ``min_distance`` to a member are rejected
+   (no duplicates);
+2. while the dictionary is not full, ``p`` is added;
+3. when full, let ``(i, j)`` be the closest pair of members (distance ``d_min``) and ``i``
+   the one of them with the smaller distance to its second-nearest member. ``p``
+   replaces ``i`` only if ``d_p > d_min`` and ``p``'s nearest member after removing
+   ``i`` is farther than ``d_min``: the smallest pairwise distance never decreases,
+   so the set spreads out over the visited region.
+
+Everything is batched over scenarios (one Python loop over offered points, none over
+scenarios) and deterministic for the same stream.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torchdrift.errors import ParameterError, ShapeError
+
+
+class DistanceDictionary:
+    """Per-scenario dictionaries of at most ``capacity`` points.
+
+    Args:
+        num_scenarios: ``B``.
+        capacity: Largest number of points per scenario (paper: 50).
+        min_distance: Smallest admissible distance to a member (normalized units).
+        dtype: Tensor dtype.
+
+    Attributes:
+        z: ``[B, capacity, 5]`` normalized inputs (rows past ``count`` are unused).
+        y: ``[B, capacity, 3]`` targets (physical units).
+        count: ``[B]`` number of points held.
+    """
+
+    def __init__(self, num_scenarios: int, capacity: int = 50, min_distance: float = 1e-6,
+                 dtype=torch.float64):
+        if not isinstance(capacity, int) or capacity < 2:
+            raise ParameterError(f"dictionary capacity must be an int >= 2, got {capacity!r}")
+        self.capacity, self.min_distance = capacity, min_distance
+        self.z = torch.zeros(num_scenarios, capacity, 5, dtype=dtype)
+        self.y = torch.zeros(num_scenarios, capacity, 3, dtype=dtype)
+        self.count = torch.zeros(num_scenarios, dtype=torch.long)
+
+    @property
+    def num_scenarios(self) -> int:
+        return self.z.shape[0]
+
+    def state(self) -> dict[str, torch.Tensor]:
+        return {"z": self.z.clone(), "y": self.y.clone(), "count": self.count.clone()}
+
+    def load_state(self, state: dict[str, torch.Tensor]) -> None:
+        self.z, self.y, self.count = state["z"].clone(), state["y"].clone(), state["count"].clone()
+        self.capacity = self.z.shape[1]
+
+    def offer(self, z: torch.Tensor, y: torch.Tensor, valid: torch.Tensor | None = None) -> None:
+        """Offer a stream of points, in order.
+
+        Args:
+            z: ``[B, T, 5]`` normalized inputs.
+            y: ``[B, T, 3]`` targets.
+            valid: Optional ``[B, T]`` mask of points that exist (e.g. a stopped scenario).
+        """
+        if z.ndim != 3 or z.shape[0] != self.num_scenarios or z.shape[-1] != 5:
+            raise ShapeError(f"z must be [{self.num_scenarios}, T, 5], got {list(z.shape)}")
+        if y.shape != (*z.shape[:-1], 3):
+            raise ShapeError(f"y must be [B, T, 3], got {list(y.shape)}")
+        z, y = z.to(self.z), y.to(self.y)
+        valid = torch.ones(z.shape[:2], dtype=torch.bool) if valid is None else valid
+        for t in range(z.shape[1]):
+            self._offer_one(z[:, t], y[:, t], valid[:, t])
+
+    def _offer_one(self, p, q, valid):
+        B, C = self.count.shape[0], self.capacity
+        rows = torch.arange(B)
+        member = torch.arange(C)[None, :] < self.count[:, None]                 # [B, C]
+        inf = torch.tensor(float("inf"), dtype=self.z.dtype)
+        d_p = torch.where(member, (self.z - p[:, None]).norm(dim=-1), inf)      # [B, C]
+        finite = torch.isfinite(p).all(-1) & torch.isfinite(q).all(-1)
+        fresh = valid & finite & (d_p.min(1).values > self.min_distance)
+        # not full: append
+        append = fresh & (self.count < C)
+        slot = self.count.clamp(max=C - 1)
+        # full: the closest pair (i, j); replace i, the more crowded of the two
+        pair = torch.cdist(self.z, self.z)
+        pair = torch.where(member[:, :, None] & member[:, None, :], pair, inf)
+        pair = pair + torch.diag_embed(torch.full((B, C), float("inf"), dtype=self.z.dtype))
+        d_min, flat = pair.reshape(B, -1).min(1)
+        i, j = flat // C, flat % C
+        second = pair.sort(-1).values[:, :, 1]                                  # [B, C]
+        victim = torch.where(second[rows, i] <= second[rows, j], i, j)
+        d_without = d_p.clone()
+        d_without[rows, victim] = inf
+        replace = fresh & (self.count == C) & (d_p.min(1).values > d_min) & (
+            d_without.min(1).values > d_min)
+        target = torch.where(append, slot, victim)
+        write = append | replace
+        self.z[rows[write], target[write]] = p[write]
+        self.y[rows[write], target[write]] = q[write]
+        self.count = self.count + append.long()
+
+    def padded(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(z, y)`` of shape ``[B, M, *]`` with ``M = max count``; shorter scenarios repeat
+        their own points cyclically (exact GPs need one ``M`` per batch).
+
+        Raises:
+            ShapeError: A scenario holds no point.
+        """
+        if (self.count == 0).any():
+            raise ShapeError("every scenario needs at least one dictionary point to fit a GP")
+        M = int(self.count.max())
+        idx = torch.arange(M)[None, :] % self.count[:, None]                   # [B, M]
+        rows = torch.arange(self.num_scenarios)[:, None]
+        return self.z[rows, idx], self.y[rows, idx]

@@ -1,0 +1,107 @@
+"""Closed-form GP posterior for the controller's hot path (paper eqs. 2-3).
+
+From a fitted :class:`~torchdrift.gp.residual.BatchResidualGP` it caches, per scenario
+``b`` and output ``d``, the dictionary ``Z [B,3,M,5]``, ``alpha = (K + s^2 I)^-1 y`` and
+``K_inv = (K + s^2 I)^-1``. At a test point ``z`` (normalized):
+
+    k_*   = sigma_f^2 exp(-1/2 ||(z - Z) / l||^2)            [B, 3, P, M]
+    mean  = k_* alpha,    var = sigma_f^2 - k_* K_inv k_*^T   (latent, no noise)
+
+both scaled back by the target scale. It is plain torch (differentiable, so the
+solver's autograd Jacobians and the equilibrium's Newton steps go through it), a
+:class:`~torchdrift.dynamics.belief.Residual`, and exports itself to CasADi for the
+IPOPT baseline.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torchdrift.gp.residual import BatchResidualGP, Normalization
+
+
+class GPPosterior(torch.nn.Module):
+    """Batched residual posterior ``g(x, u) -> (mean, variance)``, ``[B, *T, 3]`` each.
+
+    Build it with :meth:`from_model`; the leading dimension of the inputs is the scenario.
+    """
+
+    def __init__(self, Z, alpha, K_inv, lengthscale, outputscale, normalization: Normalization):
+        super().__init__()
+        for name, value in (("Z", Z), ("alpha", alpha), ("K_inv", K_inv),
+                            ("lengthscale", lengthscale), ("outputscale", outputscale),
+                            ("offset", normalization.offset), ("scale", normalization.scale),
+                            ("y_scale", normalization.y_scale)):
+            self.register_buffer(name, value.detach().clone())
+
+    @classmethod
+    def from_model(cls, model: BatchResidualGP, normalization: Normalization) -> GPPosterior:
+        """Cache the posterior of a fitted model (in the model's dtype)."""
+        hp = model.hyperparameters()
+        Z = model.train_inputs[0].detach()                        # [B, 3, M, 5]
+        y = model.train_targets.detach()                          # [B, 3, M]
+        with torch.no_grad():
+            K = model.covar_module(Z).to_dense()
+            K = K + hp["noise"][..., None, None] * torch.eye(K.shape[-1], dtype=K.dtype)
+            L = torch.linalg.cholesky(K)
+            alpha = torch.cholesky_solve(y.unsqueeze(-1), L).squeeze(-1)
+            K_inv = torch.cholesky_inverse(L)
+        return cls(Z, alpha, K_inv, hp["lengthscale"], hp["outputscale"], normalization)
+
+    @property
+    def num_scenarios(self) -> int:
+        return self.Z.shape[0]
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor):
+        """Mean and variance ``[B, *T, 3]`` of the residual at ``x [B,*T,3]``, ``u [B,*T,2]``."""
+        lead = x.shape[:-1]
+        B = lead[0]
+        z = (torch.cat((x, u), -1) - self.offset) / self.scale
+        z = z.reshape(B, 1, -1, 5)                                 # [B, 1, P, 5]
+        ls = self.lengthscale.to(z)[:, :, None, None, :]           # [B, 3, 1, 1, 5]
+        diff = (z.unsqueeze(-2) - self.Z.to(z).unsqueeze(-3)) / ls  # [B, 3, P, M, 5]
+        sf2 = self.outputscale.to(z)[:, :, None, None]
+        k = sf2 * torch.exp(-0.5 * (diff * diff).sum(-1))          # [B, 3, P, M]
+        mean = (k @ self.alpha.to(z).unsqueeze(-1)).squeeze(-1)    # [B, 3, P]
+        var = sf2[..., 0] - ((k @ self.K_inv.to(z)) * k).sum(-1)
+        var = var.clamp(min=0.0)
+        ys = self.y_scale.to(z)
+        mean = mean.transpose(1, 2) * ys
+        var = var.transpose(1, 2) * ys**2
+        return mean.reshape(*lead, 3), var.reshape(*lead, 3)
+
+    def casadi_export(self):
+        """CasADi function ``g(x, u, theta) -> (mean, var)`` and per-scenario ``theta [B, n]``.
+
+        ``theta`` packs ``Z, alpha, K_inv, lengthscale, outputscale`` and the normalization.
+        """
+        import casadi as ca
+
+        _, D, M, nz = self.Z.shape
+        sizes = [D * M * nz, D * M, D * M * M, D * nz, D, nz, nz, D]
+        x, u = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
+        theta = ca.SX.sym("theta", sum(sizes))
+        parts, i = [], 0
+        for n in sizes:
+            parts.append(theta[i:i + n])
+            i += n
+        Zs, alpha, K_inv, ls, sf2, offset, scale, ys = parts
+        z = (ca.vertcat(x, u) - offset) / scale
+        means, variances = [], []
+        for d in range(D):
+            Zd = ca.reshape(Zs[d * M * nz:(d + 1) * M * nz], nz, M)      # column per point
+            diff = (ca.repmat(z, 1, M) - Zd) / ca.repmat(ls[d * nz:(d + 1) * nz], 1, M)
+            k = sf2[d] * ca.exp(-0.5 * ca.sum1(diff**2))                   # 1 x M
+            Kd = ca.reshape(K_inv[d * M * M:(d + 1) * M * M], M, M)
+            means.append(ys[d] * ca.mtimes(k, alpha[d * M:(d + 1) * M]))
+            variances.append(ys[d] ** 2 * ca.fmax(sf2[d] - ca.mtimes(ca.mtimes(k, Kd), k.T), 0))
+        fn = ca.Function("gp_residual", [x, u, theta],
+                         [ca.vertcat(*means), ca.vertcat(*variances)])
+        B = self.num_scenarios
+        packed = torch.cat([
+            self.Z.reshape(B, -1),          # row-major [3, M, 5] = column-major [5, M] per d
+            self.alpha.reshape(B, -1), self.K_inv.transpose(-1, -2).reshape(B, -1),
+            self.lengthscale.reshape(B, -1), self.outputscale.reshape(B, -1),
+            self.offset.expand(B, -1), self.scale.expand(B, -1), self.y_scale.expand(B, -1)],
+            dim=1)
+        return fn, packed.detach().numpy()

@@ -1,0 +1,98 @@
+"""GPyTorch residual model: 3 independent exact GPs per scenario (paper eqs. 1-6, 19-21).
+
+Training inputs ``z = [x; u]`` (5-dim), targets ``y = x_{i+1} - f_n(x_i, u_i)`` (3-dim).
+Inputs are normalized by a fixed affine map, targets by a per-output scale. Each of the
+``B x 3`` GPs has its own squared-exponential ARD kernel, output scale and noise,
+
+    k(z, z') = sigma_f^2 exp(-1/2 (z - z')^T Lambda^-1 (z - z')),
+
+and all are one GPyTorch ``ExactGP`` with ``batch_shape = [B, 3]``; the three output
+GPs of a scenario share its dictionary inputs. Hyperparameters maximize the exact
+marginal likelihood.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gpytorch
+import torch
+
+from torchdrift.errors import ShapeError
+
+INPUT_DIM = 5
+OUTPUT_DIM = 3
+
+
+@dataclass
+class Normalization:
+    """Affine maps of the GP: ``z_n = (z - offset) / scale`` and ``y_n = y / y_scale``.
+
+    Attributes:
+        offset, scale: ``[5]`` input offset and scale (units of ``[V, beta, r, delta, F_xr]``).
+        y_scale: ``[3]`` target scale.
+    """
+
+    offset: torch.Tensor
+    scale: torch.Tensor
+    y_scale: torch.Tensor
+
+    @classmethod
+    def from_data(cls, z: torch.Tensor, y: torch.Tensor) -> Normalization:
+        """Mean/std normalization of ``z [*, 5]`` and RMS scale of ``y [*, 3]`` (floored)."""
+        z = z.reshape(-1, INPUT_DIM)
+        y = y.reshape(-1, OUTPUT_DIM)
+        floor_z = torch.tensor([0.1, 0.01, 0.01, 0.005, 50.0], dtype=z.dtype)
+        return cls(offset=z.mean(0), scale=z.std(0).nan_to_num(0.0).clamp(min=floor_z),
+                   y_scale=y.pow(2).mean(0).sqrt().clamp(min=1e-4))
+
+    def inputs(self, z: torch.Tensor) -> torch.Tensor:
+        return (z - self.offset) / self.scale
+
+
+class BatchResidualGP(gpytorch.models.ExactGP):
+    """``B x 3`` exact GPs with SE-ARD kernels, one GPyTorch model.
+
+    Args:
+        train_z: ``[B, M, 5]`` normalized inputs (shared by the 3 outputs).
+        train_y: ``[B, M, 3]`` normalized targets.
+    """
+
+    def __init__(self, train_z: torch.Tensor, train_y: torch.Tensor):
+        if train_z.ndim != 3 or train_z.shape[-1] != INPUT_DIM:
+            raise ShapeError(f"train_z must be [B, M, 5], got {list(train_z.shape)}")
+        if train_y.shape != (*train_z.shape[:-1], OUTPUT_DIM):
+            raise ShapeError(f"train_y must be [B, M, 3], got {list(train_y.shape)}")
+        B = train_z.shape[0]
+        batch = torch.Size([B, OUTPUT_DIM])
+        likelihood = gpytorch.likelihoods.GaussianLikelihood(batch_shape=batch)
+        inputs = train_z.unsqueeze(1).expand(B, OUTPUT_DIM, *train_z.shape[1:])
+        super().__init__(inputs, train_y.transpose(1, 2), likelihood)
+        self.mean_module = gpytorch.means.ZeroMean(batch_shape=batch)
+        self.covar_module = gpytorch.kernels.ScaleKernel(
+            gpytorch.kernels.RBFKernel(ard_num_dims=INPUT_DIM, batch_shape=batch),
+            batch_shape=batch)
+        self.to(train_z.dtype)
+
+    def forward(self, z):
+        return gpytorch.distributions.MultivariateNormal(self.mean_module(z), self.covar_module(z))
+
+    def hyperparameters(self) -> dict[str, torch.Tensor]:
+        """Constrained values: ``lengthscale [B,3,5]``, ``outputscale [B,3]``, ``noise [B,3]``."""
+        return {"lengthscale": self.covar_module.base_kernel.lengthscale[..., 0, :].detach(),
+                "outputscale": self.covar_module.outputscale.detach(),
+                "noise": self.likelihood.noise[..., 0].detach()}
+
+    def predict(self, z: torch.Tensor):
+        """GPyTorch's latent posterior at normalized ``z [B, P, 5]``: mean, variance ``[B, P, 3]``.
+
+        Large test sets are chunked (GPyTorch 1.15 builds the full P x P test covariance).
+        """
+        self.eval()
+        means, variances = [], []
+        with torch.no_grad(), gpytorch.settings.fast_pred_var(False):
+            for chunk in z.split(512, dim=1):
+                f = self(chunk.unsqueeze(1).expand(z.shape[0], OUTPUT_DIM, *chunk.shape[1:]))
+                means.append(f.mean.transpose(1, 2))
+                variances.append(f.variance.transpose(1, 2))
+        return torch.cat(means, 1), torch.cat(variances, 1)

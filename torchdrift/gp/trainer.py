@@ -1,0 +1,228 @@
+"""Between-lap GP training: dictionary update and transactional hyperparameter refit.
+
+:meth:`GPTrainer.update` takes one lap of logged transitions for all scenarios,
+
+1. validates them (non-finite valid samples reject the whole update),
+2. forms the targets ``y = x_{i+1} - f_n(x_i, u_i)`` and offers the points to the
+   distance dictionary (the input normalization is fixed by the first lap),
+3. refits the hyperparameters by Adam on the exact marginal likelihood in float64,
+   from the previous hyperparameters and from ``restarts`` random initializations,
+   keeping per scenario the best; a scenario whose refit is non-finite or worse than
+   its previous hyperparameters on the new dictionary keeps the previous ones,
+4. rolls everything back (dictionary, normalization, model) if anything fails.
+
+What it did is logged and returned as a :class:`TrainReport`.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import gpytorch
+import torch
+from linear_operator.utils.errors import NotPSDError
+
+from torchdrift._checks import require_positive
+from torchdrift.dynamics.nominal import NominalModel
+from torchdrift.errors import DataError, ParameterError
+from torchdrift.gp.dictionary import DistanceDictionary
+from torchdrift.gp.posterior import GPPosterior
+from torchdrift.gp.residual import BatchResidualGP, Normalization
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainerSettings:
+    """GP training settings.
+
+    Attributes:
+        capacity: Dictionary points per scenario (the paper's 50).
+        iterations: Adam iterations per (re)start.
+        learning_rate: Adam step size (on GPyTorch's raw parameters).
+        restarts: Random restarts besides the warm start from the previous fit.
+        seed: Seed of the random restarts.
+    """
+
+    capacity: int = 50
+    iterations: int = 120
+    learning_rate: float = 0.05
+    restarts: int = 1
+    seed: int = 0
+
+    def __post_init__(self):
+        require_positive("TrainerSettings.learning_rate", self.learning_rate)
+        if not (isinstance(self.iterations, int) and self.iterations >= 1):
+            raise ParameterError("TrainerSettings.iterations must be an int >= 1")
+        if not (isinstance(self.restarts, int) and self.restarts >= 0):
+            raise ParameterError("TrainerSettings.restarts must be an int >= 0")
+
+
+@dataclass
+class TrainReport:
+    """What one :meth:`GPTrainer.update` did.
+
+    Attributes:
+        accepted: The update was kept (False: rolled back, see ``reason``).
+        reason: Why it was rolled back (empty when accepted).
+        points: ``[B]`` dictionary sizes after the update.
+        neg_mll: ``[B]`` final negative marginal log likelihood per scenario (sum of 3).
+        kept_previous: ``[B]`` scenarios whose previous hyperparameters were kept.
+    """
+
+    accepted: bool
+    reason: str = ""
+    points: torch.Tensor = field(default_factory=lambda: torch.zeros(0))
+    neg_mll: torch.Tensor = field(default_factory=lambda: torch.zeros(0))
+    kept_previous: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.bool))
+
+
+class GPTrainer:
+    """Owns the dictionary, the normalization and the fitted GPs of ``B`` scenarios.
+
+    Args:
+        num_scenarios: ``B``.
+        settings: :class:`TrainerSettings`.
+        nominal: The nominal model whose residual is learned.
+    """
+
+    def __init__(self, num_scenarios: int, settings: TrainerSettings | None = None,
+                 nominal: NominalModel | None = None):
+        self.settings = settings or TrainerSettings()
+        self.nominal = nominal or NominalModel()
+        self.dictionary = DistanceDictionary(num_scenarios, self.settings.capacity)
+        self.normalization: Normalization | None = None
+        self.model: BatchResidualGP | None = None
+        self.updates = 0
+
+    @property
+    def num_scenarios(self) -> int:
+        return self.dictionary.num_scenarios
+
+    def targets(self, x, u, x_next) -> torch.Tensor:
+        """Residual targets ``x_{i+1} - f_n(x_i, u_i)`` of shape ``[B, T, 3]``."""
+        return x_next - self.nominal.step(x, u)
+
+    def _snapshot(self):
+        model_state = None if self.model is None else {
+            k: v.clone() for k, v in self.model.state_dict().items()}
+        return self.dictionary.state(), self.normalization, model_state, self.model
+
+    def _restore(self, snap):
+        dict_state, self.normalization, model_state, self.model = snap
+        self.dictionary.load_state(dict_state)
+        if self.model is not None:
+            self.model.load_state_dict(model_state)
+
+    def update(self, x: torch.Tensor, u: torch.Tensor, x_next: torch.Tensor,
+               valid: torch.Tensor | None = None) -> TrainReport:
+        """Add one lap of transitions ``[B, T, *]`` and refit (transactionally).
+
+        Returns:
+            :class:`TrainReport`; on failure the trainer is exactly as before the call.
+        """
+        x, u, x_next = (t.to(torch.float64) for t in (x, u, x_next))
+        valid = torch.ones(x.shape[:2], dtype=torch.bool) if valid is None else valid.bool()
+        snap = self._snapshot()
+        try:
+            y = self.targets(x, u, x_next)
+            z = torch.cat((x, u), -1)
+            bad = valid & ~(torch.isfinite(z).all(-1) & torch.isfinite(y).all(-1))
+            if bad.any():
+                raise DataError(f"{int(bad.sum())} valid samples are NaN or infinite")
+            if self.normalization is None:
+                self.normalization = Normalization.from_data(z[valid], y[valid])
+            self.dictionary.offer(self.normalization.inputs(z), y, valid)
+            report = self._refit()
+        except (DataError, RuntimeError, ValueError, NotPSDError) as exc:
+            self._restore(snap)
+            log.warning("GP update rolled back: %s", exc)
+            return TrainReport(accepted=False, reason=str(exc))
+        self.updates += 1
+        log.info("GP update %d: %s points, -mll %s, kept previous for %d scenarios",
+                 self.updates, self.dictionary.count.tolist(),
+                 [round(v, 2) for v in report.neg_mll.tolist()], int(report.kept_previous.sum()))
+        return report
+
+    def _new_model(self) -> BatchResidualGP:
+        z, y = self.dictionary.padded()
+        return BatchResidualGP(z, y / self.normalization.y_scale)
+
+    def _neg_mll(self, model: BatchResidualGP) -> torch.Tensor:
+        """``[B]`` negative exact marginal log likelihood, summed over the 3 outputs."""
+        model.train()
+        mll = gpytorch.mlls.ExactMarginalLogLikelihood(model.likelihood, model)
+        with torch.no_grad():
+            return -(mll(model(*model.train_inputs), model.train_targets)).sum(-1)
+
+    def _fit(self, model: BatchResidualGP) -> torch.Tensor:
+        model.train()
+        mll = gpytorch.mlls.ExactMarginalLogLikelihood(model.likelihood, model)
+        opt = torch.optim.Adam(model.parameters(), lr=self.settings.learning_rate)
+        for _ in range(self.settings.iterations):
+            opt.zero_grad()
+            loss = -mll(model(*model.train_inputs), model.train_targets).sum()
+            loss.backward()
+            opt.step()
+        return self._neg_mll(model)
+
+    def _refit(self) -> TrainReport:
+        st = self.settings
+        g = torch.Generator().manual_seed(st.seed + self.updates)
+        B = self.num_scenarios
+        previous = self.model
+        candidates = []
+        for r in range(st.restarts + 1):
+            model = self._new_model()
+            if r == 0 and previous is not None:
+                model.load_state_dict(previous.state_dict(), strict=False)
+            elif r > 0:
+                raw = model.covar_module.base_kernel.raw_lengthscale
+                with torch.no_grad():
+                    raw.copy_(torch.randn(raw.shape, generator=g, dtype=raw.dtype))
+            candidates.append((self._fit(model), model))
+        losses = torch.stack([c[0] for c in candidates])              # [R, B]
+        losses = torch.where(torch.isfinite(losses), losses, torch.full_like(losses, torch.inf))
+        best = losses.argmin(0)
+        fitted = candidates[0][1]
+        _merge_per_scenario(fitted, [c[1] for c in candidates], best)
+        neg_mll = self._neg_mll(fitted)
+        kept = torch.zeros(B, dtype=torch.bool)
+        if previous is not None:
+            old = self._new_model()
+            old.load_state_dict(previous.state_dict(), strict=False)
+            old_loss = self._neg_mll(old)
+            kept = ~(neg_mll <= old_loss)
+            _merge_per_scenario(fitted, [fitted, old], kept.long())
+            neg_mll = torch.where(kept, old_loss, neg_mll)
+        if not torch.isfinite(neg_mll).all():
+            raise DataError("the refit produced a non-finite marginal likelihood")
+        self.model = fitted
+        return TrainReport(accepted=True, points=self.dictionary.count.clone(),
+                           neg_mll=neg_mll, kept_previous=kept)
+
+    def posterior(self) -> GPPosterior:
+        """The fast closed-form posterior of the current fit (the MPC's residual).
+
+        Raises:
+            DataError: Nothing has been fitted yet.
+        """
+        if self.model is None:
+            raise DataError("no GP fitted yet: call update() with a lap of data first")
+        return GPPosterior.from_model(self.model, self.normalization)
+
+
+def _merge_per_scenario(target: BatchResidualGP, models: list[BatchResidualGP],
+                        choice: torch.Tensor) -> None:
+    """Set each scenario's parameters of ``target`` to those of ``models[choice[b]]``."""
+    states = [m.state_dict() for m in models]
+    merged = {}
+    for key, value in states[0].items():
+        if value.ndim == 0 or value.shape[0] != choice.shape[0]:
+            merged[key] = value
+            continue
+        stacked = torch.stack([s[key] for s in states])           # [R, B, ...]
+        idx = choice.reshape(1, -1, *([1] * (value.ndim - 1))).expand(1, *value.shape)
+        merged[key] = stacked.gather(0, idx)[0]
+    target.load_state_dict(merged)

@@ -1,0 +1,1 @@
+"""Simulation: lap logs, synthetic data, the batched closed loop and its metrics."""
