@@ -24,7 +24,7 @@ casadi = pytest.importorskip("casadi")
 from torchdrift.control.ipopt import IpoptSolver  # noqa: E402
 
 DELTA = math.radians(-20)
-TIGHT = ADMMSettings(eps_primal=1e-4, eps_dual=1e-4, max_iterations=500)
+TIGHT = ADMMSettings(max_iterations=400)
 
 
 def scenarios(radii=(20.0, 30.0, 45.0, 25.0), seed=0):
@@ -97,7 +97,8 @@ def test_belief_jacobians_match_finite_differences():
 def test_qp_step_matches_an_independent_qp_solver():
     N = 20
     lower, upper = torch.tensor([-1.0, -0.8]), torch.tensor([1.0, 1.2])
-    qp = SmoothingQP(N, torch.tensor([3.6, 4.9]), 10.0, lower, upper)
+    qp = SmoothingQP(N, torch.tensor([3.6, 4.9]), lower, upper)
+    qp.set_rho(torch.full((5,), 10.0))
     g = torch.Generator().manual_seed(2)
     target = torch.randn(5, N, 2, generator=g) * 1.2      # many bounds active
     target[0] *= 0.1                                     # one scenario with none active
@@ -105,14 +106,14 @@ def test_qp_step_matches_an_independent_qp_solver():
     assert qp.proxsuite_solves > 0
     for b in range(5):
         for j in range(2):
-            H = qp.H[j].numpy()
+            H = qp.H[b, j].numpy()
             q = -10.0 * target[b, :, j].numpy()
             ref = qpsolvers.solve_qp(H, q, lb=np.full(N, float(lower[j])),
                                      ub=np.full(N, float(upper[j])), solver="quadprog")
             np.testing.assert_allclose(v[b, :, j].numpy(), ref, atol=1e-7)
     # the warm-started second solve agrees too
     v2 = qp.solve(target + 0.01)
-    ref = qpsolvers.solve_qp(qp.H[0].numpy(), -10.0 * (target[1, :, 0] + 0.01).numpy(),
+    ref = qpsolvers.solve_qp(qp.H[1, 0].numpy(), -10.0 * (target[1, :, 0] + 0.01).numpy(),
                              lb=np.full(N, -1.0), ub=np.full(N, 1.0), solver="quadprog")
     np.testing.assert_allclose(v2[1, :, 0].numpy(), ref, atol=1e-7)
 

@@ -62,6 +62,14 @@ def cmd_refit(args: argparse.Namespace) -> int:
     return 0 if all(r.accepted for r in reports) else 1
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    """Solver benchmark: ADMM-iLQR vs IPOPT (and mpc.pytorch) -> bench.json."""
+    from torchdrift.bench import main_bench
+
+    main_bench(args.out, args.steps, args.batch_steps)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="torchdrift", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -83,6 +91,12 @@ def build_parser() -> argparse.ArgumentParser:
     rf.add_argument("--capacity", type=int, default=50, help="dictionary points per scenario")
     rf.add_argument("--iterations", type=int, default=120, help="Adam iterations per refit")
     rf.set_defaults(func=cmd_refit)
+
+    be = sub.add_parser("bench", help="solver timing: ADMM-iLQR vs CasADi/IPOPT -> bench.json")
+    be.add_argument("--steps", type=int, default=30, help="MPC steps of the B=1 sequence")
+    be.add_argument("--batch-steps", type=int, default=8, help="MPC steps of batched runs")
+    be.add_argument("--out", default="out/bench", help="output folder")
+    be.set_defaults(func=cmd_bench)
     return parser
 
 

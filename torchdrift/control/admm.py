@@ -8,9 +8,15 @@ scaled dual ``y = lambda / rho``, each iteration does
     y-step  (eq. 31)  y += (w - u)/s
 
 and stops when the primal residual ``||(w - u)/s||_inf`` and the dual residual
-``rho ||(u - u_prev)/s||_inf`` fall below their tolerances. The returned controls are
-the ``u`` iterate (inside the box by construction, then clamped exactly), the returned
-states are their rollout.
+``rho ||(u - u_prev)/s||_inf`` fall below their tolerances. ``rho`` adapts per scenario
+by residual balancing (Boyd et al. 2011, Sec. 3.4.1): every ``rho_update_every``
+iterations it doubles when the primal residual exceeds ``rho_balance`` times the dual
+one and halves in the opposite case (the scaled dual ``y`` is rescaled to match). On the
+drift OCP a too small ``rho`` lets ADMM cycle (the problem is nonconvex through the
+dynamics and the GP), a too large one slows it; no single value served every problem.
+Over-relaxation (``relaxation``) speeds the consensus up. The returned controls are the
+cheaper of the ``u`` iterate and the clamped ``w`` iterate (both inside the box), the
+returned beliefs their rollout.
 """
 
 from __future__ import annotations
@@ -33,18 +39,30 @@ class ADMMSettings:
     """ADMM-iLQR settings.
 
     Attributes:
-        rho: Penalty on the scaled consensus ``(w - u)/s``.
+        rho: Initial penalty on the scaled consensus ``(w - u)/s``.
+        adaptive_rho: Residual balancing of ``rho`` per scenario.
+        rho_balance: Residual ratio that triggers a ``rho`` change.
+        rho_update_every: Iterations between ``rho`` updates.
+        rho_min, rho_max: Range of ``rho``.
+        relaxation: Over-relaxation ``alpha`` in ``[1, 2)`` (Boyd et al. 2011, Sec. 3.4.3):
+            the u- and y-steps use ``alpha w + (1 - alpha) u_prev`` instead of ``w``.
         max_iterations: ADMM iteration limit.
         ilqr_iterations: iLQR iterations per w-step (an inexact, warm-started w-step).
         eps_primal, eps_dual: Residual tolerances (scaled controls, inf-norm).
         ilqr: Settings of the inner iLQR.
     """
 
-    rho: float = 10.0
-    max_iterations: int = 100
-    ilqr_iterations: int = 1
-    eps_primal: float = 1e-3
-    eps_dual: float = 1e-3
+    rho: float = 30.0
+    adaptive_rho: bool = True
+    rho_balance: float = 5.0
+    rho_update_every: int = 5
+    rho_min: float = 10.0
+    rho_max: float = 1000.0
+    relaxation: float = 1.8
+    max_iterations: int = 200
+    ilqr_iterations: int = 2
+    eps_primal: float = 1e-5
+    eps_dual: float = 1e-5
     ilqr: ILQRSettings = field(default_factory=ILQRSettings)
 
     def __post_init__(self):
@@ -92,8 +110,8 @@ class ADMMiLQR:
     def _smoothing_qp(self, w: dict[str, torch.Tensor]) -> SmoothingQP:
         if self._qp is None:
             s = w["scale"]
-            self._qp = SmoothingQP(self.ocp.horizon, w["P"] * s**2, self.settings.rho,
-                                   w["u_min"] / s, w["u_max"] / s)
+            self._qp = SmoothingQP(self.ocp.horizon, w["P"] * s**2, w["u_min"] / s,
+                                   w["u_max"] / s)
         return self._qp
 
     def _stabilized_guess(self, xbar0, warm: WarmStart, cost, x_ref, u_ref):
@@ -118,6 +136,16 @@ class ADMMiLQR:
             us.append(self.ocp.clamp(ui))
             xs.append(self.ocp.dynamics.step(xs[-1], us[-1]))
         return torch.stack(us, 1)
+
+    def _balance(self, rho, y, r_prim, r_dual, frozen):
+        """Residual balancing: ``rho`` x2 or /2 per scenario, ``y`` rescaled by 1/factor."""
+        st = self.settings
+        factor = torch.ones_like(rho)
+        factor = torch.where(r_prim > st.rho_balance * r_dual, 2.0 * factor, factor)
+        factor = torch.where(r_dual > st.rho_balance * r_prim, 0.5 * factor, factor)
+        factor = torch.where(frozen, torch.ones_like(factor), factor)
+        new_rho = (rho * factor).clamp(st.rho_min, st.rho_max)
+        return new_rho, y * (rho / new_rho)[:, None, None]
 
     def solve(self, x0: torch.Tensor, x_ref: torch.Tensor, u_ref: torch.Tensor,
               warm_start: WarmStart | None = None,
@@ -165,39 +193,56 @@ class ADMMiLQR:
         w = self._stabilized_guess(xbar0, warm_start, cost, x_ref, u_ref)
         u, y = ocp.clamp(warm_start.u), warm_start.y.clone()
         qp = self._smoothing_qp(wts)
-        cost.penalty = st.rho / (2 * s**2)
+        rho = x0.new_full((B,), st.rho)
         best_u = u.clone()
+        x_w = ocp.rollout(xbar0, w)
         mu = None
         converged = torch.zeros(B, dtype=torch.bool)
         failed = torch.zeros(B, dtype=torch.bool)
         r_prim = r_dual = x0.new_full((B,), float("inf"))
         it = 0
-        for it in range(1, st.max_iterations + 1):                    # noqa: B007
+        for it in range(1, st.max_iterations + 1):
+            qp.set_rho(rho)
+            cost.penalty = rho[:, None, None] / (2 * s**2)
             cost.penalty_target = u - y * s
             inner, mu = self.ilqr.solve(xbar0, w, cost, max_iterations=st.ilqr_iterations,
-                                        mu=mu)
+                                        mu=mu, x_init=x_w)
             # Scenarios that converged or failed stay frozen: a batch equals its single solves.
             active = (~converged & ~failed)[:, None, None]
             broke = ~torch.isfinite(inner.u).all(-1).all(-1) | ~torch.isfinite(inner.cost)
             failed |= broke & active[:, 0, 0]
-            w = torch.where(active & ~broke[:, None, None], inner.u, w)
-            u_new = qp.solve(w / s + y) * s
+            take = active & ~broke[:, None, None]
+            w = torch.where(take, inner.u, w)
+            x_w = torch.where(take, inner.x, x_w)
+            w_hat = st.relaxation * w + (1.0 - st.relaxation) * u
+            u_new = qp.solve(w_hat / s + y) * s
             ok = torch.isfinite(u_new).all(-1).all(-1)
             failed |= ~ok & active[:, 0, 0]
             active = active & ok[:, None, None]
             u_prev = u
             u = torch.where(active, u_new, u)
-            y = torch.where(active, y + (w - u) / s, y)
+            y = torch.where(active, y + (w_hat - u) / s, y)
             r_prim = torch.where(active[:, 0, 0], ((w - u) / s).abs().amax((-1, -2)), r_prim)
             r_dual = torch.where(active[:, 0, 0],
-                                 st.rho * ((u - u_prev) / s).abs().amax((-1, -2)), r_dual)
+                                 rho * ((u - u_prev) / s).abs().amax((-1, -2)), r_dual)
             best_u = torch.where(active, u, best_u)
             converged |= (r_prim < st.eps_primal) & (r_dual < st.eps_dual) & ~failed
+            if st.adaptive_rho and it % st.rho_update_every == 0:
+                rho, y = self._balance(rho, y, r_prim, r_dual, converged | failed)
             if bool((converged | failed).all()):
                 break
+        # Return the cheaper feasible candidate: the QP iterate u, or the clamped iLQR
+        # iterate w (dynamically consistent by construction; the two agree at convergence).
         u = ocp.clamp(best_u)
         x = ocp.rollout(xbar0, u)
         J = ocp.cost(x, u, x_ref, u_ref)
+        w_c = ocp.clamp(w)
+        x_w = ocp.rollout(xbar0, w_c)   # w's own rollout unless the clamp moved it
+        J_w = ocp.cost(x_w, w_c, x_ref, u_ref)
+        take_w = (J_w < J) & ~failed
+        u = torch.where(take_w[:, None, None], w_c, u)
+        x = torch.where(take_w[:, None, None], x_w, x)
+        J = torch.where(take_w, J_w, J)
         status = torch.full((B,), int(SolverStatus.MAX_ITERATIONS), dtype=torch.long)
         status[converged] = int(SolverStatus.CONVERGED)
         status[failed] = int(SolverStatus.FAILED)

@@ -40,8 +40,8 @@ class QuadraticCost:
         Q, q, Qf, qf: ``[n]`` state weights (quadratic, linear; stage and terminal).
         x_target: ``[B, n]`` state target.
         R: ``[m]`` input weight; ``u_target``: ``[B, m]`` input target.
-        penalty: Optional ``[m]`` extra input weight toward ``penalty_target [B, N, m]``
-            (the ADMM augmented-Lagrangian term).
+        penalty: Optional ``[m]`` or per-scenario ``[B, 1, m]`` extra input weight toward
+            ``penalty_target [B, N, m]`` (the ADMM augmented-Lagrangian term).
     """
 
     Q: torch.Tensor
@@ -67,7 +67,8 @@ class QuadraticCost:
         ut = self.u_target[e].unsqueeze(-2)
         effort = (self.R * (u - ut) ** 2).sum((-1, -2))
         if self.penalty is not None:
-            effort = effort + (self.penalty * (u - self.penalty_target[e]) ** 2).sum((-1, -2))
+            pen = self.penalty[e] if self.penalty.ndim == 3 else self.penalty
+            effort = effort + (pen * (u - self.penalty_target[e]) ** 2).sum((-1, -2))
         return stage + term + effort
 
     def derivatives(self, x: torch.Tensor, u: torch.Tensor):
@@ -183,8 +184,12 @@ class ILQR:
         return torch.stack(xs, 2), torch.stack(us, 2)
 
     def solve(self, x0: torch.Tensor, u_init: torch.Tensor, cost: QuadraticCost,
-              max_iterations: int | None = None, mu: torch.Tensor | None = None):
+              max_iterations: int | None = None, mu: torch.Tensor | None = None,
+              x_init: torch.Tensor | None = None):
         """Minimize ``cost`` from ``x0 [B, n]``, starting at ``u_init [B, N, m]``.
+
+        ``x_init [B, N+1, n]``, if given, must be the rollout of ``u_init`` from ``x0``
+        (it saves that rollout when the caller has it, e.g. between ADMM iterations).
 
         Returns:
             :class:`SolverResult` (``primal_residual``/``dual_residual`` are zeros) and
@@ -197,7 +202,7 @@ class ILQR:
         alphas = torch.tensor(st.step_sizes, dtype=x0.dtype)
         mu = torch.full((Bsz,), st.mu_init, dtype=x0.dtype) if mu is None else mu.clone()
         u = u_init.clone()
-        x = self.rollout(x0, u)
+        x = self.rollout(x0, u) if x_init is None else x_init
         J = cost.total(x, u)
         failed = ~torch.isfinite(J)
         converged = torch.zeros(Bsz, dtype=torch.bool)

@@ -1,0 +1,240 @@
+"""Solver benchmark (``torchdrift bench``): ADMM-iLQR vs CasADi/IPOPT vs mpc.pytorch.
+
+All figures come from one run on one machine:
+
+* a closed-loop-like sequence: the default plant under LQR around slowly wandering drift
+  equilibria (:func:`~torchdrift.sim.synthetic.lqr_lap`), ``steps`` states with their
+  references; each solver is warm-started from its own previous solution along it;
+* two models: the nominal OCP and the OCP with a GP residual of ``capacity`` points per
+  output (trained on a second synthetic lap);
+* per solver and model: median / p95 wall time per MPC step (``time.perf_counter`` around
+  the solve call), the optimality gap ``(J - J_ipopt) / J_ipopt`` with both costs
+  evaluated by the same torch rollout, and the largest bound violation;
+* ADMM-iLQR batched at ``B = 1, 16, 256`` (scenarios with different radii), time per call
+  and per scenario;
+* locuslab ``mpc`` (mpc.pytorch) on the same nominal OCP (state augmented with the
+  previous input for the smoothing term), if it imports.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from torchdrift.control import ADMMiLQR, DriftOCP, OCPSettings
+from torchdrift.control.admm import ADMMSettings
+from torchdrift.dynamics.belief import BeliefDynamics
+from torchdrift.gp import GPTrainer, TrainerSettings
+from torchdrift.sim.synthetic import lqr_lap
+
+log = logging.getLogger(__name__)
+
+
+def _stats(times):
+    t = np.asarray(times) * 1e3
+    return {"median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95)),
+            "max_ms": float(t.max())}
+
+
+def _violation(ocp: DriftOCP, u: torch.Tensor) -> float:
+    w = ocp.weights(u)
+    return float(torch.maximum(u - w["u_max"], w["u_min"] - u).clamp(min=0).max())
+
+
+def _true_cost(ocp, x0, u, x_ref, u_ref):
+    xbar0 = torch.cat((x0, torch.zeros_like(x0)), -1)
+    return ocp.cost(ocp.rollout(xbar0, u), u, x_ref, u_ref)
+
+
+def admm_sequence(ocp, seq, settings):
+    """ADMM-iLQR along the sequence, warm-started: (times, costs [K], u list, iterations)."""
+    solver = ADMMiLQR(ocp, settings)
+    warm, times, costs, us, iters = None, [], [], [], []
+    for x0, x_ref, u_ref in seq:
+        t0 = time.perf_counter()
+        res = solver.solve(x0, x_ref, u_ref, warm_start=warm)
+        times.append(time.perf_counter() - t0)
+        warm = solver.last_warm_start.shifted()
+        costs.append(_true_cost(ocp, x0, res.u, x_ref, u_ref))
+        us.append(res.u)
+        iters.append(res.iterations)
+    return times, torch.cat(costs), us, iters
+
+
+def ipopt_sequence(ocp, seq):
+    from torchdrift.control.ipopt import IpoptSolver
+
+    solver = IpoptSolver(ocp)
+    times, costs, us = [], [], []
+    for x0, x_ref, u_ref in seq:
+        t0 = time.perf_counter()
+        res = solver.solve(x0, x_ref, u_ref)
+        times.append(time.perf_counter() - t0)
+        costs.append(_true_cost(ocp, x0, res.u, x_ref, u_ref))
+        us.append(res.u)
+    return times, torch.cat(costs), us
+
+
+def locuslab_sequence(ocp: DriftOCP, seq):
+    """mpc.pytorch on the nominal OCP; returns None when the package is missing."""
+    try:
+        from mpc import mpc as locus
+    except ImportError:
+        return None
+    st, N = ocp.settings, ocp.horizon
+    nominal = ocp.dynamics.nominal
+
+    class Augmented(torch.nn.Module):
+        def forward(self, tau_x, u):          # state [x (3), u_prev (2)]
+            return torch.cat((nominal.step(tau_x[..., :3], u), u), -1)
+
+    dyn = Augmented()
+    times, costs, us = [], [], []
+    u_init = None
+    for x0, x_ref, u_ref in seq:
+        B = x0.shape[0]
+        Q, Qf, R, P = (torch.tensor(v, dtype=x0.dtype) for v in (st.Q, st.Qf, st.R, st.P))
+        n = 7  # tau = [x, u_prev, u]
+        C = torch.zeros(N + 1, B, n, n, dtype=x0.dtype)
+        c = torch.zeros(N + 1, B, n, dtype=x0.dtype)
+        for t in range(N + 1):
+            Qt = Qf if t == N else Q
+            C[t, :, :3, :3] = 2 * torch.diag(Qt)
+            c[t, :, :3] = -2 * Qt * x_ref
+            Ru = R if t < N else torch.full_like(R, 1e-6)   # u_N is not part of the OCP
+            C[t, :, 5:, 5:] = 2 * torch.diag(Ru)
+            c[t, :, 5:] = -2 * Ru * u_ref if t < N else 0.0
+            if 1 <= t < N:                                   # ||u_t - u_{t-1}||^2_P
+                C[t, :, 3:5, 3:5] += 2 * torch.diag(P)
+                C[t, :, 5:, 5:] += 2 * torch.diag(P)
+                C[t, :, 3:5, 5:] -= 2 * torch.diag(P)
+                C[t, :, 5:, 3:5] -= 2 * torch.diag(P)
+        tau0 = torch.cat((x0, u_ref), -1)
+        lo = torch.tensor(st.u_min, dtype=x0.dtype).expand(N + 1, B, 2)
+        hi = torch.tensor(st.u_max, dtype=x0.dtype).expand(N + 1, B, 2)
+        if u_init is None:
+            u_init = u_ref[None].expand(N + 1, B, 2).clone()
+        controller = locus.MPC(5, 2, N + 1, u_lower=lo, u_upper=hi, u_init=u_init,
+                               lqr_iter=30, grad_method=locus.GradMethods.AUTO_DIFF,
+                               exit_unconverged=False, backprop=False, verbose=-1, n_batch=B)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # mpc 0.0.6 uses deprecated torch.lu APIs
+            t0 = time.perf_counter()
+            _, u_opt, _ = controller(tau0, locus.QuadCost(C, c), dyn)
+            times.append(time.perf_counter() - t0)
+        u_opt = u_opt.detach()
+        u = u_opt[:N].transpose(0, 1)
+        u_init = torch.cat((u_opt[1:], u_opt[-1:]), 0).detach()
+        costs.append(_true_cost(ocp, x0, u, x_ref, u_ref))
+        us.append(u)
+    return times, torch.cat(costs), us
+
+
+def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
+                  batch_steps: int = 8, capacity: int = 50, seed: int = 0) -> dict:
+    """Run the benchmark and write ``out/bench.json``; returns the figures."""
+    torch.set_default_dtype(torch.float64)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    radius = torch.tensor([30.0])
+    lap = lqr_lap(radius, steps=steps, seed=seed)
+    seq = [(lap.x[:, k], lap.x_ref[:, k], lap.u_ref[:, k]) for k in range(steps)]
+    train = lqr_lap(torch.tensor([30.0]), steps=200, seed=seed + 1)
+    trainer = GPTrainer(1, TrainerSettings(capacity=capacity))
+    trainer.update(train.x, train.u, train.x_next, train.valid)
+    gp = trainer.posterior()
+    settings = ADMMSettings()
+    results: dict = {"machine": {"platform": platform.platform(), "torch": torch.__version__,
+                                 "threads": torch.get_num_threads()},
+                     "steps": steps, "gp_points_per_output": int(trainer.dictionary.count[0]),
+                     "admm_settings": {"rho": settings.rho, "eps": settings.eps_primal,
+                                       "ilqr_iterations": settings.ilqr_iterations},
+                     "models": {}}
+    for name, residual in tqdm([("nominal", None), ("gp", gp)], desc="bench models"):
+        ocp = DriftOCP(BeliefDynamics(residual=residual), OCPSettings())
+        t_a, J_a, u_a, it_a = admm_sequence(ocp, seq, settings)
+        t_i, J_i, u_i = ipopt_sequence(ocp, seq)
+        gap = ((J_a - J_i) / J_i.abs()).numpy()
+        entry = {
+            "admm_ilqr": {**_stats(t_a), "iterations_median": float(np.median(it_a)),
+                          "max_bound_violation": max(_violation(ocp, u) for u in u_a)},
+            "ipopt": {**_stats(t_i), "max_bound_violation": max(_violation(ocp, u) for u in u_i)},
+            "gap_vs_ipopt": {"median": float(np.median(gap)), "max_abs": float(np.abs(gap).max()),
+                             "admm_better_steps": int((gap < 0).sum())},
+            "time_ratio_admm_over_ipopt": float(np.median(t_a) / np.median(t_i)),
+        }
+        if residual is None:
+            peer = locuslab_sequence(ocp, seq)
+            if peer is not None:
+                t_l, J_l, u_l = peer
+                gap_l = ((J_l - J_i) / J_i.abs()).numpy()
+                entry["mpc_pytorch"] = {**_stats(t_l),
+                                        "gap_vs_ipopt_max_abs": float(np.abs(gap_l).max()),
+                                        "gap_vs_ipopt_median": float(np.median(gap_l)),
+                                        "max_bound_violation": max(_violation(ocp, u)
+                                                                   for u in u_l)}
+        batched = {}
+        for B in batch_sizes:
+            radii = torch.linspace(22.0, 42.0, B) if B > 1 else radius
+            blap = lqr_lap(radii, steps=batch_steps, seed=seed + 2)
+            bseq = [(blap.x[:, k], blap.x_ref[:, k], blap.u_ref[:, k])
+                    for k in range(batch_steps)]
+            bres = None if residual is None else _replicate(gp, B)
+            bocp = DriftOCP(BeliefDynamics(residual=bres), OCPSettings())
+            t_b, _, _, _ = admm_sequence(bocp, bseq, settings)
+            med = float(np.median(t_b))
+            batched[str(B)] = {"per_call_ms": med * 1e3, "per_scenario_ms": med * 1e3 / B}
+        entry["admm_ilqr_batched"] = batched
+        entry["batched256_per_scenario_over_ipopt"] = (
+            batched[str(batch_sizes[-1])]["per_scenario_ms"] / entry["ipopt"]["median_ms"])
+        results["models"][name] = entry
+    (out / "bench.json").write_text(json.dumps(results, indent=2))
+    return results
+
+
+def _replicate(gp, B):
+    """The single-scenario GP posterior repeated for ``B`` scenarios."""
+    from torchdrift.gp.posterior import GPPosterior
+    from torchdrift.gp.residual import Normalization
+
+    rep = lambda t: t.expand(B, *t.shape[1:]).contiguous()  # noqa: E731
+    return GPPosterior(rep(gp.Z), rep(gp.alpha), rep(gp.K_inv), rep(gp.lengthscale),
+                       rep(gp.outputscale), Normalization(gp.offset, gp.scale, gp.y_scale))
+
+
+def format_table(results: dict) -> str:
+    """A plain-text summary of :func:`run_benchmark`'s figures."""
+    lines = [f"{'model':8s} {'solver':12s} {'median ms':>10s} {'p95 ms':>9s} {'gap max':>10s}"]
+    for name, e in results["models"].items():
+        lines.append(f"{name:8s} {'ADMM-iLQR':12s} {e['admm_ilqr']['median_ms']:10.2f} "
+                     f"{e['admm_ilqr']['p95_ms']:9.2f} {e['gap_vs_ipopt']['max_abs']:10.2e}")
+        lines.append(f"{name:8s} {'IPOPT':12s} {e['ipopt']['median_ms']:10.2f} "
+                     f"{e['ipopt']['p95_ms']:9.2f} {0.0:10.2e}")
+        if "mpc_pytorch" in e:
+            m = e["mpc_pytorch"]
+            lines.append(f"{name:8s} {'mpc.pytorch':12s} {m['median_ms']:10.2f} "
+                         f"{m['p95_ms']:9.2f} {m['gap_vs_ipopt_max_abs']:10.2e}")
+        for B, b in e["admm_ilqr_batched"].items():
+            lines.append(f"{name:8s} {'ADMM B=' + B:12s} {b['per_call_ms']:10.2f} "
+                         f"{'':9s} per scenario {b['per_scenario_ms']:.3f} ms")
+        lines.append(f"{name:8s} ratio ADMM/IPOPT (B=1) {e['time_ratio_admm_over_ipopt']:.2f}, "
+                     f"B=256 per scenario/IPOPT {e['batched256_per_scenario_over_ipopt']:.4f}")
+    return "\n".join(lines)
+
+
+def main_bench(out, steps, batch_steps) -> dict:
+    results = run_benchmark(out, steps=steps, batch_steps=batch_steps)
+    print(format_table(results))
+    print(f"wrote {Path(out) / 'bench.json'}")
+    return results
+
+
+__all__ = ["format_table", "main_bench", "run_benchmark"]
