@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
+import json
 import logging
 import math
 import sys
@@ -14,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from torchdrift.errors import TorchDriftError
+from torchdrift.errors import ConfigError, TorchDriftError
 
 
 def cmd_equilibria(args: argparse.Namespace) -> int:
@@ -70,6 +72,81 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _experiment_config(args: argparse.Namespace, mu: list[float]):
+    from torchdrift.sim.scenarios import ExperimentConfig
+
+    data: dict = {}
+    if args.config:
+        from torchdrift.config import tomllib
+
+        try:
+            data = tomllib.loads(Path(args.config).read_text())
+        except FileNotFoundError as exc:
+            raise ConfigError(f"config file not found: {args.config}") from exc
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {args.config} is not valid TOML: {exc}") from exc
+    if mu is not None:
+        data["mu"] = mu
+    if args.laps is not None:
+        data.setdefault("protocol", {})["laps"] = args.laps
+    if args.plant is not None:
+        data["plant_kind"] = args.plant
+    return ExperimentConfig.from_dict(data)
+
+
+def _run_experiment(args: argparse.Namespace, mu) -> tuple:
+    from torchdrift.sim.closed_loop import ClosedLoop
+    from torchdrift.sim.report import write_figures, write_metrics_csv
+
+    config = _experiment_config(args, mu)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
+    loop = ClosedLoop(config, out, gp_checkpoint=args.gp, compare_ipopt=args.compare_ipopt)
+    result = loop.run()
+    write_metrics_csv(result, out / "metrics.csv")
+    figures = write_figures(result, loop.track, out)
+    from torchdrift.equilibrium import solve_drift_equilibrium
+    from torchdrift.plots import equilibrium_figure
+
+    radius = torch.linspace(20.0, 45.0, 26, dtype=torch.float64)
+    eq = solve_drift_equilibrium(1 / radius, config.protocol.steering, config.nominal)
+    figures.append(equilibrium_figure(radius.numpy(), eq.x[:, 1].numpy(), eq.x[:, 2].numpy(),
+                                      out / "equilibria.png", config.protocol.steering_deg))
+    return config, result, figures
+
+
+def _print_laps(result) -> None:
+    for mu, laps, why in zip(result.mu, result.laps, result.failure):
+        print(f"mu = {mu:.2f}" + (f"  FAILED: {why}" if why else ""))
+        print(f"  {'lap':>3s} {'RMSE e':>8s} {'max e':>7s} {'avg cost':>9s} {'pred err':>9s} "
+              f"{'solve ms':>9s} drifting")
+        for m in laps:
+            print(f"  {m['lap']:3d} {m['rmse_lateral_m']:8.3f} {m['max_lateral_m']:7.3f} "
+                  f"{m['avg_cost']:9.4f} {m['avg_prediction_error']:9.4f} "
+                  f"{m['solve_time_ms']['median']:9.1f} {m['drifting']}")
+
+
+def cmd_laps(args: argparse.Namespace) -> int:
+    """The paper's six-lap protocol on one friction (the main job)."""
+    _, result, figures = _run_experiment(args, [args.mu] if args.mu is not None else None)
+    _print_laps(result)
+    print(f"wall time {result.wall_time:.0f} s; wrote {args.out}/metrics.json, metrics.csv, "
+          f"lap logs, GP checkpoints and {len(figures)} figures")
+    return 0 if all(f is None for f in result.failure) else 1
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """All frictions in one batched run: the paper's Table I."""
+    from torchdrift.sim.report import table_markdown, write_table
+
+    _, result, _ = _run_experiment(args, args.mu)
+    write_table(result, Path(args.out))
+    print(table_markdown(result))
+    print(f"wall time {result.wall_time:.0f} s; wrote {args.out}/table.md, table.csv, table.json")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="torchdrift", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -97,11 +174,32 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--batch-steps", type=int, default=8, help="MPC steps of batched runs")
     be.add_argument("--out", default="out/bench", help="output folder")
     be.set_defaults(func=cmd_bench)
+
+    def experiment_options(p, default_out):
+        p.add_argument("--config", help="TOML file with any ExperimentConfig settings")
+        p.add_argument("--laps", type=int, help="laps per scenario (default 6)")
+        p.add_argument("--plant", choices=("force", "wheel"), help="plant model (default force)")
+        p.add_argument("--gp", help="start from this GP checkpoint instead of a nominal lap 1")
+        p.add_argument("--compare-ipopt", action="store_true",
+                       help="also time CasADi/IPOPT on every step's OCP")
+        p.add_argument("--out", default=default_out, help="output folder")
+
+    lp = sub.add_parser("laps", help="the six-lap protocol (the main job)")
+    lp.add_argument("--mu", type=float, help="plant friction (default 1.0)")
+    experiment_options(lp, "out/laps")
+    lp.set_defaults(func=cmd_laps)
+
+    sw = sub.add_parser("sweep", help="friction sweep in one batched run (paper Table I)")
+    sw.add_argument("--mu", type=float, nargs="+", default=[1.10, 1.05, 1.00, 0.95, 0.90],
+                    help="plant frictions, one scenario each")
+    experiment_options(sw, "out/sweep")
+    sw.set_defaults(func=cmd_sweep)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    torch.set_default_dtype(torch.float64)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
     try:

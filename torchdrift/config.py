@@ -25,13 +25,17 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 T = TypeVar("T")
 
 
-def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
+def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "",
+                 base: T | None = None) -> T:
     """Build the dataclass ``cls`` from ``data``, recursing into nested dataclasses.
 
     Args:
         cls: A dataclass type.
-        data: Mapping of field names to values; missing fields keep their defaults.
+        data: Mapping of field names to values; missing fields keep the values of
+            ``base`` (or the defaults). A nested section overrides the enclosing field's
+            default instance, so e.g. ``[admm]`` keeps defaults chosen by the parent.
         prefix: Dotted path of ``data`` inside a larger config (for error messages).
+        base: Instance whose values the missing fields keep.
 
     Returns:
         An instance of ``cls``; its ``__post_init__`` validation runs as usual.
@@ -44,6 +48,7 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
         raise ConfigError(f"config section '{prefix or cls.__name__}' must be a table")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     hints = typing.get_type_hints(cls)
+    base = base if base is not None else _default_instance(cls)
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
         dotted = f"{prefix}{key}"
@@ -52,18 +57,27 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "") -> T:
             raise ConfigError(f"unknown config key '{dotted}' (known keys here: {known})")
         hint = hints[key]
         if dataclasses.is_dataclass(hint):
-            kwargs[key] = from_mapping(hint, value, prefix=f"{dotted}.")
+            nested_base = getattr(base, key) if base is not None else None
+            kwargs[key] = from_mapping(hint, value, prefix=f"{dotted}.", base=nested_base)
         elif isinstance(value, list):
             kwargs[key] = tuple(value)
         else:
             kwargs[key] = value
     try:
-        return cls(**kwargs)
+        return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
     except ConfigError:
         raise
     except (ValueError, TypeError) as exc:
         section = prefix or cls.__name__
         raise ConfigError(f"invalid value in config section '{section}': {exc}") from exc
+
+
+def _default_instance(cls):
+    """``cls()`` when every field has a default, else ``None``."""
+    try:
+        return cls()
+    except TypeError:
+        return None
 
 
 def load_toml(cls: type[T], path: str | Path) -> T:

@@ -27,3 +27,89 @@ def equilibrium_figure(radius, beta, r, path: str | Path, steering_deg: float) -
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def _save(fig, path) -> Path:
+    path = Path(path)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def trajectory_figure(track_xy, first_xy, last_xy, first_lap: int, last_lap: int,
+                      path) -> Path:
+    """Paper Fig. 4: lap ``first_lap`` (blue) and ``last_lap`` (red) over the reference."""
+    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    ax.plot(track_xy[:, 0], track_xy[:, 1], ":", color="goldenrod", lw=2, label="reference")
+    ax.plot(first_xy[:, 0], first_xy[:, 1], color="tab:blue", label=f"lap {first_lap} (nominal)")
+    ax.plot(last_xy[:, 0], last_xy[:, 1], color="tab:red", label=f"lap {last_lap} (GP)")
+    ax.set_aspect("equal")
+    ax.set_xlabel("X (m)")
+    ax.set_ylabel("Y (m)")
+    ax.legend(loc="best")
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def lateral_error_figure(laps: list[tuple[int, np.ndarray, np.ndarray]], path) -> Path:
+    """Paper Fig. 5: lateral error over the lap progress for every lap ``(lap, s, e)``."""
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    cmap = plt.get_cmap("viridis", max(2, len(laps)))
+    for i, (lap, s, e) in enumerate(laps):
+        ax.plot(s, e, color=cmap(i), label=f"lap {lap}")
+    ax.axhline(0, color="k", lw=0.5)
+    ax.set_xlabel("distance along the lap (m)")
+    ax.set_ylabel("lateral error e (m)")
+    ax.legend(ncol=3, fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def cost_figure(laps: list[tuple[int, np.ndarray, np.ndarray]], path) -> Path:
+    """Paper Fig. 6: equilibrium-tracking cost over time, one colour per lap, and its mean."""
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.4), gridspec_kw={"width_ratios": [3, 1]})
+    cmap = plt.get_cmap("viridis", max(2, len(laps)))
+    for i, (lap, t, c) in enumerate(laps):
+        ax1.plot(t, c, color=cmap(i), lw=0.8, label=f"lap {lap}")
+    ax1.set_xlabel("time (s)")
+    ax1.set_ylabel(r"$\|x-x_{ref}\|^2_Q + \|u-u_{ref}\|^2_R$")
+    ax1.set_yscale("log")
+    ax1.legend(ncol=3, fontsize=8)
+    ax2.bar([lap for lap, _, _ in laps], [float(np.mean(c)) for _, _, c in laps],
+            color=[cmap(i) for i in range(len(laps))])
+    ax2.set_xlabel("lap")
+    ax2.set_ylabel("average cost")
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def compensation_figure(t, model_error, gp_mean, gp_std, lap: int, path) -> Path:
+    """Paper Fig. 7: nominal model error (dots), GP compensation (line) and 95 % band."""
+    names = [r"$V$ (m/s)", r"$\beta$ (rad)", r"$r$ (rad/s)"]
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
+    for d, ax in enumerate(axes):
+        ax.fill_between(t, gp_mean[:, d] - 1.96 * gp_std[:, d], gp_mean[:, d] + 1.96 * gp_std[:, d],
+                        color="lightblue", alpha=0.7, label="95 % interval")
+        ax.plot(t, model_error[:, d], "k.", ms=3, label="nominal model error")
+        ax.plot(t, gp_mean[:, d], color="tab:red", label="GP compensation")
+        ax.set_ylabel(names[d])
+        ax.grid(alpha=0.3)
+    axes[0].set_title(f"one-step residual, lap {lap}")
+    axes[0].legend(fontsize=8, ncol=3)
+    axes[-1].set_xlabel("time (s)")
+    return _save(fig, path)
+
+
+def timing_figure(laps, admm_ms, ipopt_ms, path) -> Path:
+    """Paper Fig. 8: median solve time per lap, ADMM-iLQR vs IPOPT (if measured)."""
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    ax.plot(laps, admm_ms, "o-", label="ADMM-iLQR (this package)")
+    if ipopt_ms is not None and np.isfinite(ipopt_ms).all():
+        ax.plot(laps, ipopt_ms, "s-", label="CasADi + IPOPT")
+    ax.set_xlabel("lap")
+    ax.set_ylabel("median solve time per step (ms)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    return _save(fig, path)

@@ -44,10 +44,12 @@ class MPC:
 
     @property
     def residual(self):
-        return self.solver.ocp.dynamics.residual
+        """The residual in use, ``None`` for the nominal model."""
+        return self._residual
 
     def set_residual(self, residual: Residual | None) -> None:
         """Use ``residual`` from the next step on (the warm start is kept)."""
+        self._residual = residual
         ocp = DriftOCP(BeliefDynamics(self.nominal, residual), self.ocp_settings)
         self.solver = ADMMiLQR(ocp, self.solver_settings)
 

@@ -60,8 +60,11 @@ def save_checkpoint(trainer: GPTrainer, path: str | Path, config: dict | None = 
     return path
 
 
-def load_checkpoint(path: str | Path) -> GPTrainer:
+def load_checkpoint(path: str | Path, num_scenarios: int | None = None) -> GPTrainer:
     """Restore a :class:`GPTrainer` (dictionary, normalization, fitted model).
+
+    ``num_scenarios``: a checkpoint of one scenario is replicated to that many (e.g. the
+    shipped checkpoint as the start of a friction sweep).
 
     Raises:
         CheckpointError: The file is missing, corrupt, truncated or incompatible.
@@ -81,6 +84,15 @@ def load_checkpoint(path: str | Path) -> GPTrainer:
     try:
         settings = TrainerSettings(**payload["settings"])
         d = payload["dictionary"]
+        stored = d["z"].shape[0]
+        if num_scenarios is not None and num_scenarios != stored:
+            if stored != 1:
+                raise CheckpointError(f"checkpoint {path} holds {stored} scenarios; "
+                                      f"cannot use it for {num_scenarios}")
+            rep = lambda t: t.expand(num_scenarios, *t.shape[1:]).clone()  # noqa: E731
+            d = {k: rep(v) for k, v in d.items()}
+            payload["model"] = {k: rep(v) if v.ndim and v.shape[0] == 1 else v
+                                for k, v in payload["model"].items()}
         trainer = GPTrainer(d["z"].shape[0], settings)
         trainer.dictionary.load_state(d)
         nm = payload["normalization"]

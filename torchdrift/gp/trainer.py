@@ -116,14 +116,20 @@ class GPTrainer:
             self.model.load_state_dict(model_state)
 
     def update(self, x: torch.Tensor, u: torch.Tensor, x_next: torch.Tensor,
-               valid: torch.Tensor | None = None) -> TrainReport:
+               valid: torch.Tensor | None = None,
+               scenarios: torch.Tensor | None = None) -> TrainReport:
         """Add one lap of transitions ``[B, T, *]`` and refit (transactionally).
+
+        ``scenarios [B]`` (bool), if given, restricts the refit to those scenarios; the
+        others keep their dictionary and hyperparameters exactly.
 
         Returns:
             :class:`TrainReport`; on failure the trainer is exactly as before the call.
         """
         x, u, x_next = (t.to(torch.float64) for t in (x, u, x_next))
         valid = torch.ones(x.shape[:2], dtype=torch.bool) if valid is None else valid.bool()
+        if scenarios is not None:
+            valid = valid & scenarios[:, None]
         snap = self._snapshot()
         try:
             y = self.targets(x, u, x_next)
@@ -134,7 +140,7 @@ class GPTrainer:
             if self.normalization is None:
                 self.normalization = Normalization.from_data(z[valid], y[valid])
             self.dictionary.offer(self.normalization.inputs(z), y, valid)
-            report = self._refit()
+            report = self._refit(scenarios)
         except (DataError, RuntimeError, ValueError, NotPSDError) as exc:
             self._restore(snap)
             log.warning("GP update rolled back: %s", exc)
@@ -167,7 +173,7 @@ class GPTrainer:
             opt.step()
         return self._neg_mll(model)
 
-    def _refit(self) -> TrainReport:
+    def _refit(self, scenarios: torch.Tensor | None = None) -> TrainReport:
         st = self.settings
         g = torch.Generator().manual_seed(st.seed + self.updates)
         B = self.num_scenarios
@@ -194,6 +200,8 @@ class GPTrainer:
             old.load_state_dict(previous.state_dict(), strict=False)
             old_loss = self._neg_mll(old)
             kept = ~(neg_mll <= old_loss)
+            if scenarios is not None:
+                kept |= ~scenarios
             _merge_per_scenario(fitted, [fitted, old], kept.long())
             neg_mll = torch.where(kept, old_loss, neg_mll)
         if not torch.isfinite(neg_mll).all():

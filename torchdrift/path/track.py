@@ -155,8 +155,8 @@ class Track:
         return xy, phi, k
 
 
-def clothoid_track(r_min: float = 20.0, r_max: float = 45.0, transition: float = 25.0,
-                   tight_arc: float = 10.0, ds: float = 0.1) -> Track:
+def clothoid_track(r_min: float = 20.0, r_max: float = 45.0, transition: float = 40.0,
+                   tight_arc: float = 4.0, ds: float = 0.1) -> Track:
     """The default closed clothoid track (radius between ``r_min`` and ``r_max``, left turns).
 
     One half: clothoid ``1/r_max -> 1/r_min`` over ``transition`` m, arc of radius ``r_min``

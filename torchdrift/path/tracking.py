@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import torch
 
 from torchdrift._checks import require_nonnegative, require_positive
+from torchdrift.errors import ParameterError
 from torchdrift.path.frenet import FrenetState, wrap_angle
 
 
@@ -28,16 +29,23 @@ class PathTrackingParams:
         ki: Integral gain in 1/(m^2 s).
         kd: Derivative gain in s/m^2.
         dk_max: Saturation of ``|dk|`` in 1/m.
+        k_eq_min, k_eq_max: Range of the reference curvature ``k_eq`` in 1/m: a too small
+            curvature asks for a very fast drift (``V_eq`` grows like ``sqrt(R)``), which
+            the MPC chases with full throttle into a spin.
     """
 
     look_ahead: float = 30.0
     kp: float = 0.002
     ki: float = 0.0002
     kd: float = 0.0
-    dk_max: float = 0.02
+    dk_max: float = 0.01
+    k_eq_min: float = 1 / 50
+    k_eq_max: float = 1 / 16
 
     def __post_init__(self):
         require_positive("PathTrackingParams.dk_max", self.dk_max)
+        if not 0 < self.k_eq_min < self.k_eq_max:
+            raise ParameterError("PathTrackingParams needs 0 < k_eq_min < k_eq_max")
         for name in ("look_ahead", "kp", "ki", "kd"):
             require_nonnegative(f"PathTrackingParams.{name}", getattr(self, name))
 
@@ -46,6 +54,12 @@ def look_ahead_error(frenet: FrenetState, psi: torch.Tensor, beta: torch.Tensor,
                      look_ahead: float) -> torch.Tensor:
     """``e_la = e + x_la sin(psi + beta - phi_p)`` in m, ``[B]``."""
     return frenet.e + look_ahead * torch.sin(wrap_angle(psi + beta - frenet.phi_p))
+
+
+def reference_curvature(k_p: torch.Tensor, dk: torch.Tensor,
+                        params: PathTrackingParams) -> torch.Tensor:
+    """``k_eq = k_p + dk`` limited to ``[k_eq_min, k_eq_max]`` (1/m), ``[B]``."""
+    return (k_p + dk).clamp(params.k_eq_min, params.k_eq_max)
 
 
 class LookAheadPID:

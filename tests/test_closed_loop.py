@@ -1,0 +1,141 @@
+import json
+import math
+
+import pytest
+import torch
+
+from torchdrift.cli import main
+from torchdrift.errors import ConfigError
+from torchdrift.sim.closed_loop import ClosedLoop
+from torchdrift.sim.logs import load_laps
+from torchdrift.sim.metrics import lap_metrics
+from torchdrift.sim.report import table_markdown
+from torchdrift.sim.scenarios import ExperimentConfig
+
+# A small, fast version of the protocol: short horizon, few ADMM iterations, a near-circle
+# of radius 15 m (about 94 m, 7-8 s a lap).
+SMALL = {"ocp": {"horizon": 8}, "admm": {"max_iterations": 12},
+         "track": {"r_min": 15.0, "r_max": 15.0, "transition": 1.0, "tight_arc": 1.0},
+         "gp": {"capacity": 20, "iterations": 30, "restarts": 0}}
+
+
+def small_config(**overrides):
+    data = {k: dict(v) for k, v in SMALL.items()}
+    for key, value in overrides.items():
+        if isinstance(value, dict):
+            data.setdefault(key, {}).update(value)
+        else:
+            data[key] = value
+    return ExperimentConfig.from_dict(data)
+
+
+def test_short_batched_closed_loop_equals_per_scenario_runs():
+    cfg = small_config(mu=[1.0, 0.95], protocol={"max_steps": 12})
+    batched = ClosedLoop(cfg, progress=False).run()
+    assert batched.records["x"].shape[:2] == (12, 2)
+    for b, mu in enumerate((1.0, 0.95)):
+        single = ClosedLoop(small_config(mu=[mu], protocol={"max_steps": 12}),
+                            progress=False).run()
+        torch.testing.assert_close(batched.records["x"][:, b], single.records["x"][:, 0],
+                                   rtol=0, atol=1e-8)
+        torch.testing.assert_close(batched.records["u"][:, b], single.records["u"][:, 0],
+                                   rtol=0, atol=1e-6)
+
+
+def test_a_failing_scenario_does_not_stop_the_batch():
+    cfg = small_config(mu=[1.0, 0.35], protocol={"max_steps": 40})
+    res = ClosedLoop(cfg, progress=False).run()
+    alive = res.records["alive"]
+    assert res.failure[0] is None
+    assert res.failure[1] is not None and "lap 1" in res.failure[1]
+    assert bool(alive[-1, 0]) and not bool(alive[-1, 1])
+    assert res.records["x"].shape[0] == 40          # the healthy scenario drove on
+
+
+def test_interrupted_run_keeps_its_finished_laps(tmp_path, monkeypatch):
+    cfg = small_config(mu=[1.0], protocol={"laps": 3})
+    loop = ClosedLoop(cfg, tmp_path, progress=False)
+    steps = {"n": 0}
+    original_build = loop._build
+
+    def build_then_interrupt_in_lap_2():
+        original_build()
+        step = loop.plant.step
+
+        def counted(*args, **kwargs):
+            steps["n"] += 1
+            if loop._laps[0] and loop._laps[0][-1]["lap"] == 1 and steps["n"] > 90:
+                raise KeyboardInterrupt
+            return step(*args, **kwargs)
+
+        loop.plant.step = counted
+
+    loop._build = build_then_interrupt_in_lap_2
+    with pytest.raises(KeyboardInterrupt):
+        loop.run()
+    laps = load_laps(tmp_path)
+    assert [lg.lap for lg in laps] == [1]
+    assert laps[0].valid.sum() > 50
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert [m["lap"] for m in metrics["scenarios"][0]["laps"]] == [1]
+    assert (tmp_path / "gp_after_lap_01.pt").is_file()
+    assert main(["refit", str(tmp_path), "--out", str(tmp_path / "refit.pt"),
+                 "--iterations", "10"]) == 0
+
+
+def test_lap_metrics_on_a_trajectory_with_known_answers():
+    T = 100
+    e = torch.cat((torch.ones(50), -torch.ones(50) * 3))
+    x_ref = torch.tensor([15.0, -0.45, 0.6]).expand(T, 3)
+    x = x_ref + torch.tensor([1.0, 0.1, 0.0])
+    u_ref = torch.tensor([-0.35, 3000.0]).expand(T, 2)
+    u = u_ref + torch.tensor([0.0, 1000.0])
+    x[:5, 1] = -0.05                                # 5 steps without drift
+    m = lap_metrics(e, x, u, x_ref, u_ref, torch.full((T,), 0.02), torch.full((T,), 0.01))
+    assert m["rmse_lateral_m"] == pytest.approx(math.sqrt((50 * 1 + 50 * 9) / 100))
+    assert m["max_lateral_m"] == pytest.approx(3.0)
+    cost_drift = 0.1 * 1.0 + 1.0 * 0.01 + 1e-7 * 1e6
+    cost_grip = 0.1 * 1.0 + 1.0 * 0.4**2 + 1e-7 * 1e6
+    assert m["avg_cost"] == pytest.approx((95 * cost_drift + 5 * cost_grip) / 100)
+    assert m["avg_prediction_error"] == pytest.approx(0.02)
+    assert m["solve_time_ms"]["median"] == pytest.approx(10.0)
+    assert m["drifting_fraction"] == pytest.approx(0.95) and m["drifting"]
+
+
+def test_config_errors_name_the_key(tmp_path, capsys):
+    with pytest.raises(ConfigError, match=r"protocol\.lapz"):
+        ExperimentConfig.from_dict({"protocol": {"lapz": 2}})
+    with pytest.raises(ConfigError, match="mu"):
+        ExperimentConfig.from_dict({"mu": [1.0, -0.5]})
+    with pytest.raises(ConfigError, match="plant_kind"):
+        ExperimentConfig.from_dict({"plant_kind": "carsim"})
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[ocp]\nhorizont = 10\n")
+    assert main(["laps", "--config", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert "ocp.horizont" in capsys.readouterr().err
+
+
+def test_sweep_command_on_a_short_run(tmp_path):
+    cfg = tmp_path / "small.toml"
+    lines = []
+    for section, values in SMALL.items():
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {v}" for k, v in values.items()]
+    lines += ["[protocol]", "max_steps = 15"]
+    cfg.write_text("\n".join(lines) + "\n")
+    assert main(["sweep", "--mu", "1.0", "0.9", "--laps", "1", "--config", str(cfg),
+                 "--out", str(tmp_path / "sweep")]) == 0
+    table = (tmp_path / "sweep" / "table.md").read_text()
+    assert "mu = 1.00" in table and "mu = 0.90" in table
+    assert json.loads((tmp_path / "sweep" / "table.json").read_text())["mu"] == [1.0, 0.9]
+
+
+def test_table_layout():
+    from torchdrift.sim.closed_loop import RunResult
+
+    lap = {"lap": 1, "rmse_lateral_m": 0.9, "max_lateral_m": 2.0, "avg_cost": 0.08,
+           "avg_prediction_error": 0.015, "drifting": False, "steps": 10}
+    res = RunResult(mu=[1.1, 1.0], laps=[[lap], []], failure=[None, "lap 1: spun out"],
+                    wall_time=1.0)
+    md = table_markdown(res)
+    assert "| RMSE lateral error (m) | 1 | 0.9000 (no drift) | failed |" in md

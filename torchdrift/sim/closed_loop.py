@@ -1,0 +1,312 @@
+"""Batched closed-loop drifting (paper Sec. V): the six-lap protocol for B scenarios.
+
+One Python loop over control steps (``T_s``), none over scenarios::
+
+    plant (RK4 substeps) -> measure x, pose -> Frenet projection -> look-ahead PID
+    -> k_eq = k_p + dk -> drift equilibrium (nominal + GP mean) -> MPC (ADMM-iLQR,
+    warm-started) -> u_0 -> plant
+
+Laps are counted per scenario. When scenario ``b`` completes lap ``L`` its GP is refit
+on that lap's transitions (the other scenarios keep theirs) and its residual is switched
+on from lap 2 on (lap 1 is nominal, paper Sec. V-A). A scenario that spins out
+(``|beta| > max_abs_beta``), stops (``V < min_speed``, or a lap longer than
+``max_lap_time``), leaves the track (``|e| > max_lateral_error``) or breaks down (NaN) is
+marked failed and frozen; the others go on. Lap ``L``'s log (``lap_LL.npz``) and metrics
+are written once every running scenario has finished lap ``L``, and the GP checkpoint
+after every refit, so an interrupted run keeps its finished laps.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from torchdrift.control.mpc import MPC
+from torchdrift.dynamics.nominal import NominalModel
+from torchdrift.dynamics.plant import make_plant
+from torchdrift.equilibrium import solve_drift_equilibrium
+from torchdrift.gp.checkpoint import load_checkpoint, save_checkpoint
+from torchdrift.gp.trainer import GPTrainer
+from torchdrift.path.frenet import FrenetTracker
+from torchdrift.path.tracking import LookAheadPID, look_ahead_error, reference_curvature
+from torchdrift.sim.logs import LapLog
+from torchdrift.sim.metrics import lap_metrics
+from torchdrift.sim.scenarios import ExperimentConfig
+
+log = logging.getLogger(__name__)
+
+_RECORDED = ("x", "u", "x_next", "pose", "x_ref", "u_ref", "e", "pred_err", "model_error",
+             "solve_time", "ipopt_time", "gp_mean", "gp_var", "lap", "alive")
+
+
+class MaskedResidual:
+    """A batched residual switched on per scenario (zero where ``enabled[b]`` is False)."""
+
+    def __init__(self, residual, enabled: torch.Tensor):
+        self.residual, self.enabled = residual, enabled.clone()
+
+    def __call__(self, x, u):
+        mean, var = self.residual(x, u)
+        mask = self.enabled.reshape(-1, *([1] * (x.ndim - 1)))
+        return mean * mask, var * mask
+
+    def casadi_export(self):
+        fn, theta = self.residual.casadi_export()
+        theta = theta.copy()
+        theta[~self.enabled.numpy(), -3:] = 0.0    # the target scale: mean and var vanish
+        return fn, theta
+
+
+@dataclass
+class RunResult:
+    """Outcome of a closed-loop run.
+
+    Attributes:
+        mu: ``[B]`` plant friction per scenario.
+        laps: Per scenario, the list of per-lap metric dicts (see
+            :func:`~torchdrift.sim.metrics.lap_metrics`), with ``lap`` numbers.
+        failure: Per scenario ``None`` or the reason it was stopped.
+        wall_time: Seconds of the run.
+        records: The recorded per-step tensors ``{name: [steps, B, ...]}``.
+    """
+
+    mu: list[float]
+    laps: list[list[dict]]
+    failure: list[str | None]
+    wall_time: float
+    records: dict[str, torch.Tensor] = field(repr=False, default_factory=dict)
+
+
+class ClosedLoop:
+    """The batched lap simulator.
+
+    Args:
+        config: The experiment (scenarios are ``config.mu``).
+        out: Output folder for lap logs, metrics and checkpoints (``None``: nothing written).
+        gp_checkpoint: Start from this GP (GP-enhanced from lap 1) instead of a nominal lap.
+        compare_ipopt: Also solve each step's OCP with IPOPT and record its time.
+        progress: Show a tqdm progress bar.
+    """
+
+    def __init__(self, config: ExperimentConfig | None = None, out: str | Path | None = None,
+                 gp_checkpoint: str | Path | None = None, compare_ipopt: bool = False,
+                 progress: bool = True):
+        self.config = config or ExperimentConfig()
+        self.out = Path(out) if out is not None else None
+        self.gp_checkpoint = gp_checkpoint
+        self.compare_ipopt, self.progress = compare_ipopt, progress
+
+    # --- set-up -------------------------------------------------------------------------
+    def _build(self):
+        cfg = self.config
+        B = len(cfg.mu)
+        mu = torch.tensor(cfg.mu, dtype=torch.float64)
+        plant_params = cfg.force_plant if cfg.plant_kind == "force" else cfg.wheel_plant
+        self.plant = make_plant(cfg.plant_kind, plant_params, mu=mu)
+        self.nominal = NominalModel(cfg.nominal)
+        self.track = cfg.track.build()
+        if self.gp_checkpoint is not None:
+            self.trainer = load_checkpoint(self.gp_checkpoint, num_scenarios=B)
+            self.gp_enabled = torch.ones(B, dtype=torch.bool)
+        else:
+            self.trainer = GPTrainer(B, cfg.gp, self.nominal)
+            self.gp_enabled = torch.zeros(B, dtype=torch.bool)
+        self.mpc = MPC(self.nominal, self._residual(), cfg.ocp, cfg.admm)
+        self.pid = LookAheadPID(cfg.path, (B,))
+        self.ipopt = self._ipopt() if self.compare_ipopt else None
+
+    def _residual(self):
+        if not self.gp_enabled.any():
+            return None
+        return MaskedResidual(self.trainer.posterior(), self.gp_enabled)
+
+    def _ipopt(self):
+        from torchdrift.control.ipopt import IpoptSolver
+
+        return IpoptSolver(self.mpc.solver.ocp)
+
+    def _initial_state(self):
+        cfg, B = self.config, len(self.config.mu)
+        s0 = cfg.protocol.start_s
+        if s0 is None:
+            tight = (self.track.k >= self.track.k.max() - 1e-9).nonzero().flatten()
+            s0 = float(self.track.s[tight].mean())
+        xy0, phi0, k0 = self.track.at(torch.full((B,), s0, dtype=torch.float64))
+        eq0 = solve_drift_equilibrium(k0, cfg.protocol.steering, cfg.nominal)
+        v0 = torch.full((B,), cfg.protocol.initial_speed, dtype=torch.float64)
+        beta0 = eq0.x[:, 1]
+        x0 = torch.stack((v0, beta0, eq0.x[:, 2]), -1)
+        pose0 = torch.cat((xy0, (phi0 - beta0)[:, None]), -1)
+        return self.plant.initial_state(x0, pose0, u0=eq0.u), eq0
+
+    # --- the loop -----------------------------------------------------------------------
+    def run(self) -> RunResult:
+        """Run the protocol; returns the per-lap metrics (and writes files under ``out``)."""
+        t_start = time.perf_counter()
+        self._build()
+        cfg, proto = self.config, self.config.protocol
+        B, dt = len(cfg.mu), proto.dt
+        state, eq0 = self._initial_state()
+        tracker = FrenetTracker(self.track, self.plant.measure(state).pose[:, :2])
+        x_ref, u_ref = eq0.x, eq0.u
+        lap = torch.ones(B, dtype=torch.long)
+        lap_start = torch.zeros(B, dtype=torch.long)
+        alive = torch.ones(B, dtype=torch.bool)
+        failure: list[str | None] = [None] * B
+        rec: dict[str, list[torch.Tensor]] = {k: [] for k in _RECORDED}
+        self._laps: list[list[dict]] = [[] for _ in range(B)]
+        written = 0
+        max_steps = math.ceil(proto.laps * proto.max_lap_time / dt)
+        if proto.max_steps is not None:
+            max_steps = min(max_steps, proto.max_steps)
+        bar = tqdm(range(max_steps), desc="closed loop", disable=not self.progress, unit="step")
+        for step in bar:
+            meas = self.plant.measure(state)
+            x, pose = meas.x, meas.pose
+            fr = tracker.update(pose[:, :2])
+            e_la = look_ahead_error(fr, pose[:, 2], x[:, 1], cfg.path.look_ahead)
+            k_eq = reference_curvature(fr.k_p, self.pid(e_la, dt), cfg.path)
+            residual = self.mpc.residual if proto.gp_in_equilibrium else None
+            g_mean = None if residual is None else (lambda xx, uu, r=residual: r(xx, uu)[0])
+            guess = torch.cat((x_ref[:, :2], u_ref[:, 1:]), -1)
+            eq = solve_drift_equilibrium(k_eq, proto.steering, cfg.nominal, residual=g_mean,
+                                         initial_guess=guess)
+            x_ref = torch.where(eq.converged[:, None], eq.x, x_ref)
+            u_ref = torch.where(eq.converged[:, None], eq.u, u_ref)
+            x_safe = torch.where(alive[:, None], x, x_ref)
+            res = self.mpc.step(x_safe, x_ref, u_ref)
+            u = res.u[:, 0]
+            ipopt_time = float("nan")
+            if self.ipopt is not None:
+                ipopt_time = self.ipopt.solve(x_safe, x_ref, u_ref).solve_time / B
+            nxt = self.plant.step(state, u, dt)
+            state = torch.where(alive[:, None], nxt, state)
+            x_next = self.plant.measure(state).x
+            gm, gv = (self.mpc.residual or _zero)(x_safe, u)
+            model_error = x_next - self.nominal.step(x_safe, u)
+            pred_err = (model_error - gm).norm(dim=-1)
+            for key, value in (("x", x), ("u", u), ("x_next", x_next), ("pose", pose),
+                               ("x_ref", x_ref), ("u_ref", u_ref), ("e", fr.e),
+                               ("pred_err", pred_err), ("model_error", model_error),
+                               ("gp_mean", gm), ("gp_var", gv),
+                               ("solve_time", torch.full((B,), res.solve_time)),
+                               ("ipopt_time", torch.full((B,), ipopt_time)),
+                               ("lap", lap.clone()), ("alive", alive.clone())):
+                rec[key].append(value.detach())
+            # failures
+            V, beta = x_next[:, 0], x_next[:, 1]
+            reasons = (
+                (~torch.isfinite(x_next).all(-1), "non-finite state"),
+                (V < proto.min_speed, "stopped (speed below min_speed)"),
+                (beta.abs() > proto.max_abs_beta, "spun out (|beta| > max_abs_beta)"),
+                (fr.e.abs() > proto.max_lateral_error, "left the track"),
+                ((step + 1 - lap_start) * dt > proto.max_lap_time, "lap took too long"),
+            )
+            for mask, why in reasons:
+                for b in (mask & alive).nonzero().flatten().tolist():
+                    failure[b] = f"lap {int(lap[b])}: {why}"
+                    log.warning("scenario %d (mu=%.2f) failed in %s", b, cfg.mu[b], failure[b])
+                alive = alive & ~mask
+            # laps
+            done = alive & (tracker.distance >= lap.double() * self.track.length)
+            if done.any():
+                self._end_laps(done, lap, rec)
+                lap_start = torch.where(done, torch.full_like(lap_start, step + 1), lap_start)
+                lap = lap + done.long()
+            while written < proto.laps and bool(((lap > written + 1) | ~alive).all()):
+                written += 1
+                self._write_lap(written, rec)
+            bar.set_postfix(lap=lap.clamp(max=proto.laps).tolist(), alive=int(alive.sum()))
+            if not bool((alive & (lap <= proto.laps)).any()):
+                break
+        while written < proto.laps and bool(((lap > written + 1) | ~alive).all()):
+            written += 1
+            self._write_lap(written, rec)
+        bar.close()
+        records = {k: torch.stack(v) for k, v in rec.items()}
+        result = RunResult(mu=list(cfg.mu), laps=self._laps, failure=failure,
+                           wall_time=time.perf_counter() - t_start, records=records)
+        if self.out is not None:
+            self._write_metrics(result)
+        return result
+
+    # --- laps ---------------------------------------------------------------------------
+    def _lap_arrays(self, number: int, rec) -> dict[str, torch.Tensor]:
+        """Recorded tensors of lap ``number`` as ``[B, T, ...]`` with a ``valid [B, T]`` mask."""
+        lap = torch.stack(rec["lap"])                                    # [S, B]
+        alive = torch.stack(rec["alive"])
+        in_lap = (lap == number) & alive
+        steps = in_lap.any(1).nonzero().flatten()
+        first, last = int(steps.min()), int(steps.max()) + 1
+        arrays = {k: torch.stack(rec[k][first:last]).transpose(0, 1) for k in _RECORDED}
+        arrays["valid"] = in_lap[first:last].T
+        arrays["t"] = torch.arange(first, last, dtype=torch.float64) * self.config.protocol.dt
+        return arrays
+
+    def _end_laps(self, done: torch.Tensor, lap: torch.Tensor, rec) -> None:
+        """Refit the GP of the scenarios that just finished a lap (lap 1 data included)."""
+        cfg = self.config
+        for number in sorted(set(lap[done].tolist())):
+            who = done & (lap == number)
+            a = self._lap_arrays(number, rec)
+            if number < cfg.protocol.laps:
+                report = self.trainer.update(a["x"], a["u"], a["x_next"], a["valid"],
+                                             scenarios=who)
+                if report.accepted:
+                    self.gp_enabled = self.gp_enabled | who
+                    self.mpc.set_residual(self._residual())
+                    if self.compare_ipopt:
+                        self.ipopt = self._ipopt()
+                    if self.out is not None:
+                        save_checkpoint(self.trainer, self.out / f"gp_after_lap_{number:02d}.pt",
+                                        config={"mu": list(cfg.mu), "lap": number})
+            for b in who.nonzero().flatten().tolist():
+                self._laps[b].append(self._metrics(a, b, number))
+
+    def _metrics(self, a, b: int, number: int) -> dict:
+        v = a["valid"][b]
+        p = self.config.protocol
+        m = lap_metrics(a["e"][b][v], a["x"][b][v], a["u"][b][v], a["x_ref"][b][v],
+                        a["u_ref"][b][v], a["pred_err"][b][v], a["solve_time"][b][v],
+                        Q=self.config.ocp.Q, R=self.config.ocp.R,
+                        drift_beta_min=math.radians(p.drift_beta_min_deg))
+        ip = a["ipopt_time"][b][v]
+        if torch.isfinite(ip).all() and ip.numel():
+            m["ipopt_time_ms"] = {"median": float(ip.median() * 1e3)}
+        return {"lap": number, **m}
+
+    def _write_lap(self, number: int, rec) -> None:
+        if self.out is None or not any(r["lap"] == number for laps in self._laps for r in laps):
+            return
+        a = self._lap_arrays(number, rec)
+        LapLog(lap=number, t=a["t"], x=a["x"], u=a["u"], x_next=a["x_next"], pose=a["pose"],
+               x_ref=a["x_ref"], u_ref=a["u_ref"], valid=a["valid"],
+               mu=torch.tensor(self.config.mu, dtype=torch.float64)).save(
+            self.out / f"lap_{number:02d}.npz")
+        self._write_metrics(None)
+
+    def _write_metrics(self, result: RunResult | None) -> None:
+        """``metrics.json``: per scenario its laps (rewritten as laps finish)."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        payload = {"mu": list(self.config.mu),
+                   "scenarios": [{"mu": m, "laps": laps} for m, laps in
+                                 zip(self.config.mu, self._laps)]}
+        if result is not None:
+            for s, why in zip(payload["scenarios"], result.failure):
+                s["failure"] = why
+            payload["wall_time_s"] = result.wall_time
+        tmp = self.out / "metrics.json.tmp"
+        tmp.write_text(json.dumps(payload, indent=2))
+        tmp.replace(self.out / "metrics.json")
+
+
+def _zero(x, u):
+    z = torch.zeros_like(x)
+    return z, z

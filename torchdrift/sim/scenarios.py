@@ -1,0 +1,147 @@
+"""Experiment configuration: every parameter of a run, loadable from TOML.
+
+A TOML file mirrors :class:`ExperimentConfig`, e.g.::
+
+    mu = [1.0, 0.9]
+    plant_kind = "force"
+    [protocol]
+    laps = 6
+    [admm]
+    max_iterations = 30
+    [gp]
+    capacity = 50
+
+Unknown keys and impossible values raise :class:`~torchdrift.errors.ConfigError` naming
+the key (see :mod:`torchdrift.config`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from torchdrift.config import from_mapping, load_toml
+from torchdrift.control.admm import ADMMSettings
+from torchdrift.control.ocp import OCPSettings
+from torchdrift.dynamics.nominal import NominalParams
+from torchdrift.dynamics.plant import ForceActuatedPlantParams, WheelDynamicsPlantParams
+from torchdrift.errors import ConfigError
+from torchdrift.gp.trainer import TrainerSettings
+from torchdrift.path.track import clothoid_track
+from torchdrift.path.tracking import PathTrackingParams
+
+
+@dataclass(frozen=True)
+class TrackSettings:
+    """The experiment's clothoid track (:func:`~torchdrift.path.track.clothoid_track`).
+
+    Long transitions (40 m): with 25 m clothoids the drift equilibrium speed must change
+    between 13.7 and 20.6 m/s within 1.5 s, which the drift controller cannot follow.
+    """
+
+    r_min: float = 20.0
+    r_max: float = 45.0
+    transition: float = 40.0
+    tight_arc: float = 4.0
+
+    def build(self):
+        return clothoid_track(self.r_min, self.r_max, self.transition, self.tight_arc)
+
+
+@dataclass(frozen=True)
+class ProtocolSettings:
+    """The paper's protocol (Sec. V-A) and the failure rules.
+
+    Attributes:
+        laps: Laps per scenario (lap 1 nominal, then GP-enhanced).
+        initial_speed: Start speed in m/s (body slip and yaw rate start at the start
+            curvature's equilibrium values).
+        start_s: Start position along the track in m; ``None``: the middle of the
+            tightest arc, where the equilibrium speed (13.7 m/s at R = 20 m) is closest
+            to the initial speed.
+        steering_deg: ``delta_eq`` in deg.
+        dt: Control period ``T_s`` in s.
+        gp_in_equilibrium: Use the GP mean in the equilibrium calculation (paper: yes).
+        max_lap_time: A lap longer than this (s) marks the scenario failed (stopped).
+        max_lateral_error: Leaving the track by more (m) marks it failed.
+        min_speed: Slower (m/s) marks it failed (stopped).
+        max_abs_beta: Larger body slip (rad) marks it failed (spun out).
+        drift_beta_min_deg: Body slip (deg) counted as drifting (see metrics).
+        max_steps: Optional cap on the control steps of the run (short runs, tests).
+    """
+
+    laps: int = 6
+    initial_speed: float = 12.0
+    start_s: float | None = None
+    steering_deg: float = -20.0
+    dt: float = 0.1
+    gp_in_equilibrium: bool = True
+    max_lap_time: float = 40.0
+    max_lateral_error: float = 10.0
+    min_speed: float = 3.0
+    max_abs_beta: float = 1.3
+    drift_beta_min_deg: float = 10.0
+    max_steps: int | None = None
+
+    def __post_init__(self):
+        if not (isinstance(self.laps, int) and self.laps >= 1):
+            raise ConfigError(f"protocol.laps must be an int >= 1, got {self.laps!r}")
+        for name in ("initial_speed", "dt", "max_lap_time", "max_lateral_error", "min_speed",
+                     "max_abs_beta"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"protocol.{name} must be > 0, got {getattr(self, name)!r}")
+
+    @property
+    def steering(self) -> float:
+        return math.radians(self.steering_deg)
+
+
+def _realtime_admm() -> ADMMSettings:
+    """The closed loop's solver: a real-time iteration budget of 40 ADMM iterations."""
+    return ADMMSettings(max_iterations=40)
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything a closed-loop run needs.
+
+    Attributes:
+        mu: Plant friction per scenario (the batch).
+        plant_kind: ``"force"`` (default plant) or ``"wheel"`` (CommonRoad STD).
+        nominal: The controller's nominal model.
+        force_plant, wheel_plant: Parameters of the two plants.
+        track: The reference path.
+        path: Look-ahead PID.
+        ocp: MPC weights, horizon and bounds.
+        admm: Solver settings (a real-time iteration budget by default).
+        gp: GP trainer settings.
+        protocol: Laps, start and failure rules.
+    """
+
+    mu: tuple[float, ...] = (1.0,)
+    plant_kind: str = "force"
+    nominal: NominalParams = field(default_factory=NominalParams)
+    force_plant: ForceActuatedPlantParams = field(default_factory=ForceActuatedPlantParams)
+    wheel_plant: WheelDynamicsPlantParams = field(default_factory=WheelDynamicsPlantParams)
+    track: TrackSettings = field(default_factory=TrackSettings)
+    path: PathTrackingParams = field(default_factory=PathTrackingParams)
+    ocp: OCPSettings = field(default_factory=OCPSettings)
+    admm: ADMMSettings = field(default_factory=_realtime_admm)
+    gp: TrainerSettings = field(default_factory=TrainerSettings)
+    protocol: ProtocolSettings = field(default_factory=ProtocolSettings)
+
+    def __post_init__(self):
+        if isinstance(self.mu, int | float):
+            object.__setattr__(self, "mu", (float(self.mu),))
+        if len(self.mu) == 0 or not all(isinstance(m, int | float) and m > 0 for m in self.mu):
+            raise ConfigError(f"mu must be a non-empty list of positive numbers, got {self.mu!r}")
+        if self.plant_kind not in ("force", "wheel"):
+            raise ConfigError(f"plant_kind must be 'force' or 'wheel', got {self.plant_kind!r}")
+
+    @classmethod
+    def from_toml(cls, path) -> ExperimentConfig:
+        return load_toml(cls, path)
+
+    @classmethod
+    def from_dict(cls, data) -> ExperimentConfig:
+        return from_mapping(cls, data)
