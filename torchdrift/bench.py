@@ -196,8 +196,55 @@ def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
         entry["batched256_per_scenario_over_ipopt"] = (
             batched[str(batch_sizes[-1])]["per_scenario_ms"] / entry["ipopt"]["median_ms"])
         results["models"][name] = entry
+    results["gp"] = gp_figures(capacity=capacity, seed=seed)
     (out / "bench.json").write_text(json.dumps(results, indent=2))
     return results
+
+
+def gp_figures(capacity: int = 50, batch_sizes=(1, 16, 256), seed: int = 0) -> dict:
+    """Held-out one-step error of nominal vs nominal + GP, and posterior/Jacobian timings.
+
+    The GP of each radius is trained on one synthetic plant lap and tested on another
+    (different seed: other dither and radius wander). Timing: mean, variance and their
+    Jacobians (``BeliefDynamics.linearize``) at ``20 x B`` points (one MPC horizon).
+    """
+    from torchdrift.dynamics.nominal import NominalModel
+
+    radii = torch.tensor([22.0, 30.0, 40.0])
+    train = lqr_lap(radii, steps=200, seed=seed + 10)
+    test = lqr_lap(radii, steps=200, seed=seed + 11)
+    trainer = GPTrainer(len(radii), TrainerSettings(capacity=capacity))
+    trainer.update(train.x, train.u, train.x_next, train.valid)
+    gp = trainer.posterior()
+    err = test.x_next - NominalModel().step(test.x, test.u)
+    mean, _ = gp(test.x, test.u)
+    nominal = err.norm(dim=-1).mean(1)
+    with_gp = (err - mean).norm(dim=-1).mean(1)
+    timing = {}
+    for B in batch_sizes:
+        dyn = BeliefDynamics(residual=_replicate(_slice(gp, 0), B))
+        xbar = torch.cat((test.x[:1, :20], torch.zeros(1, 20, 3)), -1).expand(B, 20, 6)
+        u = test.u[:1, :20].expand(B, 20, 2)
+        times = []
+        for _ in range(20):
+            t0 = time.perf_counter()
+            dyn.linearize(xbar, u)
+            times.append(time.perf_counter() - t0)
+        timing[str(B)] = _stats(times)
+    return {"radii_m": radii.tolist(),
+            "heldout_prediction_error_nominal": nominal.tolist(),
+            "heldout_prediction_error_gp": with_gp.tolist(),
+            "reduction": (1 - with_gp / nominal).tolist(),
+            "posterior_and_jacobian_20xB": timing}
+
+
+def _slice(gp, b):
+    from torchdrift.gp.posterior import GPPosterior
+    from torchdrift.gp.residual import Normalization
+
+    return GPPosterior(gp.Z[b:b + 1], gp.alpha[b:b + 1], gp.K_inv[b:b + 1],
+                       gp.lengthscale[b:b + 1], gp.outputscale[b:b + 1],
+                       Normalization(gp.offset, gp.scale, gp.y_scale))
 
 
 def _replicate(gp, B):
@@ -227,6 +274,13 @@ def format_table(results: dict) -> str:
                          f"{'':9s} per scenario {b['per_scenario_ms']:.3f} ms")
         lines.append(f"{name:8s} ratio ADMM/IPOPT (B=1) {e['time_ratio_admm_over_ipopt']:.2f}, "
                      f"B=256 per scenario/IPOPT {e['batched256_per_scenario_over_ipopt']:.4f}")
+    g = results.get("gp")
+    if g:
+        for R, a, b in zip(g["radii_m"], g["heldout_prediction_error_nominal"],
+                           g["heldout_prediction_error_gp"]):
+            lines.append(f"GP held-out one-step error at R={R:g} m: nominal {a:.4f} -> GP {b:.4f}")
+        for B, t in g["posterior_and_jacobian_20xB"].items():
+            lines.append(f"GP mean+var+Jacobians at 20 x {B} points: {t['median_ms']:.2f} ms")
     return "\n".join(lines)
 
 
