@@ -10,13 +10,12 @@ checkpoint, another format version, inconsistent shapes — raises
 from __future__ import annotations
 
 import dataclasses
-import os
-import tempfile
 from pathlib import Path
 
 import torch
 
 import torchdrift
+from torchdrift._io import atomic_write
 from torchdrift.errors import CheckpointError
 from torchdrift.gp.posterior import GPPosterior
 from torchdrift.gp.residual import Normalization
@@ -47,17 +46,7 @@ def save_checkpoint(trainer: GPTrainer, path: str | Path, config: dict | None = 
         "dictionary": trainer.dictionary.state(),
         "model": trainer.model.state_dict(),
     }
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".pt.tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(payload, fh)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, lambda fh: torch.save(payload, fh))
 
 
 def load_checkpoint(path: str | Path, num_scenarios: int | None = None) -> GPTrainer:

@@ -22,14 +22,13 @@ Files load with ``allow_pickle=False``; anything else raises :class:`DataError`.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from torchdrift._io import atomic_write
 from torchdrift.errors import DataError
 
 _SHAPES = {"t": ("T",), "x": ("B", "T", 3), "u": ("B", "T", 2), "x_next": ("B", "T", 3),
@@ -73,18 +72,8 @@ class LapLog:
 
     def save(self, path: str | Path) -> Path:
         """Write atomically (temporary file in the same folder, then rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         arrays = {f.name: np.asarray(getattr(self, f.name)) for f in fields(self)}
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return atomic_write(path, lambda fh: np.savez(fh, **arrays))
 
     @classmethod
     def load(cls, path: str | Path) -> LapLog:
