@@ -58,10 +58,13 @@ class GPPosterior(torch.nn.Module):
         B = lead[0]
         z = (torch.cat((x, u), -1) - self.offset) / self.scale
         z = z.reshape(B, 1, -1, 5)                                 # [B, 1, P, 5]
-        ls = self.lengthscale.to(z)[:, :, None, None, :]           # [B, 3, 1, 1, 5]
-        diff = (z.unsqueeze(-2) - self.Z.to(z).unsqueeze(-3)) / ls  # [B, 3, P, M, 5]
+        ls = self.lengthscale.to(z)[:, :, None, :]                 # [B, 3, 1, 5]
+        zs, Zs = z / ls, self.Z.to(z) / ls                         # [B, 3, P, 5], [B, 3, M, 5]
+        # ||a - b||^2 = |a|^2 + |b|^2 - 2 a.b: no [B, 3, P, M, 5] intermediate
+        d2 = ((zs * zs).sum(-1, keepdim=True) + (Zs * Zs).sum(-1).unsqueeze(-2)
+              - 2 * zs @ Zs.transpose(-1, -2)).clamp(min=0.0)      # [B, 3, P, M]
         sf2 = self.outputscale.to(z)[:, :, None, None]
-        k = sf2 * torch.exp(-0.5 * (diff * diff).sum(-1))          # [B, 3, P, M]
+        k = sf2 * torch.exp(-0.5 * d2)
         mean = (k @ self.alpha.to(z).unsqueeze(-1)).squeeze(-1)    # [B, 3, P]
         var = sf2[..., 0] - ((k @ self.K_inv.to(z)) * k).sum(-1)
         var = var.clamp(min=0.0)
