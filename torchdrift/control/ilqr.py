@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import torch
 
 from torchdrift.control.result import SolverResult, SolverStatus
+from torchdrift.dynamics.integrators import rollout
 
 
 @dataclass
@@ -119,12 +120,6 @@ class ILQR:
         self.dynamics = dynamics
         self.settings = settings or ILQRSettings()
 
-    def rollout(self, x0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        xs = [x0]
-        for i in range(u.shape[-2]):
-            xs.append(self.dynamics.step(xs[-1], u[..., i, :]))
-        return torch.stack(xs, dim=-2)
-
     def backward(self, A, Bm, cost: QuadraticCost, x, u, mu):
         """Gains ``k [B,N,m]``, ``K [B,N,m,n]``, expected-decrease terms ``[B]`` and a
         per-scenario flag of a non-positive-definite ``Q_uu``.
@@ -202,7 +197,7 @@ class ILQR:
         alphas = torch.tensor(st.step_sizes, dtype=x0.dtype)
         mu = torch.full((Bsz,), st.mu_init, dtype=x0.dtype) if mu is None else mu.clone()
         u = u_init.clone()
-        x = self.rollout(x0, u) if x_init is None else x_init
+        x = rollout(self.dynamics.step, x0, u) if x_init is None else x_init
         J = cost.total(x, u)
         failed = ~torch.isfinite(J)
         converged = torch.zeros(Bsz, dtype=torch.bool)

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import torch
 
 from torchdrift.dynamics.belief import BeliefDynamics
+from torchdrift.dynamics.integrators import rollout
 from torchdrift.errors import ParameterError
 
 
@@ -84,10 +85,7 @@ class DriftOCP:
 
     def rollout(self, xbar0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Belief trajectory ``[*B, N+1, 6]`` from ``xbar0 [*B, 6]`` under ``u [*B, N, 2]``."""
-        xs = [xbar0]
-        for i in range(u.shape[-2]):
-            xs.append(self.dynamics.step(xs[-1], u[..., i, :]))
-        return torch.stack(xs, dim=-2)
+        return rollout(self.dynamics.step, xbar0, u)
 
     def cost(self, x: torch.Tensor, u: torch.Tensor, x_ref: torch.Tensor,
              u_ref: torch.Tensor) -> torch.Tensor:

@@ -47,3 +47,11 @@ def rk4(f: Dynamics, dt: float, substeps: int = 1) -> Dynamics:
         return x
 
     return step
+
+
+def rollout(step: Dynamics, x0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Trajectory ``[*B, N+1, n]`` of ``step`` from ``x0 [*B, n]`` under ``u [*B, N, m]``."""
+    xs = [x0]
+    for i in range(u.shape[-2]):
+        xs.append(step(xs[-1], u[..., i, :]))
+    return torch.stack(xs, dim=-2)
