@@ -170,8 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
     rf.set_defaults(func=cmd_refit)
 
     be = sub.add_parser("bench", help="solver timing: ADMM-iLQR vs CasADi/IPOPT -> bench.json")
-    be.add_argument("--steps", type=int, default=30, help="MPC steps of the B=1 sequence")
-    be.add_argument("--batch-steps", type=int, default=8, help="MPC steps of batched runs")
+    be.add_argument("--steps", type=int, default=15, help="MPC steps of the B=1 sequence")
+    be.add_argument("--batch-steps", type=int, default=3, help="MPC steps of batched runs")
     be.add_argument("--out", default="out/bench", help="output folder")
     be.set_defaults(func=cmd_bench)
 
