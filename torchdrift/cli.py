@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from torchdrift.errors import ConfigError, TorchDriftError
+from torchdrift.errors import TorchDriftError
 
 
 def cmd_equilibria(args: argparse.Namespace) -> int:
@@ -73,18 +73,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _experiment_config(args: argparse.Namespace, mu: list[float]):
+    from torchdrift.config import read_toml
     from torchdrift.sim.scenarios import ExperimentConfig
 
-    data: dict = {}
-    if args.config:
-        from torchdrift.config import tomllib
-
-        try:
-            data = tomllib.loads(Path(args.config).read_text())
-        except FileNotFoundError as exc:
-            raise ConfigError(f"config file not found: {args.config}") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"config file {args.config} is not valid TOML: {exc}") from exc
+    data = read_toml(args.config) if args.config else {}
     if mu is not None:
         data["mu"] = mu
     if args.laps is not None:

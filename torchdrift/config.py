@@ -80,23 +80,25 @@ def _default_instance(cls):
         return None
 
 
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """The mapping in the TOML file at ``path``.
+
+    Raises:
+        ConfigError: The file is missing or is not valid TOML.
+    """
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise ConfigError(f"config file not found: {path}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from exc
+
+
 def load_toml(cls: type[T], path: str | Path) -> T:
     """Load the dataclass ``cls`` from the TOML file at ``path``.
 
     Raises:
         ConfigError: The file is missing, is not valid TOML, or names an unknown key.
     """
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError as exc:
-        raise ConfigError(f"config file not found: {path}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from exc
-    return from_mapping(cls, data)
-
-
-def to_mapping(obj: Any) -> dict[str, Any]:
-    """Plain-dict (JSON/TOML friendly) view of a settings dataclass."""
-    out = dataclasses.asdict(obj)
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
+    return from_mapping(cls, read_toml(path))
