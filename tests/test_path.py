@@ -94,3 +94,12 @@ def test_bad_track_inputs():
         Track.from_waypoints([[0.0, 0.0], [1.0, 0.0]])
     with pytest.raises(ParameterError, match="dk_max"):
         PathTrackingParams(dk_max=0.0)
+
+
+def test_tightest_point_is_the_middle_of_the_first_tight_arc():
+    # Two tight arcs (s = 40..44 and half + 40..44): the start is the first one's middle,
+    # not the mean over both (which falls on the wide arc).
+    track = clothoid_track(20.0, 45.0, transition=40.0, tight_arc=4.0)
+    s0 = track.tightest_point()
+    assert 40.0 < s0 < 44.0
+    assert float(track.at(torch.tensor([s0]))[2]) == pytest.approx(1 / 20.0)

@@ -136,6 +136,13 @@ class Track:
         turn = self.total_turn
         return gap, abs(turn - 2 * math.pi * round(turn / (2 * math.pi)))
 
+    def tightest_point(self) -> float:
+        """Arclength in m of the middle of the first arc of maximal curvature."""
+        tight = (self.k >= self.k.max() - 1e-9).nonzero().flatten()
+        breaks = (tight.diff() > 1).nonzero().flatten()
+        first = tight if len(breaks) == 0 else tight[: int(breaks[0]) + 1]
+        return float(self.s[first].mean())
+
     def at(self, s: torch.Tensor):
         """Path position ``[*, 2]``, angle ``[*]`` and curvature ``[*]`` at arclength ``s`` (m).
 

@@ -136,8 +136,7 @@ class ClosedLoop:
         cfg, B = self.config, len(self.config.mu)
         s0 = cfg.protocol.start_s
         if s0 is None:
-            tight = (self.track.k >= self.track.k.max() - 1e-9).nonzero().flatten()
-            s0 = float(self.track.s[tight].mean())
+            s0 = self.track.tightest_point()
         xy0, phi0, k0 = self.track.at(torch.full((B,), s0, dtype=torch.float64))
         eq0 = solve_drift_equilibrium(k0, cfg.protocol.steering, cfg.nominal)
         v0 = torch.full((B,), cfg.protocol.initial_speed, dtype=torch.float64)
