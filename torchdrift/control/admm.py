@@ -191,7 +191,10 @@ class ADMMiLQR:
             xr = torch.cat((x_ref, torch.zeros_like(x_ref)), -1)[:, None].expand(B, N + 1, 6)
             warm_start = WarmStart(xr, u0, u0.clone(), torch.zeros_like(u0))
         w = self._stabilized_guess(xbar0, warm_start, cost, x_ref, u_ref)
-        u, y = ocp.clamp(warm_start.u), warm_start.y.clone()
+        # Start the consensus at the stabilized guess: a u far from w (e.g. the open-loop
+        # warm start from a new x0) anchors w through rho to a trajectory that loses the drift.
+        u = torch.where(torch.isfinite(w), ocp.clamp(w), ocp.clamp(warm_start.u))
+        y = warm_start.y.clone()
         qp = self._smoothing_qp(wts)
         rho = x0.new_full((B,), st.rho)
         best_u = u.clone()
