@@ -42,6 +42,16 @@ def test_short_batched_closed_loop_equals_per_scenario_runs():
                                    rtol=0, atol=1e-6)
 
 
+def test_stage_references_on_a_circle_equal_one_reference():
+    # On a circle the curvature ahead is the curvature here: per-stage equilibria are all
+    # the same point, so the run must equal the one-reference run.
+    runs = [ClosedLoop(small_config(protocol={"max_steps": 6},
+                                    path={"stage_references": flag}), progress=False).run()
+            for flag in (False, True)]
+    torch.testing.assert_close(runs[1].records["u"], runs[0].records["u"], rtol=0, atol=1e-6)
+    torch.testing.assert_close(runs[1].records["x_ref"], runs[0].records["x_ref"])
+
+
 def test_a_failing_scenario_does_not_stop_the_batch():
     cfg = small_config(mu=[1.0, 0.35], protocol={"max_steps": 40})
     res = ClosedLoop(cfg, progress=False).run()

@@ -52,7 +52,8 @@ def test_ilqr_on_linear_quadratic_problem_equals_the_exact_solution():
     A = torch.eye(n) + 0.1 * torch.randn(n, n, generator=g)
     Bm = torch.randn(n, m, generator=g)
     Q, R = torch.rand(n, generator=g) + 0.1, torch.rand(m, generator=g) + 0.1
-    xt, ut = torch.randn(B, n, generator=g), torch.randn(B, m, generator=g)
+    # Per-stage targets (a moving reference).
+    xt, ut = torch.randn(B, N + 1, n, generator=g), torch.randn(B, N, m, generator=g)
     x0 = torch.randn(B, n, generator=g)
     cost = QuadraticCost(Q, torch.zeros(n), 2 * Q, torch.zeros(n), xt, R, ut)
     res, _ = ILQR(LinearDynamics(A, Bm)).solve(x0, torch.zeros(B, N, m), cost)
@@ -69,8 +70,8 @@ def test_ilqr_on_linear_quadratic_problem_equals_the_exact_solution():
             M[(i + 1) * n:(i + 2) * n, i * m:(i + 1) * m] += Bm.numpy()
         W = np.concatenate((np.tile(Q.numpy(), N), 2 * Q.numpy()))
         H = 2 * (M.T * W) @ M + 2 * np.kron(np.eye(N), np.diag(R.numpy()))
-        grad = 2 * (M.T * W) @ (c - np.tile(xt[b].numpy(), N + 1)) - 2 * np.tile(
-            R.numpy() * ut[b].numpy(), N)
+        grad = 2 * (M.T * W) @ (c - xt[b].numpy().ravel()) - 2 * (
+            R.numpy() * ut[b].numpy()).ravel()
         np.testing.assert_allclose(res.u[b].numpy().ravel(), np.linalg.solve(H, -grad),
                                    atol=1e-10)
 
@@ -146,6 +147,24 @@ def test_admm_ilqr_keeps_the_drift_from_the_protocol_start():
     ref = IpoptSolver(DriftOCP()).solve(x0, eq.x, eq.u)
     assert float((ours.cost - ref.cost).abs() / ref.cost) < 1e-3
     assert (ours.x[0, :, 1] < -0.3).all()   # still drifting over the whole horizon
+
+
+def test_admm_ilqr_matches_ipopt_with_per_stage_references():
+    # A reference that moves over the horizon (the curvature ahead goes 20 -> 40 m).
+    N = OCPSettings().horizon
+    radii = torch.linspace(20.0, 40.0, N + 1)
+    eq = solve_drift_equilibrium(1 / radii, DELTA)
+    x_ref, u_ref = eq.x[None], eq.u[None, :-1]
+    x0 = eq.x[:1] + torch.tensor([[-0.5, 0.03, -0.02]])
+    ocp = DriftOCP()
+    ours = ADMMiLQR(ocp, TIGHT).solve(x0, x_ref, u_ref)
+    ref = IpoptSolver(ocp).solve(x0, x_ref, u_ref)
+    # Nonconvex: from its default start IPOPT stops in a local minimum 4 % above ours.
+    assert float(ours.cost) <= float(ref.cost) * (1 + 1e-3)
+    constant = ADMMiLQR(ocp, TIGHT).solve(x0, x_ref[:, 0], u_ref[:, 0])
+    assert (ours.x[0, -1, 0] - constant.x[0, -1, 0]) > 2.0   # it speeds up for the 40 m arc
+    with pytest.raises(ShapeError, match="x_ref"):
+        ADMMiLQR(ocp).solve(x0, x_ref[:, :5], u_ref)
 
 
 class AnalyticResidual:

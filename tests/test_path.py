@@ -7,7 +7,7 @@ import torch
 from torchdrift.errors import ParameterError
 from torchdrift.path import FrenetTracker, LookAheadPID, PathTrackingParams, Track, clothoid_track
 from torchdrift.path.frenet import project
-from torchdrift.path.tracking import look_ahead_error
+from torchdrift.path.tracking import curvature_ahead, look_ahead_error
 
 
 def test_default_track_closes_and_spans_the_paper_radii():
@@ -103,3 +103,17 @@ def test_tightest_point_is_the_middle_of_the_first_tight_arc():
     s0 = track.tightest_point()
     assert 40.0 < s0 < 44.0
     assert float(track.at(torch.tensor([s0]))[2]) == pytest.approx(1 / 20.0)
+
+
+def test_curvature_ahead_reads_the_track_ahead():
+    track = clothoid_track(20.0, 45.0, transition=40.0, tight_arc=4.0)
+    # Foot point at the end of the first clothoid (k = 1/20), speed 10 m/s: 0 s ahead is
+    # the foot point, 1 s ahead 6 m past the 4 m tight arc, on the clothoid back to 1/45.
+    fr = project(track, track.at(torch.tensor([40.0]))[0])
+    k = curvature_ahead(track, fr, torch.tensor([10.0]), torch.tensor([0.0, 1.0]))
+    assert k.shape == (1, 2)
+    assert float(k[0, 0]) == pytest.approx(1 / 20.0, abs=1e-3)
+    assert float(k[0, 1]) == pytest.approx(1 / 20.0 + (1 / 45.0 - 1 / 20.0) * 6.0 / 40.0,
+                                           abs=1e-3)
+    with pytest.raises(ParameterError):
+        PathTrackingParams(curvature_preview=-1.0)

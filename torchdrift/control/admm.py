@@ -28,7 +28,7 @@ import torch
 
 from torchdrift._checks import require_last_dim, require_positive
 from torchdrift.control.ilqr import ILQR, ILQRSettings, QuadraticCost
-from torchdrift.control.ocp import DriftOCP
+from torchdrift.control.ocp import DriftOCP, stage_references
 from torchdrift.control.qp import SmoothingQP
 from torchdrift.control.result import SolverResult, SolverStatus
 from torchdrift.errors import StateError
@@ -119,17 +119,15 @@ class ADMMiLQR:
 
         The drift equilibrium is a saddle, so an open-loop rollout of the warm start from a
         new ``x0`` can leave the drift; the time-varying LQR gains of the OCP linearized at
-        ``(x_ref, u_ref)`` keep the rollout near the warm-start beliefs ``warm.x``.
+        the references (``x_ref [B, N+1, 3]``, ``u_ref [B, N, 2]``) keep the rollout near
+        the warm-start beliefs ``warm.x``.
         """
         w_warm, x_warm = warm.w, warm.x
-        B, N = w_warm.shape[:2]
+        N = w_warm.shape[1]
         xbar_ref = torch.cat((x_ref, torch.zeros_like(x_ref)), -1)
-        A, Bm = self.ocp.dynamics.linearize(xbar_ref[:, None], u_ref[:, None])
-        A, Bm = A.expand(B, N, 6, 6), Bm.expand(B, N, 6, 2)
-        x_lin = xbar_ref[:, None].expand(B, N + 1, 6)
-        u_lin = u_ref[:, None].expand(B, N, 2)
-        mu = xbar0.new_full((B,), self.settings.ilqr.mu_init)
-        _, K, _, _, _ = self.ilqr.backward(A, Bm, cost, x_lin, u_lin, mu)
+        A, Bm = self.ocp.dynamics.linearize(xbar_ref[:, :-1], u_ref)
+        mu = xbar0.new_full((xbar0.shape[0],), self.settings.ilqr.mu_init)
+        _, K, _, _, _ = self.ilqr.backward(A, Bm, cost, xbar_ref, u_ref, mu)
         xs, us = [xbar0], []
         for i in range(N):
             ui = w_warm[:, i] + (K[:, i] @ (xs[-1] - x_warm[:, i]).unsqueeze(-1)).squeeze(-1)
@@ -154,8 +152,9 @@ class ADMMiLQR:
 
         Args:
             x0: ``[B, 3]`` initial state ``[V, beta, r]`` (``V > 0``).
-            x_ref: ``[B, 3]`` state reference (the drift equilibrium).
-            u_ref: ``[B, 2]`` input reference.
+            x_ref: ``[B, 3]`` state reference (the drift equilibrium), or ``[B, N+1, 3]``
+                per stage.
+            u_ref: ``[B, 2]`` input reference, or ``[B, N, 2]`` per stage.
             warm_start: Previous :class:`WarmStart` (e.g. ``self.last_warm_start.shifted()``);
                 by default ``u_ref`` over the horizon.
             sigma0: Optional ``[B, 3]`` initial variance (zeros by default).
@@ -178,6 +177,7 @@ class ADMMiLQR:
             raise StateError("x0: speed V must be > 0 m/s")
         ocp, st = self.ocp, self.settings
         N, B = ocp.horizon, x0.shape[0]
+        x_ref, u_ref = stage_references(x_ref, u_ref, N)
         wts = ocp.weights(x0)
         s = wts["scale"]
         xbar0 = torch.cat((x0, x0.new_zeros(B, 3) if sigma0 is None else sigma0), -1)
@@ -185,11 +185,11 @@ class ADMMiLQR:
         cost = QuadraticCost(
             Q=torch.cat((wts["Q"], zeros3)), q=torch.cat((zeros3, wts["Q"])),
             Qf=torch.cat((wts["Qf"], zeros3)), qf=torch.cat((zeros3, wts["Qf"])),
-            x_target=torch.cat((x_ref, x0.new_zeros(B, 3)), -1), R=wts["R"], u_target=u_ref)
+            x_target=torch.cat((x_ref, torch.zeros_like(x_ref)), -1), R=wts["R"],
+            u_target=u_ref)
         if warm_start is None:
-            u0 = ocp.clamp(u_ref[:, None].expand(B, N, 2))
-            xr = torch.cat((x_ref, torch.zeros_like(x_ref)), -1)[:, None].expand(B, N + 1, 6)
-            warm_start = WarmStart(xr, u0, u0.clone(), torch.zeros_like(u0))
+            u0 = ocp.clamp(u_ref)
+            warm_start = WarmStart(cost.x_target, u0, u0.clone(), torch.zeros_like(u0))
         w = self._stabilized_guess(xbar0, warm_start, cost, x_ref, u_ref)
         # Start the consensus at the stabilized guess: a u far from w (e.g. the open-loop
         # warm start from a new x0) anchors w through rho to a trajectory that loses the drift.

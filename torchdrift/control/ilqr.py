@@ -32,15 +32,15 @@ from torchdrift.dynamics.integrators import rollout
 
 @dataclass
 class QuadraticCost:
-    """Diagonal quadratic cost, batch-first.
+    """Diagonal quadratic cost with per-stage targets, batch-first.
 
-    ``l(x, u) = sum Q (x - x_t)^2 + q.x + sum R (u - u_t)^2 + sum R_p (u - c)^2`` and
-    ``l_f(x) = sum Q_f (x - x_t)^2 + q_f.x``.
+    ``l_i(x, u) = sum Q (x - x_t,i)^2 + q.x + sum R (u - u_t,i)^2 + sum R_p (u - c_i)^2`` and
+    ``l_f(x) = sum Q_f (x - x_t,N)^2 + q_f.x``.
 
     Attributes:
         Q, q, Qf, qf: ``[n]`` state weights (quadratic, linear; stage and terminal).
-        x_target: ``[B, n]`` state target.
-        R: ``[m]`` input weight; ``u_target``: ``[B, m]`` input target.
+        x_target: ``[B, N+1, n]`` state targets (stage ``N``: the terminal one).
+        R: ``[m]`` input weight; ``u_target``: ``[B, N, m]`` input targets.
         penalty: Optional ``[m]`` or per-scenario ``[B, 1, m]`` extra input weight toward
             ``penalty_target [B, N, m]`` (the ADMM augmented-Lagrangian term).
     """
@@ -56,17 +56,15 @@ class QuadraticCost:
     penalty_target: torch.Tensor | None = None
 
     def _extra(self, x):
-        return (slice(None),) + (None,) * (x.ndim - self.x_target.ndim - 1)
+        return (slice(None),) + (None,) * (x.ndim - self.x_target.ndim)
 
     def total(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Cost ``[B, *S]`` of ``x [B, *S, N+1, n]``, ``u [B, *S, N, m]`` (``S``: candidates)."""
         e = self._extra(x)
-        xt = self.x_target[e].unsqueeze(-2)
-        dx = x - xt
+        dx = x - self.x_target[e]
         stage = (self.Q * dx[..., :-1, :] ** 2 + self.q * x[..., :-1, :]).sum((-1, -2))
         term = (self.Qf * dx[..., -1, :] ** 2 + self.qf * x[..., -1, :]).sum(-1)
-        ut = self.u_target[e].unsqueeze(-2)
-        effort = (self.R * (u - ut) ** 2).sum((-1, -2))
+        effort = (self.R * (u - self.u_target[e]) ** 2).sum((-1, -2))
         if self.penalty is not None:
             pen = self.penalty[e] if self.penalty.ndim == 3 else self.penalty
             effort = effort + (pen * (u - self.penalty_target[e]) ** 2).sum((-1, -2))
@@ -74,14 +72,13 @@ class QuadraticCost:
 
     def derivatives(self, x: torch.Tensor, u: torch.Tensor):
         """``l_x [B,N,n], l_u [B,N,m], l_uu diag [m or B,N,m]``, terminal ``V_x [B,n]``."""
-        xt = self.x_target.unsqueeze(-2)
-        lx = 2 * self.Q * (x[:, :-1] - xt) + self.q
-        lu = 2 * self.R * (u - self.u_target.unsqueeze(-2))
+        lx = 2 * self.Q * (x[:, :-1] - self.x_target[:, :-1]) + self.q
+        lu = 2 * self.R * (u - self.u_target)
         luu = 2 * self.R
         if self.penalty is not None:
             lu = lu + 2 * self.penalty * (u - self.penalty_target)
             luu = luu + 2 * self.penalty
-        vx = 2 * self.Qf * (x[:, -1] - self.x_target) + self.qf
+        vx = 2 * self.Qf * (x[:, -1] - self.x_target[:, -1]) + self.qf
         return lx, lu, luu, vx
 
 

@@ -16,7 +16,7 @@ import time
 import numpy as np
 import torch
 
-from torchdrift.control.ocp import DriftOCP
+from torchdrift.control.ocp import DriftOCP, stage_references
 from torchdrift.control.result import SolverResult, SolverStatus
 from torchdrift.dynamics.nominal import nominal_rates
 
@@ -46,8 +46,8 @@ class IpoptSolver:
         X = ca.SX.sym("X", 6, N + 1)
         U = ca.SX.sym("U", 2, N)
         x0 = ca.SX.sym("x0", 6)
-        x_ref = ca.SX.sym("x_ref", 3)
-        u_ref = ca.SX.sym("u_ref", 2)
+        x_ref = ca.SX.sym("x_ref", 3, N + 1)     # per stage
+        u_ref = ca.SX.sym("u_ref", 2, N)
         mu = ca.SX.sym("mu")
         theta = ca.SX.sym("theta", n_theta)
         Q, Qf, R, P = (ca.DM(list(v)) for v in (st.Q, st.Qf, st.R, st.P))
@@ -65,15 +65,15 @@ class IpoptSolver:
         J = 0
         g = [X[:, 0] - x0]
         for i in range(N):
-            dx = X[:3, i] - x_ref
-            J += ca.dot(Q, dx**2 + X[3:, i]) + ca.dot(R, (U[:, i] - u_ref) ** 2)
+            dx = X[:3, i] - x_ref[:, i]
+            J += ca.dot(Q, dx**2 + X[3:, i]) + ca.dot(R, (U[:, i] - u_ref[:, i]) ** 2)
             if i < N - 1:
                 J += ca.dot(P, (U[:, i + 1] - U[:, i]) ** 2)
             g.append(X[:, i + 1] - step(X[:, i], U[:, i]))
-        dxN = X[:3, N] - x_ref
+        dxN = X[:3, N] - x_ref[:, N]
         J += ca.dot(Qf, dxN**2 + X[3:, N])
         w = ca.vertcat(ca.vec(X), ca.vec(U))
-        p = ca.vertcat(x0, x_ref, u_ref, mu, theta)
+        p = ca.vertcat(x0, ca.vec(x_ref), ca.vec(u_ref), mu, theta)
         nlp = {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}
         self.solver = ca.nlpsol("drift_ocp", "ipopt", nlp, {**IPOPT_OPTIONS, **(options or {})})
         n_x = 6 * (N + 1)
@@ -89,7 +89,8 @@ class IpoptSolver:
 
     def solve(self, x0: torch.Tensor, x_ref: torch.Tensor, u_ref: torch.Tensor,
               warm_start: bool = True) -> SolverResult:
-        """Solve every scenario of the batch (``x0 [B,3]``, ``x_ref [B,3]``, ``u_ref [B,2]``).
+        """Solve every scenario of the batch (``x0 [B,3]``; references constant, ``[B,3]``
+        and ``[B,2]``, or per stage, ``[B,N+1,3]`` and ``[B,N,2]``).
 
         Returns:
             :class:`SolverResult`; ``solve_time`` is the total IPOPT wall time (CasADi's
@@ -97,6 +98,7 @@ class IpoptSolver:
         """
         t0 = time.perf_counter()
         B, N = x0.shape[0], self.N
+        x_ref, u_ref = stage_references(x_ref, u_ref, N)
         xs, us, costs, status, iters = [], [], [], [], []
         wall = 0.0
         for b in range(B):
@@ -111,11 +113,12 @@ class IpoptSolver:
                 w0 = np.concatenate((X.ravel(), U.ravel()))
             else:
                 X = np.tile(xbar0, (N + 1, 1))
-                U = np.tile(np.clip(u_ref[b].tolist(), self.lbw[-2:], self.ubw[-2:]), (N, 1))
+                U = np.clip(u_ref[b].numpy(), self.lbw[-2:], self.ubw[-2:])
                 w0 = np.concatenate((X.ravel(), U.ravel()))
             theta = [] if self.theta is None else self.theta[b].tolist()
-            p = np.concatenate((xbar0, x_ref[b].tolist(), u_ref[b].tolist(), [self._mu(b)],
-                                theta))
+            # ca.vec stacks columns (stages): the row-major ravel of [N+1, 3] matches.
+            p = np.concatenate((xbar0, x_ref[b].numpy().ravel(), u_ref[b].numpy().ravel(),
+                                [self._mu(b)], theta))
             sol = self.solver(x0=w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0, ubg=0)
             stats = self.solver.stats()
             wall += stats.get("t_wall_total", 0.0)

@@ -8,6 +8,10 @@ Notation (one block for the whole control package; batch-first, SI units):
     L   = ||mu - x_ref||^2_Q + tr(Q Sigma) + ||u - u_ref||^2_R
     L_f = ||mu - x_ref||^2_Qf + tr(Qf Sigma)
 
+``x_ref``/``u_ref`` are either one equilibrium for the whole horizon (``[B, 3]``,
+``[B, 2]``, the paper) or per stage (``[B, N+1, 3]``, ``[B, N, 2]``: the equilibria of the
+curvature ahead, see :func:`stage_references`).
+
 ``||v||^2_W = v^T W v`` (no factor 1/2). All weights are diagonal. Controls are scaled
 by ``control_scale`` (the half-widths of the box) where one penalty must serve both.
 """
@@ -20,7 +24,7 @@ import torch
 
 from torchdrift.dynamics.belief import BeliefDynamics
 from torchdrift.dynamics.integrators import rollout
-from torchdrift.errors import ParameterError
+from torchdrift.errors import ParameterError, ShapeError
 
 
 @dataclass(frozen=True)
@@ -60,6 +64,27 @@ class OCPSettings:
                 raise ParameterError(f"OCPSettings needs u_min < u_max, got {lo} >= {hi}")
 
 
+def stage_references(x_ref: torch.Tensor, u_ref: torch.Tensor,
+                     horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """References per stage: ``[B, N+1, 3]`` and ``[B, N, 2]``.
+
+    Constant references ``[B, 3]``/``[B, 2]`` are repeated over the horizon; per-stage ones
+    are checked and returned as they are.
+
+    Raises:
+        ShapeError: Neither form, or a horizon other than ``horizon``.
+    """
+    out = []
+    for name, ref, n, steps in (("x_ref", x_ref, 3, horizon + 1), ("u_ref", u_ref, 2, horizon)):
+        if ref.ndim == 2 and ref.shape[-1] == n:
+            ref = ref[:, None].expand(ref.shape[0], steps, n)
+        elif ref.ndim != 3 or ref.shape[1:] != (steps, n):
+            raise ShapeError(f"{name} must be [B, {n}] or [B, {steps}, {n}], "
+                             f"got {list(ref.shape)}")
+        out.append(ref)
+    return out[0], out[1]
+
+
 class DriftOCP:
     """The OCP of one batch: settings, belief dynamics and the cost.
 
@@ -89,15 +114,17 @@ class DriftOCP:
 
     def cost(self, x: torch.Tensor, u: torch.Tensor, x_ref: torch.Tensor,
              u_ref: torch.Tensor) -> torch.Tensor:
-        """OCP cost ``[*B]`` of a trajectory ``x [*B, N+1, 6]``, ``u [*B, N, 2]``.
+        """OCP cost ``[B]`` of a trajectory ``x [B, N+1, 6]``, ``u [B, N, 2]``.
 
-        ``x_ref [*B, 3]`` and ``u_ref [*B, 2]`` are constant over the horizon.
+        ``x_ref``, ``u_ref``: constant (``[B, 3]``, ``[B, 2]``) or per stage (see
+        :func:`stage_references`).
         """
         w = self.weights(x)
-        dx = x[..., :, :3] - x_ref.unsqueeze(-2)
+        x_ref, u_ref = stage_references(x_ref, u_ref, u.shape[-2])
+        dx = x[..., :, :3] - x_ref
         stage = (w["Q"] * (dx[..., :-1, :] ** 2 + x[..., :-1, 3:])).sum((-1, -2))
         terminal = (w["Qf"] * (dx[..., -1, :] ** 2 + x[..., -1, 3:])).sum(-1)
-        effort = (w["R"] * (u - u_ref.unsqueeze(-2)) ** 2).sum((-1, -2))
+        effort = (w["R"] * (u - u_ref) ** 2).sum((-1, -2))
         smooth = (w["P"] * u.diff(dim=-2) ** 2).sum((-1, -2))
         return stage + terminal + effort + smooth
 

@@ -17,6 +17,7 @@ import torch
 from torchdrift._checks import require_nonnegative, require_positive
 from torchdrift.errors import ParameterError
 from torchdrift.path.frenet import FrenetState, wrap_angle
+from torchdrift.path.track import Track
 
 
 @dataclass(frozen=True)
@@ -32,6 +33,14 @@ class PathTrackingParams:
         k_eq_min, k_eq_max: Range of the reference curvature ``k_eq`` in 1/m: a too small
             curvature asks for a very fast drift (``V_eq`` grows like ``sqrt(R)``), which
             the MPC chases with full throttle into a spin.
+        curvature_preview: ``k_p`` is read this many seconds ahead of the foot point
+            (at ``s + V * curvature_preview``; 0: at the foot point, the paper). On the
+            default track 0.7 s compensates the lag of the drift state behind a new
+            equilibrium (without it lap 1 leaves the track, see ``docs/results.md``).
+        stage_references: Give the MPC one equilibrium per horizon stage ``i``, for the
+            curvature at ``s + V (curvature_preview + i T_s)`` (True), or one equilibrium
+            for the whole horizon (False, the paper; True lost the drift in lap 1 on the
+            default track).
     """
 
     look_ahead: float = 30.0
@@ -41,12 +50,14 @@ class PathTrackingParams:
     dk_max: float = 0.01
     k_eq_min: float = 1 / 50
     k_eq_max: float = 1 / 16
+    curvature_preview: float = 0.7
+    stage_references: bool = False
 
     def __post_init__(self):
         require_positive("PathTrackingParams.dk_max", self.dk_max)
         if not 0 < self.k_eq_min < self.k_eq_max:
             raise ParameterError("PathTrackingParams needs 0 < k_eq_min < k_eq_max")
-        for name in ("look_ahead", "kp", "ki", "kd"):
+        for name in ("look_ahead", "kp", "ki", "kd", "curvature_preview"):
             require_nonnegative(f"PathTrackingParams.{name}", getattr(self, name))
 
 
@@ -54,6 +65,18 @@ def look_ahead_error(frenet: FrenetState, psi: torch.Tensor, beta: torch.Tensor,
                      look_ahead: float) -> torch.Tensor:
     """``e_la = e + x_la sin(psi + beta - phi_p)`` in m, ``[B]``."""
     return frenet.e + look_ahead * torch.sin(wrap_angle(psi + beta - frenet.phi_p))
+
+
+def curvature_ahead(track: Track, frenet: FrenetState, speed: torch.Tensor,
+                    seconds: torch.Tensor) -> torch.Tensor:
+    """Path curvature ``[B, S]`` (1/m) at ``s + V * seconds[j]`` (``seconds [S]``, in s).
+
+    The drift state follows a new equilibrium with a lag (the speed most: ~7 m/s between
+    R = 20 and 45 m at a few m/s^2), so references taken from the curvature ahead keep the
+    car closer to a path whose curvature keeps changing. ``seconds = [0]`` gives the foot
+    point's curvature (the paper's ``k_p``).
+    """
+    return track.at(frenet.s[:, None] + speed[:, None] * seconds.to(speed))[2]
 
 
 def reference_curvature(k_p: torch.Tensor, dk: torch.Tensor,

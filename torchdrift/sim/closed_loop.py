@@ -35,7 +35,12 @@ from torchdrift.equilibrium import solve_drift_equilibrium
 from torchdrift.gp.checkpoint import load_checkpoint, save_checkpoint
 from torchdrift.gp.trainer import GPTrainer
 from torchdrift.path.frenet import FrenetTracker
-from torchdrift.path.tracking import LookAheadPID, look_ahead_error, reference_curvature
+from torchdrift.path.tracking import (
+    LookAheadPID,
+    curvature_ahead,
+    look_ahead_error,
+    reference_curvature,
+)
 from torchdrift.sim.logs import LapLog
 from torchdrift.sim.metrics import lap_metrics
 from torchdrift.sim.scenarios import ExperimentConfig
@@ -154,7 +159,10 @@ class ClosedLoop:
         B, dt = len(cfg.mu), proto.dt
         state, eq0 = self._initial_state()
         tracker = FrenetTracker(self.track, self.plant.measure(state).pose[:, :2])
-        x_ref, u_ref = eq0.x, eq0.u
+        stages = cfg.ocp.horizon + 1 if cfg.path.stage_references else 1
+        stage_times = cfg.path.curvature_preview + dt * torch.arange(stages)
+        x_refs = eq0.x[:, None].expand(B, stages, 3)
+        u_refs = eq0.u[:, None].expand(B, stages, 2)
         lap = torch.ones(B, dtype=torch.long)
         lap_start = torch.zeros(B, dtype=torch.long)
         alive = torch.ones(B, dtype=torch.bool)
@@ -171,20 +179,20 @@ class ClosedLoop:
             x, pose = meas.x, meas.pose
             fr = tracker.update(pose[:, :2])
             e_la = look_ahead_error(fr, pose[:, 2], x[:, 1], cfg.path.look_ahead)
-            k_eq = reference_curvature(fr.k_p, self.pid(e_la, dt), cfg.path)
-            residual = self.mpc.residual if proto.gp_in_equilibrium else None
-            g_mean = None if residual is None else (lambda xx, uu, r=residual: r(xx, uu)[0])
-            guess = torch.cat((x_ref[:, :2], u_ref[:, 1:]), -1)
-            eq = solve_drift_equilibrium(k_eq, proto.steering, cfg.nominal, residual=g_mean,
-                                         initial_guess=guess)
-            x_ref = torch.where(eq.converged[:, None], eq.x, x_ref)
-            u_ref = torch.where(eq.converged[:, None], eq.u, u_ref)
+            k_p = curvature_ahead(self.track, fr, x[:, 0], stage_times)
+            k_eq = reference_curvature(k_p, self.pid(e_la, dt)[:, None], cfg.path)
+            x_refs, u_refs = self._equilibria(k_eq, x_refs, u_refs)
+            x_ref, u_ref = x_refs[:, 0], u_refs[:, 0]
             x_safe = torch.where(alive[:, None], x, x_ref)
-            res = self.mpc.step(x_safe, x_ref, u_ref)
+            if cfg.path.stage_references:
+                res = self.mpc.step(x_safe, x_refs, u_refs[:, :-1])
+            else:
+                res = self.mpc.step(x_safe, x_ref, u_ref)
             u = res.u[:, 0]
             ipopt_time = float("nan")
             if self.ipopt is not None:
-                ipopt_time = self.ipopt.solve(x_safe, x_ref, u_ref).solve_time / B
+                refs = (x_refs, u_refs[:, :-1]) if cfg.path.stage_references else (x_ref, u_ref)
+                ipopt_time = self.ipopt.solve(x_safe, *refs).solve_time / B
             nxt = self.plant.step(state, u, dt)
             state = torch.where(alive[:, None], nxt, state)
             x_next = self.plant.measure(state).x
@@ -235,6 +243,26 @@ class ClosedLoop:
         if self.out is not None:
             self._write_metrics(result)
         return result
+
+    def _equilibria(self, k_eq, x_refs, u_refs):
+        """Drift equilibria ``[B, S, 3]``, ``[B, S, 2]`` for the curvatures ``k_eq [B, S]``.
+
+        Nominal model plus the GP mean (if on and ``gp_in_equilibrium``); the previous
+        references are the Newton guess and stay where a solve does not converge.
+        """
+        cfg = self.config
+        B, S = k_eq.shape
+        residual = self.mpc.residual if cfg.protocol.gp_in_equilibrium else None
+        g_mean = None
+        if residual is not None:
+            def g_mean(x, u):
+                return residual(x.reshape(B, S, 3), u.reshape(B, S, 2))[0].reshape(-1, 3)
+        guess = torch.cat((x_refs[..., :2], u_refs[..., 1:]), -1).reshape(-1, 3)
+        eq = solve_drift_equilibrium(k_eq.reshape(-1), cfg.protocol.steering, cfg.nominal,
+                                     residual=g_mean, initial_guess=guess)
+        ok = eq.converged.reshape(B, S, 1)
+        return (torch.where(ok, eq.x.reshape(B, S, 3), x_refs),
+                torch.where(ok, eq.u.reshape(B, S, 2), u_refs))
 
     # --- laps ---------------------------------------------------------------------------
     def _lap_arrays(self, number: int, rec) -> dict[str, torch.Tensor]:
