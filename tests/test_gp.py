@@ -64,7 +64,7 @@ def test_posterior_matches_gpytorch_and_finite_differences():
     mean, var = post(xt, ut)
     z = trainer.normalization.inputs(torch.cat((xt, ut), -1))
     g_mean, g_var = trainer.model.predict(z)
-    ys = trainer.normalization.y_scale
+    ys = trainer.normalization.y_scale[:, None, :]
     torch.testing.assert_close(mean, g_mean * ys, rtol=0, atol=1e-10)
     torch.testing.assert_close(var, g_var * ys**2, rtol=0, atol=1e-10)
     assert (var > 0).all()
@@ -90,7 +90,9 @@ def test_batch_of_scenario_gps_equals_stacked_single_gps():
     batched_mean, batched_var = trainer.posterior()(x[:, :5], u[:, :5])
     for b in range(3):
         single = GPTrainer(1, FAST)
-        single.normalization = trainer.normalization
+        nm = trainer.normalization
+        single.normalization = Normalization(nm.offset[b:b + 1], nm.scale[b:b + 1],
+                                             nm.y_scale[b:b + 1])
         single.dictionary.load_state({k: v[b:b + 1] for k, v in trainer.dictionary.state().items()})
         model = single._new_model()
         model.load_state_dict({k: v[b:b + 1] if v.ndim and v.shape[0] == 3 else v
@@ -99,6 +101,26 @@ def test_batch_of_scenario_gps_equals_stacked_single_gps():
         m, v = single.posterior()(x[b:b + 1, :5], u[b:b + 1, :5])
         torch.testing.assert_close(m[0], batched_mean[b], rtol=0, atol=1e-12)
         torch.testing.assert_close(v[0], batched_var[b], rtol=0, atol=1e-12)
+
+
+def test_batch_refit_of_one_scenario_equals_its_run_alone():
+    # The sweep's situation: scenario 1 finishes its first lap while scenario 0 has no
+    # data yet. The refit must be accepted, and equal a run of scenario 1 alone
+    # (normalization, dictionary and random restarts per scenario).
+    settings = TrainerSettings(iterations=40, restarts=1)
+    x, u = random_transitions(2, 60, seed=3)
+    x = x + torch.tensor([[[0.0, 0.0, 0.0]], [[2.0, 0.05, 0.0]]])     # different regions
+    batch = GPTrainer(2, settings)
+    x_next = batch.nominal.step(x, u) + known_residual(x, u)
+    report = batch.update(x, u, x_next, scenarios=torch.tensor([False, True]))
+    assert report.accepted and report.points.tolist() == [0, 50]
+    alone = GPTrainer(1, settings)
+    assert alone.update(x[1:], u[1:], x_next[1:]).accepted
+    m_batch, v_batch = batch.posterior()(x[:, :7], u[:, :7])
+    m_alone, v_alone = alone.posterior()(x[1:, :7], u[1:, :7])
+    torch.testing.assert_close(m_batch[1], m_alone[0], rtol=1e-6, atol=1e-9)
+    torch.testing.assert_close(v_batch[1], v_alone[0], rtol=1e-6, atol=1e-9)
+    assert m_batch[0].abs().max() == 0          # no data yet: a zero residual
 
 
 def test_dictionary_invariants():
@@ -194,6 +216,10 @@ def test_normalization_and_model_shapes():
     z = torch.randn(4, 10, 5)
     with pytest.raises(Exception, match=r"\[B, M, 3\]"):
         BatchResidualGP(z, torch.randn(4, 10, 2))
-    nm = Normalization.from_data(z, torch.randn(4, 10, 3))
-    assert nm.offset.shape == (5,) and nm.y_scale.shape == (3,)
+    y = torch.randn(4, 10, 3)
+    nm = Normalization.from_data(z, y)
+    assert nm.offset.shape == (4, 5) and nm.y_scale.shape == (4, 3)
+    torch.testing.assert_close(nm.offset[2], z[2].mean(0))          # per scenario
+    torch.testing.assert_close(nm.scale[2], z[2].std(0).clamp(min=nm.scale.new_tensor(
+        [0.1, 0.01, 0.01, 0.005, 50.0])))
     assert isinstance(GPPosterior, type)

@@ -244,7 +244,7 @@ def _slice(gp, b):
 
     return GPPosterior(gp.Z[b:b + 1], gp.alpha[b:b + 1], gp.K_inv[b:b + 1],
                        gp.lengthscale[b:b + 1], gp.outputscale[b:b + 1],
-                       Normalization(gp.offset, gp.scale, gp.y_scale))
+                       Normalization(gp.offset[b:b + 1], gp.scale[b:b + 1], gp.y_scale[b:b + 1]))
 
 
 def _replicate(gp, B):
@@ -254,7 +254,8 @@ def _replicate(gp, B):
 
     rep = lambda t: t.expand(B, *t.shape[1:]).contiguous()  # noqa: E731
     return GPPosterior(rep(gp.Z), rep(gp.alpha), rep(gp.K_inv), rep(gp.lengthscale),
-                       rep(gp.outputscale), Normalization(gp.offset, gp.scale, gp.y_scale))
+                       rep(gp.outputscale), Normalization(rep(gp.offset), rep(gp.scale),
+                                                          rep(gp.y_scale)))
 
 
 def format_table(results: dict) -> str:

@@ -42,6 +42,7 @@ def save_checkpoint(trainer: GPTrainer, path: str | Path, config: dict | None = 
         "settings": dataclasses.asdict(trainer.settings),
         "config": config or {},
         "updates": trainer.updates,
+        "fits": trainer.fits,
         "normalization": {"offset": nm.offset, "scale": nm.scale, "y_scale": nm.y_scale},
         "dictionary": trainer.dictionary.state(),
         "model": trainer.model.state_dict(),
@@ -82,11 +83,18 @@ def load_checkpoint(path: str | Path, num_scenarios: int | None = None) -> GPTra
             d = {k: rep(v) for k, v in d.items()}
             payload["model"] = {k: rep(v) if v.ndim and v.shape[0] == 1 else v
                                 for k, v in payload["model"].items()}
-        trainer = GPTrainer(d["z"].shape[0], settings)
+        B = d["z"].shape[0]
+        trainer = GPTrainer(B, settings)
         trainer.dictionary.load_state(d)
         nm = payload["normalization"]
-        trainer.normalization = Normalization(nm["offset"], nm["scale"], nm["y_scale"])
+        normalization = Normalization(nm["offset"], nm["scale"], nm["y_scale"])
+        if normalization.offset.ndim == 1 or normalization.offset.shape[0] != B:
+            normalization = normalization.replicated(B)
+        trainer.normalization = normalization
+        trainer.normalized = trainer.dictionary.count > 0
         trainer.updates = int(payload["updates"])
+        fits = payload.get("fits", torch.full((1,), trainer.updates, dtype=torch.long))
+        trainer.fits = fits.expand(B).clone() if fits.numel() == 1 else fits.clone()
         model = trainer._new_model()
         model.load_state_dict(payload["model"])
     except CheckpointError:

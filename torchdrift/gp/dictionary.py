@@ -107,14 +107,12 @@ class DistanceDictionary:
 
     def padded(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(z, y)`` of shape ``[B, M, *]`` with ``M = max count``; shorter scenarios repeat
-        their own points cyclically (exact GPs need one ``M`` per batch).
-
-        Raises:
-            ShapeError: A scenario holds no point.
+        their own points cyclically (exact GPs need one ``M`` per batch). A scenario that
+        holds no point yet (its first lap is still running) gets the point ``z = 0, y = 0``:
+        its GP predicts a zero residual until it has data of its own.
         """
-        if (self.count == 0).any():
-            raise ShapeError("every scenario needs at least one dictionary point to fit a GP")
-        M = int(self.count.max())
-        idx = torch.arange(M)[None, :] % self.count[:, None]                   # [B, M]
+        count = self.count.clamp(min=1)
+        M = int(count.max())
+        idx = torch.arange(M)[None, :] % count[:, None]                       # [B, M]
         rows = torch.arange(self.num_scenarios)[:, None]
         return self.z[rows, idx], self.y[rows, idx]

@@ -56,7 +56,7 @@ class GPPosterior(torch.nn.Module):
         """Mean and variance ``[B, *T, 3]`` of the residual at ``x [B,*T,3]``, ``u [B,*T,2]``."""
         lead = x.shape[:-1]
         B = lead[0]
-        z = (torch.cat((x, u), -1) - self.offset) / self.scale
+        z = Normalization(self.offset, self.scale, self.y_scale).inputs(torch.cat((x, u), -1))
         z = z.reshape(B, 1, -1, 5)                                 # [B, 1, P, 5]
         ls = self.lengthscale.to(z)[:, :, None, :]                 # [B, 3, 1, 5]
         zs, Zs = z / ls, self.Z.to(z) / ls                         # [B, 3, P, 5], [B, 3, M, 5]
@@ -68,7 +68,7 @@ class GPPosterior(torch.nn.Module):
         mean = (k @ self.alpha.to(z).unsqueeze(-1)).squeeze(-1)    # [B, 3, P]
         var = sf2[..., 0] - ((k @ self.K_inv.to(z)) * k).sum(-1)
         var = var.clamp(min=0.0)
-        ys = self.y_scale.to(z)
+        ys = self.y_scale.to(z)[:, None, :]                          # [B, 1, 3]
         mean = mean.transpose(1, 2) * ys
         var = var.transpose(1, 2) * ys**2
         return mean.reshape(*lead, 3), var.reshape(*lead, 3)
@@ -105,6 +105,6 @@ class GPPosterior(torch.nn.Module):
             self.Z.reshape(B, -1),          # row-major [3, M, 5] = column-major [5, M] per d
             self.alpha.reshape(B, -1), self.K_inv.transpose(-1, -2).reshape(B, -1),
             self.lengthscale.reshape(B, -1), self.outputscale.reshape(B, -1),
-            self.offset.expand(B, -1), self.scale.expand(B, -1), self.y_scale.expand(B, -1)],
+            self.offset, self.scale, self.y_scale],
             dim=1)
         return fn, packed.detach().numpy()

@@ -26,11 +26,11 @@ OUTPUT_DIM = 3
 
 @dataclass
 class Normalization:
-    """Affine maps of the GP: ``z_n = (z - offset) / scale`` and ``y_n = y / y_scale``.
+    """Per-scenario affine maps of the GP: ``z_n = (z - offset) / scale``, ``y_n = y / y_scale``.
 
     Attributes:
-        offset, scale: ``[5]`` input offset and scale (units of ``[V, beta, r, delta, F_xr]``).
-        y_scale: ``[3]`` target scale.
+        offset, scale: ``[B, 5]`` input offset and scale (units of ``[V, beta, r, delta, F_xr]``).
+        y_scale: ``[B, 3]`` target scale.
     """
 
     offset: torch.Tensor
@@ -38,16 +38,38 @@ class Normalization:
     y_scale: torch.Tensor
 
     @classmethod
-    def from_data(cls, z: torch.Tensor, y: torch.Tensor) -> Normalization:
-        """Mean/std normalization of ``z [*, 5]`` and RMS scale of ``y [*, 3]`` (floored)."""
-        z = z.reshape(-1, INPUT_DIM)
-        y = y.reshape(-1, OUTPUT_DIM)
+    def from_data(cls, z: torch.Tensor, y: torch.Tensor,
+                  valid: torch.Tensor | None = None) -> Normalization:
+        """Per scenario: mean/std of ``z [B, T, 5]`` and RMS of ``y [B, T, 3]`` over the
+        ``valid [B, T]`` samples (floored; a scenario without samples gets offset 0 and the
+        floors)."""
+        valid = torch.ones(z.shape[:2], dtype=torch.bool) if valid is None else valid
+        w = valid.to(z.dtype).unsqueeze(-1)
+        n = w.sum(1)                                                  # [B, 1]
+        mean = (w * z).sum(1) / n.clamp(min=1)
+        var = (w * (z - mean[:, None]) ** 2).sum(1) / (n - 1).clamp(min=1)
         floor_z = torch.tensor([0.1, 0.01, 0.01, 0.005, 50.0], dtype=z.dtype)
-        return cls(offset=z.mean(0), scale=z.std(0).nan_to_num(0.0).clamp(min=floor_z),
-                   y_scale=y.pow(2).mean(0).sqrt().clamp(min=1e-4))
+        rms = ((w * y**2).sum(1) / n.clamp(min=1)).sqrt()
+        return cls(offset=mean, scale=var.sqrt().clamp(min=floor_z),
+                   y_scale=rms.clamp(min=1e-4))
+
+    def where(self, mask: torch.Tensor, other: Normalization) -> Normalization:
+        """This normalization where ``mask [B]``, ``other`` elsewhere."""
+        m = mask[:, None]
+        return Normalization(torch.where(m, self.offset, other.offset),
+                             torch.where(m, self.scale, other.scale),
+                             torch.where(m, self.y_scale, other.y_scale))
+
+    def replicated(self, num_scenarios: int) -> Normalization:
+        """One scenario's normalization (``[1, *]`` or, from format-1 files, ``[*]``) for
+        ``num_scenarios``."""
+        rep = lambda t: t.reshape(-1, t.shape[-1]).expand(num_scenarios, -1).clone()  # noqa: E731
+        return Normalization(rep(self.offset), rep(self.scale), rep(self.y_scale))
 
     def inputs(self, z: torch.Tensor) -> torch.Tensor:
-        return (z - self.offset) / self.scale
+        """Normalized ``z [B, *T, 5]``."""
+        shape = (z.shape[0],) + (1,) * (z.ndim - 2) + (z.shape[-1],)
+        return (z - self.offset.reshape(shape)) / self.scale.reshape(shape)
 
 
 class BatchResidualGP(gpytorch.models.ExactGP):

@@ -93,8 +93,10 @@ class GPTrainer:
         self.nominal = nominal or NominalModel()
         self.dictionary = DistanceDictionary(num_scenarios, self.settings.capacity)
         self.normalization: Normalization | None = None
+        self.normalized = torch.zeros(num_scenarios, dtype=torch.bool)
         self.model: BatchResidualGP | None = None
         self.updates = 0
+        self.fits = torch.zeros(num_scenarios, dtype=torch.long)   # accepted refits per scenario
 
     @property
     def num_scenarios(self) -> int:
@@ -107,10 +109,11 @@ class GPTrainer:
     def _snapshot(self):
         model_state = None if self.model is None else {
             k: v.clone() for k, v in self.model.state_dict().items()}
-        return self.dictionary.state(), self.normalization, model_state, self.model
+        return (self.dictionary.state(), self.normalization, self.normalized.clone(),
+                model_state, self.model)
 
     def _restore(self, snap):
-        dict_state, self.normalization, model_state, self.model = snap
+        dict_state, self.normalization, self.normalized, model_state, self.model = snap
         self.dictionary.load_state(dict_state)
         if self.model is not None:
             self.model.load_state_dict(model_state)
@@ -137,8 +140,12 @@ class GPTrainer:
             bad = valid & ~(torch.isfinite(z).all(-1) & torch.isfinite(y).all(-1))
             if bad.any():
                 raise DataError(f"{int(bad.sum())} valid samples are NaN or infinite")
-            if self.normalization is None:
-                self.normalization = Normalization.from_data(z[valid], y[valid])
+            # Each scenario's normalization is fixed by its first lap of data.
+            first = valid.any(1) & ~self.normalized
+            fresh = Normalization.from_data(z, y, valid)
+            self.normalization = fresh if self.normalization is None else fresh.where(
+                first, self.normalization)
+            self.normalized = self.normalized | first
             self.dictionary.offer(self.normalization.inputs(z), y, valid)
             report = self._refit(scenarios)
         except (DataError, RuntimeError, ValueError, NotPSDError) as exc:
@@ -146,6 +153,7 @@ class GPTrainer:
             log.warning("GP update rolled back: %s", exc)
             return TrainReport(accepted=False, reason=str(exc))
         self.updates += 1
+        self.fits += torch.ones_like(self.fits) if scenarios is None else scenarios.long()
         log.info("GP update %d: %s points, -mll %s, kept previous for %d scenarios",
                  self.updates, self.dictionary.count.tolist(),
                  [round(v, 2) for v in report.neg_mll.tolist()], int(report.kept_previous.sum()))
@@ -153,7 +161,7 @@ class GPTrainer:
 
     def _new_model(self) -> BatchResidualGP:
         z, y = self.dictionary.padded()
-        return BatchResidualGP(z, y / self.normalization.y_scale)
+        return BatchResidualGP(z, y / self.normalization.y_scale[:, None, :])
 
     def _neg_mll(self, model: BatchResidualGP) -> torch.Tensor:
         """``[B]`` negative exact marginal log likelihood, summed over the 3 outputs."""
@@ -175,8 +183,10 @@ class GPTrainer:
 
     def _refit(self, scenarios: torch.Tensor | None = None) -> TrainReport:
         st = self.settings
-        g = torch.Generator().manual_seed(st.seed + self.updates)
         B = self.num_scenarios
+        # Restarts draw per scenario from (seed + its refit count): a batch refits each
+        # scenario as a run of that scenario alone would.
+        gens = [torch.Generator().manual_seed(st.seed + int(n)) for n in self.fits]
         previous = self.model
         candidates = []
         for r in range(st.restarts + 1):
@@ -185,8 +195,9 @@ class GPTrainer:
                 model.load_state_dict(previous.state_dict(), strict=False)
             elif r > 0:
                 raw = model.covar_module.base_kernel.raw_lengthscale
+                draws = [torch.randn(raw.shape[1:], generator=g, dtype=raw.dtype) for g in gens]
                 with torch.no_grad():
-                    raw.copy_(torch.randn(raw.shape, generator=g, dtype=raw.dtype))
+                    raw.copy_(torch.stack(draws))
             candidates.append((self._fit(model), model))
         losses = torch.stack([c[0] for c in candidates])              # [R, B]
         losses = torch.where(torch.isfinite(losses), losses, torch.full_like(losses, torch.inf))
