@@ -223,3 +223,15 @@ def test_normalization_and_model_shapes():
     torch.testing.assert_close(nm.scale[2], z[2].std(0).clamp(min=nm.scale.new_tensor(
         [0.1, 0.01, 0.01, 0.005, 50.0])))
     assert isinstance(GPPosterior, type)
+
+
+def test_shipped_checkpoint_loads_and_replicates():
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "checkpoints" / "gp_default_track_mu1_lap1.pt"
+    trainer = load_checkpoint(path, num_scenarios=3)
+    assert trainer.dictionary.count.tolist() == [50, 50, 50]
+    x, u = random_transitions(1, 4, seed=1)
+    mean, var = trainer.posterior()(x.expand(3, 4, 3), u.expand(3, 4, 2))
+    torch.testing.assert_close(mean[0], mean[2])       # replicated scenarios agree
+    assert torch.isfinite(mean).all() and (var >= 0).all()
