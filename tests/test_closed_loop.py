@@ -52,30 +52,6 @@ def test_stage_references_on_a_circle_equal_one_reference():
     torch.testing.assert_close(runs[1].records["x_ref"], runs[0].records["x_ref"])
 
 
-def test_gp_equilibrium_only_where_the_gp_has_data():
-    from torchdrift.equilibrium import solve_drift_equilibrium
-    from torchdrift.gp import GPTrainer, TrainerSettings
-    from torchdrift.sim.closed_loop import MaskedResidual
-
-    # GP data around one drift state (R ~ 27 m), residual = a constant yaw-rate offset.
-    g = torch.Generator().manual_seed(0)
-    x = torch.randn(1, 80, 3, generator=g) * torch.tensor([1.0, 0.03, 0.03]) + torch.tensor(
-        [15.3, -0.47, 0.57])
-    u = torch.randn(1, 80, 2, generator=g) * torch.tensor([0.03, 300.0]) + torch.tensor(
-        [-0.35, 3100.0])
-    trainer = GPTrainer(1, TrainerSettings(iterations=60, restarts=0))
-    x_next = trainer.nominal.step(x, u) + torch.tensor([0.0, 0.0, -0.02])
-    assert trainer.update(x, u, x_next).accepted
-    loop = ClosedLoop(small_config(), progress=False)
-    loop._build()
-    loop.mpc.set_residual(MaskedResidual(trainer.posterior(), torch.tensor([True])))
-    k = torch.tensor([[0.57 / 15.3, 1 / 60.0]])             # inside / far outside the data
-    nominal = solve_drift_equilibrium(k[0], math.radians(-20.0))
-    x_refs, _ = loop._equilibria(k, nominal.x[None], nominal.u[None])
-    assert (x_refs[0, 0] - nominal.x[0]).abs().max() > 1e-3      # the GP moved it
-    torch.testing.assert_close(x_refs[0, 1], nominal.x[1])        # untrusted: nominal
-
-
 def test_a_failing_scenario_does_not_stop_the_batch():
     cfg = small_config(mu=[1.0, 0.35], protocol={"max_steps": 40})
     res = ClosedLoop(cfg, progress=False).run()

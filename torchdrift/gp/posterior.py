@@ -52,11 +52,6 @@ class GPPosterior(torch.nn.Module):
     def num_scenarios(self) -> int:
         return self.Z.shape[0]
 
-    def prior_variance(self) -> torch.Tensor:
-        """``[B, 3]`` variance far from the data (physical units): the scale to judge a
-        posterior variance by."""
-        return self.outputscale * self.y_scale**2
-
     def forward(self, x: torch.Tensor, u: torch.Tensor):
         """Mean and variance ``[B, *T, 3]`` of the residual at ``x [B,*T,3]``, ``u [B,*T,2]``."""
         lead = x.shape[:-1]

@@ -62,9 +62,6 @@ class MaskedResidual:
         mask = self.enabled.reshape(-1, *([1] * (x.ndim - 1)))
         return mean * mask, var * mask
 
-    def prior_variance(self) -> torch.Tensor:
-        return self.residual.prior_variance()
-
     def casadi_export(self):
         fn, theta = self.residual.casadi_export()
         theta = theta.copy()
@@ -250,41 +247,22 @@ class ClosedLoop:
     def _equilibria(self, k_eq, x_refs, u_refs):
         """Drift equilibria ``[B, S, 3]``, ``[B, S, 2]`` for the curvatures ``k_eq [B, S]``.
 
-        Nominal model plus the GP mean (if on and ``gp_in_equilibrium``). A GP equilibrium
-        where the GP is unsure (posterior variance above ``gp_equilibrium_max_variance``
-        times its prior variance, i.e. away from its data, where the mean extrapolates) or
-        whose inputs leave the OCP's box is replaced by the nominal one, which starts from
-        the geometric guess; the GP one starts from the nominal one. Where neither
-        converges inside the box the previous references stay.
+        Nominal model plus the GP mean (if on and ``gp_in_equilibrium``); the previous
+        references are the Newton guess and stay where a solve does not converge.
         """
         cfg = self.config
         B, S = k_eq.shape
-        k, steering = k_eq.reshape(-1), cfg.protocol.steering
-        u_lo, u_hi = (torch.tensor(b, dtype=k.dtype) for b in (cfg.ocp.u_min, cfg.ocp.u_max))
-
-        def holdable(eq):
-            return eq.converged & ((eq.u >= u_lo) & (eq.u <= u_hi)).all(-1)
-
-        # The nominal equations have a second, high-slip branch (F_xr > 10 kN): start from
-        # the geometric guess, not from the previous references, so as not to land there.
-        eq = solve_drift_equilibrium(k, steering, cfg.nominal)
-        x_eq, u_eq, ok = eq.x, eq.u, holdable(eq)
         residual = self.mpc.residual if cfg.protocol.gp_in_equilibrium else None
+        g_mean = None
         if residual is not None:
             def g_mean(x, u):
                 return residual(x.reshape(B, S, 3), u.reshape(B, S, 2))[0].reshape(-1, 3)
-
-            eq_gp = solve_drift_equilibrium(k, steering, cfg.nominal, residual=g_mean,
-                                            initial_guess=torch.cat((x_eq[:, :2], u_eq[:, 1:]), -1))
-            _, var = residual(eq_gp.x.reshape(B, S, 3), eq_gp.u.reshape(B, S, 2))
-            relative = (var / residual.prior_variance()[:, None, :]).amax(-1).reshape(-1)
-            trusted = holdable(eq_gp) & (relative <= cfg.protocol.gp_equilibrium_max_variance)
-            x_eq = torch.where(trusted[:, None], eq_gp.x, x_eq)
-            u_eq = torch.where(trusted[:, None], eq_gp.u, u_eq)
-            ok = ok | trusted
-        ok = ok.reshape(B, S, 1)
-        return (torch.where(ok, x_eq.reshape(B, S, 3), x_refs),
-                torch.where(ok, u_eq.reshape(B, S, 2), u_refs))
+        guess = torch.cat((x_refs[..., :2], u_refs[..., 1:]), -1).reshape(-1, 3)
+        eq = solve_drift_equilibrium(k_eq.reshape(-1), cfg.protocol.steering, cfg.nominal,
+                                     residual=g_mean, initial_guess=guess)
+        ok = eq.converged.reshape(B, S, 1)
+        return (torch.where(ok, eq.x.reshape(B, S, 3), x_refs),
+                torch.where(ok, eq.u.reshape(B, S, 2), u_refs))
 
     # --- laps ---------------------------------------------------------------------------
     def _lap_arrays(self, number: int, rec) -> dict[str, torch.Tensor]:

@@ -62,9 +62,6 @@ class ProtocolSettings:
         steering_deg: ``delta_eq`` in deg.
         dt: Control period ``T_s`` in s.
         gp_in_equilibrium: Use the GP mean in the equilibrium calculation (paper: yes).
-        gp_equilibrium_max_variance: Use the GP equilibrium only where the GP's posterior
-            variance there is at most this fraction of its prior variance (inside its
-            data); elsewhere the nominal equilibrium (``inf``: always the GP one).
         max_lap_time: A lap longer than this (s) marks the scenario failed (stopped).
         max_lateral_error: Leaving the track by more (m) marks it failed.
         min_speed: Slower (m/s) marks it failed (stopped).
@@ -79,7 +76,6 @@ class ProtocolSettings:
     steering_deg: float = -20.0
     dt: float = 0.1
     gp_in_equilibrium: bool = True
-    gp_equilibrium_max_variance: float = 0.5
     max_lap_time: float = 40.0
     max_lateral_error: float = 10.0
     min_speed: float = 3.0
