@@ -91,7 +91,6 @@ def load_checkpoint(path: str | Path, num_scenarios: int | None = None) -> GPTra
         if normalization.offset.ndim == 1 or normalization.offset.shape[0] != B:
             normalization = normalization.replicated(B)
         trainer.normalization = normalization
-        trainer.normalized = trainer.dictionary.count > 0
         trainer.updates = int(payload["updates"])
         fits = payload.get("fits", torch.full((1,), trainer.updates, dtype=torch.long))
         trainer.fits = fits.expand(B).clone() if fits.numel() == 1 else fits.clone()

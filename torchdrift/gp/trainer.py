@@ -4,7 +4,7 @@
 
 1. validates them (non-finite valid samples reject the whole update),
 2. forms the targets ``y = x_{i+1} - f_n(x_i, u_i)`` and offers the points to the
-   distance dictionary (the input normalization is fixed by the first lap),
+   distance dictionary (each scenario's normalization is fixed by its first lap),
 3. refits the hyperparameters by Adam on the exact marginal likelihood in float64,
    from the previous hyperparameters and from ``restarts`` random initializations,
    keeping per scenario the best; a scenario whose refit is non-finite or worse than
@@ -93,7 +93,6 @@ class GPTrainer:
         self.nominal = nominal or NominalModel()
         self.dictionary = DistanceDictionary(num_scenarios, self.settings.capacity)
         self.normalization: Normalization | None = None
-        self.normalized = torch.zeros(num_scenarios, dtype=torch.bool)
         self.model: BatchResidualGP | None = None
         self.updates = 0
         self.fits = torch.zeros(num_scenarios, dtype=torch.long)   # accepted refits per scenario
@@ -109,11 +108,10 @@ class GPTrainer:
     def _snapshot(self):
         model_state = None if self.model is None else {
             k: v.clone() for k, v in self.model.state_dict().items()}
-        return (self.dictionary.state(), self.normalization, self.normalized.clone(),
-                model_state, self.model)
+        return self.dictionary.state(), self.normalization, model_state, self.model
 
     def _restore(self, snap):
-        dict_state, self.normalization, self.normalized, model_state, self.model = snap
+        dict_state, self.normalization, model_state, self.model = snap
         self.dictionary.load_state(dict_state)
         if self.model is not None:
             self.model.load_state_dict(model_state)
@@ -140,12 +138,12 @@ class GPTrainer:
             bad = valid & ~(torch.isfinite(z).all(-1) & torch.isfinite(y).all(-1))
             if bad.any():
                 raise DataError(f"{int(bad.sum())} valid samples are NaN or infinite")
-            # Each scenario's normalization is fixed by its first lap of data.
-            first = valid.any(1) & ~self.normalized
+            # Each scenario's normalization is fixed by its first lap of data (the lap that
+            # gives its still empty dictionary its first points).
+            first = valid.any(1) & (self.dictionary.count == 0)
             fresh = Normalization.from_data(z, y, valid)
             self.normalization = fresh if self.normalization is None else fresh.where(
                 first, self.normalization)
-            self.normalized = self.normalized | first
             self.dictionary.offer(self.normalization.inputs(z), y, valid)
             report = self._refit(scenarios)
         except (DataError, RuntimeError, ValueError, NotPSDError) as exc:
