@@ -16,7 +16,7 @@ from torchdrift.control import (
     SolverStatus,
 )
 from torchdrift.control.qp import SmoothingQP
-from torchdrift.dynamics.belief import BeliefDynamics
+from torchdrift.dynamics.belief import BeliefDynamics, belief
 from torchdrift.equilibrium import solve_drift_equilibrium
 from torchdrift.errors import ParameterError, ShapeError, StateError
 
@@ -55,11 +55,14 @@ def test_ilqr_on_linear_quadratic_problem_equals_the_exact_solution():
     # Per-stage targets (a moving reference).
     xt, ut = torch.randn(B, N + 1, n, generator=g), torch.randn(B, N, m, generator=g)
     x0 = torch.randn(B, n, generator=g)
-    cost = QuadraticCost(Q, torch.zeros(n), 2 * Q, torch.zeros(n), xt, R, ut)
-    res, _ = ILQR(LinearDynamics(A, Bm)).solve(x0, torch.zeros(B, N, m), cost)
+    P = torch.rand(m, generator=g) + 0.5       # the smoothing term on input increments
+    cost = QuadraticCost(Q, torch.zeros(n), 2 * Q, torch.zeros(n), xt, R, ut, P=P)
+    res = ILQR(LinearDynamics(A, Bm)).solve(x0, torch.zeros(B, N, m), cost)
     assert res.statuses() == [SolverStatus.CONVERGED] * B
     # Independent reference: the LQ problem as one dense least-squares solve (the Riccati
-    # recursion's optimum), u = argmin ||M u + c - x_t||^2_W + ||u - u_t||^2_R.
+    # recursion's optimum), u = argmin ||M u + c - x_t||^2_W + ||u - u_t||^2_R + ||D u||^2_P.
+    D = np.kron(np.diff(np.eye(N), axis=0), np.eye(m))          # u_{i+1} - u_i rows
+    Wp = np.tile(P.numpy(), N - 1)
     for b in range(B):
         M = np.zeros(((N + 1) * n, N * m))
         c = np.zeros((N + 1) * n)
@@ -69,7 +72,7 @@ def test_ilqr_on_linear_quadratic_problem_equals_the_exact_solution():
             M[(i + 1) * n:(i + 2) * n] = A.numpy() @ M[i * n:(i + 1) * n]
             M[(i + 1) * n:(i + 2) * n, i * m:(i + 1) * m] += Bm.numpy()
         W = np.concatenate((np.tile(Q.numpy(), N), 2 * Q.numpy()))
-        H = 2 * (M.T * W) @ M + 2 * np.kron(np.eye(N), np.diag(R.numpy()))
+        H = 2 * (M.T * W) @ M + 2 * np.kron(np.eye(N), np.diag(R.numpy())) + 2 * (D.T * Wp) @ D
         grad = 2 * (M.T * W) @ (c - xt[b].numpy().ravel()) - 2 * (
             R.numpy() * ut[b].numpy()).ravel()
         np.testing.assert_allclose(res.u[b].numpy().ravel(), np.linalg.solve(H, -grad),
@@ -99,32 +102,34 @@ def test_qp_step_matches_an_independent_qp_solver():
     N = 20
     lower, upper = torch.tensor([-1.0, -0.8]), torch.tensor([1.0, 1.2])
     qp = SmoothingQP(N, torch.tensor([3.6, 4.9]), lower, upper)
-    qp.set_rho(torch.full((5,), 10.0))
+    rho = torch.full((5,), 10.0)
+    H_all = qp.hessians(rho)
     g = torch.Generator().manual_seed(2)
     target = torch.randn(5, N, 2, generator=g) * 1.2      # many bounds active
     target[0] *= 0.1                                     # one scenario with none active
-    v = qp.solve(target)
+    v = qp.solve(target, rho)
     assert qp.proxsuite_solves > 0
     for b in range(5):
         for j in range(2):
-            H = qp.H[b, j].numpy()
+            H = H_all[b, j].numpy()
             q = -10.0 * target[b, :, j].numpy()
             ref = qpsolvers.solve_qp(H, q, lb=np.full(N, float(lower[j])),
                                      ub=np.full(N, float(upper[j])), solver="quadprog")
             np.testing.assert_allclose(v[b, :, j].numpy(), ref, atol=1e-7)
     # the warm-started second solve agrees too
-    v2 = qp.solve(target + 0.01)
-    ref = qpsolvers.solve_qp(qp.H[1, 0].numpy(), -10.0 * (target[1, :, 0] + 0.01).numpy(),
+    v2 = qp.solve(target + 0.01, rho)
+    ref = qpsolvers.solve_qp(H_all[1, 0].numpy(), -10.0 * (target[1, :, 0] + 0.01).numpy(),
                              lb=np.full(N, -1.0), ub=np.full(N, 1.0), solver="quadprog")
     np.testing.assert_allclose(v2[1, :, 0].numpy(), ref, atol=1e-7)
 
 
+@pytest.mark.parametrize("split", ["exact", "paper"])
 @pytest.mark.parametrize("settings", [OCPSettings(), OCPSettings(u_min=(-0.6, -6000.0),
                                                                  u_max=(0.6, 2600.0))])
-def test_admm_ilqr_matches_ipopt_on_the_nominal_ocp(settings):
+def test_admm_ilqr_matches_ipopt_on_the_nominal_ocp(settings, split):
     x0, x_ref, u_ref = scenarios()
     ocp = DriftOCP(settings=settings)
-    ours = ADMMiLQR(ocp, TIGHT).solve(x0, x_ref, u_ref)
+    ours = ADMMiLQR(ocp, ADMMSettings(max_iterations=400, split=split)).solve(x0, x_ref, u_ref)
     ref = IpoptSolver(ocp).solve(x0, x_ref, u_ref)
     assert ref.statuses() == [SolverStatus.CONVERGED] * 4
     assert ours.statuses() == [SolverStatus.CONVERGED] * 4
@@ -134,6 +139,53 @@ def test_admm_ilqr_matches_ipopt_on_the_nominal_ocp(settings):
     assert ((ours.u >= lo) & (ours.u <= hi)).all()
     if settings.u_max[1] < 3000:  # the force bound binds: the bound case was exercised
         assert ((ours.u[..., 1] - 2600.0).abs() < 1e-6).any()
+
+
+def test_an_optimum_inside_the_box_needs_no_admm_iteration():
+    x0, x_ref, u_ref = scenarios()
+    ocp = DriftOCP()
+    ours = ADMMiLQR(ocp).solve(x0, x_ref, u_ref)
+    assert ours.statuses() == [SolverStatus.CONVERGED] * 4
+    assert (ours.iterations == 0).all()          # solved by the first, penalty-free w-step
+    assert (ocp.violation(ours.u) == 0).all()
+    ref = IpoptSolver(ocp).solve(x0, x_ref, u_ref)
+    assert ((ours.cost - ref.cost) / ref.cost).abs().max() < 1e-6
+
+
+def test_a_binding_box_converges_along_a_warm_started_sequence():
+    # The steering bound binds (delta <= -0.30 rad at R = 20 m needs ~ -0.35 rad).
+    settings = OCPSettings(u_min=(-0.30, -6000.0), u_max=(0.6, 8000.0))
+    ocp = DriftOCP(settings=settings)
+    x0, x_ref, u_ref = scenarios((20.0,))
+    solver, ipopt = ADMMiLQR(ocp), IpoptSolver(ocp)
+    warm, x = None, x0
+    for _ in range(4):
+        ours = solver.solve(x, x_ref, u_ref, warm_start=warm)
+        ref = ipopt.solve(x, x_ref, u_ref)
+        assert ours.statuses() == [SolverStatus.CONVERGED]
+        # Nonconvex: IPOPT (warm-started from its own last solution) stops in local minima
+        # 50-80 % above ours here; ours is never worse.
+        assert float(ours.cost) <= float(ref.cost) * (1 + 1e-6)
+        assert ((ours.u[..., 0] + 0.30).abs() < 1e-9).any()      # on the bound
+        warm = ours.warm_start.shifted()
+        x = ocp.dynamics.step(belief(x), ours.u[:, 0])[:, :3]
+    assert int(ours.iterations) <= 5     # the warm active set: few ADMM iterations
+
+
+def test_the_paper_split_takes_any_qpsolvers_solver_by_name():
+    x0, x_ref, u_ref = scenarios((20.0, 30.0))
+    ocp = DriftOCP(settings=OCPSettings(u_min=(-0.6, -6000.0), u_max=(0.6, 2600.0)))
+    prox = ADMMiLQR(ocp, ADMMSettings(split="paper")).solve(x0, x_ref, u_ref)
+    quad = ADMMiLQR(ocp, ADMMSettings(split="paper", qp_solver="quadprog")).solve(
+        x0, x_ref, u_ref)
+    torch.testing.assert_close(quad.u, prox.u, rtol=1e-7, atol=1e-6)
+    with pytest.raises(ParameterError, match="not available"):
+        ADMMiLQR(ocp, ADMMSettings(split="paper", qp_solver="no-such-solver")).solve(
+            x0, x_ref, u_ref)
+    with pytest.raises(ParameterError, match="split"):
+        ADMMSettings(split="fast")
+    with pytest.raises(ParameterError, match="rho_update_every"):
+        ADMMSettings(rho_update_every=0)
 
 
 def test_admm_ilqr_keeps_the_drift_from_the_protocol_start():
@@ -165,6 +217,17 @@ def test_admm_ilqr_matches_ipopt_with_per_stage_references():
     assert (ours.x[0, -1, 0] - constant.x[0, -1, 0]) > 2.0   # it speeds up for the 40 m arc
     with pytest.raises(ShapeError, match="x_ref"):
         ADMMiLQR(ocp).solve(x0, x_ref[:, :5], u_ref)
+
+
+def AnalyticGP(B):
+    """A GP posterior fit on synthetic plant data (one per scenario)."""
+    from torchdrift.gp import GPTrainer, TrainerSettings
+    from torchdrift.sim.synthetic import lqr_lap
+
+    lap = lqr_lap(torch.linspace(20.0, 40.0, B), steps=60, seed=3)
+    trainer = GPTrainer(B, TrainerSettings(capacity=15, iterations=20, restarts=0))
+    trainer.update(lap.x, lap.u, lap.x_next, lap.valid)
+    return trainer.posterior()
 
 
 class AnalyticResidual:
@@ -200,14 +263,42 @@ def test_admm_ilqr_matches_ipopt_with_a_residual_model():
     assert (ours.x[:, -1, 3:] > 0).all()  # the variance grows along the horizon
 
 
-def test_batch_equals_stacked_single_solves():
+class CountingDynamics(BeliefDynamics):
+    """Belief dynamics that record the batch sizes their Jacobians are taken at."""
+
+    def __init__(self, sizes, **kwargs):
+        super().__init__(**kwargs)
+        self.sizes = sizes
+
+    def linearize(self, xbar, u):
+        self.sizes.append(xbar.shape[0])
+        return super().linearize(xbar, u)
+
+    def select(self, index):
+        sub = super().select(index)
+        return CountingDynamics(self.sizes, nominal=sub.nominal, residual=sub.residual)
+
+
+@pytest.mark.parametrize("residual", [None, AnalyticGP])
+def test_batch_equals_stacked_single_solves_and_converged_scenarios_leave(residual):
+    # A force bound that binds for the 20 m scenario only: the others are solved by the
+    # first w-step and leave the batch while the 20 m one refines its active set.
     x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0))
-    solver = ADMMiLQR(DriftOCP(), TIGHT)
+    ocp_settings = OCPSettings(u_min=(-0.6, -6000.0), u_max=(0.6, 3100.0))
+    gp = None if residual is None else residual(3)
+    sizes = []
+    solver = ADMMiLQR(DriftOCP(CountingDynamics(sizes, residual=gp), ocp_settings))
     batched = solver.solve(x0, x_ref, u_ref)
+    assert ((batched.u[0, :, 1] - 3100.0).abs() < 1e-9).any()        # binds for 20 m
+    assert (batched.u[1:, :, 1] < 3100.0 - 1.0).all()                # not for the others
+    assert batched.ilqr_iterations[0] > batched.ilqr_iterations[1:].max()
+    assert 1 in sizes and max(sizes) == 3            # the last iterations ran on one
     for b in range(3):
-        single = ADMMiLQR(DriftOCP(), TIGHT).solve(
+        sub = None if gp is None else gp.select(torch.tensor([b]))
+        single = ADMMiLQR(DriftOCP(BeliefDynamics(residual=sub), ocp_settings)).solve(
             x0[b:b + 1], x_ref[b:b + 1], u_ref[b:b + 1])
-        torch.testing.assert_close(batched.u[b], single.u[0], rtol=1e-8, atol=1e-6)
+        torch.testing.assert_close(batched.u[b], single.u[0], rtol=0, atol=1e-10)
+        assert int(batched.iterations[b]) == int(single.iterations[0])
 
 
 def test_bad_initial_states_raise_clear_errors():
@@ -248,7 +339,8 @@ def test_mpc_warm_starts_and_swaps_residual():
     first = mpc.step(x0, x_ref, u_ref)
     x1 = mpc.solver.ocp.dynamics.step(first.x[:, 0], first.u[:, 0])[:, :3]
     second = mpc.step(x1, x_ref, u_ref)
-    assert second.iterations < first.iterations  # the shifted warm start helps
+    # the shifted warm start helps
+    assert second.ilqr_iterations.sum() < first.ilqr_iterations.sum()
     mpc.set_residual(AnalyticResidual(torch.tensor([1.0, 1.0])))
     third = mpc.step(x1, x_ref, u_ref)
     assert isinstance(mpc.residual, AnalyticResidual)

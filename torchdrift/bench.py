@@ -62,10 +62,10 @@ def admm_sequence(ocp, seq, settings):
         t0 = time.perf_counter()
         res = solver.solve(x0, x_ref, u_ref, warm_start=warm)
         times.append(time.perf_counter() - t0)
-        warm = solver.last_warm_start.shifted()
+        warm = res.warm_start.shifted()
         costs.append(_true_cost(ocp, x0, res.u, x_ref, u_ref))
         us.append(res.u)
-        iters.append(res.iterations)
+        iters.append(int(res.iterations.max()))
     return times, torch.cat(costs), us, iters
 
 

@@ -31,3 +31,7 @@ class CheckpointError(TorchDriftError):
 
 class DataError(TorchDriftError, ValueError):
     """Logged data is malformed, non-finite or of the wrong layout."""
+
+
+class SolverError(TorchDriftError, RuntimeError):
+    """A numerical solver (e.g. a pluggable QP solver) returned no solution."""

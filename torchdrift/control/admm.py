@@ -3,35 +3,59 @@
 With the consensus copy ``w`` of the controls, scaled controls ``(.)/s`` and the
 scaled dual ``y = lambda / rho``, each iteration does
 
-    w-step  (eq. 32)  iLQR on  L + rho/2 ||(w - u)/s + y||^2         (dynamics only)
-    u-step  (eq. 33)  min sum ||u_{i+1} - u_i||^2_P + rho/2 ||(w - u)/s + y||^2  s.t. box
+    w-step  (eq. 32)  iLQR on  J_w(w) + rho/2 ||(w - u)/s + y||^2         (dynamics)
+    u-step  (eq. 33)  min J_u(u) + rho/2 ||(w - u)/s + y||^2  s.t. box
     y-step  (eq. 31)  y += (w - u)/s
 
-and stops when the primal residual ``||(w - u)/s||_inf`` and the dual residual
+Two splits of the cost (``ADMMSettings.split``):
+
+* ``"exact"`` (default): the w-step carries the whole cost, the smoothing term included
+  (exactly, through the input-augmented Riccati recursion of :mod:`~torchdrift.control.ilqr`),
+  so the u-step is the box projection ``u = clamp(w + s y)`` and ADMM only reconciles the
+  box. The first w-step runs without the penalty; a scenario whose solution lies inside
+  the box is solved then (its KKT conditions hold with zero multipliers) and leaves the
+  batch before any ADMM iteration. Scenarios whose warm start carries non-zero duals
+  (a bound was active at the previous step) go straight to ADMM with those duals.
+* ``"paper"``: the smoothing term only in the u-step, a box-constrained QP
+  (:class:`~torchdrift.control.qp.SmoothingQP`, ProxSuite by default).
+
+Polishing (as OSQP does for QPs, Stellato et al. 2020): the active set that the duals
+indicate (``y < 0``: on the lower bound, ``y > 0``: on the upper one) is held and the OCP
+solved over the other inputs by iLQR; the result is accepted when it satisfies the KKT
+conditions (inside the box, the cost gradient at the held inputs pointing out of the
+box) and is then exact. The first w-step is such a polish with the warm start's active
+set (empty without active duals: the unconstrained problem), and ADMM polishes every
+``polish_every`` iterations when its active set changed, so a binding box costs a few ADMM
+iterations to find the active set, not the many that the consensus needs to reach it.
+
+ADMM stops when the primal residual ``||(w - u)/s||_inf`` and the dual residual
 ``rho ||(u - u_prev)/s||_inf`` fall below their tolerances. ``rho`` adapts per scenario
 by residual balancing (Boyd et al. 2011, Sec. 3.4.1): every ``rho_update_every``
 iterations it doubles when the primal residual exceeds ``rho_balance`` times the dual
-one and halves in the opposite case (the scaled dual ``y`` is rescaled to match). On the
-drift OCP a too small ``rho`` lets ADMM cycle (the problem is nonconvex through the
-dynamics and the GP), a too large one slows it; no single value served every problem.
+one and halves in the opposite case (the scaled dual ``y`` is rescaled to match).
 Over-relaxation (``relaxation``) speeds the consensus up. The returned controls are the
 cheaper of the ``u`` iterate and the clamped ``w`` iterate (both inside the box), the
-returned beliefs their rollout.
+returned beliefs their rollout. Scenarios that converged leave the batch (when the
+dynamics can ``select`` scenarios), so a batch costs what its unfinished scenarios cost.
+Warm starts carry the shifted controls, trajectory, feedback gains, duals and ``rho``.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 
 from torchdrift._checks import require_last_dim, require_positive
-from torchdrift.control.ilqr import ILQR, ILQRSettings, QuadraticCost
+from torchdrift.control.ilqr import ILQR, ILQRSettings, augment, closed_loop_rollout, riccati
 from torchdrift.control.ocp import DriftOCP, stage_references
 from torchdrift.control.qp import SmoothingQP
-from torchdrift.control.result import SolverResult, SolverStatus
-from torchdrift.errors import StateError
+from torchdrift.control.result import Profile, SolverResult, SolverStatus, WarmStart
+from torchdrift.dynamics.belief import belief
+from torchdrift.errors import ParameterError, StateError
+
+SPLITS = ("exact", "paper")
 
 
 @dataclass(frozen=True)
@@ -39,6 +63,8 @@ class ADMMSettings:
     """ADMM-iLQR settings.
 
     Attributes:
+        split: ``"exact"`` (smoothing in the w-step, box projection as u-step) or
+            ``"paper"`` (smoothing only in the u-step QP), see the module docstring.
         rho: Initial penalty on the scaled consensus ``(w - u)/s``.
         adaptive_rho: Residual balancing of ``rho`` per scenario.
         rho_balance: Residual ratio that triggers a ``rho`` change.
@@ -48,10 +74,16 @@ class ADMMSettings:
             the u- and y-steps use ``alpha w + (1 - alpha) u_prev`` instead of ``w``.
         max_iterations: ADMM iteration limit.
         ilqr_iterations: iLQR iterations per w-step (an inexact, warm-started w-step).
+        first_iterations: iLQR iterations of the first, penalty-free w-step (split
+            ``"exact"``).
         eps_primal, eps_dual: Residual tolerances (scaled controls, inf-norm).
+        polish_every: ADMM iterations between polishing attempts (see the module docstring).
+        qp_solver: u-step QP solver of the paper split: ``"proxsuite"`` or any solver
+            name ``qpsolvers`` knows.
         ilqr: Settings of the inner iLQR.
     """
 
+    split: str = "exact"
     rho: float = 30.0
     adaptive_rho: bool = True
     rho_balance: float = 5.0
@@ -61,34 +93,29 @@ class ADMMSettings:
     relaxation: float = 1.8
     max_iterations: int = 200
     ilqr_iterations: int = 2
+    first_iterations: int = 50
     eps_primal: float = 1e-5
     eps_dual: float = 1e-5
+    polish_every: int = 3
+    qp_solver: str = "proxsuite"
     ilqr: ILQRSettings = field(default_factory=ILQRSettings)
 
     def __post_init__(self):
-        for name in ("rho", "eps_primal", "eps_dual"):
+        if self.split not in SPLITS:
+            raise ParameterError(f"ADMMSettings.split must be one of {SPLITS}, "
+                                 f"got {self.split!r}")
+        for name in ("rho", "rho_balance", "rho_min", "rho_max", "eps_primal", "eps_dual"):
             require_positive(f"ADMMSettings.{name}", getattr(self, name))
-
-
-@dataclass
-class WarmStart:
-    """ADMM state to restart from.
-
-    Attributes:
-        x: ``[B, N+1, 6]`` predicted beliefs of ``u`` (the trajectory the guess tracks).
-        u, w: ``[B, N, 2]`` controls and their consensus copy (physical units).
-        y: ``[B, N, 2]`` scaled duals.
-    """
-
-    x: torch.Tensor
-    u: torch.Tensor
-    w: torch.Tensor
-    y: torch.Tensor
-
-    def shifted(self) -> WarmStart:
-        """Shift by one step, repeating the last (the MPC warm start of the paper)."""
-        sh = lambda t: torch.cat((t[:, 1:], t[:, -1:]), dim=1)  # noqa: E731
-        return WarmStart(sh(self.x), sh(self.u), sh(self.w), sh(self.y))
+        for name in ("rho_update_every", "max_iterations", "ilqr_iterations",
+                     "first_iterations", "polish_every"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+                raise ParameterError(f"ADMMSettings.{name} must be an int >= 1, got {value!r}")
+        if not self.rho_min <= self.rho_max:
+            raise ParameterError("ADMMSettings needs rho_min <= rho_max")
+        if not 1.0 <= self.relaxation < 2.0:
+            raise ParameterError(f"ADMMSettings.relaxation must be in [1, 2), "
+                                 f"got {self.relaxation!r}")
 
 
 class ADMMiLQR:
@@ -98,6 +125,7 @@ class ADMMiLQR:
         >>> solver = ADMMiLQR(DriftOCP(), ADMMSettings())
         >>> res = solver.solve(x0, x_ref, u_ref)           # [B,3], [B,3], [B,2]
         >>> res.u[:, 0]                                    # first controls [B, 2]
+        >>> nxt = solver.solve(x1, x_ref, u_ref, warm_start=res.warm_start.shifted())
     """
 
     def __init__(self, ocp: DriftOCP | None = None, settings: ADMMSettings | None = None):
@@ -105,45 +133,46 @@ class ADMMiLQR:
         self.settings = settings or ADMMSettings()
         self.ilqr = ILQR(self.ocp.dynamics, self.settings.ilqr)
         self._qp: SmoothingQP | None = None
-        self.last_warm_start: WarmStart | None = None
 
     def _smoothing_qp(self, w: dict[str, torch.Tensor]) -> SmoothingQP:
         if self._qp is None:
             s = w["scale"]
             self._qp = SmoothingQP(self.ocp.horizon, w["P"] * s**2, w["u_min"] / s,
-                                   w["u_max"] / s)
+                                   w["u_max"] / s, solver=self.settings.qp_solver)
         return self._qp
 
-    def _stabilized_guess(self, xbar0, warm: WarmStart, cost, x_ref, u_ref):
-        """Initial w: the warm-start trajectory tracked in closed loop by LQR gains.
+    def _cold_start(self, cost, x_ref, u_ref) -> WarmStart:
+        """The references with the LQR gains of the OCP linearized along them.
 
-        The drift equilibrium is a saddle, so an open-loop rollout of the warm start from a
-        new ``x0`` can leave the drift; the time-varying LQR gains of the OCP linearized at
-        the references (``x_ref [B, N+1, 3]``, ``u_ref [B, N, 2]``) keep the rollout near
-        the warm-start beliefs ``warm.x``.
+        The drift equilibrium is a saddle: an open-loop rollout of ``u_ref`` from a new
+        ``x0`` can leave the drift; the gains keep the initial guess near the references.
         """
-        w_warm, x_warm = warm.w, warm.x
-        N = w_warm.shape[1]
-        xbar_ref = torch.cat((x_ref, torch.zeros_like(x_ref)), -1)
-        A, Bm = self.ocp.dynamics.linearize(xbar_ref[:, :-1], u_ref)
-        mu = xbar0.new_full((xbar0.shape[0],), self.settings.ilqr.mu_init)
-        _, K, _, _, _ = self.ilqr.backward(A, Bm, cost, xbar_ref, u_ref, mu)
-        xs, us = [xbar0], []
-        for i in range(N):
-            ui = w_warm[:, i] + (K[:, i] @ (xs[-1] - x_warm[:, i]).unsqueeze(-1)).squeeze(-1)
-            us.append(self.ocp.clamp(ui))
-            xs.append(self.ocp.dynamics.step(xs[-1], us[-1]))
-        return torch.stack(us, 1)
+        xbar_ref, u0 = belief(x_ref), self.ocp.clamp(u_ref)
+        A, Bm = self.ocp.dynamics.linearize(xbar_ref[:, :-1], u0)
+        mu = xbar_ref.new_full((xbar_ref.shape[0],), self.settings.ilqr.mu_init)
+        K = riccati(augment(A, Bm), *cost.expansion(xbar_ref, u0), mu)[1]
+        return WarmStart(xbar_ref, u0, torch.zeros_like(u0), K)
 
-    def _balance(self, rho, y, r_prim, r_dual, frozen):
+    def _balance(self, rho, y, r_prim, r_dual):
         """Residual balancing: ``rho`` x2 or /2 per scenario, ``y`` rescaled by 1/factor."""
         st = self.settings
         factor = torch.ones_like(rho)
         factor = torch.where(r_prim > st.rho_balance * r_dual, 2.0 * factor, factor)
         factor = torch.where(r_dual > st.rho_balance * r_prim, 0.5 * factor, factor)
-        factor = torch.where(frozen, torch.ones_like(factor), factor)
         new_rho = (rho * factor).clamp(st.rho_min, st.rho_max)
         return new_rho, y * (rho / new_rho)[:, None, None]
+
+    def _validate(self, x0, x_ref, u_ref, sigma0):
+        for name, t, n in (("x0", x0, 3), ("x_ref", x_ref, 3), ("u_ref", u_ref, 2)):
+            require_last_dim(name, t, n)
+            if not torch.isfinite(t).all():
+                raise StateError(f"{name} contains NaN or infinite entries")
+        if x0.ndim != 2:
+            raise StateError(f"x0 must be [B, 3], got {list(x0.shape)}")
+        if (x0[:, 0] <= 0).any():
+            raise StateError("x0: speed V must be > 0 m/s")
+        if sigma0 is not None and (sigma0.shape != x0.shape or (sigma0 < 0).any()):
+            raise StateError("sigma0 must be a [B, 3] non-negative variance like x0")
 
     def solve(self, x0: torch.Tensor, x_ref: torch.Tensor, u_ref: torch.Tensor,
               warm_start: WarmStart | None = None,
@@ -155,8 +184,8 @@ class ADMMiLQR:
             x_ref: ``[B, 3]`` state reference (the drift equilibrium), or ``[B, N+1, 3]``
                 per stage.
             u_ref: ``[B, 2]`` input reference, or ``[B, N, 2]`` per stage.
-            warm_start: Previous :class:`WarmStart` (e.g. ``self.last_warm_start.shifted()``);
-                by default ``u_ref`` over the horizon.
+            warm_start: A previous result's ``warm_start`` (shifted, for an MPC); by
+                default ``u_ref`` over the horizon with LQR gains.
             sigma0: Optional ``[B, 3]`` initial variance (zeros by default).
 
         Returns:
@@ -169,88 +198,185 @@ class ADMMiLQR:
             StateError: Non-finite ``x0``/references or a non-positive speed.
         """
         t0 = time.perf_counter()
-        for name, t, n in (("x0", x0, 3), ("x_ref", x_ref, 3), ("u_ref", u_ref, 2)):
-            require_last_dim(name, t, n)
-            if not torch.isfinite(t).all():
-                raise StateError(f"{name} contains NaN or infinite entries")
-        if (x0[:, 0] <= 0).any():
-            raise StateError("x0: speed V must be > 0 m/s")
-        ocp, st = self.ocp, self.settings
-        N, B = ocp.horizon, x0.shape[0]
+        self._validate(x0, x_ref, u_ref, sigma0)
+        ocp, st, prof = self.ocp, self.settings, Profile()
+        N, B, dev = ocp.horizon, x0.shape[0], x0.device
+        exact = st.split == "exact"
         x_ref, u_ref = stage_references(x_ref, u_ref, N)
-        wts = ocp.weights(x0)
-        s = wts["scale"]
-        xbar0 = torch.cat((x0, x0.new_zeros(B, 3) if sigma0 is None else sigma0), -1)
-        zeros3 = x0.new_zeros(3)
-        cost = QuadraticCost(
-            Q=torch.cat((wts["Q"], zeros3)), q=torch.cat((zeros3, wts["Q"])),
-            Qf=torch.cat((wts["Qf"], zeros3)), qf=torch.cat((zeros3, wts["Qf"])),
-            x_target=torch.cat((x_ref, torch.zeros_like(x_ref)), -1), R=wts["R"],
-            u_target=u_ref)
-        if warm_start is None:
-            u0 = ocp.clamp(u_ref)
-            warm_start = WarmStart(cost.x_target, u0, u0.clone(), torch.zeros_like(u0))
-        w = self._stabilized_guess(xbar0, warm_start, cost, x_ref, u_ref)
-        # Start the consensus at the stabilized guess: a u far from w (e.g. the open-loop
-        # warm start from a new x0) anchors w through rho to a trajectory that loses the drift.
-        u = torch.where(torch.isfinite(w), ocp.clamp(w), ocp.clamp(warm_start.u))
-        y = warm_start.y.clone()
-        qp = self._smoothing_qp(wts)
-        rho = x0.new_full((B,), st.rho)
-        best_u = u.clone()
-        x_w = ocp.rollout(xbar0, w)
-        mu = None
-        converged = torch.zeros(B, dtype=torch.bool)
-        failed = torch.zeros(B, dtype=torch.bool)
-        r_prim = r_dual = x0.new_full((B,), float("inf"))
-        it = 0
-        for it in range(1, st.max_iterations + 1):
-            qp.set_rho(rho)
-            cost.penalty = rho[:, None, None] / (2 * s**2)
-            cost.penalty_target = u - y * s
-            inner, mu = self.ilqr.solve(xbar0, w, cost, max_iterations=st.ilqr_iterations,
-                                        mu=mu, x_init=x_w)
-            # Scenarios that converged or failed stay frozen: a batch equals its single solves.
-            active = (~converged & ~failed)[:, None, None]
-            broke = ~torch.isfinite(inner.u).all(-1).all(-1) | ~torch.isfinite(inner.cost)
-            failed |= broke & active[:, 0, 0]
-            take = active & ~broke[:, None, None]
-            w = torch.where(take, inner.u, w)
-            x_w = torch.where(take, inner.x, x_w)
-            w_hat = st.relaxation * w + (1.0 - st.relaxation) * u
-            u_new = qp.solve(w_hat / s + y) * s
-            ok = torch.isfinite(u_new).all(-1).all(-1)
-            failed |= ~ok & active[:, 0, 0]
-            active = active & ok[:, None, None]
-            u_prev = u
-            u = torch.where(active, u_new, u)
-            y = torch.where(active, y + (w_hat - u) / s, y)
-            r_prim = torch.where(active[:, 0, 0], ((w - u) / s).abs().amax((-1, -2)), r_prim)
-            r_dual = torch.where(active[:, 0, 0],
-                                 rho * ((u - u_prev) / s).abs().amax((-1, -2)), r_dual)
-            best_u = torch.where(active, u, best_u)
-            converged |= (r_prim < st.eps_primal) & (r_dual < st.eps_dual) & ~failed
-            if st.adaptive_rho and it % st.rho_update_every == 0:
-                rho, y = self._balance(rho, y, r_prim, r_dual, converged | failed)
-            if bool((converged | failed).all()):
+        s = ocp.weights(x0)["scale"]
+        xbar0 = belief(x0, sigma0)
+        cost = ocp.quadratic_cost(x_ref, u_ref, smoothing=exact)
+        with prof("guess"):
+            warm = self._cold_start(cost, x_ref, u_ref) if warm_start is None else warm_start
+            x_w, w = closed_loop_rollout(ocp.dynamics.step, xbar0, warm.x, warm.u, warm.u,
+                                         warm.K, clamp=ocp.clamp)
+        # A model that breaks down along the guess: fall back to the open-loop warm start.
+        w = torch.where(torch.isfinite(w), w, ocp.clamp(warm.u))
+        u = w.clone()
+        y = warm.y.clone()
+        rho = x0.new_full((B,), st.rho) if warm.rho is None else warm.rho.clone()
+        mu = x0.new_full((B,), st.ilqr.mu_init) if warm.mu is None else warm.mu.clone()
+        K = warm.K.clone()
+        done = torch.zeros(B, dtype=torch.bool, device=dev)
+        failed = torch.zeros_like(done)
+        iterations = torch.zeros(B, dtype=torch.long, device=dev)
+        ilqr_iterations = torch.zeros_like(iterations)
+        r_prim = x0.new_zeros(B)
+        r_dual = x0.new_zeros(B)
+        batch = _Batch(ocp.dynamics, B)
+
+        polish_cost = cost if exact else ocp.quadratic_cost(x_ref, u_ref)
+        tried = torch.zeros_like(y, dtype=torch.int8)     # active set of the last polish
+        self._polish(torch.arange(B, device=dev), xbar0, polish_cost, w, x_w, u, y, mu, K,
+                     done, tried, ilqr_iterations, prof)
+        qp = None if exact else self._smoothing_qp(ocp.weights(x0))
+        for _ in range(st.max_iterations):
+            active = ~(done | failed)
+            if not bool(active.any()):
                 break
-        # Return the cheaper feasible candidate: the QP iterate u, or the clamped iLQR
-        # iterate w (dynamically consistent by construction; the two agree at convergence).
-        u = ocp.clamp(best_u)
-        x = ocp.rollout(xbar0, u)
-        J = ocp.cost(x, u, x_ref, u_ref)
-        w_c = ocp.clamp(w)
-        x_w = ocp.rollout(xbar0, w_c)   # w's own rollout unless the clamp moved it
-        J_w = ocp.cost(x_w, w_c, x_ref, u_ref)
-        take_w = (J_w < J) & ~failed
-        u = torch.where(take_w[:, None, None], w_c, u)
-        x = torch.where(take_w[:, None, None], x_w, x)
-        J = torch.where(take_w, J_w, J)
-        status = torch.full((B,), int(SolverStatus.MAX_ITERATIONS), dtype=torch.long)
-        status[converged] = int(SolverStatus.CONVERGED)
+            idx = active.nonzero().squeeze(1)
+            dyn = batch.dynamics(idx)
+            idx = batch.index                  # all scenarios where dyn cannot select
+            keep = active[idx]
+            us, ys, ws, rhos = u[idx], y[idx], w[idx], rho[idx]
+            pen = replace(cost.select(idx), penalty=rhos[:, None, None] / (2 * s**2),
+                          penalty_target=us - ys * s)
+            inner = self.ilqr.solve(xbar0[idx], ws, pen, max_iterations=st.ilqr_iterations,
+                                    mu=mu[idx], x_init=x_w[idx], dynamics=dyn, profile=prof)
+            broke = ~torch.isfinite(inner.u).all(-1).all(-1) | ~torch.isfinite(inner.cost)
+            ws = torch.where(broke[:, None, None], ws, inner.u)
+            w_hat = st.relaxation * ws + (1.0 - st.relaxation) * us
+            with prof("qp"):
+                if exact:
+                    u_new = ocp.clamp(w_hat + ys * s)
+                else:
+                    u_new = qp.solve(w_hat / s + ys, rhos, idx) * s
+            ok = torch.isfinite(u_new).all(-1).all(-1) & ~broke
+            take = (keep & ok)[:, None, None]
+            u_next = torch.where(take, u_new, us)
+            y_next = torch.where(take, ys + (w_hat - u_next) / s, ys)
+            rp = ((ws - u_next) / s).abs().amax((-1, -2))
+            rd = rhos * ((u_next - us) / s).abs().amax((-1, -2))
+            conv = (rp < st.eps_primal) & (rd < st.eps_dual)
+            iterations[idx] += keep.long()
+            ilqr_iterations[idx] += torch.where(keep, inner.iterations, 0)
+            new_rho, y_next = rhos, y_next
+            if st.adaptive_rho:
+                update = keep & ~conv & (iterations[idx] % st.rho_update_every == 0)
+                bal_rho, bal_y = self._balance(rhos, y_next, rp, rd)
+                new_rho = torch.where(update, bal_rho, rhos)
+                y_next = torch.where(update[:, None, None], bal_y, y_next)
+            k3 = keep[:, None, None]
+            w[idx] = torch.where(k3, ws, w[idx])
+            x_w[idx] = torch.where(k3 & ~broke[:, None, None], inner.x, x_w[idx])
+            u[idx], y[idx], rho[idx] = u_next, y_next, new_rho
+            mu[idx] = torch.where(keep, inner.warm_start.mu, mu[idx])
+            K[idx] = torch.where(k3[..., None], inner.warm_start.K, K[idx])
+            r_prim[idx] = torch.where(keep, rp, r_prim[idx])
+            r_dual[idx] = torch.where(keep, rd, r_dual[idx])
+            failed[idx] |= keep & ~ok
+            done[idx] |= keep & conv & ok
+            todo = ~(done | failed) & (iterations % st.polish_every == 0) & (
+                iterations > 0) & (torch.sign(y).to(torch.int8) != tried).any(-1).any(-1)
+            if bool(todo.any()):
+                self._polish(todo.nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u, y, mu,
+                             K, done, tried, ilqr_iterations, prof)
+
+        with prof("rollout"):
+            x, u, J = self._cheaper(xbar0, u, w, x_w, done & (u == w).all(-1).all(-1),
+                                    x_ref, u_ref)
+        status = torch.full((B,), int(SolverStatus.MAX_ITERATIONS), dtype=torch.long,
+                            device=dev)
+        status[done] = int(SolverStatus.CONVERGED)
         status[failed] = int(SolverStatus.FAILED)
-        self.last_warm_start = WarmStart(x, u.clone(), w, torch.where(failed[:, None, None],
-                                                                      torch.zeros_like(y), y))
-        return SolverResult(x=x, u=u, cost=J, status=status, iterations=it,
+        y = torch.where(failed[:, None, None], torch.zeros_like(y), y)
+        return SolverResult(x=x, u=u, cost=J, status=status, iterations=iterations,
                             primal_residual=r_prim, dual_residual=r_dual,
-                            solve_time=time.perf_counter() - t0)
+                            solve_time=time.perf_counter() - t0,
+                            warm_start=WarmStart(x, u, y, K, rho, mu), profile=prof,
+                            ilqr_iterations=ilqr_iterations)
+
+    def _polish(self, idx, xbar0, cost, w, x_w, u, y, mu, K, done, tried, ilqr_iterations,
+                prof, refinements: int = 3) -> None:
+        """Solve the scenarios ``idx`` with the active set of ``y`` held; updates in place.
+
+        Accepted (``done``) where the iLQR converged inside the box with the cost gradient
+        at the held inputs pointing out of the box; there ``w = u`` is the solution. A
+        rejected set is refined (held inputs whose gradient points into the box are freed,
+        free inputs outside the box are held at the bound) up to ``refinements`` times.
+        The others keep the polished ``w`` when it is finite (a better ADMM iterate).
+        """
+        ocp, st = self.ocp, self.settings
+        wts = ocp.weights(w)
+        lo, hi = wts["u_min"], wts["u_max"]
+        lower, upper = y[idx] < 0, y[idx] > 0
+        tried[idx] = torch.sign(y[idx]).to(torch.int8)
+        for _ in range(refinements):
+            dyn = ocp.dynamics.select(idx) if len(idx) < len(w) else ocp.dynamics
+            if dyn is None:
+                return
+            start = ocp.clamp(torch.where(lower, lo, torch.where(upper, hi, w[idx])))
+            res = self.ilqr.solve(xbar0[idx], start, cost.select(idx), mu=mu[idx],
+                                  max_iterations=st.first_iterations, dynamics=dyn,
+                                  profile=prof, free=~(lower | upper))
+            ilqr_iterations[idx] += res.iterations
+            g, up = res.gradient, res.u
+            wrong = (lower & (g < -1e-8)) | (upper & (g > 1e-8))
+            below, above = ~lower & (up < lo), ~upper & (up > hi)
+            finite = torch.isfinite(res.cost)
+            kkt = finite & (res.status == int(SolverStatus.CONVERGED)) & ~(
+                wrong | below | above).any(-1).any(-1)
+            f3 = finite[:, None, None]
+            w[idx] = torch.where(f3, up, w[idx])
+            x_w[idx] = torch.where(f3, res.x, x_w[idx])
+            u[idx] = torch.where(kkt[:, None, None], up, u[idx])
+            mu[idx] = torch.where(finite, res.warm_start.mu, mu[idx])
+            K[idx] = torch.where(f3[..., None], res.warm_start.K, K[idx])
+            done[idx] |= kkt
+            retry = finite & ~kkt & (wrong | below | above).any(-1).any(-1)
+            if not bool(retry.any()):
+                return
+            idx = idx[retry]
+            lower = ((lower & ~wrong) | below)[retry]
+            upper = ((upper & ~wrong) | above)[retry]
+
+    def _cheaper(self, xbar0, u, w, x_w, exact_w, x_ref, u_ref):
+        """Per scenario the cheaper feasible candidate of ``u`` and ``clamp(w)``, rolled out.
+
+        ``exact_w [B]``: scenarios whose ``w`` is feasible with its rollout ``x_w`` (solved by
+        the first w-step); when that is every scenario, no rollout is needed.
+        """
+        ocp = self.ocp
+        if bool(exact_w.all()):
+            return x_w, w, ocp.cost(x_w, w, x_ref, u_ref)
+        cand = torch.stack((ocp.clamp(u), ocp.clamp(w)), 1)                   # [B, 2, N, 2]
+        xs = ocp.rollout(xbar0[:, None].expand(-1, 2, -1), cand)
+        refs = stage_references(x_ref, u_ref, ocp.horizon)
+        Js = ocp.quadratic_cost(*refs).total(xs, cand)                        # [B, 2]
+        pick = (Js[:, 1] < Js[:, 0]).long()
+        rows = torch.arange(len(pick), device=pick.device)
+        return xs[rows, pick], cand[rows, pick], Js[rows, pick]
+
+
+class _Batch:
+    """The dynamics of the scenarios still being solved (converged ones leave the batch).
+
+    Re-selects only when the set changes; where the dynamics cannot select scenarios the
+    whole batch stays (``index`` is then every scenario and the caller freezes the rest).
+    """
+
+    def __init__(self, dynamics, size: int):
+        self.full, self.size = dynamics, size
+        self.index: torch.Tensor | None = None
+        self._dyn = dynamics
+
+    def dynamics(self, index: torch.Tensor):
+        """The dynamics of ``index`` (afterwards ``self.index`` says which scenarios)."""
+        if self.index is not None and torch.equal(self.index, index):
+            return self._dyn
+        select = getattr(self.full, "select", None)
+        sub = None if len(index) == self.size or select is None else select(index)
+        if sub is None:
+            index, sub = torch.arange(self.size, device=index.device), self.full
+        self.index, self._dyn = index, sub
+        return sub

@@ -1,46 +1,54 @@
-"""Batched iterative LQR (Tassa, Erez & Todorov 2012; paper Sec. II-B, eqs. 8-12).
+"""Batched iterative LQR with an input-rate cost (Tassa, Erez & Todorov 2012; paper Sec. II-B).
 
 Solves, for ``B`` independent scenarios at once,
 
-    min_u  sum_{i<N} l(x_i, u_i) + l_f(x_N),   x_{i+1} = f(x_i, u_i),
+    min_u  sum_{i<N} l_i(x_i, u_i) + sum_{0<i<N} ||u_i - u_{i-1}||^2_P + l_f(x_N),
+    x_{i+1} = f(x_i, u_i),
 
-with the diagonal quadratic cost of :class:`QuadraticCost`. Backward pass with the
-full Q-function expansions (the paper abbreviates them)::
+with the diagonal quadratic cost of :class:`QuadraticCost`. The smoothing term couples
+consecutive inputs; it is carried exactly by the input-augmented state
+``z_i = [x_i; p_i]``, ``p_i = u_{i-1}`` (``z_{i+1} = [f(x_i, u_i); u_i]``), so the Riccati
+recursion runs on ``n + m`` states. Backward pass with the full Q-function expansions,
+taken jointly over ``zeta = [z; u]`` with ``F = [F_z F_u]``::
 
-    Q_x  = l_x  + A^T V_x          Q_u  = l_u  + B^T V_x
-    Q_xx = l_xx + A^T V_xx A       Q_ux = B^T V_xx A      Q_uu = l_uu + B^T V_xx B
-    k = -(Q_uu + mu I)^-1 Q_u      K = -(Q_uu + mu I)^-1 Q_ux
-    V_x  = Q_x  + K^T Q_uu k + K^T Q_u + Q_ux^T k
-    V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K
+    Q_zeta = l_zeta + F^T V_z     Q_zetazeta = l_zetazeta + F^T V_zz F
+    [k K] = -(Q_uu + mu I)^-1 [Q_u Q_uz]
+    V_z  = Q_z  + K^T Q_uu k + K^T Q_u + Q_uz^T k
+    V_zz = Q_zz + K^T Q_uu K + K^T Q_uz + Q_uz^T K
 
 (second-order dynamics terms dropped, as in iLQR), Levenberg-Marquardt ``mu`` per
 scenario, and a backtracking line search whose candidate step sizes are rolled out in
 parallel (an extra batch dimension). Jacobians of ``f`` come from the dynamics'
-``linearize`` (autograd) for the whole horizon in one call.
+``linearize`` for the whole horizon in one call. Scenarios that converged leave the batch
+when the dynamics can ``select`` scenarios (else they are frozen in place).
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 
-from torchdrift.control.result import SolverResult, SolverStatus
+from torchdrift._checks import require_positive
+from torchdrift.control.result import Profile, SolverResult, SolverStatus, WarmStart
 from torchdrift.dynamics.integrators import rollout
+from torchdrift.errors import ParameterError
 
 
 @dataclass
 class QuadraticCost:
     """Diagonal quadratic cost with per-stage targets, batch-first.
 
-    ``l_i(x, u) = sum Q (x - x_t,i)^2 + q.x + sum R (u - u_t,i)^2 + sum R_p (u - c_i)^2`` and
+    ``l_i(x, u) = sum Q (x - x_t,i)^2 + q.x + sum R (u - u_t,i)^2 + sum R_p (u - c_i)^2``,
+    ``+ sum P (u_i - u_{i-1})^2`` for ``i >= 1``, and
     ``l_f(x) = sum Q_f (x - x_t,N)^2 + q_f.x``.
 
     Attributes:
         Q, q, Qf, qf: ``[n]`` state weights (quadratic, linear; stage and terminal).
         x_target: ``[B, N+1, n]`` state targets (stage ``N``: the terminal one).
         R: ``[m]`` input weight; ``u_target``: ``[B, N, m]`` input targets.
+        P: Optional ``[m]`` weight on input increments (the smoothing term).
         penalty: Optional ``[m]`` or per-scenario ``[B, 1, m]`` extra input weight toward
             ``penalty_target [B, N, m]`` (the ADMM augmented-Lagrangian term).
     """
@@ -52,6 +60,7 @@ class QuadraticCost:
     x_target: torch.Tensor
     R: torch.Tensor
     u_target: torch.Tensor
+    P: torch.Tensor | None = None
     penalty: torch.Tensor | None = None
     penalty_target: torch.Tensor | None = None
 
@@ -65,21 +74,48 @@ class QuadraticCost:
         stage = (self.Q * dx[..., :-1, :] ** 2 + self.q * x[..., :-1, :]).sum((-1, -2))
         term = (self.Qf * dx[..., -1, :] ** 2 + self.qf * x[..., -1, :]).sum(-1)
         effort = (self.R * (u - self.u_target[e]) ** 2).sum((-1, -2))
+        if self.P is not None:
+            effort = effort + (self.P * u.diff(dim=-2) ** 2).sum((-1, -2))
         if self.penalty is not None:
             pen = self.penalty[e] if self.penalty.ndim == 3 else self.penalty
             effort = effort + (pen * (u - self.penalty_target[e]) ** 2).sum((-1, -2))
         return stage + term + effort
 
-    def derivatives(self, x: torch.Tensor, u: torch.Tensor):
-        """``l_x [B,N,n], l_u [B,N,m], l_uu diag [m or B,N,m]``, terminal ``V_x [B,n]``."""
+    def select(self, index: torch.Tensor) -> QuadraticCost:
+        """The cost of the scenarios ``index``."""
+        pick = lambda t: t[index] if t is not None and t.ndim == 3 else t  # noqa: E731
+        return replace(self, x_target=self.x_target[index], u_target=self.u_target[index],
+                       penalty=pick(self.penalty), penalty_target=pick(self.penalty_target))
+
+    def expansion(self, x: torch.Tensor, u: torch.Tensor):
+        """Derivatives on ``zeta = [x; p; u]`` over the horizon, ``p_i = u_{i-1}``.
+
+        Returns:
+            ``l_zeta [B, N, n+2m]``, ``l_zetazeta [B, N, n+2m, n+2m]`` and the terminal
+            ``V_z [B, n+m]``, ``V_zz [B, n+m, n+m]``.
+        """
+        B, N, m = u.shape
+        n = x.shape[-1]
         lx = 2 * self.Q * (x[:, :-1] - self.x_target[:, :-1]) + self.q
         lu = 2 * self.R * (u - self.u_target)
-        luu = 2 * self.R
+        luu = (2 * self.R).expand(B, N, m)
         if self.penalty is not None:
             lu = lu + 2 * self.penalty * (u - self.penalty_target)
             luu = luu + 2 * self.penalty
-        vx = 2 * self.Qf * (x[:, -1] - self.x_target[:, -1]) + self.qf
-        return lx, lu, luu, vx
+        P = torch.zeros_like(lu) if self.P is None else self.P.expand(B, N, m).clone()
+        P[:, 0] = 0.0                                          # no u_{-1} in the OCP
+        du = torch.cat((torch.zeros_like(u[:, :1]), u.diff(dim=1)), 1)
+        lp = -2 * P * du
+        lj = torch.cat((lx, lp, lu + 2 * P * du), -1)
+        diag = torch.cat((2 * self.Q.expand(B, N, n), 2 * P, luu + 2 * P), -1)
+        ljj = torch.diag_embed(diag)
+        cross = torch.diag_embed(-2 * P)
+        ljj[..., n:n + m, n + m:] = cross
+        ljj[..., n + m:, n:n + m] = cross
+        vx = torch.cat((2 * self.Qf * (x[:, -1] - self.x_target[:, -1]) + self.qf,
+                        u.new_zeros(B, m)), -1)
+        vxx = torch.diag_embed(torch.cat((2 * self.Qf.expand(B, n), u.new_zeros(B, m)), -1))
+        return lj, ljj, vx, vxx
 
 
 @dataclass(frozen=True)
@@ -100,8 +136,115 @@ class ILQRSettings:
     mu_min: float = 1e-9
     mu_max: float = 1e10
     mu_factor: float = 10.0
-    step_sizes: tuple[float, ...] = field(default=(1.0, 0.5, 0.25, 0.1, 0.03, 0.01))
+    step_sizes: tuple[float, ...] = field(default=(1.0, 0.8, 0.6, 0.4, 0.2, 0.05))
     accept_ratio: float = 1e-4
+
+    def __post_init__(self):
+        if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
+            raise ParameterError(f"ILQRSettings.max_iterations must be an int >= 1, "
+                                 f"got {self.max_iterations!r}")
+        for name in ("tol", "mu_init", "mu_min", "mu_max", "mu_factor"):
+            require_positive(f"ILQRSettings.{name}", getattr(self, name))
+        if not self.mu_factor > 1 or not self.mu_min <= self.mu_init <= self.mu_max:
+            raise ParameterError("ILQRSettings needs mu_factor > 1 and mu_min <= mu_init "
+                                 "<= mu_max")
+        if not self.step_sizes or not all(0 < a <= 1 for a in self.step_sizes):
+            raise ParameterError(f"ILQRSettings.step_sizes must be in (0, 1], "
+                                 f"got {self.step_sizes!r}")
+
+
+def augment(A: torch.Tensor, Bm: torch.Tensor) -> torch.Tensor:
+    """``F = [F_z F_u] [B, N, n+m, n+2m]`` of the input-augmented state ``z = [x; u_prev]``."""
+    n, m = Bm.shape[-2:]
+    F = A.new_zeros(*A.shape[:-2], n + m, n + 2 * m)
+    F[..., :n, :n] = A
+    F[..., :n, n + m:] = Bm
+    F[..., n:, n + m:] = torch.eye(m, dtype=A.dtype, device=A.device)
+    return F
+
+
+def riccati(F: torch.Tensor, lj, ljj, vx, vxx, mu: torch.Tensor,
+            free: torch.Tensor | None = None):
+    """The backward pass on the augmented system.
+
+    Args:
+        F: ``[B, N, nz, nz+m]`` augmented Jacobians (:func:`augment`).
+        lj, ljj, vx, vxx: :meth:`QuadraticCost.expansion`.
+        mu: ``[B]`` Levenberg-Marquardt regularization.
+        free: Optional ``[B, N, m]`` 0/1 mask of the inputs that may move; the others are
+            held (their rows of ``k`` and ``K`` are zero): the Newton step of the inputs
+            ``F`` is then ``-(F Q_uu F + (I - F))^-1 F [Q_u Q_uz]``.
+
+    Returns:
+        ``k [B, N, m]``, ``K [B, N, m, nz]``, expected-decrease terms ``dV1, dV2 [B]``,
+        a per-scenario flag of a non-positive-definite ``Q_uu + mu I``, and ``Q_u [B, N, m]``
+        (the cost-to-go gradient with respect to each input).
+    """
+    N, nz, nj = F.shape[1:]
+    m = nj - nz
+    eye = torch.eye(m, dtype=F.dtype, device=F.device)
+    reg = mu[:, None, None] * eye
+    Vx, Vxx = vx.unsqueeze(-1), vxx
+    Fs, Fts = F.unbind(1), F.transpose(-1, -2).unbind(1)
+    ljs, ljjs = lj.unsqueeze(-1).unbind(1), ljj.unbind(1)
+    frees = None if free is None else torch.diag_embed(free).unbind(1)
+    gains, Qus, Quus, infos = [None] * N, [None] * N, [None] * N, [None] * N
+    for i in reversed(range(N)):
+        Qj = ljs[i] + Fts[i] @ Vx                                  # [B, nj, 1]
+        Qjj = ljjs[i] + Fts[i] @ (Vxx @ Fs[i])                     # [B, nj, nj]
+        Qu, Quz, Quu = Qj[:, nz:], Qjj[:, nz:, :nz], Qjj[:, nz:, nz:]
+        H = torch.cat((Qu, Quz), -1)                               # [B, m, 1+nz]
+        if frees is None:
+            L, infos[i] = torch.linalg.cholesky_ex(Quu + reg)
+            G = -torch.cholesky_solve(H, L)                        # [k K]
+        else:
+            Fm = frees[i]
+            L, infos[i] = torch.linalg.cholesky_ex(Fm @ (Quu + reg) @ Fm + eye - Fm)
+            G = -torch.cholesky_solve(Fm @ H, L)
+        # V = Q_z + K^T (Q_uu [k K] + [Q_u Q_uz]) + Q_uz^T [k K]  (full updates)
+        W = G[..., 1:].transpose(-1, -2) @ (Quu @ G + H) + Quz.transpose(-1, -2) @ G
+        Vx = Qj[:, :nz] + W[..., :1]
+        Vxx = Qjj[:, :nz, :nz] + W[..., 1:]
+        Vxx = 0.5 * (Vxx + Vxx.transpose(-1, -2))
+        gains[i], Qus[i], Quus[i] = G, Qu, Quu
+    G = torch.nan_to_num(torch.stack(gains, 1))                    # [B, N, m, 1+nz]
+    k, K = G[..., 0], G[..., 1:]
+    Qu, Quu = torch.stack(Qus, 1)[..., 0], torch.stack(Quus, 1)
+    dV1 = (k * Qu).sum((-1, -2))
+    dV2 = 0.5 * (k * (Quu @ k.unsqueeze(-1)).squeeze(-1)).sum((-1, -2))
+    bad = (torch.stack(infos, 1) > 0).any(1)
+    return k, K, dV1, dV2, bad, Qu
+
+
+def closed_loop_rollout(step, x0: torch.Tensor, x: torch.Tensor, u: torch.Tensor,
+                        u_base: torch.Tensor, K: torch.Tensor, clamp=None):
+    """Roll out ``u_i = u_base_i + K_i [x_i' - x_i; u_{i-1}' - u_{i-1}]`` from ``x0``.
+
+    Args:
+        step: Dynamics ``step(x, u)``.
+        x0: ``[B, *S, n]`` start.
+        x, u: ``[B, N+1, n]``, ``[B, N, m]`` nominal trajectory the gains act around.
+        u_base: ``[B, *S, N, m]`` feed-forward controls.
+        K: ``[B, N, m, n+m]`` gains.
+        clamp: Optional projection of each control (e.g. onto the box).
+
+    Returns:
+        ``x' [B, *S, N+1, n]``, ``u' [B, *S, N, m]``.
+    """
+    extra = (slice(None),) + (None,) * (x0.ndim - 2)
+    xs, us = [x0], []
+    x_ref, u_ref = x[extra].unbind(-2), u[extra].unbind(-2)
+    bases, Ks = u_base.unbind(-2), K[extra].unbind(-3)
+    du = torch.zeros_like(bases[0])
+    for i, base in enumerate(bases):
+        dz = torch.cat((xs[-1] - x_ref[i], du), -1).unsqueeze(-1)
+        ui = base + (Ks[i] @ dz).squeeze(-1)
+        if clamp is not None:
+            ui = clamp(ui)
+        du = ui - u_ref[i]
+        us.append(ui)
+        xs.append(step(xs[-1], ui))
+    return torch.stack(xs, -2), torch.stack(us, -2)
 
 
 class ILQR:
@@ -109,7 +252,8 @@ class ILQR:
 
     Args:
         dynamics: ``step(x [B,*,n], u [B,*,m]) -> [B,*,n]`` and
-            ``linearize(x [B,N,n], u [B,N,m]) -> (A [B,N,n,n], B [B,N,n,m])``.
+            ``linearize(x [B,N,n], u [B,N,m]) -> (A [B,N,n,n], B [B,N,n,m])``; optionally
+            ``select(index)`` (the dynamics of some scenarios, or ``None``).
         settings: :class:`ILQRSettings`.
     """
 
@@ -117,121 +261,115 @@ class ILQR:
         self.dynamics = dynamics
         self.settings = settings or ILQRSettings()
 
-    def backward(self, A, Bm, cost: QuadraticCost, x, u, mu):
-        """Gains ``k [B,N,m]``, ``K [B,N,m,n]``, expected-decrease terms ``[B]`` and a
-        per-scenario flag of a non-positive-definite ``Q_uu``.
+    def backward(self, dynamics, cost: QuadraticCost, x, u, mu, profile: Profile, free=None):
+        """Linearize along ``(x, u)`` and run :func:`riccati`."""
+        with profile("linearize"):
+            A, Bm = dynamics.linearize(x[:, :-1], u)
+        with profile("backward"):
+            return riccati(augment(A, Bm), *cost.expansion(x, u), mu, free)
 
-        Per step the expansions are taken jointly over ``z = [x; u]`` with
-        ``F = [A B]``: ``Q_z = l_z + F^T V_x`` and ``Q_zz = l_zz + F^T V_xx F``.
-        """
-        lx, lu, luu, vx = cost.derivatives(x, u)
-        Bsz, N, m = u.shape
-        n = x.shape[-1]
-        F = torch.cat((A, Bm), -1)                                  # [B, N, n, n+m]
-        Ft = F.transpose(-1, -2)
-        lz = torch.cat((lx, lu), -1)                                # [B, N, n+m]
-        lzz = torch.diag_embed(torch.cat((2 * cost.Q.expand(Bsz, N, n), luu.expand(Bsz, N, m)),
-                                         -1))
-        Vx = vx
-        Vxx = torch.diag_embed(2 * cost.Qf).expand(Bsz, n, n)
-        reg = mu[:, None, None] * torch.eye(m, dtype=x.dtype)
-        ks, Ks = [None] * N, [None] * N
-        dV1 = x.new_zeros(Bsz)
-        dV2 = x.new_zeros(Bsz)
-        bad = torch.zeros(Bsz, dtype=torch.bool)
-        for i in reversed(range(N)):
-            Qz = lz[:, i] + (Ft[:, i] @ Vx.unsqueeze(-1)).squeeze(-1)
-            Qzz = lzz[:, i] + Ft[:, i] @ Vxx @ F[:, i]
-            Qx, Qu = Qz[:, :n], Qz[:, n:]
-            Qxx, Qux, Quu = Qzz[:, :n, :n], Qzz[:, n:, :n], Qzz[:, n:, n:]
-            L, info = torch.linalg.cholesky_ex(Quu + reg)
-            bad |= info > 0
-            sol = -torch.cholesky_solve(torch.cat((Qu.unsqueeze(-1), Qux), -1), L)
-            k, K = sol[..., 0], sol[..., 1:]
-            # Full updates (Tassa et al. 2012, eq. 11): exact also when mu > 0.
-            Kt, Quxt = K.transpose(-1, -2), Qux.transpose(-1, -2)
-            Quu_k = (Quu @ k.unsqueeze(-1)).squeeze(-1)
-            Vx = Qx + (Kt @ (Quu_k + Qu).unsqueeze(-1)).squeeze(-1) + (
-                Quxt @ k.unsqueeze(-1)).squeeze(-1)
-            KtQux = Kt @ Qux
-            Vxx = Qxx + Kt @ Quu @ K + KtQux + KtQux.transpose(-1, -2)
-            Vxx = 0.5 * (Vxx + Vxx.transpose(-1, -2))
-            dV1 = dV1 + (k * Qu).sum(-1)
-            dV2 = dV2 + 0.5 * (k * Quu_k).sum(-1)
-            ks[i], Ks[i] = k, K
-        k, K = torch.stack(ks, 1), torch.stack(Ks, 1)
-        return torch.nan_to_num(k), torch.nan_to_num(K), dV1, dV2, bad
-
-    def forward(self, x, u, k, K, alphas):
-        """Roll out all step sizes at once: ``x [B,S,N+1,n]``, ``u [B,S,N,m]``."""
-        S = alphas.shape[0]
-        xs = [x[:, None, 0].expand(-1, S, -1)]
-        us = []
-        a = alphas[None, :, None]
-        for i in range(u.shape[1]):
-            dx = xs[-1] - x[:, None, i]
-            ui = u[:, None, i] + a * k[:, None, i] + (K[:, None, i] @ dx.unsqueeze(-1)).squeeze(-1)
-            us.append(ui)
-            xs.append(self.dynamics.step(xs[-1], ui))
-        return torch.stack(xs, 2), torch.stack(us, 2)
+    def _iterate(self, dynamics, cost, x, u, J, mu, profile, free):
+        """One iteration for the scenarios in the batch; returns the new iterate and flags."""
+        st = self.settings
+        k, K, dV1, dV2, bad, grad = self.backward(dynamics, cost, x, u, mu, profile, free)
+        alphas = torch.tensor(st.step_sizes, dtype=x.dtype, device=x.device)
+        with profile("rollout"):
+            base = u[:, None] + alphas[:, None, None] * k[:, None]     # [B, S, N, m]
+            xn, un = closed_loop_rollout(dynamics.step, x[:, None, 0].expand(-1, len(alphas), -1),
+                                         x, u, base, K)
+            Jn = cost.total(xn, un)                                     # [B, S]
+        expected = -(alphas * dV1[:, None] + alphas**2 * dV2[:, None])
+        ratio = (J[:, None] - Jn) / expected.clamp(min=1e-300)
+        ok = torch.isfinite(Jn) & (Jn < J[:, None]) & (ratio > st.accept_ratio) & ~bad[:, None]
+        any_ok = ok.any(1)
+        # the cheapest accepted step (all candidates are rolled out anyway)
+        sel = torch.where(ok, Jn, torch.full_like(Jn, float("inf"))).argmin(1)
+        rows = torch.arange(x.shape[0], device=x.device)
+        x_new, u_new, J_new = xn[rows, sel], un[rows, sel], Jn[rows, sel]
+        scale = st.tol * J.abs().clamp(min=1e-12)
+        # Converged: the model predicts no decrease, or the accepted step gained nothing.
+        converged = ~bad & (((-expected[:, 0]).abs() <= scale) | (any_ok & (J - J_new <= scale)))
+        x = torch.where(any_ok[:, None, None], x_new, x)
+        u = torch.where(any_ok[:, None, None], u_new, u)
+        J = torch.where(any_ok, J_new, J)
+        mu = torch.where(any_ok, (mu / st.mu_factor).clamp(min=st.mu_min),
+                         (mu * st.mu_factor).clamp(max=st.mu_max))
+        failed = ~any_ok & ~converged & (mu >= st.mu_max)
+        return x, u, J, mu, K, grad, converged, failed
 
     def solve(self, x0: torch.Tensor, u_init: torch.Tensor, cost: QuadraticCost,
               max_iterations: int | None = None, mu: torch.Tensor | None = None,
-              x_init: torch.Tensor | None = None):
+              x_init: torch.Tensor | None = None, dynamics=None,
+              profile: Profile | None = None, free: torch.Tensor | None = None) -> SolverResult:
         """Minimize ``cost`` from ``x0 [B, n]``, starting at ``u_init [B, N, m]``.
 
-        ``x_init [B, N+1, n]``, if given, must be the rollout of ``u_init`` from ``x0``
-        (it saves that rollout when the caller has it, e.g. between ADMM iterations).
+        Args:
+            x_init: ``[B, N+1, n]``, if given, the rollout of ``u_init`` from ``x0`` (saves
+                that rollout when the caller has it, e.g. between ADMM iterations).
+            mu: ``[B]`` initial regularization (to continue a warm solve).
+            dynamics: Overrides the solver's dynamics (e.g. a sub-batch of scenarios).
+            profile: Accumulates the component times.
+            free: Optional ``[B, N, m]`` bool mask of the inputs that may move (the others
+                keep their values in ``u_init``), see :func:`riccati`.
 
         Returns:
-            :class:`SolverResult` (``primal_residual``/``dual_residual`` are zeros) and
-            the final regularization ``mu [B]`` (to continue a warm solve).
+            :class:`SolverResult` whose ``warm_start`` holds the trajectory, the last
+            gains ``K [B, N, m, n+m]`` and the final regularization ``mu [B]``, and whose
+            ``gradient`` is ``Q_u`` of the last backward pass.
         """
         st = self.settings
         t0 = time.perf_counter()
+        dynamics = self.dynamics if dynamics is None else dynamics
+        profile = Profile() if profile is None else profile
         max_iterations = st.max_iterations if max_iterations is None else max_iterations
-        Bsz = x0.shape[0]
-        alphas = torch.tensor(st.step_sizes, dtype=x0.dtype)
-        mu = torch.full((Bsz,), st.mu_init, dtype=x0.dtype) if mu is None else mu.clone()
+        B, N, m = u_init.shape
+        n = x0.shape[-1]
+        mu = x0.new_full((B,), st.mu_init) if mu is None else mu.clone()
         u = u_init.clone()
-        x = rollout(self.dynamics.step, x0, u) if x_init is None else x_init
+        if x_init is None:
+            with profile("rollout"):
+                x_init = rollout(dynamics.step, x0, u)
+        x = x_init.clone()
         J = cost.total(x, u)
+        K = x0.new_zeros(B, N, m, n + m)
+        grad = torch.zeros_like(u)
+        free = None if free is None else free.to(u.dtype)
         failed = ~torch.isfinite(J)
-        converged = torch.zeros(Bsz, dtype=torch.bool)
-        it = 0
-        while it < max_iterations and not bool((converged | failed).all()):
-            it += 1
-            A, Bm = self.dynamics.linearize(x[:, :-1], u)
-            k, K, dV1, dV2, bad = self.backward(A, Bm, cost, x, u, mu)
-            if bad.any():
-                mu = torch.where(bad, (mu * st.mu_factor).clamp(max=st.mu_max), mu)
-                continue
-            xn, un = self.forward(x, u, k, K, alphas)
-            Jn = cost.total(xn, un)                                     # [B, S]
-            expected = -(alphas * dV1[:, None] + alphas**2 * dV2[:, None])
-            ratio = (J[:, None] - Jn) / expected.clamp(min=1e-300)
-            ok = torch.isfinite(Jn) & (Jn < J[:, None]) & (ratio > st.accept_ratio)
-            any_ok = ok.any(1) & ~converged & ~failed
-            first = ok.float().argmax(1)                                # largest accepted step
-            sel = first[:, None]
-            x_new = xn.gather(1, sel[:, :, None, None].expand(-1, 1, *xn.shape[2:]))[:, 0]
-            u_new = un.gather(1, sel[:, :, None, None].expand(-1, 1, *un.shape[2:]))[:, 0]
-            J_new = Jn.gather(1, sel)[:, 0]
-            scale = st.tol * J.abs().clamp(min=1e-12)
-            # Converged: the model predicts no decrease, or the accepted step gained nothing.
-            stationary = (-expected[:, 0]).abs() <= scale
-            small_step = any_ok & (J - J_new <= scale)
-            x = torch.where(any_ok[:, None, None], x_new, x)
-            u = torch.where(any_ok[:, None, None], u_new, u)
-            J = torch.where(any_ok, J_new, J)
-            converged |= (stationary | small_step) & ~failed
-            mu = torch.where(any_ok, (mu / st.mu_factor).clamp(min=st.mu_min),
-                             (mu * st.mu_factor).clamp(max=st.mu_max))
-            failed |= ~any_ok & (mu >= st.mu_max)
-        status = torch.full((Bsz,), int(SolverStatus.MAX_ITERATIONS), dtype=torch.long)
+        converged = torch.zeros_like(failed)
+        iterations = torch.zeros(B, dtype=torch.long, device=x0.device)
+        select = getattr(dynamics, "select", None)
+        for _ in range(max_iterations):
+            active = ~(converged | failed)
+            if not bool(active.any()):
+                break
+            idx = active.nonzero().squeeze(1)
+            sub_dyn = dynamics if len(idx) == B or select is None else select(idx)
+            if sub_dyn is None or sub_dyn is dynamics:      # not selectable: frozen in place
+                idx = torch.arange(B, device=x0.device)
+                sub_dyn, sub_cost = dynamics, cost
+            else:
+                sub_cost = cost.select(idx)
+            xs, us, Js, mus, Ks, grads, conv, fail = self._iterate(
+                sub_dyn, sub_cost, x[idx], u[idx], J[idx], mu[idx], profile,
+                None if free is None else free[idx])
+            keep = active[idx]                               # scenarios frozen in place
+            w3 = keep[:, None, None]
+            x[idx] = torch.where(w3, xs, x[idx])
+            u[idx] = torch.where(w3, us, u[idx])
+            J[idx] = torch.where(keep, Js, J[idx])
+            mu[idx] = torch.where(keep, mus, mu[idx])
+            K[idx] = torch.where(keep[:, None, None, None], Ks, K[idx])
+            grad[idx] = torch.where(w3, grads, grad[idx])
+            converged[idx] |= conv & keep
+            failed[idx] |= fail & keep
+            iterations[idx] += keep.long()
+        status = torch.full((B,), int(SolverStatus.MAX_ITERATIONS), dtype=torch.long,
+                            device=x0.device)
         status[converged] = int(SolverStatus.CONVERGED)
         status[failed & ~converged] = int(SolverStatus.FAILED)
-        zeros = x0.new_zeros(Bsz)
-        return SolverResult(x=x, u=u, cost=J, status=status, iterations=it,
+        zeros = x0.new_zeros(B)
+        return SolverResult(x=x, u=u, cost=J, status=status, iterations=iterations,
                             primal_residual=zeros, dual_residual=zeros,
-                            solve_time=time.perf_counter() - t0), mu
+                            solve_time=time.perf_counter() - t0,
+                            warm_start=WarmStart(x, u, torch.zeros_like(u), K, mu=mu),
+                            profile=profile, ilqr_iterations=iterations, gradient=grad)

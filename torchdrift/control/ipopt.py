@@ -50,7 +50,6 @@ class IpoptSolver:
         u_ref = ca.SX.sym("u_ref", 2, N)
         mu = ca.SX.sym("mu")
         theta = ca.SX.sym("theta", n_theta)
-        Q, Qf, R, P = (ca.DM(list(v)) for v in (st.Q, st.Qf, st.R, st.P))
         params = dyn.nominal.params
 
         def step(xb, u):
@@ -62,16 +61,8 @@ class IpoptSolver:
                 mean, var = mean + g_mean, g_var
             return ca.vertcat(mean, xb[3:] + var)
 
-        J = 0
-        g = [X[:, 0] - x0]
-        for i in range(N):
-            dx = X[:3, i] - x_ref[:, i]
-            J += ca.dot(Q, dx**2 + X[3:, i]) + ca.dot(R, (U[:, i] - u_ref[:, i]) ** 2)
-            if i < N - 1:
-                J += ca.dot(P, (U[:, i + 1] - U[:, i]) ** 2)
-            g.append(X[:, i + 1] - step(X[:, i], U[:, i]))
-        dxN = X[:3, N] - x_ref[:, N]
-        J += ca.dot(Qf, dxN**2 + X[3:, N])
+        g = [X[:, 0] - x0] + [X[:, i + 1] - step(X[:, i], U[:, i]) for i in range(N)]
+        J = ocp.casadi_cost(X, U, x_ref, u_ref)
         w = ca.vertcat(ca.vec(X), ca.vec(U))
         p = ca.vertcat(x0, ca.vec(x_ref), ca.vec(u_ref), mu, theta)
         nlp = {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}

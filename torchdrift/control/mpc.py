@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import torch
 
-from torchdrift.control.admm import ADMMiLQR, ADMMSettings, WarmStart
+from torchdrift.control.admm import ADMMiLQR, ADMMSettings
 from torchdrift.control.ocp import DriftOCP, OCPSettings
-from torchdrift.control.result import SolverResult
+from torchdrift.control.result import SolverResult, WarmStart
 from torchdrift.dynamics.belief import BeliefDynamics, Residual
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.errors import ShapeError
@@ -68,5 +68,5 @@ class MPC:
             raise ShapeError(f"batch size changed from {self._warm.u.shape[0]} to "
                              f"{x.shape[0]}: call reset() first")
         result = self.solver.solve(x, x_ref, u_ref, warm_start=self._warm)
-        self._warm = self.solver.last_warm_start.shifted()
+        self._warm = result.warm_start.shifted()
         return result

@@ -22,7 +22,8 @@ from dataclasses import dataclass
 
 import torch
 
-from torchdrift.dynamics.belief import BeliefDynamics
+from torchdrift.control.ilqr import QuadraticCost
+from torchdrift.dynamics.belief import MEAN, VAR, BeliefDynamics, belief
 from torchdrift.dynamics.integrators import rollout
 from torchdrift.errors import ParameterError, ShapeError
 
@@ -86,7 +87,7 @@ def stage_references(x_ref: torch.Tensor, u_ref: torch.Tensor,
 
 
 class DriftOCP:
-    """The OCP of one batch: settings, belief dynamics and the cost.
+    """The OCP of one batch: settings, belief dynamics and the cost (written here once).
 
     Args:
         dynamics: Belief dynamics (nominal model plus residual).
@@ -99,18 +100,48 @@ class DriftOCP:
         self.settings = settings or OCPSettings()
         self.horizon = self.settings.horizon
         self.dt = self.dynamics.dt
+        self._weights: dict = {}
 
     def weights(self, like: torch.Tensor) -> dict[str, torch.Tensor]:
-        """The diagonal weights and bounds as tensors of ``like``'s dtype."""
-        s = self.settings
-        t = lambda v: torch.tensor(v, dtype=like.dtype, device=like.device)  # noqa: E731
-        u_min, u_max = t(s.u_min), t(s.u_max)
-        return {"Q": t(s.Q), "Qf": t(s.Qf), "R": t(s.R), "P": t(s.P), "u_min": u_min,
-                "u_max": u_max, "scale": 0.5 * (u_max - u_min)}
+        """The diagonal weights and bounds as tensors of ``like``'s dtype and device."""
+        key = (like.dtype, like.device)
+        if key not in self._weights:
+            s = self.settings
+            t = lambda v: torch.tensor(v, dtype=like.dtype, device=like.device)  # noqa: E731
+            u_min, u_max = t(s.u_min), t(s.u_max)
+            self._weights[key] = {"Q": t(s.Q), "Qf": t(s.Qf), "R": t(s.R), "P": t(s.P),
+                                  "u_min": u_min, "u_max": u_max,
+                                  "scale": 0.5 * (u_max - u_min)}
+        return self._weights[key]
+
+    def with_dynamics(self, dynamics: BeliefDynamics) -> DriftOCP:
+        """The same OCP on other dynamics (e.g. a sub-batch of scenarios)."""
+        return DriftOCP(dynamics, self.settings)
 
     def rollout(self, xbar0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Belief trajectory ``[*B, N+1, 6]`` from ``xbar0 [*B, 6]`` under ``u [*B, N, 2]``."""
         return rollout(self.dynamics.step, xbar0, u)
+
+    def quadratic_cost(self, x_ref: torch.Tensor, u_ref: torch.Tensor,
+                       smoothing: bool = True) -> QuadraticCost:
+        """The OCP cost as a :class:`~torchdrift.control.ilqr.QuadraticCost` on beliefs.
+
+        ``||mu - x_ref||^2_Q`` on the mean, ``tr(Q Sigma)`` as the linear term on the
+        variance entries, ``||u - u_ref||^2_R`` and (``smoothing``) ``||du||^2_P``.
+
+        Args:
+            x_ref, u_ref: ``[B, 3]``/``[B, 2]`` or per stage (:func:`stage_references`).
+            smoothing: Include the smoothing term (the paper's ADMM split leaves it to
+                the u-step QP).
+        """
+        x_ref, u_ref = stage_references(x_ref, u_ref, self.horizon)
+        w = self.weights(x_ref)
+        zeros3 = torch.zeros_like(w["Q"])
+        return QuadraticCost(
+            Q=torch.cat((w["Q"], zeros3)), q=torch.cat((zeros3, w["Q"])),
+            Qf=torch.cat((w["Qf"], zeros3)), qf=torch.cat((zeros3, w["Qf"])),
+            x_target=belief(x_ref), R=w["R"], u_target=u_ref,
+            P=w["P"] if smoothing else None)
 
     def cost(self, x: torch.Tensor, u: torch.Tensor, x_ref: torch.Tensor,
              u_ref: torch.Tensor) -> torch.Tensor:
@@ -119,17 +150,29 @@ class DriftOCP:
         ``x_ref``, ``u_ref``: constant (``[B, 3]``, ``[B, 2]``) or per stage (see
         :func:`stage_references`).
         """
-        w = self.weights(x)
-        x_ref, u_ref = stage_references(x_ref, u_ref, u.shape[-2])
-        dx = x[..., :, :3] - x_ref
-        stage = (w["Q"] * (dx[..., :-1, :] ** 2 + x[..., :-1, 3:])).sum((-1, -2))
-        terminal = (w["Qf"] * (dx[..., -1, :] ** 2 + x[..., -1, 3:])).sum(-1)
-        effort = (w["R"] * (u - u_ref) ** 2).sum((-1, -2))
-        smooth = (w["P"] * u.diff(dim=-2) ** 2).sum((-1, -2))
-        return stage + terminal + effort + smooth
+        return self.quadratic_cost(x_ref, u_ref).total(x, u)
+
+    def casadi_cost(self, X, U, x_ref, u_ref):
+        """The same cost on CasADi symbols: ``X [6, N+1]``, ``U [2, N]``, refs per stage."""
+        import casadi as ca
+
+        s, N = self.settings, self.horizon
+        Q, Qf, R, P = (ca.DM(list(v)) for v in (s.Q, s.Qf, s.R, s.P))
+        J = 0
+        for i in range(N):
+            J += ca.dot(Q, (X[MEAN, i] - x_ref[:, i]) ** 2 + X[VAR, i])
+            J += ca.dot(R, (U[:, i] - u_ref[:, i]) ** 2)
+            if i < N - 1:
+                J += ca.dot(P, (U[:, i + 1] - U[:, i]) ** 2)
+        return J + ca.dot(Qf, (X[MEAN, N] - x_ref[:, N]) ** 2 + X[VAR, N])
 
     def clamp(self, u: torch.Tensor) -> torch.Tensor:
         """``u`` projected onto the box."""
         w = self.weights(u)
         return torch.maximum(torch.minimum(u, w["u_max"]), w["u_min"])
 
+    def violation(self, u: torch.Tensor) -> torch.Tensor:
+        """``[B]`` largest bound violation of ``u [B, N, 2]`` in scaled units (0 inside)."""
+        w = self.weights(u)
+        return (torch.maximum(u - w["u_max"], w["u_min"] - u) / w["scale"]).clamp(
+            min=0).amax((-1, -2))

@@ -10,14 +10,21 @@ first-difference matrix) and ``g = -rho t``. ``H_j`` depends only on the scenari
 first solved without the box by one batched Cholesky solve; that solution is optimal
 wherever it is inside the box (the KKT conditions hold with zero multipliers). The
 remaining (scenario, dimension) problems go to ProxSuite dense QPs with native box
-constraints, built once and warm-started with ``update(g=...)``.
+constraints, built once and warm-started with ``update(g=...)`` (``solver="proxsuite"``,
+the default), or to any solver that ``qpsolvers`` knows, by name (stateless solves).
+
+This is the u-step of the paper's split (``ADMMSettings.split = "paper"``); with the
+smoothing in the w-step (the default split) the u-step is the box projection.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import proxsuite
+import qpsolvers
 import torch
+
+from torchdrift.errors import ParameterError, SolverError
 
 WARM_START = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
 
@@ -29,55 +36,80 @@ class SmoothingQP:
         horizon: ``N``.
         smoothing: ``[2]`` scaled smoothing weights ``P_j s_j^2``.
         lower, upper: ``[2]`` scaled bounds.
-        eps_abs: ProxSuite absolute tolerance.
+        eps_abs: Absolute tolerance of the QP solver.
+        solver: ``"proxsuite"`` or the name of a ``qpsolvers`` solver (e.g. ``"quadprog"``).
+
+    Raises:
+        ParameterError: ``solver`` is neither ProxSuite nor installed for ``qpsolvers``.
     """
 
     def __init__(self, horizon: int, smoothing: torch.Tensor, lower: torch.Tensor,
-                 upper: torch.Tensor, eps_abs: float = 1e-10):
-        self.N, self.eps_abs = horizon, eps_abs
-        D = torch.diff(torch.eye(horizon, dtype=smoothing.dtype), dim=0)       # [N-1, N]
+                 upper: torch.Tensor, eps_abs: float = 1e-10, solver: str = "proxsuite"):
+        if solver != "proxsuite" and solver not in qpsolvers.available_solvers:
+            raise ParameterError(f"QP solver {solver!r} is not available; choose 'proxsuite' "
+                                 f"or one of {sorted(qpsolvers.available_solvers)}")
+        self.N, self.eps_abs, self.solver = horizon, eps_abs, solver
+        eye = torch.eye(horizon, dtype=smoothing.dtype, device=smoothing.device)
+        D = torch.diff(eye, dim=0)                                             # [N-1, N]
         self.DtD = torch.stack([2 * p * (D.T @ D) for p in smoothing])         # [2, N, N]
-        self.eye = torch.eye(horizon, dtype=smoothing.dtype)
+        self.eye = eye
         self.lower, self.upper = lower, upper
-        self.rho: torch.Tensor | None = None
         self._qps: dict[tuple[int, int], proxsuite.proxqp.dense.QP] = {}
         self._qp_rho: dict[tuple[int, int], float] = {}
         self.proxsuite_solves = 0
 
-    def set_rho(self, rho: torch.Tensor) -> None:
-        """Per-scenario penalties ``rho [B]``: rebuild the Hessians ``[B, 2, N, N]``."""
-        if self.rho is not None and self.rho.shape == rho.shape and torch.equal(self.rho, rho):
-            return
-        self.rho = rho.clone()
-        self.H = self.DtD[None] + rho[:, None, None, None] * self.eye
-        self.L = torch.linalg.cholesky(self.H)
+    def hessians(self, rho: torch.Tensor) -> torch.Tensor:
+        """``H [B, 2, N, N]`` for the per-scenario penalties ``rho [B]``."""
+        return self.DtD[None] + rho[:, None, None, None] * self.eye
 
-    def solve(self, target: torch.Tensor) -> torch.Tensor:
-        """Minimizer ``v [B, N, 2]`` for targets ``t [B, N, 2]`` (scaled controls)."""
-        g = -self.rho[:, None, None] * target.transpose(1, 2)           # [B, 2, N]
-        v = torch.cholesky_solve(-g.unsqueeze(-1), self.L).squeeze(-1)
+    def solve(self, target: torch.Tensor, rho: torch.Tensor,
+              index: torch.Tensor | None = None) -> torch.Tensor:
+        """Minimizer ``v [B, N, 2]`` for targets ``t [B, N, 2]`` (scaled controls).
+
+        Args:
+            target: ``[B, N, 2]`` targets ``t``.
+            rho: ``[B]`` penalties.
+            index: ``[B]`` ids of the scenarios (keys of the warm-started ProxSuite QPs;
+                ``0..B-1`` by default).
+        """
+        H = self.hessians(rho)
+        g = -rho[:, None, None] * target.transpose(1, 2)                # [B, 2, N]
+        v = torch.cholesky_solve(-g.unsqueeze(-1), torch.linalg.cholesky(H)).squeeze(-1)
         lo, hi = self.lower[None, :, None], self.upper[None, :, None]
         outside = ((v < lo) | (v > hi)).any(-1)                        # [B, 2]
         if outside.any():
+            ids = range(len(rho)) if index is None else index.tolist()
             for b, j in outside.nonzero().tolist():
-                v[b, j] = torch.from_numpy(self._proxsuite(b, j, g[b, j].numpy())).to(v)
+                args = (H[b, j].cpu().numpy(), g[b, j].cpu().numpy(), j)
+                x = (self._proxsuite(ids[b], float(rho[b]), *args) if self.solver == "proxsuite"
+                     else self._qpsolvers(*args))
+                v[b, j] = torch.from_numpy(x).to(v)
         return v.transpose(1, 2)
 
-    def _proxsuite(self, b: int, j: int, g: np.ndarray) -> np.ndarray:
-        key, rho = (b, j), float(self.rho[b])
+    def _box(self, j: int):
+        return np.full(self.N, float(self.lower[j])), np.full(self.N, float(self.upper[j]))
+
+    def _qpsolvers(self, H: np.ndarray, g: np.ndarray, j: int) -> np.ndarray:
+        lo, hi = self._box(j)
+        x = qpsolvers.solve_qp(H, g, lb=lo, ub=hi, solver=self.solver)
+        if x is None:
+            raise SolverError(f"QP solver {self.solver!r} found no solution")
+        return x
+
+    def _proxsuite(self, b: int, rho: float, H: np.ndarray, g: np.ndarray,
+                   j: int) -> np.ndarray:
+        key = (b, j)
         qp = self._qps.get(key)
         if qp is None:
             qp = proxsuite.proxqp.dense.QP(self.N, 0, 0, True)
             qp.settings.eps_abs = self.eps_abs
             qp.settings.eps_rel = 0.0
-            lo = np.full(self.N, float(self.lower[j]))
-            hi = np.full(self.N, float(self.upper[j]))
-            qp.init(self.H[b, j].numpy(), g, None, None, None, None, None, lo, hi)
+            qp.init(H, g, None, None, None, None, None, *self._box(j))
             self._qps[key] = qp
         else:
             qp.settings.initial_guess = WARM_START
             if self._qp_rho[key] != rho:
-                qp.update(H=self.H[b, j].numpy(), g=g)
+                qp.update(H=H, g=g)
             else:
                 qp.update(g=g)
         self._qp_rho[key] = rho

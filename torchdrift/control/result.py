@@ -1,9 +1,12 @@
-"""Solver results and statuses (one status per scenario)."""
+"""Solver results, statuses (one per scenario), warm starts and a time breakdown."""
 
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+import time
+from collections import defaultdict
+from contextlib import contextmanager
+from dataclasses import dataclass, field, fields
 
 import torch
 
@@ -17,28 +20,90 @@ class SolverStatus(enum.IntEnum):
 
 
 @dataclass
+class WarmStart:
+    """Solver state to restart from (the previous solution of the same scenarios).
+
+    Attributes:
+        x: ``[B, N+1, 6]`` predicted beliefs of ``u``.
+        u: ``[B, N, 2]`` controls (physical units).
+        y: ``[B, N, 2]`` scaled ADMM duals (zeros: no bound was active).
+        K: ``[B, N, 2, 8]`` feedback gains on ``[xbar - x; u_prev - u_prev]`` of the last
+            backward pass (the new initial guess tracks ``x`` with them), or ``None``.
+        rho: ``[B]`` ADMM penalties, or ``None``.
+        mu: ``[B]`` Levenberg-Marquardt regularization of the iLQR, or ``None``.
+    """
+
+    x: torch.Tensor
+    u: torch.Tensor
+    y: torch.Tensor
+    K: torch.Tensor | None = None
+    rho: torch.Tensor | None = None
+    mu: torch.Tensor | None = None
+
+    def shifted(self) -> WarmStart:
+        """Shift the trajectories by one step, repeating the last (the MPC warm start)."""
+        sh = lambda t: None if t is None else torch.cat((t[:, 1:], t[:, -1:]), 1)  # noqa: E731
+        return WarmStart(sh(self.x), sh(self.u), sh(self.y), sh(self.K), self.rho, self.mu)
+
+    def select(self, index: torch.Tensor) -> WarmStart:
+        """The warm start of the scenarios ``index``."""
+        return WarmStart(**{f.name: None if getattr(self, f.name) is None
+                            else getattr(self, f.name)[index] for f in fields(self)})
+
+
+class Profile:
+    """Accumulated wall time (s) and call counts of named solver components."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = defaultdict(float)
+        self.counts: dict[str, int] = defaultdict(int)
+
+    @contextmanager
+    def __call__(self, name: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] += time.perf_counter() - t0
+            self.counts[name] += 1
+
+    def as_dict(self) -> dict[str, dict[str, float]]:
+        return {k: {"seconds": v, "calls": self.counts[k]} for k, v in self.seconds.items()}
+
+
+@dataclass
 class SolverResult:
-    """Result of a batched OCP solve.
+    """Result of a batched OCP solve (iLQR and ADMM-iLQR alike).
 
     Attributes:
         x: ``[B, N+1, 6]`` belief trajectory rolled out with ``u``.
-        u: ``[B, N, 2]`` controls; always finite and within the bounds.
+        u: ``[B, N, 2]`` controls; always finite (ADMM: within the bounds).
         cost: ``[B]`` OCP cost of ``(x, u)``.
         status: ``[B]`` int tensor of :class:`SolverStatus` values.
-        iterations: Outer iterations run (ADMM iterations, or iLQR iterations).
-        primal_residual: ``[B]`` final ``||w - u||`` (scaled controls; 0 for plain iLQR).
-        dual_residual: ``[B]`` final ``rho ||u - u_prev||`` (scaled controls).
+        iterations: ``[B]`` outer iterations per scenario (ADMM iterations after the
+            first w-step, 0 when that step was feasible; iLQR: iLQR iterations).
+        primal_residual: ``[B]`` final ``||(w - u)/s||_inf`` (0 for plain iLQR).
+        dual_residual: ``[B]`` final ``rho ||(u - u_prev)/s||_inf`` (0 for plain iLQR).
         solve_time: Wall time of the solve in s.
+        warm_start: The state to restart the next solve from (shift it for an MPC).
+        profile: Time per component (``linearize``, ``backward``, ``rollout``, ``qp``, ...).
+        ilqr_iterations: ``[B]`` iLQR iterations spent per scenario in total.
+        gradient: ``[B, N, 2]`` cost gradient with respect to the controls (iLQR: ``Q_u``
+            of the last backward pass), or ``None``.
     """
 
     x: torch.Tensor
     u: torch.Tensor
     cost: torch.Tensor
     status: torch.Tensor
-    iterations: int
+    iterations: torch.Tensor
     primal_residual: torch.Tensor
     dual_residual: torch.Tensor
     solve_time: float
+    warm_start: WarmStart | None = None
+    profile: Profile = field(default_factory=Profile, repr=False)
+    ilqr_iterations: torch.Tensor | None = None
+    gradient: torch.Tensor | None = None
 
     def statuses(self) -> list[SolverStatus]:
         """Per-scenario statuses as enum members."""

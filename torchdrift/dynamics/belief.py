@@ -1,6 +1,7 @@
 """Belief-space dynamics with a learned residual (paper eqs. 21-22).
 
-Belief ``xbar = [mu, diag(Sigma)]`` (``[*B, 6]``) evolves as
+Belief ``xbar = [mu, diag(Sigma)]`` (``[*B, 6]``; the layout is written here once:
+:func:`belief`, :data:`MEAN`, :data:`VAR`) evolves as
 
     mu+    = f_n(mu, u) + g_mu(mu, u)
     Sigma+ = Sigma + g_Sigma(mu, u)
@@ -8,7 +9,12 @@ Belief ``xbar = [mu, diag(Sigma)]`` (``[*B, 6]``) evolves as
 where ``g`` is a :class:`Residual`: any differentiable ``(x [*B,3], u [*B,2]) ->
 (mean [*B,3], variance [*B,3])`` that treats the leading dimension ``B`` as the
 scenario (so that a batch of per-scenario GPs plugs in). :class:`ZeroResidual` is the
-nominal model. Jacobians come from reverse-mode autograd, for all points of the horizon at once.
+nominal model.
+
+Jacobians (:meth:`BeliefDynamics.linearize`) are taken for all points of the horizon in
+one call: the residual's own closed form where it offers ``jacobians`` (the GP
+posterior does), else one batched reverse-mode pass over its five inputs; the nominal
+model by one batched reverse-mode pass (``is_grads_batched``: the six output rows at once).
 """
 
 from __future__ import annotations
@@ -19,9 +25,25 @@ import torch
 
 from torchdrift.dynamics.nominal import NominalModel
 
+MEAN = slice(0, 3)
+"""Belief entries of the mean ``[V, beta, r]``."""
+VAR = slice(3, 6)
+"""Belief entries of the variance ``diag(Sigma)``."""
+
+
+def belief(x: torch.Tensor, variance: torch.Tensor | None = None) -> torch.Tensor:
+    """Belief ``[*B, 6]`` of a mean ``x [*B, 3]`` and a variance (zeros by default)."""
+    return torch.cat((x, torch.zeros_like(x) if variance is None else variance), -1)
+
 
 class Residual(Protocol):
-    """A learned one-step residual with mean and variance."""
+    """A learned one-step residual with mean and variance.
+
+    Optional methods a residual may add: ``jacobians(x, u) -> (mean, var, d_mean, d_var)``
+    (``d_* [B, *T, 3, 5]`` with respect to ``[x; u]``; used instead of autograd) and
+    ``select(index) -> Residual`` (the residual of some scenarios; lets a solver drop
+    converged scenarios from its batch).
+    """
 
     def __call__(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``x [B, *T, 3], u [B, *T, 2] -> (mean [B, *T, 3], variance [B, *T, 3])``."""
@@ -34,6 +56,20 @@ class ZeroResidual:
     def __call__(self, x, u):
         zero = torch.zeros_like(x)
         return zero, zero
+
+    def jacobians(self, x, u):
+        zero = torch.zeros_like(x)
+        dzero = x.new_zeros(*x.shape, 5)
+        return zero, zero, dzero, dzero
+
+    def select(self, index: torch.Tensor) -> ZeroResidual:
+        return self
+
+
+def select_residual(residual, index: torch.Tensor):
+    """``residual.select(index)``, or ``None`` when the residual cannot select scenarios."""
+    select = getattr(residual, "select", None)
+    return None if select is None else select(index)
 
 
 class BeliefDynamics:
@@ -52,34 +88,57 @@ class BeliefDynamics:
         self.residual = residual or ZeroResidual()
         self.dt = self.nominal.dt
 
-    def moments(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """``[f_n(x, u) + g_mu(x, u), g_Sigma(x, u)]`` of shape ``[B, *T, 6]``."""
-        mean, var = self.residual(x, u)
-        return torch.cat((self.nominal.step(x, u) + mean, var), dim=-1)
-
     def step(self, xbar: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """``xbar+ [B, *T, 6]`` from ``xbar [B, *T, 6]`` and ``u [B, *T, 2]`` (eq. 22)."""
-        h = self.moments(xbar[..., :3], u)
-        return torch.cat((h[..., :3], xbar[..., 3:] + h[..., 3:]), dim=-1)
+        mean, var = self.residual(xbar[..., MEAN], u)
+        return torch.cat((self.nominal.step(xbar[..., MEAN], u) + mean, xbar[..., VAR] + var),
+                         dim=-1)
+
+    def select(self, index: torch.Tensor) -> BeliefDynamics | None:
+        """The dynamics of the scenarios ``index`` (``None`` if the residual cannot select)."""
+        residual = select_residual(self.residual, index)
+        if residual is None:
+            return None
+        return BeliefDynamics(self.nominal.select(index), residual)
 
     def linearize(self, xbar: torch.Tensor, u: torch.Tensor):
         """Jacobians ``A = dF/dxbar [B, T, 6, 6]`` and ``B = dF/du [B, T, 6, 2]``.
 
-        One reverse-mode pass per output of ``moments`` over the whole batch and horizon
-        (each point's output depends on that point's input only, so the gradient of the
-        summed output is the per-point Jacobian row).
+        Each point's output depends on that point's input only, so the gradient of an
+        output summed over all points is the per-point Jacobian row; the rows of all outputs
+        come from one batched backward pass.
 
         Args:
             xbar: ``[B, T, 6]`` beliefs along a trajectory.
             u: ``[B, T, 2]`` inputs.
         """
-        with torch.enable_grad():
-            z = torch.cat((xbar[..., :3], u), dim=-1).detach().requires_grad_(True)
-            h = self.moments(z[..., :3], z[..., 3:])
-            rows = [torch.autograd.grad(h[..., i].sum(), z, retain_graph=i < 5,
-                                        allow_unused=True)[0] for i in range(6)]
-        J = torch.stack([torch.zeros_like(z) if r is None else r for r in rows], dim=-2)
-        A = J.new_zeros(*J.shape[:-2], 6, 6)
-        A[..., :, :3] = J[..., :3]
-        A[..., 3:, 3:] += torch.eye(3, dtype=J.dtype)
-        return A, J[..., 3:].contiguous()
+        x = xbar[..., MEAN]
+        J_n = _batched_jacobian(self.nominal.step, x, u)                   # [B, T, 3, 5]
+        jacobians = getattr(self.residual, "jacobians", None)
+        if jacobians is not None:
+            _, _, d_mean, d_var = jacobians(x, u)
+        else:
+            J_g = _batched_jacobian(lambda a, b: torch.cat(self.residual(a, b), -1), x, u)
+            d_mean, d_var = J_g[..., :3, :], J_g[..., 3:, :]
+        top = J_n + d_mean
+        A = xbar.new_zeros(*xbar.shape[:-1], 6, 6)
+        A[..., :3, :3] = top[..., :3]
+        A[..., 3:, :3] = d_var[..., :3]
+        A[..., 3:, 3:] = torch.eye(3, dtype=xbar.dtype, device=xbar.device)
+        return A, torch.cat((top[..., 3:], d_var[..., 3:]), -2)
+
+
+def _batched_jacobian(f, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Per-point Jacobian ``[*P, k, 5]`` of ``f(x [*P,3], u [*P,2]) -> [*P, k]`` in ``[x; u]``."""
+    with torch.enable_grad():
+        z = torch.cat((x, u), -1).detach().requires_grad_(True)
+        h = f(z[..., :3], z[..., 3:])
+        k = h.shape[-1]
+        if not h.requires_grad:                           # a constant function
+            return z.new_zeros(*z.shape[:-1], k, 5)
+        eye = torch.eye(k, dtype=h.dtype, device=h.device)
+        seeds = eye.reshape(k, *([1] * (h.ndim - 1)), k).expand(k, *h.shape)
+        (rows,) = torch.autograd.grad(h, z, seeds, is_grads_batched=True, allow_unused=True)
+    if rows is None:
+        return z.new_zeros(*z.shape[:-1], k, 5)
+    return rows.movedim(0, -2)

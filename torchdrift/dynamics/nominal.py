@@ -141,6 +141,12 @@ class NominalModel:
     def _mu(self, like: torch.Tensor):
         return self.params.mu if self.mu is None else self.mu.to(like)
 
+    def select(self, index: torch.Tensor) -> NominalModel:
+        """The model of the scenarios ``index`` (a per-scenario ``mu [B]`` is indexed)."""
+        if self.mu is None or self.mu.ndim == 0:
+            return self
+        return NominalModel(self.params, self.mu[index])
+
     def derivatives(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Continuous dynamics ``dx/dt [*B, 3]`` for ``x [*B, 3]``, ``u [*B, 2]`` (no checks)."""
         return torch.stack(nominal_rates(*x.unbind(-1), *u.unbind(-1), self.params, self._mu(x)),

@@ -52,8 +52,14 @@ class GPPosterior(torch.nn.Module):
     def num_scenarios(self) -> int:
         return self.Z.shape[0]
 
-    def forward(self, x: torch.Tensor, u: torch.Tensor):
-        """Mean and variance ``[B, *T, 3]`` of the residual at ``x [B,*T,3]``, ``u [B,*T,2]``."""
+    def select(self, index: torch.Tensor) -> GPPosterior:
+        """The posterior of the scenarios ``index`` (``[K]`` long or ``[B]`` bool)."""
+        b = lambda name: getattr(self, name)[index]  # noqa: E731
+        return GPPosterior(b("Z"), b("alpha"), b("K_inv"), b("lengthscale"), b("outputscale"),
+                           Normalization(b("offset"), b("scale"), b("y_scale")))
+
+    def _kernel(self, x: torch.Tensor, u: torch.Tensor):
+        """Normalized inputs ``z [B,1,P,5]``, ``k_* [B,3,P,M]``, and the leading shape."""
         lead = x.shape[:-1]
         B = lead[0]
         z = Normalization(self.offset, self.scale, self.y_scale).inputs(torch.cat((x, u), -1))
@@ -64,14 +70,42 @@ class GPPosterior(torch.nn.Module):
         d2 = ((zs * zs).sum(-1, keepdim=True) + (Zs * Zs).sum(-1).unsqueeze(-2)
               - 2 * zs @ Zs.transpose(-1, -2)).clamp(min=0.0)      # [B, 3, P, M]
         sf2 = self.outputscale.to(z)[:, :, None, None]
-        k = sf2 * torch.exp(-0.5 * d2)
-        mean = (k @ self.alpha.to(z).unsqueeze(-1)).squeeze(-1)    # [B, 3, P]
-        var = sf2[..., 0] - ((k @ self.K_inv.to(z)) * k).sum(-1)
-        var = var.clamp(min=0.0)
-        ys = self.y_scale.to(z)[:, None, :]                          # [B, 1, 3]
-        mean = mean.transpose(1, 2) * ys
-        var = var.transpose(1, 2) * ys**2
-        return mean.reshape(*lead, 3), var.reshape(*lead, 3)
+        return z, sf2 * torch.exp(-0.5 * d2), lead
+
+    def _physical(self, t: torch.Tensor, lead, power: int) -> torch.Tensor:
+        """``[B, 3, P, *E]`` normalized outputs -> ``[*lead, 3, *E]`` physical units."""
+        ys = self.y_scale.to(t)[:, :, None] ** power                # [B, 3, 1]
+        t = t * ys.reshape(*ys.shape, *([1] * (t.ndim - 3)))
+        return t.transpose(1, 2).reshape(*lead, 3, *t.shape[3:])
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor):
+        """Mean and variance ``[B, *T, 3]`` of the residual at ``x [B,*T,3]``, ``u [B,*T,2]``."""
+        _, k, lead = self._kernel(x, u)
+        mean = (k @ self.alpha.to(k).unsqueeze(-1)).squeeze(-1)    # [B, 3, P]
+        var = self.outputscale.to(k)[..., None] - ((k @ self.K_inv.to(k)) * k).sum(-1)
+        return self._physical(mean, lead, 1), self._physical(var.clamp(min=0.0), lead, 2)
+
+    def jacobians(self, x: torch.Tensor, u: torch.Tensor):
+        """Mean, variance ``[B, *T, 3]`` and their Jacobians ``[B, *T, 3, 5]`` w.r.t. ``[x; u]``.
+
+        Closed form: ``dk_m/dz = -k_m (z - Z_m) / l^2``, so with ``c = k * alpha`` and
+        ``v = k * (k K_inv)`` (``[.., M]``) ``d mean/dz = -(sum(c) z - c Z) / l^2`` and
+        ``d var/dz = 2 (sum(v) z - v Z) / l^2``; then the chain rule through the
+        normalization. Where the variance is clamped at 0 its Jacobian is 0.
+        """
+        z, k, lead = self._kernel(x, u)
+        Z, inv_l2 = self.Z.to(k), self.lengthscale.to(k)[:, :, None, :] ** -2
+        c = k * self.alpha.to(k)[:, :, None, :]                     # [B, 3, P, M]
+        v = (k @ self.K_inv.to(k)) * k
+        mean = c.sum(-1)
+        var = self.outputscale.to(k)[..., None] - v.sum(-1)
+        d_mean = -(mean[..., None] * z - c @ Z) * inv_l2            # [B, 3, P, 5]
+        d_var = 2 * (v.sum(-1, keepdim=True) * z - v @ Z) * inv_l2
+        d_var = torch.where((var > 0)[..., None], d_var, torch.zeros_like(d_var))
+        in_scale = self.scale.to(k)[:, None, None, :]               # dz/d[x;u] = 1/scale
+        return (self._physical(mean, lead, 1), self._physical(var.clamp(min=0.0), lead, 2),
+                self._physical(d_mean / in_scale, lead, 1),
+                self._physical(d_var / in_scale, lead, 2))
 
     def casadi_export(self):
         """CasADi function ``g(x, u, theta) -> (mean, var)`` and per-scenario ``theta [B, n]``.
