@@ -23,6 +23,7 @@ import logging
 import platform
 import time
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -55,18 +56,49 @@ def _true_cost(ocp, x0, u, x_ref, u_ref):
 
 
 def admm_sequence(ocp, seq, settings):
-    """ADMM-iLQR along the sequence, warm-started: (times, costs [K], u list, iterations)."""
+    """ADMM-iLQR along the sequence, warm-started.
+
+    Returns:
+        ``(times, costs [K], u list, stats)``; ``stats`` has per-step ADMM and iLQR
+        iterations, statuses, CPU times and the summed per-component time breakdown.
+    """
     solver = ADMMiLQR(ocp, settings)
-    warm, times, costs, us, iters = None, [], [], [], []
+    warm, times, costs, us = None, [], [], []
+    stats = {"admm_iterations": [], "ilqr_iterations": [], "status": [], "cpu_s": [],
+             "breakdown_s": {}}
     for x0, x_ref, u_ref in seq:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = solver.solve(x0, x_ref, u_ref, warm_start=warm)
         times.append(time.perf_counter() - t0)
+        stats["cpu_s"].append(time.process_time() - c0)
         warm = res.warm_start.shifted()
         costs.append(_true_cost(ocp, x0, res.u, x_ref, u_ref))
         us.append(res.u)
-        iters.append(int(res.iterations.max()))
-    return times, torch.cat(costs), us, iters
+        stats["admm_iterations"].append(int(res.iterations.max()))
+        stats["ilqr_iterations"].append(int(res.ilqr_iterations.max()))
+        stats["status"].extend(s.name for s in res.statuses())
+        for name, sec in res.profile.seconds.items():
+            stats["breakdown_s"][name] = stats["breakdown_s"].get(name, 0.0) + sec
+    return times, torch.cat(costs), us, stats
+
+
+def _admm_entry(ocp, seq, settings, J_ipopt, t_ipopt) -> dict:
+    """Timing, iterations, statuses and the gap of one ADMM-iLQR variant along ``seq``."""
+    t_a, J_a, u_a, stats = admm_sequence(ocp, seq, settings)
+    gap = ((J_a - J_ipopt) / J_ipopt.abs()).numpy()
+    return {**_stats(t_a), "cpu_median_ms": float(np.median(stats["cpu_s"]) * 1e3),
+            "admm_iterations_median": float(np.median(stats["admm_iterations"])),
+            "admm_iterations_max": max(stats["admm_iterations"]),
+            "ilqr_iterations_median": float(np.median(stats["ilqr_iterations"])),
+            "converged_fraction": stats["status"].count("CONVERGED") / len(stats["status"]),
+            "statuses": sorted(set(stats["status"])),
+            "breakdown_ms_per_step": {k: v * 1e3 / len(seq)
+                                      for k, v in stats["breakdown_s"].items()},
+            "gap_vs_ipopt": {"median": float(np.median(gap)),
+                             "max_abs": float(np.abs(gap).max()),
+                             "admm_better_steps": int((gap < 0).sum())},
+            "time_ratio_over_ipopt": float(np.median(t_a) / np.median(t_ipopt)),
+            "max_bound_violation": max(_violation(ocp, u) for u in u_a)}
 
 
 def ipopt_sequence(ocp, seq):
@@ -156,22 +188,22 @@ def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
                                  "threads": torch.get_num_threads()},
                      "steps": steps, "gp_points_per_output": int(trainer.dictionary.count[0]),
                      "admm_settings": {"rho": settings.rho, "eps": settings.eps_primal,
-                                       "ilqr_iterations": settings.ilqr_iterations},
+                                       "ilqr_iterations": settings.ilqr_iterations,
+                                       "polish_every": settings.polish_every},
                      "models": {}}
-    for name, residual in tqdm([("nominal", None), ("gp", gp)], desc="bench models"):
-        ocp = DriftOCP(BeliefDynamics(residual=residual), OCPSettings())
-        t_a, J_a, u_a, it_a = admm_sequence(ocp, seq, settings)
+    binding = OCPSettings(u_min=(-0.6, -6000.0), u_max=(0.6, 3100.0))
+    cases = [("nominal", None, OCPSettings()), ("gp", gp, OCPSettings()),
+             ("nominal_binding_box", None, binding)]
+    for name, residual, ocp_settings in tqdm(cases, desc="bench models"):
+        ocp = DriftOCP(BeliefDynamics(residual=residual), ocp_settings)
         t_i, J_i, u_i = ipopt_sequence(ocp, seq)
-        gap = ((J_a - J_i) / J_i.abs()).numpy()
-        entry = {
-            "admm_ilqr": {**_stats(t_a), "iterations_median": float(np.median(it_a)),
-                          "max_bound_violation": max(_violation(ocp, u) for u in u_a)},
-            "ipopt": {**_stats(t_i), "max_bound_violation": max(_violation(ocp, u) for u in u_i)},
-            "gap_vs_ipopt": {"median": float(np.median(gap)), "max_abs": float(np.abs(gap).max()),
-                             "admm_better_steps": int((gap < 0).sum())},
-            "time_ratio_admm_over_ipopt": float(np.median(t_a) / np.median(t_i)),
-        }
-        if residual is None:
+        entry = {"ipopt": {**_stats(t_i),
+                           "max_bound_violation": max(_violation(ocp, u) for u in u_i)}}
+        for split in ("exact", "paper"):
+            key = "admm_ilqr" if split == "exact" else "admm_ilqr_paper_split"
+            entry[key] = _admm_entry(ocp, seq, replace(settings, split=split), J_i, t_i)
+        entry["time_ratio_admm_over_ipopt"] = entry["admm_ilqr"]["time_ratio_over_ipopt"]
+        if residual is None and name == "nominal":
             peer = locuslab_sequence(ocp, seq)
             if peer is not None:
                 t_l, J_l, u_l = peer
@@ -181,6 +213,9 @@ def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
                                         "gap_vs_ipopt_median": float(np.median(gap_l)),
                                         "max_bound_violation": max(_violation(ocp, u)
                                                                    for u in u_l)}
+        if name == "nominal_binding_box":
+            results["models"][name] = entry
+            continue
         batched = {}
         for B in batch_sizes:
             radii = torch.linspace(22.0, 42.0, B) if B > 1 else radius
@@ -189,9 +224,12 @@ def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
                     for k in range(batch_steps)]
             bres = None if residual is None else _replicate(gp, B)
             bocp = DriftOCP(BeliefDynamics(residual=bres), OCPSettings())
-            t_b, _, _, _ = admm_sequence(bocp, bseq, settings)
+            t_b, _, _, b_stats = admm_sequence(bocp, bseq, settings)
             med = float(np.median(t_b))
-            batched[str(B)] = {"per_call_ms": med * 1e3, "per_scenario_ms": med * 1e3 / B}
+            batched[str(B)] = {"per_call_ms": med * 1e3, "per_scenario_ms": med * 1e3 / B,
+                               "cpu_per_call_ms": float(np.median(b_stats["cpu_s"]) * 1e3),
+                               "converged_fraction": b_stats["status"].count("CONVERGED")
+                               / len(b_stats["status"])}
         entry["admm_ilqr_batched"] = batched
         entry["batched256_per_scenario_over_ipopt"] = (
             batched[str(batch_sizes[-1])]["per_scenario_ms"] / entry["ipopt"]["median_ms"])
@@ -222,7 +260,7 @@ def gp_figures(capacity: int = 50, batch_sizes=(1, 16, 256), seed: int = 0) -> d
     with_gp = (err - mean).norm(dim=-1).mean(1)
     timing = {}
     for B in batch_sizes:
-        dyn = BeliefDynamics(residual=_replicate(_slice(gp, 0), B))
+        dyn = BeliefDynamics(residual=_replicate(gp.select(torch.tensor([0])), B))
         xbar = torch.cat((test.x[:1, :20], torch.zeros(1, 20, 3)), -1).expand(B, 20, 6)
         u = test.u[:1, :20].expand(B, 20, 2)
         times = []
@@ -238,15 +276,6 @@ def gp_figures(capacity: int = 50, batch_sizes=(1, 16, 256), seed: int = 0) -> d
             "posterior_and_jacobian_20xB": timing}
 
 
-def _slice(gp, b):
-    from torchdrift.gp.posterior import GPPosterior
-    from torchdrift.gp.residual import Normalization
-
-    return GPPosterior(gp.Z[b:b + 1], gp.alpha[b:b + 1], gp.K_inv[b:b + 1],
-                       gp.lengthscale[b:b + 1], gp.outputscale[b:b + 1],
-                       Normalization(gp.offset[b:b + 1], gp.scale[b:b + 1], gp.y_scale[b:b + 1]))
-
-
 def _replicate(gp, B):
     """The single-scenario GP posterior repeated for ``B`` scenarios."""
     from torchdrift.gp.posterior import GPPosterior
@@ -260,21 +289,30 @@ def _replicate(gp, B):
 
 def format_table(results: dict) -> str:
     """A plain-text summary of :func:`run_benchmark`'s figures."""
-    lines = [f"{'model':8s} {'solver':12s} {'median ms':>10s} {'p95 ms':>9s} {'gap max':>10s}"]
+    lines = [f"{'model':20s} {'solver':16s} {'median ms':>10s} {'p95 ms':>9s} "
+             f"{'ADMM it':>8s} {'conv':>5s} {'gap max':>10s}"]
     for name, e in results["models"].items():
-        lines.append(f"{name:8s} {'ADMM-iLQR':12s} {e['admm_ilqr']['median_ms']:10.2f} "
-                     f"{e['admm_ilqr']['p95_ms']:9.2f} {e['gap_vs_ipopt']['max_abs']:10.2e}")
-        lines.append(f"{name:8s} {'IPOPT':12s} {e['ipopt']['median_ms']:10.2f} "
-                     f"{e['ipopt']['p95_ms']:9.2f} {0.0:10.2e}")
+        for key, label in (("admm_ilqr", "ADMM-iLQR"), ("admm_ilqr_paper_split", "ADMM paper")):
+            a = e[key]
+            lines.append(f"{name:20s} {label:16s} {a['median_ms']:10.2f} {a['p95_ms']:9.2f} "
+                         f"{a['admm_iterations_median']:8.1f} {a['converged_fraction']:5.2f} "
+                         f"{a['gap_vs_ipopt']['max_abs']:10.2e}")
+        lines.append(f"{name:20s} {'IPOPT':16s} {e['ipopt']['median_ms']:10.2f} "
+                     f"{e['ipopt']['p95_ms']:9.2f}")
         if "mpc_pytorch" in e:
             m = e["mpc_pytorch"]
-            lines.append(f"{name:8s} {'mpc.pytorch':12s} {m['median_ms']:10.2f} "
-                         f"{m['p95_ms']:9.2f} {m['gap_vs_ipopt_max_abs']:10.2e}")
-        for B, b in e["admm_ilqr_batched"].items():
-            lines.append(f"{name:8s} {'ADMM B=' + B:12s} {b['per_call_ms']:10.2f} "
+            lines.append(f"{name:20s} {'mpc.pytorch':16s} {m['median_ms']:10.2f} "
+                         f"{m['p95_ms']:9.2f} {'':8s} {'':5s} {m['gap_vs_ipopt_max_abs']:10.2e}")
+        for B, b in e.get("admm_ilqr_batched", {}).items():
+            lines.append(f"{name:20s} {'ADMM B=' + B:16s} {b['per_call_ms']:10.2f} "
                          f"{'':9s} per scenario {b['per_scenario_ms']:.3f} ms")
-        lines.append(f"{name:8s} ratio ADMM/IPOPT (B=1) {e['time_ratio_admm_over_ipopt']:.2f}, "
-                     f"B=256 per scenario/IPOPT {e['batched256_per_scenario_over_ipopt']:.4f}")
+        line = f"{name:20s} ratio ADMM/IPOPT (B=1) {e['time_ratio_admm_over_ipopt']:.3f}"
+        if "batched256_per_scenario_over_ipopt" in e:
+            line += f", B=256 per scenario/IPOPT {e['batched256_per_scenario_over_ipopt']:.4f}"
+        lines.append(line)
+        parts = ", ".join(f"{k} {v:.2f}" for k, v in
+                          e["admm_ilqr"]["breakdown_ms_per_step"].items())
+        lines.append(f"{name:20s} ADMM-iLQR ms per step: {parts}")
     g = results.get("gp")
     if g:
         for R, a, b in zip(g["radii_m"], g["heldout_prediction_error_nominal"],

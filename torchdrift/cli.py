@@ -19,6 +19,19 @@ import torch
 from torchdrift.errors import TorchDriftError
 
 
+def set_threads(threads: int | None) -> int:
+    """Set torch's intra-op threads: ``threads``, or 1 by default.
+
+    The solver and the plant work on tensors of a few hundred numbers, where intra-op
+    threads only add synchronization; with torch's default (one per core) and another
+    busy process a step runs several times slower. Returns the count in use.
+    """
+    if threads is not None and threads < 1:
+        raise TorchDriftError(f"--threads must be >= 1, got {threads}")
+    torch.set_num_threads(1 if threads is None else threads)
+    return torch.get_num_threads()
+
+
 def cmd_equilibria(args: argparse.Namespace) -> int:
     """Equilibria over ``R = r_min..r_max`` at ``delta_eq``: CSV + the paper's figure."""
     from torchdrift.equilibrium import solve_drift_equilibrium
@@ -142,6 +155,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="torchdrift", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch intra-op threads (default: %(default)s = pick one that "
+                             "fits the work: 1, since the solver's tensors are tiny)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     eq = sub.add_parser("equilibria", help="drift equilibria over the radius (paper Fig. 3)")
@@ -195,6 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
+        set_threads(args.threads)
         return args.func(args)
     except TorchDriftError as exc:
         print(f"torchdrift: error: {exc}", file=sys.stderr)

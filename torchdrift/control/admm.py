@@ -78,6 +78,7 @@ class ADMMSettings:
             ``"exact"``).
         eps_primal, eps_dual: Residual tolerances (scaled controls, inf-norm).
         polish_every: ADMM iterations between polishing attempts (see the module docstring).
+        polish_iterations: iLQR iterations of a polishing solve (a slow one is not worth it).
         qp_solver: u-step QP solver of the paper split: ``"proxsuite"`` or any solver
             name ``qpsolvers`` knows.
         ilqr: Settings of the inner iLQR.
@@ -97,6 +98,7 @@ class ADMMSettings:
     eps_primal: float = 1e-5
     eps_dual: float = 1e-5
     polish_every: int = 3
+    polish_iterations: int = 15
     qp_solver: str = "proxsuite"
     ilqr: ILQRSettings = field(default_factory=ILQRSettings)
 
@@ -107,7 +109,7 @@ class ADMMSettings:
         for name in ("rho", "rho_balance", "rho_min", "rho_max", "eps_primal", "eps_dual"):
             require_positive(f"ADMMSettings.{name}", getattr(self, name))
         for name in ("rho_update_every", "max_iterations", "ilqr_iterations",
-                     "first_iterations", "polish_every"):
+                     "first_iterations", "polish_every", "polish_iterations"):
             value = getattr(self, name)
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
                 raise ParameterError(f"ADMMSettings.{name} must be an int >= 1, got {value!r}")
@@ -228,7 +230,7 @@ class ADMMiLQR:
         polish_cost = cost if exact else ocp.quadratic_cost(x_ref, u_ref)
         tried = torch.zeros_like(y, dtype=torch.int8)     # active set of the last polish
         self._polish(torch.arange(B, device=dev), xbar0, polish_cost, w, x_w, u, y, mu, K,
-                     done, tried, ilqr_iterations, prof)
+                     done, tried, ilqr_iterations, prof, st.first_iterations)
         qp = None if exact else self._smoothing_qp(ocp.weights(x0))
         for _ in range(st.max_iterations):
             active = ~(done | failed)
@@ -280,7 +282,7 @@ class ADMMiLQR:
                 iterations > 0) & (torch.sign(y).to(torch.int8) != tried).any(-1).any(-1)
             if bool(todo.any()):
                 self._polish(todo.nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u, y, mu,
-                             K, done, tried, ilqr_iterations, prof)
+                             K, done, tried, ilqr_iterations, prof, st.polish_iterations)
 
         with prof("rollout"):
             x, u, J = self._cheaper(xbar0, u, w, x_w, done & (u == w).all(-1).all(-1),
@@ -297,7 +299,7 @@ class ADMMiLQR:
                             ilqr_iterations=ilqr_iterations)
 
     def _polish(self, idx, xbar0, cost, w, x_w, u, y, mu, K, done, tried, ilqr_iterations,
-                prof, refinements: int = 3) -> None:
+                prof, iterations: int, refinements: int = 3) -> None:
         """Solve the scenarios ``idx`` with the active set of ``y`` held; updates in place.
 
         Accepted (``done``) where the iLQR converged inside the box with the cost gradient
@@ -306,7 +308,7 @@ class ADMMiLQR:
         free inputs outside the box are held at the bound) up to ``refinements`` times.
         The others keep the polished ``w`` when it is finite (a better ADMM iterate).
         """
-        ocp, st = self.ocp, self.settings
+        ocp = self.ocp
         wts = ocp.weights(w)
         lo, hi = wts["u_min"], wts["u_max"]
         lower, upper = y[idx] < 0, y[idx] > 0
@@ -317,7 +319,7 @@ class ADMMiLQR:
                 return
             start = ocp.clamp(torch.where(lower, lo, torch.where(upper, hi, w[idx])))
             res = self.ilqr.solve(xbar0[idx], start, cost.select(idx), mu=mu[idx],
-                                  max_iterations=st.first_iterations, dynamics=dyn,
+                                  max_iterations=iterations, dynamics=dyn,
                                   profile=prof, free=~(lower | upper))
             ilqr_iterations[idx] += res.iterations
             g, up = res.gradient, res.u
