@@ -33,3 +33,19 @@ def test_refit_reports_bad_logs_as_an_error(tmp_path, capsys):
     (tmp_path / "lap_01.npz").write_bytes(b"garbage")
     assert main(["refit", str(tmp_path), "--out", str(tmp_path / "gp.pt")]) == 2
     assert "cannot read lap log" in capsys.readouterr().err
+
+
+def test_threads_default_to_one_and_bad_counts_are_named_errors(tmp_path, capsys):
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        assert main(["equilibria", "--points", "3", "--out", str(tmp_path)]) == 0
+        assert torch.get_num_threads() == 1
+        assert main(["--threads", "2", "equilibria", "--points", "3",
+                     "--out", str(tmp_path)]) == 0
+        assert torch.get_num_threads() == 2
+        assert main(["--threads", "0", "equilibria", "--out", str(tmp_path)]) == 2
+        assert "--threads" in capsys.readouterr().err
+    finally:
+        torch.set_num_threads(before)
