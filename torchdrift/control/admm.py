@@ -262,7 +262,7 @@ class ADMMiLQR:
             conv = (rp < st.eps_primal) & (rd < st.eps_dual)
             iterations[idx] += keep.long()
             ilqr_iterations[idx] += torch.where(keep, inner.iterations, 0)
-            new_rho, y_next = rhos, y_next
+            new_rho = rhos
             if st.adaptive_rho:
                 update = keep & ~conv & (iterations[idx] % st.rho_update_every == 0)
                 bal_rho, bal_y = self._balance(rhos, y_next, rp, rd)
@@ -353,8 +353,7 @@ class ADMMiLQR:
             return x_w, w, ocp.cost(x_w, w, x_ref, u_ref)
         cand = torch.stack((ocp.clamp(u), ocp.clamp(w)), 1)                   # [B, 2, N, 2]
         xs = ocp.rollout(xbar0[:, None].expand(-1, 2, -1), cand)
-        refs = stage_references(x_ref, u_ref, ocp.horizon)
-        Js = ocp.quadratic_cost(*refs).total(xs, cand)                        # [B, 2]
+        Js = ocp.quadratic_cost(x_ref, u_ref).total(xs, cand)                 # [B, 2]
         pick = (Js[:, 1] < Js[:, 0]).long()
         rows = torch.arange(len(pick), device=pick.device)
         return xs[rows, pick], cand[rows, pick], Js[rows, pick]
