@@ -347,3 +347,38 @@ def test_mpc_warm_starts_and_swaps_residual():
     assert (third.x[:, -1, 3:] > 0).all()
     with pytest.raises(ShapeError, match="batch size"):
         mpc.step(x0[:1], x_ref[:1], u_ref[:1])
+
+
+def test_gp_jacobians_and_hessians_in_closed_form_match_autograd():
+    gp = AnalyticGP(2)
+    x0, _, u_ref = scenarios((22.0, 38.0))
+    g = torch.Generator().manual_seed(5)          # off the dictionary points
+    x = x0[:, None] + 0.05 * torch.randn(2, 4, 3, generator=g)
+    u = u_ref[:, None] + torch.randn(2, 4, 2, generator=g) * torch.tensor([0.02, 200.0])
+    mean, var, d_mean, d_var = gp.jacobians(x, u)
+    m2, v2 = gp(x, u)
+    torch.testing.assert_close((mean, var), (m2, v2), rtol=1e-12, atol=1e-15)
+    h_mean, h_var = gp.hessians(x, u)
+    for b, p, o in ((0, 0, 0), (1, 3, 1), (0, 2, 2)):
+        z0 = torch.cat((x, u), -1)[b, p]
+        one = gp.select(torch.tensor([b]))
+        for k, d1, d2 in ((0, d_mean, h_mean), (1, d_var, h_var)):
+            def f(z, k=k, o=o, one=one):
+                return one(z[None, None, :3], z[None, None, 3:])[k][0, 0, o]
+            grad = torch.autograd.functional.jacobian(f, z0)
+            hess = torch.autograd.functional.hessian(f, z0)
+            torch.testing.assert_close(d1[b, p, o], grad, rtol=1e-8, atol=1e-12)
+            torch.testing.assert_close(d2[b, p, o], hess, rtol=1e-8, atol=1e-12)
+
+
+def test_nominal_second_derivatives_match_finite_differences():
+    x0, _, u_ref = scenarios()
+    dyn = BeliefDynamics()
+    xbar, u = belief(x0)[:, None], u_ref[:, None] + torch.tensor([0.02, 100.0])
+    H = dyn.hessians(xbar, u)                                   # [B, 1, 6, 8, 8]
+    for j, h in ((0, 1e-5), (1, 1e-6), (2, 1e-6), (6, 1e-6), (7, 1e-2)):
+        d = torch.zeros(8)
+        d[j] = h
+        Jp = torch.cat(dyn.linearize(xbar + d[:6], u + d[6:]), -1)
+        Jm = torch.cat(dyn.linearize(xbar - d[:6], u - d[6:]), -1)
+        torch.testing.assert_close(H[..., j], (Jp - Jm) / (2 * h), rtol=1e-5, atol=1e-8)

@@ -79,6 +79,7 @@ class ADMMSettings:
         eps_primal, eps_dual: Residual tolerances (scaled controls, inf-norm).
         polish_every: ADMM iterations between polishing attempts (see the module docstring).
         polish_iterations: iLQR iterations of a polishing solve (a slow one is not worth it).
+        polish_refinements: Active-set refinements per polishing attempt.
         qp_solver: u-step QP solver of the paper split: ``"proxsuite"`` or any solver
             name ``qpsolvers`` knows.
         ilqr: Settings of the inner iLQR.
@@ -99,6 +100,7 @@ class ADMMSettings:
     eps_dual: float = 1e-5
     polish_every: int = 3
     polish_iterations: int = 15
+    polish_refinements: int = 5
     qp_solver: str = "proxsuite"
     ilqr: ILQRSettings = field(default_factory=ILQRSettings)
 
@@ -109,7 +111,8 @@ class ADMMSettings:
         for name in ("rho", "rho_balance", "rho_min", "rho_max", "eps_primal", "eps_dual"):
             require_positive(f"ADMMSettings.{name}", getattr(self, name))
         for name in ("rho_update_every", "max_iterations", "ilqr_iterations",
-                     "first_iterations", "polish_every", "polish_iterations"):
+                     "first_iterations", "polish_every", "polish_iterations",
+                     "polish_refinements"):
             value = getattr(self, name)
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
                 raise ParameterError(f"ADMMSettings.{name} must be an int >= 1, got {value!r}")
@@ -279,7 +282,7 @@ class ADMMiLQR:
             failed[idx] |= keep & ~ok
             done[idx] |= keep & conv & ok
             todo = ~(done | failed) & (iterations % st.polish_every == 0) & (
-                iterations > 0) & (torch.sign(y).to(torch.int8) != tried).any(-1).any(-1)
+                iterations > 0) & (self._active_set(u, y) != tried).any(-1).any(-1)
             if bool(todo.any()):
                 self._polish(todo.nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u, y, mu,
                              K, done, tried, ilqr_iterations, prof, st.polish_iterations)
@@ -298,22 +301,36 @@ class ADMMiLQR:
                             warm_start=WarmStart(x, u, y, K, rho, mu), profile=prof,
                             ilqr_iterations=ilqr_iterations)
 
+    def _active_set(self, u: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """``[B, N, 2]`` -1 / +1 where ``u`` is on its lower / upper bound with the dual
+        pushing outward (``y < 0`` / ``y > 0``), 0 elsewhere.
+
+        In the exact split only clipped inputs have non-zero duals; in the paper split the
+        duals also carry the smoothing term, so being on the bound is checked too.
+        """
+        w = self.ocp.weights(u)
+        tol = 1e-9 * w["scale"]
+        lower = (y < 0) & (u <= w["u_min"] + tol)
+        upper = (y > 0) & (u >= w["u_max"] - tol)
+        return upper.to(torch.int8) - lower.to(torch.int8)
+
     def _polish(self, idx, xbar0, cost, w, x_w, u, y, mu, K, done, tried, ilqr_iterations,
-                prof, iterations: int, refinements: int = 3) -> None:
+                prof, iterations: int) -> None:
         """Solve the scenarios ``idx`` with the active set of ``y`` held; updates in place.
 
         Accepted (``done``) where the iLQR converged inside the box with the cost gradient
         at the held inputs pointing out of the box; there ``w = u`` is the solution. A
         rejected set is refined (held inputs whose gradient points into the box are freed,
-        free inputs outside the box are held at the bound) up to ``refinements`` times.
+        free inputs outside the box are held at the bound) up to ``polish_refinements`` times.
         The others keep the polished ``w`` when it is finite (a better ADMM iterate).
         """
         ocp = self.ocp
         wts = ocp.weights(w)
         lo, hi = wts["u_min"], wts["u_max"]
-        lower, upper = y[idx] < 0, y[idx] > 0
-        tried[idx] = torch.sign(y[idx]).to(torch.int8)
-        for _ in range(refinements):
+        active = self._active_set(u[idx], y[idx])
+        lower, upper = active < 0, active > 0
+        tried[idx] = active
+        for _ in range(self.settings.polish_refinements):
             dyn = ocp.dynamics.select(idx) if len(idx) < len(w) else ocp.dynamics
             if dyn is None:
                 return

@@ -125,9 +125,16 @@ class ILQRSettings:
     Attributes:
         max_iterations: Iteration limit.
         tol: Relative cost-decrease tolerance for convergence.
-        mu_init, mu_min, mu_max, mu_factor: Levenberg-Marquardt schedule on ``Q_uu``.
+        mu_init, mu_min, mu_max, mu_factor: Levenberg-Marquardt schedule on ``Q_uu``
+            (Tassa et al. 2012: the factor itself grows by ``mu_factor`` while steps fail
+            and shrinks while they succeed, so a run of failures escalates quickly).
         step_sizes: Line-search candidates, rolled out in parallel.
         accept_ratio: Minimal actual/expected decrease for a step to be accepted.
+        second_order: Keep the dynamics' second derivatives in the backward pass (DDP)
+            where the dynamics offer ``hessians``; iLQR's Gauss-Newton model converges only
+            linearly where the model is strongly curved (the GP residual).
+        second_order_switch: Relative cost decrease of an accepted step below which a
+            scenario switches from Gauss-Newton to second order (and stays there).
     """
 
     max_iterations: int = 50
@@ -138,6 +145,8 @@ class ILQRSettings:
     mu_factor: float = 10.0
     step_sizes: tuple[float, ...] = field(default=(1.0, 0.8, 0.6, 0.4, 0.2, 0.05))
     accept_ratio: float = 1e-4
+    second_order: bool = True
+    second_order_switch: float = 1e-3
 
     def __post_init__(self):
         if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
@@ -164,7 +173,7 @@ def augment(A: torch.Tensor, Bm: torch.Tensor) -> torch.Tensor:
 
 
 def riccati(F: torch.Tensor, lj, ljj, vx, vxx, mu: torch.Tensor,
-            free: torch.Tensor | None = None):
+            free: torch.Tensor | None = None, Fzz: torch.Tensor | None = None):
     """The backward pass on the augmented system.
 
     Args:
@@ -174,6 +183,8 @@ def riccati(F: torch.Tensor, lj, ljj, vx, vxx, mu: torch.Tensor,
         free: Optional ``[B, N, m]`` 0/1 mask of the inputs that may move; the others are
             held (their rows of ``k`` and ``K`` are zero): the Newton step of the inputs
             ``F`` is then ``-(F Q_uu F + (I - F))^-1 F [Q_u Q_uz]``.
+        Fzz: Optional ``[B, N, n, nj, nj]`` second derivatives of the dynamics in ``zeta``
+            (:func:`embed_hessians`): adds ``V_x'^T f_zetazeta`` to ``Q_zetazeta`` (DDP).
 
     Returns:
         ``k [B, N, m]``, ``K [B, N, m, nz]``, expected-decrease terms ``dV1, dV2 [B]``,
@@ -188,10 +199,15 @@ def riccati(F: torch.Tensor, lj, ljj, vx, vxx, mu: torch.Tensor,
     Fs, Fts = F.unbind(1), F.transpose(-1, -2).unbind(1)
     ljs, ljjs = lj.unsqueeze(-1).unbind(1), ljj.unbind(1)
     frees = None if free is None else torch.diag_embed(free).unbind(1)
+    if Fzz is not None:
+        n = Fzz.shape[2]
+        Fzzs = Fzz.reshape(*Fzz.shape[:3], nj * nj).unbind(1)
     gains, Qus, Quus, infos = [None] * N, [None] * N, [None] * N, [None] * N
     for i in reversed(range(N)):
         Qj = ljs[i] + Fts[i] @ Vx                                  # [B, nj, 1]
         Qjj = ljjs[i] + Fts[i] @ (Vxx @ Fs[i])                     # [B, nj, nj]
+        if Fzz is not None:
+            Qjj = Qjj + (Vx[:, :n].transpose(-1, -2) @ Fzzs[i]).reshape(-1, nj, nj)
         Qu, Quz, Quu = Qj[:, nz:], Qjj[:, nz:, :nz], Qjj[:, nz:, nz:]
         H = torch.cat((Qu, Quz), -1)                               # [B, m, 1+nz]
         if frees is None:
@@ -214,6 +230,15 @@ def riccati(F: torch.Tensor, lj, ljj, vx, vxx, mu: torch.Tensor,
     dV2 = 0.5 * (k * (Quu @ k.unsqueeze(-1)).squeeze(-1)).sum((-1, -2))
     bad = (torch.stack(infos, 1) > 0).any(1)
     return k, K, dV1, dV2, bad, Qu
+
+
+def embed_hessians(H: torch.Tensor, m: int) -> torch.Tensor:
+    """``[B, N, n, n+m, n+m]`` Hessians in ``[x; u]`` -> ``[B, N, n, nj, nj]`` in ``zeta``."""
+    n = H.shape[-3]
+    idx = torch.cat((torch.arange(n), torch.arange(n + m, n + 2 * m))).to(H.device)
+    out = H.new_zeros(*H.shape[:-2], n + 2 * m, n + 2 * m)
+    out[..., idx[:, None], idx] = H
+    return out
 
 
 def closed_loop_rollout(step, x0: torch.Tensor, x: torch.Tensor, u: torch.Tensor,
@@ -261,17 +286,25 @@ class ILQR:
         self.dynamics = dynamics
         self.settings = settings or ILQRSettings()
 
-    def backward(self, dynamics, cost: QuadraticCost, x, u, mu, profile: Profile, free=None):
-        """Linearize along ``(x, u)`` and run :func:`riccati`."""
+    def backward(self, dynamics, cost: QuadraticCost, x, u, mu, profile: Profile, free=None,
+                 second_order=None):
+        """Linearize along ``(x, u)`` and run :func:`riccati`; with the dynamics' second
+        derivatives for the scenarios flagged in ``second_order [B]`` (if it offers them)."""
         with profile("linearize"):
             A, Bm = dynamics.linearize(x[:, :-1], u)
+            Fzz = None
+            hessians = getattr(dynamics, "hessians", None)
+            if second_order is not None and hessians is not None and bool(second_order.any()):
+                Fzz = embed_hessians(hessians(x[:, :-1], u), u.shape[-1])
+                Fzz = Fzz * second_order.to(Fzz).reshape(-1, 1, 1, 1, 1)
         with profile("backward"):
-            return riccati(augment(A, Bm), *cost.expansion(x, u), mu, free)
+            return riccati(augment(A, Bm), *cost.expansion(x, u), mu, free, Fzz)
 
-    def _iterate(self, dynamics, cost, x, u, J, mu, profile, free):
+    def _iterate(self, dynamics, cost, x, u, J, mu, delta, profile, free, second_order):
         """One iteration for the scenarios in the batch; returns the new iterate and flags."""
         st = self.settings
-        k, K, dV1, dV2, bad, grad = self.backward(dynamics, cost, x, u, mu, profile, free)
+        k, K, dV1, dV2, bad, grad = self.backward(dynamics, cost, x, u, mu, profile, free,
+                                                  second_order)
         alphas = torch.tensor(st.step_sizes, dtype=x.dtype, device=x.device)
         with profile("rollout"):
             base = u[:, None] + alphas[:, None, None] * k[:, None]     # [B, S, N, m]
@@ -291,11 +324,17 @@ class ILQR:
         converged = ~bad & (((-expected[:, 0]).abs() <= scale) | (any_ok & (J - J_new <= scale)))
         x = torch.where(any_ok[:, None, None], x_new, x)
         u = torch.where(any_ok[:, None, None], u_new, u)
-        J = torch.where(any_ok, J_new, J)
-        mu = torch.where(any_ok, (mu / st.mu_factor).clamp(min=st.mu_min),
-                         (mu * st.mu_factor).clamp(max=st.mu_max))
+        J_prev, J = J, torch.where(any_ok, J_new, J)
+        f = st.mu_factor
+        delta = torch.where(any_ok, torch.clamp(delta / f, max=1 / f), torch.clamp(delta * f,
+                                                                                  min=f))
+        mu = (mu * delta).clamp(st.mu_min, st.mu_max)
         failed = ~any_ok & ~converged & (mu >= st.mu_max)
-        return x, u, J, mu, K, grad, converged, failed
+        # Near a minimum (a step gained little) the Newton model of DDP converges fast; far
+        # from it Gauss-Newton keeps to the basin of the warm start (measured: DDP from the
+        # start fell into a far worse minimum on a drift OCP whose box binds).
+        near = any_ok & (J_prev - J <= st.second_order_switch * J.abs())
+        return x, u, J, mu, delta, K, grad, converged, failed, near
 
     def solve(self, x0: torch.Tensor, u_init: torch.Tensor, cost: QuadraticCost,
               max_iterations: int | None = None, mu: torch.Tensor | None = None,
@@ -325,6 +364,8 @@ class ILQR:
         B, N, m = u_init.shape
         n = x0.shape[-1]
         mu = x0.new_full((B,), st.mu_init) if mu is None else mu.clone()
+        delta = torch.ones_like(mu)
+        near = torch.zeros_like(mu, dtype=torch.bool)
         u = u_init.clone()
         if x_init is None:
             with profile("rollout"):
@@ -349,15 +390,17 @@ class ILQR:
                 sub_dyn, sub_cost = dynamics, cost
             else:
                 sub_cost = cost.select(idx)
-            xs, us, Js, mus, Ks, grads, conv, fail = self._iterate(
-                sub_dyn, sub_cost, x[idx], u[idx], J[idx], mu[idx], profile,
-                None if free is None else free[idx])
+            xs, us, Js, mus, deltas, Ks, grads, conv, fail, nears = self._iterate(
+                sub_dyn, sub_cost, x[idx], u[idx], J[idx], mu[idx], delta[idx], profile,
+                None if free is None else free[idx], near[idx] if st.second_order else None)
             keep = active[idx]                               # scenarios frozen in place
             w3 = keep[:, None, None]
             x[idx] = torch.where(w3, xs, x[idx])
             u[idx] = torch.where(w3, us, u[idx])
             J[idx] = torch.where(keep, Js, J[idx])
             mu[idx] = torch.where(keep, mus, mu[idx])
+            delta[idx] = torch.where(keep, deltas, delta[idx])
+            near[idx] |= nears & keep
             K[idx] = torch.where(keep[:, None, None, None], Ks, K[idx])
             grad[idx] = torch.where(w3, grads, grad[idx])
             converged[idx] |= conv & keep

@@ -40,7 +40,8 @@ class Residual(Protocol):
     """A learned one-step residual with mean and variance.
 
     Optional methods a residual may add: ``jacobians(x, u) -> (mean, var, d_mean, d_var)``
-    (``d_* [B, *T, 3, 5]`` with respect to ``[x; u]``; used instead of autograd) and
+    (``d_* [B, *T, 3, 5]`` with respect to ``[x; u]``; used instead of autograd),
+    ``hessians(x, u) -> (h_mean, h_var)`` (``[B, *T, 3, 5, 5]``, likewise) and
     ``select(index) -> Residual`` (the residual of some scenarios; lets a solver drop
     converged scenarios from its batch).
     """
@@ -61,6 +62,10 @@ class ZeroResidual:
         zero = torch.zeros_like(x)
         dzero = x.new_zeros(*x.shape, 5)
         return zero, zero, dzero, dzero
+
+    def hessians(self, x, u):
+        zero = x.new_zeros(*x.shape, 5, 5)
+        return zero, zero
 
     def select(self, index: torch.Tensor) -> ZeroResidual:
         return self
@@ -101,6 +106,27 @@ class BeliefDynamics:
             return None
         return BeliefDynamics(self.nominal.select(index), residual)
 
+    def hessians(self, xbar: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """Second derivatives ``[B, T, 6, 8, 8]`` of ``F`` w.r.t. ``[xbar; u]`` (for DDP).
+
+        The variance entries of ``xbar`` enter ``F`` linearly (their rows and columns are
+        zero). The nominal model's by one double backward over the whole batch and horizon,
+        the residual's in its own closed form where it offers ``hessians`` (else likewise).
+        """
+        x = xbar[..., MEAN]
+        H_n = _batched_hessian(self.nominal.step, x, u)                    # [B, T, 3, 5, 5]
+        closed = getattr(self.residual, "hessians", None)
+        if closed is not None:
+            H_mean, H_var = closed(x, u)
+        else:
+            H_g = _batched_hessian(lambda a, b: torch.cat(self.residual(a, b), -1), x, u)
+            H_mean, H_var = H_g[..., :3, :, :], H_g[..., 3:, :, :]
+        H = torch.cat((H_n + H_mean, H_var), -3)                            # [B, T, 6, 5, 5]
+        full = H.new_zeros(*H.shape[:-2], 8, 8)                             # [mean; var; u]
+        full[..., :3, :3], full[..., :3, 6:] = H[..., :3, :3], H[..., :3, 3:]
+        full[..., 6:, :3], full[..., 6:, 6:] = H[..., 3:, :3], H[..., 3:, 3:]
+        return full
+
     def linearize(self, xbar: torch.Tensor, u: torch.Tensor):
         """Jacobians ``A = dF/dxbar [B, T, 6, 6]`` and ``B = dF/du [B, T, 6, 2]``.
 
@@ -128,17 +154,31 @@ class BeliefDynamics:
         return A, torch.cat((top[..., 3:], d_var[..., 3:]), -2)
 
 
+def _rows(h: torch.Tensor, z: torch.Tensor, create_graph: bool = False) -> torch.Tensor:
+    """Per-point Jacobian ``[*P, k, n]`` of ``h [*P, k]`` w.r.t. ``z [*P, n]``, in one pass."""
+    k = h.shape[-1]
+    if not h.requires_grad:                               # a constant function
+        return z.new_zeros(*z.shape[:-1], k, z.shape[-1])
+    eye = torch.eye(k, dtype=h.dtype, device=h.device)
+    seeds = eye.reshape(k, *([1] * (h.ndim - 1)), k).expand(k, *h.shape)
+    (rows,) = torch.autograd.grad(h, z, seeds, is_grads_batched=True, allow_unused=True,
+                                  create_graph=create_graph)
+    if rows is None:
+        return z.new_zeros(*z.shape[:-1], k, z.shape[-1])
+    return rows.movedim(0, -2)
+
+
 def _batched_jacobian(f, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """Per-point Jacobian ``[*P, k, 5]`` of ``f(x [*P,3], u [*P,2]) -> [*P, k]`` in ``[x; u]``."""
     with torch.enable_grad():
         z = torch.cat((x, u), -1).detach().requires_grad_(True)
-        h = f(z[..., :3], z[..., 3:])
-        k = h.shape[-1]
-        if not h.requires_grad:                           # a constant function
-            return z.new_zeros(*z.shape[:-1], k, 5)
-        eye = torch.eye(k, dtype=h.dtype, device=h.device)
-        seeds = eye.reshape(k, *([1] * (h.ndim - 1)), k).expand(k, *h.shape)
-        (rows,) = torch.autograd.grad(h, z, seeds, is_grads_batched=True, allow_unused=True)
-    if rows is None:
-        return z.new_zeros(*z.shape[:-1], k, 5)
-    return rows.movedim(0, -2)
+        return _rows(f(z[..., :3], z[..., 3:]), z)
+
+
+def _batched_hessian(f, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Per-point second derivatives ``[*P, k, 5, 5]`` of ``f`` (as :func:`_batched_jacobian`)."""
+    with torch.enable_grad():
+        z = torch.cat((x, u), -1).detach().requires_grad_(True)
+        J = _rows(f(z[..., :3], z[..., 3:]), z, create_graph=True)         # [*P, k, 5]
+        H = _rows(J.flatten(-2), z)                                         # [*P, 5k, 5]
+    return H.reshape(*J.shape, 5).detach()

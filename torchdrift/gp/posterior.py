@@ -107,6 +107,32 @@ class GPPosterior(torch.nn.Module):
                 self._physical(d_mean / in_scale, lead, 1),
                 self._physical(d_var / in_scale, lead, 2))
 
+    def hessians(self, x: torch.Tensor, u: torch.Tensor):
+        """Second derivatives ``[B, *T, 3, 5, 5]`` of the mean and the variance w.r.t. ``[x; u]``.
+
+        Closed form: with ``r_m = (z - Z_m) / l^2`` and ``d2k_m = k_m (r_m r_m^T - diag(1/l^2))``,
+        ``d2 mean = sum_m alpha_m d2k_m`` and ``d2 var = -2 (G^T K_inv G + sum_m v_m d2k_m)``,
+        ``G = [k_m r_m]``, ``v = K_inv k``; then the normalization's chain rule. Where the
+        variance is clamped at 0 its Hessian is 0.
+        """
+        z, k, lead = self._kernel(x, u)
+        inv_l2 = self.lengthscale.to(k)[:, :, None, :] ** -2                 # [B, 3, 1, 5]
+        R = (z[..., None, :] - self.Z.to(k)[:, :, None]) * inv_l2[..., None, :]  # [B,3,P,M,5]
+        diag = torch.diag_embed(inv_l2)                                       # [B, 3, 1, 5, 5]
+
+        def weighted(c):                 # sum_m c_m (r_m r_m^T - diag(1/l^2))
+            return (c[..., None] * R).transpose(-1, -2) @ R - c.sum(-1)[..., None, None] * diag
+
+        v = k @ self.K_inv.to(k)
+        var = self.outputscale.to(k)[..., None] - (v * k).sum(-1)
+        G = k[..., None] * R
+        H_mean = weighted(k * self.alpha.to(k)[:, :, None, :])
+        H_var = -2 * (G.transpose(-1, -2) @ (self.K_inv.to(k)[:, :, None] @ G) + weighted(v * k))
+        H_var = torch.where((var > 0)[..., None, None], H_var, torch.zeros_like(H_var))
+        s = self.scale.to(k)[:, None, None, :]
+        s2 = s[..., :, None] * s[..., None, :]                               # [B, 1, 1, 5, 5]
+        return self._physical(H_mean / s2, lead, 1), self._physical(H_var / s2, lead, 2)
+
     def casadi_export(self):
         """CasADi function ``g(x, u, theta) -> (mean, var)`` and per-scenario ``theta [B, n]``.
 

@@ -57,10 +57,20 @@ class MaskedResidual:
     def __init__(self, residual, enabled: torch.Tensor):
         self.residual, self.enabled = residual, enabled.clone()
 
+    def _mask(self, t: torch.Tensor) -> torch.Tensor:
+        return self.enabled.to(t).reshape(-1, *([1] * (t.ndim - 1)))
+
     def __call__(self, x, u):
-        mean, var = self.residual(x, u)
-        mask = self.enabled.reshape(-1, *([1] * (x.ndim - 1)))
-        return mean * mask, var * mask
+        return tuple(t * self._mask(t) for t in self.residual(x, u))
+
+    def jacobians(self, x, u):
+        return tuple(t * self._mask(t) for t in self.residual.jacobians(x, u))
+
+    def hessians(self, x, u):
+        return tuple(t * self._mask(t) for t in self.residual.hessians(x, u))
+
+    def select(self, index: torch.Tensor) -> MaskedResidual:
+        return MaskedResidual(self.residual.select(index), self.enabled[index])
 
     def casadi_export(self):
         fn, theta = self.residual.casadi_export()
