@@ -231,9 +231,12 @@ class ADMMiLQR:
         batch = _Batch(ocp.dynamics, B)
 
         polish_cost = cost if exact else ocp.quadratic_cost(x_ref, u_ref)
-        tried = torch.zeros_like(y, dtype=torch.int8)     # active set of the last polish
+        # The active set of the last polish, and whether its iLQR stopped unconverged (then
+        # the next polish continues it even with the same set).
+        tried = torch.zeros_like(y, dtype=torch.int8)
+        unsettled = torch.zeros_like(done)
         self._polish(torch.arange(B, device=dev), xbar0, polish_cost, w, x_w, u, y, mu, K,
-                     done, tried, ilqr_iterations, prof, st.first_iterations)
+                     done, (tried, unsettled), ilqr_iterations, prof, st.first_iterations)
         qp = None if exact else self._smoothing_qp(ocp.weights(x0))
         for _ in range(st.max_iterations):
             active = ~(done | failed)
@@ -282,10 +285,11 @@ class ADMMiLQR:
             failed[idx] |= keep & ~ok
             done[idx] |= keep & conv & ok
             todo = ~(done | failed) & (iterations % st.polish_every == 0) & (
-                iterations > 0) & (self._active_set(u, y) != tried).any(-1).any(-1)
+                iterations > 0) & (unsettled | (self._active_set(u, y) != tried).any(-1).any(-1))
             if bool(todo.any()):
                 self._polish(todo.nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u, y, mu,
-                             K, done, tried, ilqr_iterations, prof, st.polish_iterations)
+                             K, done, (tried, unsettled), ilqr_iterations, prof,
+                             st.polish_iterations)
 
         with prof("rollout"):
             x, u, J = self._cheaper(xbar0, u, w, x_w, done & (u == w).all(-1).all(-1),
@@ -314,7 +318,7 @@ class ADMMiLQR:
         upper = (y > 0) & (u >= w["u_max"] - tol)
         return upper.to(torch.int8) - lower.to(torch.int8)
 
-    def _polish(self, idx, xbar0, cost, w, x_w, u, y, mu, K, done, tried, ilqr_iterations,
+    def _polish(self, idx, xbar0, cost, w, x_w, u, y, mu, K, done, memory, ilqr_iterations,
                 prof, iterations: int) -> None:
         """Solve the scenarios ``idx`` with the active set of ``y`` held; updates in place.
 
@@ -323,12 +327,15 @@ class ADMMiLQR:
         rejected set is refined (held inputs whose gradient points into the box are freed,
         free inputs outside the box are held at the bound) up to ``polish_refinements`` times.
         The others keep the polished ``w`` when it is finite (a better ADMM iterate).
+        ``memory = (tried, unsettled)``: the active set polished last per scenario, and
+        whether that iLQR stopped at its iteration limit (updated in place).
         """
         ocp = self.ocp
         wts = ocp.weights(w)
         lo, hi = wts["u_min"], wts["u_max"]
         active = self._active_set(u[idx], y[idx])
         lower, upper = active < 0, active > 0
+        tried, unsettled = memory
         tried[idx] = active
         for _ in range(self.settings.polish_refinements):
             dyn = ocp.dynamics.select(idx) if len(idx) < len(w) else ocp.dynamics
@@ -339,6 +346,7 @@ class ADMMiLQR:
                                   max_iterations=iterations, dynamics=dyn,
                                   profile=prof, free=~(lower | upper))
             ilqr_iterations[idx] += res.iterations
+            unsettled[idx] = res.status == int(SolverStatus.MAX_ITERATIONS)
             g, up = res.gradient, res.u
             wrong = (lower & (g < -1e-8)) | (upper & (g > 1e-8))
             below, above = ~lower & (up < lo), ~upper & (up > hi)
