@@ -6,6 +6,7 @@ import torch
 
 from torchdrift.cli import main
 from torchdrift.errors import ConfigError
+from torchdrift.gp import GPTrainer, TrainerSettings
 from torchdrift.sim.closed_loop import ClosedLoop
 from torchdrift.sim.logs import load_laps
 from torchdrift.sim.metrics import lap_metrics
@@ -33,6 +34,7 @@ def test_short_batched_closed_loop_equals_per_scenario_runs():
     cfg = small_config(mu=[1.0, 0.95], protocol={"max_steps": 12})
     batched = ClosedLoop(cfg, progress=False).run()
     assert batched.records["x"].shape[:2] == (12, 2)
+    assert batched.records["solver_status"].shape == (12, 2)
     for b, mu in enumerate((1.0, 0.95)):
         single = ClosedLoop(small_config(mu=[mu], protocol={"max_steps": 12}),
                             progress=False).run()
@@ -149,3 +151,22 @@ def test_table_layout():
                     wall_time=1.0)
     md = table_markdown(res)
     assert "| RMSE lateral error (m) | 1 | 0.9000 (no drift) | failed |" in md
+
+
+def test_masked_residual_masks_values_derivatives_and_selections():
+    from torchdrift.sim.closed_loop import MaskedResidual
+    from torchdrift.sim.synthetic import lqr_lap
+
+    lap = lqr_lap(torch.tensor([25.0, 35.0]), steps=40, seed=4)
+    trainer = GPTrainer(2, TrainerSettings(capacity=10, iterations=10, restarts=0))
+    trainer.update(lap.x, lap.u, lap.x_next, lap.valid)
+    gp = trainer.posterior()
+    masked = MaskedResidual(gp, torch.tensor([True, False]))
+    x, u = lap.x[:, :5], lap.u[:, :5]
+    for full, part in ((gp.jacobians(x, u), masked.jacobians(x, u)),
+                       (gp.hessians(x, u), masked.hessians(x, u)), (gp(x, u), masked(x, u))):
+        for f, p in zip(full, part):
+            torch.testing.assert_close(p[0], f[0])
+            assert (p[1] == 0).all()
+    one = masked.select(torch.tensor([1]))
+    assert (one(x[1:], u[1:])[0] == 0).all()

@@ -125,11 +125,12 @@ def _print_laps(result) -> None:
     for mu, laps, why in zip(result.mu, result.laps, result.failure):
         print(f"mu = {mu:.2f}" + (f"  FAILED: {why}" if why else ""))
         print(f"  {'lap':>3s} {'RMSE e':>8s} {'max e':>7s} {'avg cost':>9s} {'pred err':>9s} "
-              f"{'solve ms':>9s} drifting")
+              f"{'solve ms':>9s} {'conv':>5s} drifting")
         for m in laps:
             print(f"  {m['lap']:3d} {m['rmse_lateral_m']:8.3f} {m['max_lateral_m']:7.3f} "
                   f"{m['avg_cost']:9.4f} {m['avg_prediction_error']:9.4f} "
-                  f"{m['solve_time_ms']['median']:9.1f} {m['drifting']}")
+                  f"{m['solve_time_ms']['median']:9.1f} "
+                  f"{m.get('solver_converged_fraction', float('nan')):5.2f} {m['drifting']}")
 
 
 def cmd_laps(args: argparse.Namespace) -> int:

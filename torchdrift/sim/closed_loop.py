@@ -29,6 +29,7 @@ import torch
 from tqdm import tqdm
 
 from torchdrift.control.mpc import MPC
+from torchdrift.control.result import SolverStatus
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.dynamics.plant import make_plant
 from torchdrift.equilibrium import solve_drift_equilibrium
@@ -48,7 +49,7 @@ from torchdrift.sim.scenarios import ExperimentConfig
 log = logging.getLogger(__name__)
 
 _RECORDED = ("x", "u", "x_next", "pose", "x_ref", "u_ref", "e", "pred_err", "model_error",
-             "solve_time", "ipopt_time", "gp_mean", "gp_var", "lap", "alive")
+             "solve_time", "solver_status", "ipopt_time", "gp_mean", "gp_var", "lap", "alive")
 
 
 class MaskedResidual:
@@ -214,6 +215,7 @@ class ClosedLoop:
                                ("pred_err", pred_err), ("model_error", model_error),
                                ("gp_mean", gm), ("gp_var", gv),
                                ("solve_time", torch.full((B,), res.solve_time)),
+                               ("solver_status", res.status),
                                ("ipopt_time", torch.full((B,), ipopt_time)),
                                ("lap", lap.clone()), ("alive", alive.clone())):
                 rec[key].append(value.detach())
@@ -314,6 +316,8 @@ class ClosedLoop:
                         a["u_ref"][b][v], a["pred_err"][b][v], a["solve_time"][b][v],
                         Q=self.config.ocp.Q, R=self.config.ocp.R,
                         drift_beta_min=math.radians(p.drift_beta_min_deg))
+        m["solver_converged_fraction"] = float(
+            (a["solver_status"][b][v] == int(SolverStatus.CONVERGED)).double().mean())
         ip = a["ipopt_time"][b][v]
         if torch.isfinite(ip).all() and ip.numel():
             m["ipopt_time_ms"] = {"median": float(ip.median() * 1e3)}

@@ -20,7 +20,7 @@ TABLE_METRICS = (("rmse_lateral_m", "RMSE lateral error (m)"),
 
 CSV_FIELDS = ("mu", "lap", "steps", "rmse_lateral_m", "max_lateral_m", "avg_cost",
               "avg_prediction_error", "solve_time_median_ms", "solve_time_p95_ms",
-              "solve_time_max_ms", "drifting_fraction", "drifting")
+              "solve_time_max_ms", "solver_converged_fraction", "drifting_fraction", "drifting")
 
 
 def metrics_rows(result: RunResult) -> list[dict]:
@@ -33,6 +33,7 @@ def metrics_rows(result: RunResult) -> list[dict]:
                          **{k: m.get(k) for k, _ in TABLE_METRICS},
                          "solve_time_median_ms": t.get("median"), "solve_time_p95_ms": t.get("p95"),
                          "solve_time_max_ms": t.get("max"),
+                         "solver_converged_fraction": m.get("solver_converged_fraction"),
                          "drifting_fraction": m.get("drifting_fraction"),
                          "drifting": m.get("drifting")})
     return rows
