@@ -12,21 +12,20 @@ Two splits of the cost (``ADMMSettings.split``):
 * ``"exact"`` (default): the w-step carries the whole cost, the smoothing term included
   (exactly, through the input-augmented Riccati recursion of :mod:`~torchdrift.control.ilqr`),
   so the u-step is the box projection ``u = clamp(w + s y)`` and ADMM only reconciles the
-  box. The first w-step runs without the penalty; a scenario whose solution lies inside
-  the box is solved then (its KKT conditions hold with zero multipliers) and leaves the
-  batch before any ADMM iteration. Scenarios whose warm start carries non-zero duals
-  (a bound was active at the previous step) go straight to ADMM with those duals.
+  box.
 * ``"paper"``: the smoothing term only in the u-step, a box-constrained QP
   (:class:`~torchdrift.control.qp.SmoothingQP`, ProxSuite by default).
 
-Polishing (as OSQP does for QPs, Stellato et al. 2020): the active set that the duals
-indicate (``y < 0``: on the lower bound, ``y > 0``: on the upper one) is held and the OCP
+Polishing (as OSQP does for QPs, Stellato et al. 2020): the inputs on a bound whose
+duals push outward (``y < 0`` at the lower bound, ``y > 0`` at the upper one) are held and the OCP
 solved over the other inputs by iLQR; the result is accepted when it satisfies the KKT
 conditions (inside the box, the cost gradient at the held inputs pointing out of the
 box) and is then exact. The first w-step is such a polish with the warm start's active
-set (empty without active duals: the unconstrained problem), and ADMM polishes every
-``polish_every`` iterations when its active set changed, so a binding box costs a few ADMM
-iterations to find the active set, not the many that the consensus needs to reach it.
+set (empty without active duals: the unconstrained problem, so a step whose optimum lies
+inside the box is solved before any ADMM iteration), and ADMM polishes every
+``polish_every`` iterations when its active set changed (or the last polish stopped at its
+iteration limit), so a binding box costs a few ADMM iterations to find the active set, not
+the many that the consensus needs to reach it.
 
 ADMM stops when the primal residual ``||(w - u)/s||_inf`` and the dual residual
 ``rho ||(u - u_prev)/s||_inf`` fall below their tolerances. ``rho`` adapts per scenario
