@@ -382,3 +382,29 @@ def test_nominal_second_derivatives_match_finite_differences():
         Jp = torch.cat(dyn.linearize(xbar + d[:6], u + d[6:]), -1)
         Jm = torch.cat(dyn.linearize(xbar - d[:6], u - d[6:]), -1)
         torch.testing.assert_close(H[..., j], (Jp - Jm) / (2 * h), rtol=1e-5, atol=1e-8)
+
+
+def test_the_increment_from_the_applied_input_matches_ipopt():
+    x0, x_ref, u_ref = scenarios((20.0, 35.0))
+    ocp = DriftOCP()
+    applied = u_ref + torch.tensor([0.1, -800.0])      # the last applied input, off the ref
+    ours = ADMMiLQR(ocp).solve(x0, x_ref, u_ref, u_applied=applied)
+    ref = IpoptSolver(ocp).solve(x0, x_ref, u_ref, u_applied=applied)
+    assert ours.statuses() == [SolverStatus.CONVERGED] * 2
+    assert ((ours.cost - ref.cost) / ref.cost).abs().max() < 1e-6
+    free = ADMMiLQR(ocp).solve(x0, x_ref, u_ref)
+    # the first input moves toward the applied one
+    assert ((ours.u[:, 0] - applied).abs() < (free.u[:, 0] - applied).abs()).all()
+    with pytest.raises(ParameterError, match="split"):
+        ADMMiLQR(ocp, ADMMSettings(split="paper")).solve(x0, x_ref, u_ref, u_applied=applied)
+
+
+def test_mpc_weighs_the_increment_from_its_last_applied_input():
+    x0, x_ref, u_ref = scenarios((25.0,))
+    mpc = MPC(ocp_settings=OCPSettings(smooth_from_applied=True))
+    assert mpc.applied_input is None                       # nothing applied yet
+    first = mpc.step(x0, x_ref, u_ref)
+    torch.testing.assert_close(mpc.applied_input, first.u[:, 0])
+    assert MPC().step(x0, x_ref, u_ref) is not None and MPC().applied_input is None
+    mpc.reset()
+    assert mpc.applied_input is None

@@ -180,7 +180,8 @@ class ADMMiLQR:
 
     def solve(self, x0: torch.Tensor, x_ref: torch.Tensor, u_ref: torch.Tensor,
               warm_start: WarmStart | None = None,
-              sigma0: torch.Tensor | None = None) -> SolverResult:
+              sigma0: torch.Tensor | None = None,
+              u_applied: torch.Tensor | None = None) -> SolverResult:
         """Solve the OCP for a batch.
 
         Args:
@@ -191,6 +192,8 @@ class ADMMiLQR:
             warm_start: A previous result's ``warm_start`` (shifted, for an MPC); by
                 default ``u_ref`` over the horizon with LQR gains.
             sigma0: Optional ``[B, 3]`` initial variance (zeros by default).
+            u_applied: Optional ``[B, 2]`` input applied before stage 0: the smoothing term
+                then also weighs ``u_0 - u_applied`` (split ``"exact"`` only).
 
         Returns:
             :class:`SolverResult`; a scenario whose iterates break down is ``FAILED`` and
@@ -200,16 +203,22 @@ class ADMMiLQR:
         Raises:
             ShapeError: Wrong shapes.
             StateError: Non-finite ``x0``/references or a non-positive speed.
+            ParameterError: ``u_applied`` with the paper split (its u-step QP has no such term).
         """
         t0 = time.perf_counter()
         self._validate(x0, x_ref, u_ref, sigma0)
+        if u_applied is not None:
+            if self.settings.split != "exact":
+                raise ParameterError("u_applied needs ADMMSettings.split = 'exact'")
+            if u_applied.shape != (x0.shape[0], 2) or not torch.isfinite(u_applied).all():
+                raise StateError("u_applied must be a finite [B, 2] input like u_ref")
         ocp, st, prof = self.ocp, self.settings, Profile()
         N, B, dev = ocp.horizon, x0.shape[0], x0.device
         exact = st.split == "exact"
         x_ref, u_ref = stage_references(x_ref, u_ref, N)
         s = ocp.weights(x0)["scale"]
         xbar0 = belief(x0, sigma0)
-        cost = ocp.quadratic_cost(x_ref, u_ref, smoothing=exact)
+        cost = ocp.quadratic_cost(x_ref, u_ref, smoothing=exact, u_applied=u_applied)
         with prof("guess"):
             warm = self._cold_start(cost, x_ref, u_ref) if warm_start is None else warm_start
             x_w, w = closed_loop_rollout(ocp.dynamics.step, xbar0, warm.x, warm.u, warm.u,
@@ -292,7 +301,7 @@ class ADMMiLQR:
 
         with prof("rollout"):
             x, u, J = self._cheaper(xbar0, u, w, x_w, done & (u == w).all(-1).all(-1),
-                                    x_ref, u_ref)
+                                    x_ref, u_ref, u_applied)
         status = torch.full((B,), int(SolverStatus.MAX_ITERATIONS), dtype=torch.long,
                             device=dev)
         status[done] = int(SolverStatus.CONVERGED)
@@ -366,7 +375,7 @@ class ADMMiLQR:
             lower = ((lower & ~wrong) | below)[retry]
             upper = ((upper & ~wrong) | above)[retry]
 
-    def _cheaper(self, xbar0, u, w, x_w, exact_w, x_ref, u_ref):
+    def _cheaper(self, xbar0, u, w, x_w, exact_w, x_ref, u_ref, u_applied):
         """Per scenario the cheaper feasible candidate of ``u`` and ``clamp(w)``, rolled out.
 
         ``exact_w [B]``: scenarios whose ``w`` is feasible with its rollout ``x_w`` (solved by
@@ -374,10 +383,10 @@ class ADMMiLQR:
         """
         ocp = self.ocp
         if bool(exact_w.all()):
-            return x_w, w, ocp.cost(x_w, w, x_ref, u_ref)
+            return x_w, w, ocp.cost(x_w, w, x_ref, u_ref, u_applied)
         cand = torch.stack((ocp.clamp(u), ocp.clamp(w)), 1)                   # [B, 2, N, 2]
         xs = ocp.rollout(xbar0[:, None].expand(-1, 2, -1), cand)
-        Js = ocp.quadratic_cost(x_ref, u_ref).total(xs, cand)                 # [B, 2]
+        Js = ocp.quadratic_cost(x_ref, u_ref, u_applied=u_applied).total(xs, cand)  # [B, 2]
         pick = (Js[:, 1] < Js[:, 0]).long()
         rows = torch.arange(len(pick), device=pick.device)
         return xs[rows, pick], cand[rows, pick], Js[rows, pick]

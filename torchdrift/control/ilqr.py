@@ -49,6 +49,8 @@ class QuadraticCost:
         x_target: ``[B, N+1, n]`` state targets (stage ``N``: the terminal one).
         R: ``[m]`` input weight; ``u_target``: ``[B, N, m]`` input targets.
         P: Optional ``[m]`` weight on input increments (the smoothing term).
+        u_prev: Optional ``[B, m]`` input applied before stage 0: with it the smoothing term
+            also weighs ``u_0 - u_prev``.
         penalty: Optional ``[m]`` or per-scenario ``[B, 1, m]`` extra input weight toward
             ``penalty_target [B, N, m]`` (the ADMM augmented-Lagrangian term).
     """
@@ -61,6 +63,7 @@ class QuadraticCost:
     R: torch.Tensor
     u_target: torch.Tensor
     P: torch.Tensor | None = None
+    u_prev: torch.Tensor | None = None
     penalty: torch.Tensor | None = None
     penalty_target: torch.Tensor | None = None
 
@@ -76,6 +79,8 @@ class QuadraticCost:
         effort = (self.R * (u - self.u_target[e]) ** 2).sum((-1, -2))
         if self.P is not None:
             effort = effort + (self.P * u.diff(dim=-2) ** 2).sum((-1, -2))
+            if self.u_prev is not None:
+                effort = effort + (self.P * (u[..., 0, :] - self.u_prev[e]) ** 2).sum(-1)
         if self.penalty is not None:
             pen = self.penalty[e] if self.penalty.ndim == 3 else self.penalty
             effort = effort + (pen * (u - self.penalty_target[e]) ** 2).sum((-1, -2))
@@ -85,6 +90,7 @@ class QuadraticCost:
         """The cost of the scenarios ``index``."""
         pick = lambda t: t[index] if t is not None and t.ndim == 3 else t  # noqa: E731
         return replace(self, x_target=self.x_target[index], u_target=self.u_target[index],
+                       u_prev=None if self.u_prev is None else self.u_prev[index],
                        penalty=pick(self.penalty), penalty_target=pick(self.penalty_target))
 
     def expansion(self, x: torch.Tensor, u: torch.Tensor):
@@ -103,8 +109,10 @@ class QuadraticCost:
             lu = lu + 2 * self.penalty * (u - self.penalty_target)
             luu = luu + 2 * self.penalty
         P = torch.zeros_like(lu) if self.P is None else self.P.expand(B, N, m).clone()
-        P[:, 0] = 0.0                                          # no u_{-1} in the OCP
-        du = torch.cat((torch.zeros_like(u[:, :1]), u.diff(dim=1)), 1)
+        if self.u_prev is None:
+            P[:, 0] = 0.0                                      # no u_{-1} in the OCP
+        u_before = u[:, :1] if self.u_prev is None else self.u_prev[:, None]
+        du = torch.cat((u[:, :1] - u_before, u.diff(dim=1)), 1)
         lp = -2 * P * du
         lj = torch.cat((lx, lp, lu + 2 * P * du), -1)
         diag = torch.cat((2 * self.Q.expand(B, N, n), 2 * P, luu + 2 * P), -1)

@@ -50,6 +50,7 @@ class IpoptSolver:
         u_ref = ca.SX.sym("u_ref", 2, N)
         mu = ca.SX.sym("mu")
         theta = ca.SX.sym("theta", n_theta)
+        u_applied, applied_on = ca.SX.sym("u_applied", 2), ca.SX.sym("applied_on")
         params = dyn.nominal.params
 
         def step(xb, u):
@@ -62,9 +63,9 @@ class IpoptSolver:
             return ca.vertcat(mean, xb[3:] + var)
 
         g = [X[:, 0] - x0] + [X[:, i + 1] - step(X[:, i], U[:, i]) for i in range(N)]
-        J = ocp.casadi_cost(X, U, x_ref, u_ref)
+        J = ocp.casadi_cost(X, U, x_ref, u_ref, u_applied, applied_on)
         w = ca.vertcat(ca.vec(X), ca.vec(U))
-        p = ca.vertcat(x0, ca.vec(x_ref), ca.vec(u_ref), mu, theta)
+        p = ca.vertcat(x0, ca.vec(x_ref), ca.vec(u_ref), mu, theta, u_applied, applied_on)
         nlp = {"x": w, "p": p, "f": J, "g": ca.vertcat(*g)}
         self.solver = ca.nlpsol("drift_ocp", "ipopt", nlp, {**IPOPT_OPTIONS, **(options or {})})
         n_x = 6 * (N + 1)
@@ -79,13 +80,14 @@ class IpoptSolver:
         return float(self.ocp.dynamics.nominal.params.mu if mu is None else mu[b])
 
     def solve(self, x0: torch.Tensor, x_ref: torch.Tensor, u_ref: torch.Tensor,
-              warm_start: bool = True) -> SolverResult:
+              warm_start: bool = True, u_applied: torch.Tensor | None = None) -> SolverResult:
         """Solve every scenario of the batch (``x0 [B,3]``; references constant, ``[B,3]``
-        and ``[B,2]``, or per stage, ``[B,N+1,3]`` and ``[B,N,2]``).
+        and ``[B,2]``, or per stage, ``[B,N+1,3]`` and ``[B,N,2]``; ``u_applied [B,2]``:
+        the input applied before stage 0, whose increment is then weighed as well).
 
         Returns:
             :class:`SolverResult`; ``solve_time`` is the total IPOPT wall time (CasADi's
-            ``t_wall_total``) summed over scenarios, ``iterations`` the largest count.
+            ``t_wall_total``) summed over scenarios, ``iterations`` IPOPT's per scenario.
         """
         t0 = time.perf_counter()
         B, N = x0.shape[0], self.N
@@ -108,8 +110,9 @@ class IpoptSolver:
                 w0 = np.concatenate((X.ravel(), U.ravel()))
             theta = [] if self.theta is None else self.theta[b].tolist()
             # ca.vec stacks columns (stages): the row-major ravel of [N+1, 3] matches.
+            applied = [0.0, 0.0, 0.0] if u_applied is None else [*u_applied[b].tolist(), 1.0]
             p = np.concatenate((xbar0, x_ref[b].numpy().ravel(), u_ref[b].numpy().ravel(),
-                                [self._mu(b)], theta))
+                                [self._mu(b)], theta, applied))
             sol = self.solver(x0=w0, p=p, lbx=self.lbw, ubx=self.ubw, lbg=0, ubg=0)
             stats = self.solver.stats()
             wall += stats.get("t_wall_total", 0.0)
@@ -124,6 +127,6 @@ class IpoptSolver:
         t = lambda a: torch.as_tensor(np.stack(a), dtype=x0.dtype)  # noqa: E731
         zeros = x0.new_zeros(B)
         return SolverResult(x=t(xs), u=t(us), cost=torch.tensor(costs, dtype=x0.dtype),
-                            status=torch.tensor(status), iterations=max(iters),
+                            status=torch.tensor(status), iterations=torch.tensor(iters),
                             primal_residual=zeros, dual_residual=zeros,
                             solve_time=wall if wall > 0 else time.perf_counter() - t0)

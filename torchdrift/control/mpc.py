@@ -40,6 +40,7 @@ class MPC:
         self.ocp_settings = ocp_settings or OCPSettings()
         self.solver_settings = solver_settings or ADMMSettings()
         self._warm: WarmStart | None = None
+        self._applied: torch.Tensor | None = None
         self.set_residual(residual)
 
     @property
@@ -54,8 +55,9 @@ class MPC:
         self.solver = ADMMiLQR(ocp, self.solver_settings)
 
     def reset(self) -> None:
-        """Forget the warm start (e.g. after a scenario restarts)."""
+        """Forget the warm start and the last applied input (e.g. after a restart)."""
         self._warm = None
+        self._applied = None
 
     def step(self, x: torch.Tensor, x_ref: torch.Tensor, u_ref: torch.Tensor) -> SolverResult:
         """Solve from the measured ``x [B, 3]`` toward ``(x_ref [B, 3], u_ref [B, 2])``.
@@ -67,6 +69,14 @@ class MPC:
         if self._warm is not None and self._warm.u.shape[0] != x.shape[0]:
             raise ShapeError(f"batch size changed from {self._warm.u.shape[0]} to "
                              f"{x.shape[0]}: call reset() first")
-        result = self.solver.solve(x, x_ref, u_ref, warm_start=self._warm)
+        result = self.solver.solve(x, x_ref, u_ref, warm_start=self._warm,
+                                   u_applied=self.applied_input)
         self._warm = result.warm_start.shifted()
+        self._applied = result.u[:, 0]
         return result
+
+    @property
+    def applied_input(self) -> torch.Tensor | None:
+        """``[B, 2]`` first control of the last step where the OCP weighs its increment
+        (``OCPSettings.smooth_from_applied``), else ``None``."""
+        return self._applied if self.ocp_settings.smooth_from_applied else None

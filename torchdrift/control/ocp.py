@@ -37,6 +37,10 @@ class OCPSettings:
         Q, Qf: Diagonal state weights on ``[V, beta, r]``.
         R: Diagonal input weight on ``[delta, F_xr]``.
         P: Diagonal smoothing weight on input increments.
+        smooth_from_applied: Also weigh ``||u_0 - u_applied||^2_P``, the increment from the
+            input applied at the previous control step (the MPC's; not in the paper, whose
+            smoothing runs within the horizon only, so a plan may start with a jump the
+            steering servo cannot make).
         u_min, u_max: Input box. Steering +-0.6 rad (34 deg, a drift car's lock);
             drive force -6 kN (braking) to +8 kN (traction limit of the rear axle
             with load transfer, about 105 kW at 13 m/s).
@@ -49,6 +53,7 @@ class OCPSettings:
     P: tuple[float, float] = (10.0, 1e-7)
     u_min: tuple[float, float] = (-0.6, -6000.0)
     u_max: tuple[float, float] = (0.6, 8000.0)
+    smooth_from_applied: bool = False
 
     def __post_init__(self):
         if not isinstance(self.horizon, int) or self.horizon < 2:
@@ -123,7 +128,8 @@ class DriftOCP:
         return rollout(self.dynamics.step, xbar0, u)
 
     def quadratic_cost(self, x_ref: torch.Tensor, u_ref: torch.Tensor,
-                       smoothing: bool = True) -> QuadraticCost:
+                       smoothing: bool = True,
+                       u_applied: torch.Tensor | None = None) -> QuadraticCost:
         """The OCP cost as a :class:`~torchdrift.control.ilqr.QuadraticCost` on beliefs.
 
         ``||mu - x_ref||^2_Q`` on the mean, ``tr(Q Sigma)`` as the linear term on the
@@ -133,6 +139,8 @@ class DriftOCP:
             x_ref, u_ref: ``[B, 3]``/``[B, 2]`` or per stage (:func:`stage_references`).
             smoothing: Include the smoothing term (the paper's ADMM split leaves it to
                 the u-step QP).
+            u_applied: ``[B, 2]`` input applied before stage 0 (its increment is weighed
+                too; see ``OCPSettings.smooth_from_applied``).
         """
         x_ref, u_ref = stage_references(x_ref, u_ref, self.horizon)
         w = self.weights(x_ref)
@@ -141,19 +149,21 @@ class DriftOCP:
             Q=torch.cat((w["Q"], zeros3)), q=torch.cat((zeros3, w["Q"])),
             Qf=torch.cat((w["Qf"], zeros3)), qf=torch.cat((zeros3, w["Qf"])),
             x_target=belief(x_ref), R=w["R"], u_target=u_ref,
-            P=w["P"] if smoothing else None)
+            P=w["P"] if smoothing else None, u_prev=u_applied)
 
     def cost(self, x: torch.Tensor, u: torch.Tensor, x_ref: torch.Tensor,
-             u_ref: torch.Tensor) -> torch.Tensor:
+             u_ref: torch.Tensor, u_applied: torch.Tensor | None = None) -> torch.Tensor:
         """OCP cost ``[B]`` of a trajectory ``x [B, N+1, 6]``, ``u [B, N, 2]``.
 
         ``x_ref``, ``u_ref``: constant (``[B, 3]``, ``[B, 2]``) or per stage (see
         :func:`stage_references`).
         """
-        return self.quadratic_cost(x_ref, u_ref).total(x, u)
+        return self.quadratic_cost(x_ref, u_ref, u_applied=u_applied).total(x, u)
 
-    def casadi_cost(self, X, U, x_ref, u_ref):
-        """The same cost on CasADi symbols: ``X [6, N+1]``, ``U [2, N]``, refs per stage."""
+    def casadi_cost(self, X, U, x_ref, u_ref, u_applied=None, applied_weight=1.0):
+        """The same cost on CasADi symbols: ``X [6, N+1]``, ``U [2, N]``, refs per stage,
+        ``u_applied [2]`` (or ``None``) the input applied before stage 0, its term scaled by
+        ``applied_weight`` (a 0/1 parameter turns it off without a second NLP)."""
         import casadi as ca
 
         s, N = self.settings, self.horizon
@@ -164,6 +174,8 @@ class DriftOCP:
             J += ca.dot(R, (U[:, i] - u_ref[:, i]) ** 2)
             if i < N - 1:
                 J += ca.dot(P, (U[:, i + 1] - U[:, i]) ** 2)
+        if u_applied is not None:
+            J += applied_weight * ca.dot(P, (U[:, 0] - u_applied) ** 2)
         return J + ca.dot(Qf, (X[MEAN, N] - x_ref[:, N]) ** 2 + X[VAR, N])
 
     def clamp(self, u: torch.Tensor) -> torch.Tensor:

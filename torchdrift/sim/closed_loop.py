@@ -195,6 +195,7 @@ class ClosedLoop:
             x_refs, u_refs = self._equilibria(k_eq, x_refs, u_refs)
             x_ref, u_ref = x_refs[:, 0], u_refs[:, 0]
             x_safe = torch.where(alive[:, None], x, x_ref)
+            applied = self.mpc.applied_input      # the OCP's u_{-1}, for IPOPT too
             if cfg.path.stage_references:
                 res = self.mpc.step(x_safe, x_refs, u_refs[:, :-1])
             else:
@@ -203,7 +204,7 @@ class ClosedLoop:
             ipopt_time = float("nan")
             if self.ipopt is not None:
                 refs = (x_refs, u_refs[:, :-1]) if cfg.path.stage_references else (x_ref, u_ref)
-                ipopt_time = self.ipopt.solve(x_safe, *refs).solve_time / B
+                ipopt_time = self.ipopt.solve(x_safe, *refs, u_applied=applied).solve_time / B
             nxt = self.plant.step(state, u, dt)
             state = torch.where(alive[:, None], nxt, state)
             x_next = self.plant.measure(state).x
