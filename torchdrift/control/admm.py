@@ -47,7 +47,14 @@ from dataclasses import dataclass, field, replace
 import torch
 
 from torchdrift._checks import require_last_dim, require_positive
-from torchdrift.control.ilqr import ILQR, ILQRSettings, augment, closed_loop_rollout, riccati
+from torchdrift.control.ilqr import (
+    ILQR,
+    ILQRSettings,
+    SubBatch,
+    augment,
+    closed_loop_rollout,
+    riccati,
+)
 from torchdrift.control.ocp import DriftOCP, stage_references
 from torchdrift.control.qp import SmoothingQP
 from torchdrift.control.result import Profile, SolverResult, SolverStatus, WarmStart
@@ -236,7 +243,7 @@ class ADMMiLQR:
         ilqr_iterations = torch.zeros_like(iterations)
         r_prim = x0.new_zeros(B)
         r_dual = x0.new_zeros(B)
-        batch = _Batch(ocp.dynamics, B)
+        batch = SubBatch(ocp.dynamics, B)
 
         polish_cost = cost if exact else ocp.quadratic_cost(x_ref, u_ref)
         # The active set of the last polish, and whether its iLQR stopped unconverged (then
@@ -390,27 +397,3 @@ class ADMMiLQR:
         pick = (Js[:, 1] < Js[:, 0]).long()
         rows = torch.arange(len(pick), device=pick.device)
         return xs[rows, pick], cand[rows, pick], Js[rows, pick]
-
-
-class _Batch:
-    """The dynamics of the scenarios still being solved (converged ones leave the batch).
-
-    Re-selects only when the set changes; where the dynamics cannot select scenarios the
-    whole batch stays (``index`` is then every scenario and the caller freezes the rest).
-    """
-
-    def __init__(self, dynamics, size: int):
-        self.full, self.size = dynamics, size
-        self.index: torch.Tensor | None = None
-        self._dyn = dynamics
-
-    def dynamics(self, index: torch.Tensor):
-        """The dynamics of ``index`` (afterwards ``self.index`` says which scenarios)."""
-        if self.index is not None and torch.equal(self.index, index):
-            return self._dyn
-        select = getattr(self.full, "select", None)
-        sub = None if len(index) == self.size or select is None else select(index)
-        if sub is None:
-            index, sub = torch.arange(self.size, device=index.device), self.full
-        self.index, self._dyn = index, sub
-        return sub

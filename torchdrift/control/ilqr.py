@@ -280,6 +280,30 @@ def closed_loop_rollout(step, x0: torch.Tensor, x: torch.Tensor, u: torch.Tensor
     return torch.stack(xs, -2), torch.stack(us, -2)
 
 
+class SubBatch:
+    """The dynamics of the scenarios still being solved (converged ones leave the batch).
+
+    Re-selects only when the set changes; where the dynamics cannot select scenarios the
+    whole batch stays (``index`` is then every scenario and the caller freezes the rest).
+    """
+
+    def __init__(self, dynamics, size: int):
+        self.full, self.size = dynamics, size
+        self.index: torch.Tensor | None = None
+        self._dyn = dynamics
+
+    def dynamics(self, index: torch.Tensor):
+        """The dynamics of ``index`` (afterwards ``self.index`` says which scenarios)."""
+        if self.index is not None and torch.equal(self.index, index):
+            return self._dyn
+        select = getattr(self.full, "select", None)
+        sub = None if len(index) == self.size or select is None else select(index)
+        if sub is None:
+            index, sub = torch.arange(self.size, device=index.device), self.full
+        self.index, self._dyn = index, sub
+        return sub
+
+
 class ILQR:
     """Batched iLQR on a dynamics object with ``step(x, u)`` and ``linearize(x, u)``.
 
@@ -386,18 +410,14 @@ class ILQR:
         failed = ~torch.isfinite(J)
         converged = torch.zeros_like(failed)
         iterations = torch.zeros(B, dtype=torch.long, device=x0.device)
-        select = getattr(dynamics, "select", None)
+        batch = SubBatch(dynamics, B)
         for _ in range(max_iterations):
             active = ~(converged | failed)
             if not bool(active.any()):
                 break
-            idx = active.nonzero().squeeze(1)
-            sub_dyn = dynamics if len(idx) == B or select is None else select(idx)
-            if sub_dyn is None or sub_dyn is dynamics:      # not selectable: frozen in place
-                idx = torch.arange(B, device=x0.device)
-                sub_dyn, sub_cost = dynamics, cost
-            else:
-                sub_cost = cost.select(idx)
+            sub_dyn = batch.dynamics(active.nonzero().squeeze(1))
+            idx = batch.index                       # every scenario where none can leave
+            sub_cost = cost if len(idx) == B else cost.select(idx)
             xs, us, Js, mus, deltas, Ks, grads, conv, fail, nears = self._iterate(
                 sub_dyn, sub_cost, x[idx], u[idx], J[idx], mu[idx], delta[idx], profile,
                 None if free is None else free[idx], near[idx] if st.second_order else None)
