@@ -31,8 +31,8 @@ def drift_lqr_gains(model: NominalModel, x_eq: torch.Tensor, u_eq: torch.Tensor,
                 for i in range(3)]
     A = torch.stack([r[0] for r in rows], 1)
     B = torch.stack([r[1] for r in rows], 1)
-    Qm = torch.diag(torch.tensor(Q, dtype=x_eq.dtype))
-    Rm = torch.diag(torch.tensor(R, dtype=x_eq.dtype))
+    Qm = torch.diag(torch.tensor(Q, dtype=x_eq.dtype, device=x_eq.device))
+    Rm = torch.diag(torch.tensor(R, dtype=x_eq.dtype, device=x_eq.device))
     At, Bt = A.transpose(1, 2), B.transpose(1, 2)
     P = Qm.expand_as(A).clone()
     for _ in range(iterations):

@@ -42,7 +42,8 @@ class GPPosterior(torch.nn.Module):
         y = model.train_targets.detach()                          # [B, 3, M]
         with torch.no_grad():
             K = model.covar_module(Z).to_dense()
-            K = K + hp["noise"][..., None, None] * torch.eye(K.shape[-1], dtype=K.dtype)
+            K = K + hp["noise"][..., None, None] * torch.eye(K.shape[-1], dtype=K.dtype,
+                                                               device=K.device)
             L = torch.linalg.cholesky(K)
             alpha = torch.cholesky_solve(y.unsqueeze(-1), L).squeeze(-1)
             K_inv = torch.cholesky_inverse(L)
