@@ -371,17 +371,22 @@ def test_gp_jacobians_and_hessians_in_closed_form_match_autograd():
             torch.testing.assert_close(d2[b, p, o], hess, rtol=1e-8, atol=1e-12)
 
 
-def test_nominal_second_derivatives_match_finite_differences():
-    x0, _, u_ref = scenarios()
-    dyn = BeliefDynamics()
+def test_weighted_second_derivatives_match_finite_differences():
+    # sum_k w_k d2F_k of the belief dynamics (nominal, and with a GP whose Hessians are in
+    # closed form) against central differences of w . dF.
+    x0, _, u_ref = scenarios((22.0, 38.0))
+    g = torch.Generator().manual_seed(6)
     xbar, u = belief(x0)[:, None], u_ref[:, None] + torch.tensor([0.02, 100.0])
-    H = dyn.hessians(xbar, u)                                   # [B, 1, 6, 8, 8]
-    for j, h in ((0, 1e-5), (1, 1e-6), (2, 1e-6), (6, 1e-6), (7, 1e-2)):
-        d = torch.zeros(8)
-        d[j] = h
-        Jp = torch.cat(dyn.linearize(xbar + d[:6], u + d[6:]), -1)
-        Jm = torch.cat(dyn.linearize(xbar - d[:6], u - d[6:]), -1)
-        torch.testing.assert_close(H[..., j], (Jp - Jm) / (2 * h), rtol=1e-5, atol=1e-8)
+    w = torch.randn(2, 1, 6, generator=g)
+    for dyn in (BeliefDynamics(), BeliefDynamics(residual=AnalyticGP(2))):
+        H = dyn.weighted_hessian(xbar, u, w)                      # [B, 1, 8, 8]
+        for j, h in ((0, 1e-5), (1, 1e-6), (2, 1e-6), (6, 1e-6), (7, 1e-2)):
+            d = torch.zeros(8)
+            d[j] = h
+            Jp = torch.cat(dyn.linearize(xbar + d[:6], u + d[6:]), -1)
+            Jm = torch.cat(dyn.linearize(xbar - d[:6], u - d[6:]), -1)
+            fd = (w[..., None] * (Jp - Jm) / (2 * h)).sum(-2)
+            torch.testing.assert_close(H[..., j], fd, rtol=1e-4, atol=1e-7)
 
 
 def test_the_increment_from_the_applied_input_matches_ipopt():

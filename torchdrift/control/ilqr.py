@@ -138,9 +138,10 @@ class ILQRSettings:
             and shrinks while they succeed, so a run of failures escalates quickly).
         step_sizes: Line-search candidates, rolled out in parallel.
         accept_ratio: Minimal actual/expected decrease for a step to be accepted.
-        second_order: Keep the dynamics' second derivatives in the backward pass (DDP)
-            where the dynamics offer ``hessians``; iLQR's Gauss-Newton model converges only
-            linearly where the model is strongly curved (the GP residual).
+        second_order: Keep the dynamics' second derivatives in the backward pass (DDP, with
+            the costates of the previous pass) where the dynamics offer
+            ``weighted_hessian``; iLQR's Gauss-Newton model converges only linearly where
+            the model is strongly curved (the GP residual).
         second_order_switch: Relative cost decrease of an accepted step below which a
             scenario switches from Gauss-Newton to second order (and stays there).
     """
@@ -181,7 +182,7 @@ def augment(A: torch.Tensor, Bm: torch.Tensor) -> torch.Tensor:
 
 
 def riccati(F: torch.Tensor, lj, ljj, vx, vxx, mu: torch.Tensor,
-            free: torch.Tensor | None = None, Fzz: torch.Tensor | None = None):
+            free: torch.Tensor | None = None, Czz: torch.Tensor | None = None):
     """The backward pass on the augmented system.
 
     Args:
@@ -191,13 +192,15 @@ def riccati(F: torch.Tensor, lj, ljj, vx, vxx, mu: torch.Tensor,
         free: Optional ``[B, N, m]`` 0/1 mask of the inputs that may move; the others are
             held (their rows of ``k`` and ``K`` are zero): the Newton step of the inputs
             ``F`` is then ``-(F Q_uu F + (I - F))^-1 F [Q_u Q_uz]``.
-        Fzz: Optional ``[B, N, n, nj, nj]`` second derivatives of the dynamics in ``zeta``
-            (:func:`embed_hessians`): adds ``V_x'^T f_zetazeta`` to ``Q_zetazeta`` (DDP).
+        Czz: Optional ``[B, N, nj, nj]`` second-order term ``V_x'^T f_zetazeta`` in ``zeta``
+            (:func:`embed_hessian`), added to ``Q_zetazeta`` (DDP, with the costates ``V_x'``
+            of an earlier pass).
 
     Returns:
         ``k [B, N, m]``, ``K [B, N, m, nz]``, expected-decrease terms ``dV1, dV2 [B]``,
-        a per-scenario flag of a non-positive-definite ``Q_uu + mu I``, and ``Q_u [B, N, m]``
-        (the cost-to-go gradient with respect to each input).
+        a per-scenario flag of a non-positive-definite ``Q_uu + mu I``, ``Q_u [B, N, m]``
+        (the cost-to-go gradient with respect to each input) and the costates
+        ``[B, N, n]`` (``V_x`` of the state after each stage).
     """
     N, nz, nj = F.shape[1:]
     m = nj - nz
@@ -207,15 +210,15 @@ def riccati(F: torch.Tensor, lj, ljj, vx, vxx, mu: torch.Tensor,
     Fs, Fts = F.unbind(1), F.transpose(-1, -2).unbind(1)
     ljs, ljjs = lj.unsqueeze(-1).unbind(1), ljj.unbind(1)
     frees = None if free is None else torch.diag_embed(free).unbind(1)
-    if Fzz is not None:
-        n = Fzz.shape[2]
-        Fzzs = Fzz.reshape(*Fzz.shape[:3], nj * nj).unbind(1)
-    gains, Qus, Quus, infos = [None] * N, [None] * N, [None] * N, [None] * N
+    Czzs = None if Czz is None else Czz.unbind(1)
+    n = nz - m
+    gains, Qus, Quus, infos, costates = ([None] * N for _ in range(5))
     for i in reversed(range(N)):
         Qj = ljs[i] + Fts[i] @ Vx                                  # [B, nj, 1]
         Qjj = ljjs[i] + Fts[i] @ (Vxx @ Fs[i])                     # [B, nj, nj]
-        if Fzz is not None:
-            Qjj = Qjj + (Vx[:, :n].transpose(-1, -2) @ Fzzs[i]).reshape(-1, nj, nj)
+        if Czzs is not None:
+            Qjj = Qjj + Czzs[i]
+        costates[i] = Vx[:, :n, 0]
         Qu, Quz, Quu = Qj[:, nz:], Qjj[:, nz:, :nz], Qjj[:, nz:, nz:]
         H = torch.cat((Qu, Quz), -1)                               # [B, m, 1+nz]
         if frees is None:
@@ -237,12 +240,12 @@ def riccati(F: torch.Tensor, lj, ljj, vx, vxx, mu: torch.Tensor,
     dV1 = (k * Qu).sum((-1, -2))
     dV2 = 0.5 * (k * (Quu @ k.unsqueeze(-1)).squeeze(-1)).sum((-1, -2))
     bad = (torch.stack(infos, 1) > 0).any(1)
-    return k, K, dV1, dV2, bad, Qu
+    return k, K, dV1, dV2, bad, Qu, torch.stack(costates, 1)
 
 
-def embed_hessians(H: torch.Tensor, m: int) -> torch.Tensor:
-    """``[B, N, n, n+m, n+m]`` Hessians in ``[x; u]`` -> ``[B, N, n, nj, nj]`` in ``zeta``."""
-    n = H.shape[-3]
+def embed_hessian(H: torch.Tensor, m: int) -> torch.Tensor:
+    """``[B, N, n+m, n+m]`` in ``[x; u]`` -> ``[B, N, nj, nj]`` in ``zeta = [x; p; u]``."""
+    n = H.shape[-1] - m
     idx = torch.cat((torch.arange(n), torch.arange(n + m, n + 2 * m))).to(H.device)
     out = H.new_zeros(*H.shape[:-2], n + 2 * m, n + 2 * m)
     out[..., idx[:, None], idx] = H
@@ -319,24 +322,26 @@ class ILQR:
         self.settings = settings or ILQRSettings()
 
     def backward(self, dynamics, cost: QuadraticCost, x, u, mu, profile: Profile, free=None,
-                 second_order=None):
-        """Linearize along ``(x, u)`` and run :func:`riccati`; with the dynamics' second
-        derivatives for the scenarios flagged in ``second_order [B]`` (if it offers them)."""
+                 second_order=None, costates=None):
+        """Linearize along ``(x, u)`` and run :func:`riccati`; for the scenarios flagged in
+        ``second_order [B]`` with the dynamics' ``weighted_hessian`` (if it offers one) of
+        the ``costates [B, N, n]`` of the previous pass."""
         with profile("linearize"):
             A, Bm = dynamics.linearize(x[:, :-1], u)
-            Fzz = None
-            hessians = getattr(dynamics, "hessians", None)
-            if second_order is not None and hessians is not None and bool(second_order.any()):
-                Fzz = embed_hessians(hessians(x[:, :-1], u), u.shape[-1])
-                Fzz = Fzz * second_order.to(Fzz).reshape(-1, 1, 1, 1, 1)
+            Czz = None
+            weighted = getattr(dynamics, "weighted_hessian", None)
+            if second_order is not None and weighted is not None and bool(second_order.any()):
+                Czz = embed_hessian(weighted(x[:, :-1], u, costates), u.shape[-1])
+                Czz = Czz * second_order.to(Czz).reshape(-1, 1, 1, 1)
         with profile("backward"):
-            return riccati(augment(A, Bm), *cost.expansion(x, u), mu, free, Fzz)
+            return riccati(augment(A, Bm), *cost.expansion(x, u), mu, free, Czz)
 
-    def _iterate(self, dynamics, cost, x, u, J, mu, delta, profile, free, second_order):
+    def _iterate(self, dynamics, cost, x, u, J, mu, delta, profile, free, second_order,
+                 costates):
         """One iteration for the scenarios in the batch; returns the new iterate and flags."""
         st = self.settings
-        k, K, dV1, dV2, bad, grad = self.backward(dynamics, cost, x, u, mu, profile, free,
-                                                  second_order)
+        k, K, dV1, dV2, bad, grad, costates = self.backward(
+            dynamics, cost, x, u, mu, profile, free, second_order, costates)
         alphas = torch.tensor(st.step_sizes, dtype=x.dtype, device=x.device)
         with profile("rollout"):
             base = u[:, None] + alphas[:, None, None] * k[:, None]     # [B, S, N, m]
@@ -366,7 +371,7 @@ class ILQR:
         # from it Gauss-Newton keeps to the basin of the warm start (measured: DDP from the
         # start fell into a far worse minimum on a drift OCP whose box binds).
         near = any_ok & (J_prev - J <= st.second_order_switch * J.abs())
-        return x, u, J, mu, delta, K, grad, converged, failed, near
+        return x, u, J, mu, delta, K, grad, converged, failed, near, costates
 
     def solve(self, x0: torch.Tensor, u_init: torch.Tensor, cost: QuadraticCost,
               max_iterations: int | None = None, mu: torch.Tensor | None = None,
@@ -398,6 +403,7 @@ class ILQR:
         mu = x0.new_full((B,), st.mu_init) if mu is None else mu.clone()
         delta = torch.ones_like(mu)
         near = torch.zeros_like(mu, dtype=torch.bool)
+        costates = x0.new_zeros(B, N, n)
         u = u_init.clone()
         if x_init is None:
             with profile("rollout"):
@@ -418,9 +424,10 @@ class ILQR:
             sub_dyn = batch.dynamics(active.nonzero().squeeze(1))
             idx = batch.index                       # every scenario where none can leave
             sub_cost = cost if len(idx) == B else cost.select(idx)
-            xs, us, Js, mus, deltas, Ks, grads, conv, fail, nears = self._iterate(
+            xs, us, Js, mus, deltas, Ks, grads, conv, fail, nears, lams = self._iterate(
                 sub_dyn, sub_cost, x[idx], u[idx], J[idx], mu[idx], delta[idx], profile,
-                None if free is None else free[idx], near[idx] if st.second_order else None)
+                None if free is None else free[idx], near[idx] if st.second_order else None,
+                costates[idx])
             keep = active[idx]                               # scenarios frozen in place
             w3 = keep[:, None, None]
             x[idx] = torch.where(w3, xs, x[idx])
@@ -429,6 +436,7 @@ class ILQR:
             mu[idx] = torch.where(keep, mus, mu[idx])
             delta[idx] = torch.where(keep, deltas, delta[idx])
             near[idx] |= nears & keep
+            costates[idx] = torch.where(w3, lams, costates[idx])
             K[idx] = torch.where(keep[:, None, None, None], Ks, K[idx])
             grad[idx] = torch.where(w3, grads, grad[idx])
             converged[idx] |= conv & keep

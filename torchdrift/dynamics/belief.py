@@ -106,23 +106,29 @@ class BeliefDynamics:
             return None
         return BeliefDynamics(self.nominal.select(index), residual)
 
-    def hessians(self, xbar: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Second derivatives ``[B, T, 6, 8, 8]`` of ``F`` w.r.t. ``[xbar; u]`` (for DDP).
+    def weighted_hessian(self, xbar: torch.Tensor, u: torch.Tensor,
+                         weights: torch.Tensor) -> torch.Tensor:
+        """``sum_k w_k d2F_k`` ``[B, T, 8, 8]`` w.r.t. ``[xbar; u]`` for weights ``[B, T, 6]``.
 
-        The variance entries of ``xbar`` enter ``F`` linearly (their rows and columns are
-        zero). The nominal model's by one double backward over the whole batch and horizon,
-        the residual's in its own closed form where it offers ``hessians`` (else likewise).
+        The second-order term of DDP (``w``: the costate of the next belief). The variance
+        entries of ``xbar`` enter ``F`` linearly (their rows and columns are zero). The
+        nominal model's part by one double backward of the weighted sum over the whole
+        batch and horizon; the residual's in its closed form where it offers ``hessians``.
         """
         x = xbar[..., MEAN]
-        H_n = _batched_hessian(self.nominal.step, x, u)                    # [B, T, 3, 5, 5]
         closed = getattr(self.residual, "hessians", None)
+        with torch.enable_grad():
+            z = torch.cat((x, u), -1).detach().requires_grad_(True)
+            h = (weights[..., :3] * self.nominal.step(z[..., :3], z[..., 3:])).sum(-1)
+            if closed is None:
+                h = h + (weights * torch.cat(self.residual(z[..., :3], z[..., 3:]), -1)).sum(-1)
+            (g,) = torch.autograd.grad(h.sum(), z, create_graph=True)
+            H = _rows(g, z).detach()                                      # [B, T, 5, 5]
         if closed is not None:
             H_mean, H_var = closed(x, u)
-        else:
-            H_g = _batched_hessian(lambda a, b: torch.cat(self.residual(a, b), -1), x, u)
-            H_mean, H_var = H_g[..., :3, :, :], H_g[..., 3:, :, :]
-        H = torch.cat((H_n + H_mean, H_var), -3)                            # [B, T, 6, 5, 5]
-        full = H.new_zeros(*H.shape[:-2], 8, 8)                             # [mean; var; u]
+            H = H + (weights[..., :3, None, None] * H_mean).sum(-3) + (
+                weights[..., 3:, None, None] * H_var).sum(-3)
+        full = H.new_zeros(*H.shape[:-2], 8, 8)                           # [mean; var; u]
         full[..., :3, :3], full[..., :3, 6:] = H[..., :3, :3], H[..., :3, 3:]
         full[..., 6:, :3], full[..., 6:, 6:] = H[..., 3:, :3], H[..., 3:, 3:]
         return full
@@ -173,12 +179,3 @@ def _batched_jacobian(f, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     with torch.enable_grad():
         z = torch.cat((x, u), -1).detach().requires_grad_(True)
         return _rows(f(z[..., :3], z[..., 3:]), z)
-
-
-def _batched_hessian(f, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """Per-point second derivatives ``[*P, k, 5, 5]`` of ``f`` (as :func:`_batched_jacobian`)."""
-    with torch.enable_grad():
-        z = torch.cat((x, u), -1).detach().requires_grad_(True)
-        J = _rows(f(z[..., :3], z[..., 3:]), z, create_graph=True)         # [*P, k, 5]
-        H = _rows(J.flatten(-2), z)                                         # [*P, 5k, 5]
-    return H.reshape(*J.shape, 5).detach()
