@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from torchdrift.cli import main
+from torchdrift.control import SolverStatus
 from torchdrift.errors import ConfigError
 from torchdrift.gp import GPTrainer, TrainerSettings
 from torchdrift.sim.closed_loop import ClosedLoop
@@ -62,6 +63,9 @@ def test_a_failing_scenario_does_not_stop_the_batch():
     assert res.failure[1] is not None and "lap 1" in res.failure[1]
     assert bool(alive[-1, 0]) and not bool(alive[-1, 1])
     assert res.records["x"].shape[0] == 40          # the healthy scenario drove on
+    status = res.records["solver_status"]
+    assert (status[~alive[:, 1], 1] == SolverStatus.SKIPPED).all()   # no work after failing
+    assert (status[:, 0] != SolverStatus.SKIPPED).all()
 
 
 def test_interrupted_run_keeps_its_finished_laps(tmp_path, monkeypatch):

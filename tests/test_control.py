@@ -413,3 +413,15 @@ def test_mpc_weighs_the_increment_from_its_last_applied_input():
     assert MPC().step(x0, x_ref, u_ref) is not None and MPC().applied_input is None
     mpc.reset()
     assert mpc.applied_input is None
+
+
+def test_inactive_scenarios_are_skipped_and_the_others_solved_as_alone():
+    x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0))
+    active = torch.tensor([True, False, True])
+    res = ADMMiLQR(DriftOCP()).solve(x0, x_ref, u_ref, active=active)
+    assert res.statuses() == [SolverStatus.CONVERGED, SolverStatus.SKIPPED,
+                              SolverStatus.CONVERGED]
+    assert int(res.ilqr_iterations[1]) == 0 and torch.isfinite(res.u).all()
+    for b in (0, 2):
+        alone = ADMMiLQR(DriftOCP()).solve(x0[b:b + 1], x_ref[b:b + 1], u_ref[b:b + 1])
+        torch.testing.assert_close(res.u[b], alone.u[0], rtol=0, atol=1e-10)

@@ -188,7 +188,8 @@ class ADMMiLQR:
     def solve(self, x0: torch.Tensor, x_ref: torch.Tensor, u_ref: torch.Tensor,
               warm_start: WarmStart | None = None,
               sigma0: torch.Tensor | None = None,
-              u_applied: torch.Tensor | None = None) -> SolverResult:
+              u_applied: torch.Tensor | None = None,
+              active: torch.Tensor | None = None) -> SolverResult:
         """Solve the OCP for a batch.
 
         Args:
@@ -201,6 +202,8 @@ class ADMMiLQR:
             sigma0: Optional ``[B, 3]`` initial variance (zeros by default).
             u_applied: Optional ``[B, 2]`` input applied before stage 0: the smoothing term
                 then also weighs ``u_0 - u_applied`` (split ``"exact"`` only).
+            active: Optional ``[B]`` bool mask; the other scenarios are not solved (status
+                ``SKIPPED``, their controls the warm start's guess), so they cost nothing.
 
         Returns:
             :class:`SolverResult`; a scenario whose iterates break down is ``FAILED`` and
@@ -237,7 +240,8 @@ class ADMMiLQR:
         rho = x0.new_full((B,), st.rho) if warm.rho is None else warm.rho.clone()
         mu = x0.new_full((B,), st.ilqr.mu_init) if warm.mu is None else warm.mu.clone()
         K = warm.K.clone()
-        done = torch.zeros(B, dtype=torch.bool, device=dev)
+        skipped = torch.zeros(B, dtype=torch.bool, device=dev) if active is None else ~active
+        done = skipped.clone()
         failed = torch.zeros_like(done)
         iterations = torch.zeros(B, dtype=torch.long, device=dev)
         ilqr_iterations = torch.zeros_like(iterations)
@@ -250,8 +254,10 @@ class ADMMiLQR:
         # the next polish continues it even with the same set).
         tried = torch.zeros_like(y, dtype=torch.int8)
         unsettled = torch.zeros_like(done)
-        self._polish(torch.arange(B, device=dev), xbar0, polish_cost, w, x_w, u, y, mu, K,
-                     done, (tried, unsettled), ilqr_iterations, prof, st.first_iterations)
+        if not bool(skipped.all()):
+            self._polish((~skipped).nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u, y, mu,
+                         K, done, (tried, unsettled), ilqr_iterations, prof,
+                         st.first_iterations)
         qp = None if exact else self._smoothing_qp(ocp.weights(x0))
         for _ in range(st.max_iterations):
             active = ~(done | failed)
@@ -313,6 +319,7 @@ class ADMMiLQR:
                             device=dev)
         status[done] = int(SolverStatus.CONVERGED)
         status[failed] = int(SolverStatus.FAILED)
+        status[skipped] = int(SolverStatus.SKIPPED)
         y = torch.where(failed[:, None, None], torch.zeros_like(y), y)
         return SolverResult(x=x, u=u, cost=J, status=status, iterations=iterations,
                             primal_residual=r_prim, dual_residual=r_dual,

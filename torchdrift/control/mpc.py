@@ -59,8 +59,12 @@ class MPC:
         self._warm = None
         self._applied = None
 
-    def step(self, x: torch.Tensor, x_ref: torch.Tensor, u_ref: torch.Tensor) -> SolverResult:
+    def step(self, x: torch.Tensor, x_ref: torch.Tensor, u_ref: torch.Tensor,
+             active: torch.Tensor | None = None) -> SolverResult:
         """Solve from the measured ``x [B, 3]`` toward ``(x_ref [B, 3], u_ref [B, 2])``.
+
+        ``active [B]`` (optional): only these scenarios are solved (e.g. the ones still
+        driving); the others come back ``SKIPPED`` at no cost.
 
         Raises:
             ShapeError: The batch size changed without :meth:`reset`.
@@ -70,7 +74,7 @@ class MPC:
             raise ShapeError(f"batch size changed from {self._warm.u.shape[0]} to "
                              f"{x.shape[0]}: call reset() first")
         result = self.solver.solve(x, x_ref, u_ref, warm_start=self._warm,
-                                   u_applied=self.applied_input)
+                                   u_applied=self.applied_input, active=active)
         self._warm = result.warm_start.shifted()
         self._applied = result.u[:, 0]
         return result

@@ -17,6 +17,7 @@ class SolverStatus(enum.IntEnum):
     CONVERGED = 0
     MAX_ITERATIONS = 1
     FAILED = 2
+    SKIPPED = 3           # not solved: the caller marked the scenario inactive
 
 
 @dataclass

@@ -197,9 +197,9 @@ class ClosedLoop:
             x_safe = torch.where(alive[:, None], x, x_ref)
             applied = self.mpc.applied_input      # the OCP's u_{-1}, for IPOPT too
             if cfg.path.stage_references:
-                res = self.mpc.step(x_safe, x_refs, u_refs[:, :-1])
+                res = self.mpc.step(x_safe, x_refs, u_refs[:, :-1], active=alive)
             else:
-                res = self.mpc.step(x_safe, x_ref, u_ref)
+                res = self.mpc.step(x_safe, x_ref, u_ref, active=alive)
             u = res.u[:, 0]
             ipopt_time = float("nan")
             if self.ipopt is not None:
