@@ -16,9 +16,11 @@ from torchdrift.sim.scenarios import ExperimentConfig
 
 # A small, fast version of the protocol: short horizon, few ADMM iterations, a near-circle
 # of radius 15 m (about 94 m, 7-8 s a lap).
+# Single-arm unless a test asks for the nominal twin.
 SMALL = {"ocp": {"horizon": 8}, "admm": {"max_iterations": 12},
          "track": {"r_min": 15.0, "r_max": 15.0, "transition": 1.0, "tight_arc": 1.0},
-         "gp": {"capacity": 20, "iterations": 30, "restarts": 0}}
+         "gp": {"capacity": 20, "iterations": 30, "restarts": 0},
+         "protocol": {"nominal_arm": False}}
 
 
 def small_config(**overrides):
@@ -136,8 +138,8 @@ def test_sweep_command_on_a_short_run(tmp_path):
     lines = []
     for section, values in SMALL.items():
         lines.append(f"[{section}]")
-        lines += [f"{k} = {v}" for k, v in values.items()]
-    lines += ["[protocol]", "max_steps = 15"]
+        lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
+    lines += ["max_steps = 15"]                   # still in [protocol]
     cfg.write_text("\n".join(lines) + "\n")
     assert main(["sweep", "--mu", "1.0", "0.9", "--laps", "1", "--config", str(cfg),
                  "--out", str(tmp_path / "sweep")]) == 0
@@ -152,9 +154,12 @@ def test_table_layout():
     lap = {"lap": 1, "rmse_lateral_m": 0.9, "max_lateral_m": 2.0, "avg_cost": 0.08,
            "avg_prediction_error": 0.015, "drifting": False, "steps": 10}
     res = RunResult(mu=[1.1, 1.0], laps=[[lap], []], failure=[None, "lap 1: spun out"],
-                    wall_time=1.0)
+                    wall_time=1.0, nominal_laps=[[{**lap, "rmse_lateral_m": 1.8}], [lap]],
+                    nominal_failure=[None, None])
     md = table_markdown(res)
-    assert "| RMSE lateral error (m) | 1 | 0.9000 (no drift) | failed |" in md
+    assert "| RMSE lateral error (m) | 1 | GP | 0.9000 (no drift) | failed |" in md
+    assert "| RMSE lateral error (m) | 1 | nominal | 1.8000 (no drift) | 0.9000 (no drift) |" in md
+    assert "| RMSE lateral error (m) | 1 | GP / nominal | 0.50 | - |" in md
 
 
 def test_masked_residual_masks_values_derivatives_and_selections():
@@ -174,3 +179,62 @@ def test_masked_residual_masks_values_derivatives_and_selections():
             assert (p[1] == 0).all()
     one = masked.select(torch.tensor([1]))
     assert (one(x[1:], u[1:])[0] == 0).all()
+
+
+def test_nominal_arm_equals_a_nominal_only_run(tmp_path):
+    # Two laps of ~80 steps: the learning arm's GP is switched on after lap 1; its
+    # nominal twin must stay exactly the run that never learns.
+    proto = {"laps": 2, "max_steps": 110}
+    res = ClosedLoop(small_config(protocol={**proto, "nominal_arm": True}), tmp_path,
+                     progress=False).run()
+    alone = ClosedLoop(small_config(protocol={**proto, "learn": False}), progress=False).run()
+    R = res.records
+    assert R["x"].shape[1] == 2
+    assert (R["gp_var"][:, 0] > 0).any() and (R["gp_var"][:, 1] == 0).all()
+    torch.testing.assert_close(R["x"][:, 1], alone.records["x"][:, 0], rtol=0, atol=1e-8)
+    torch.testing.assert_close(R["u"][:, 1], alone.records["u"][:, 0], rtol=0, atol=1e-6)
+    assert (R["x"][:, 0] - R["x"][:, 1]).abs().max() > 1e-3     # the GP changed the GP arm
+    assert res.nominal_laps[0][0]["rmse_lateral_m"] == pytest.approx(
+        alone.laps[0][0]["rmse_lateral_m"], abs=1e-9)
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    scenario = metrics["scenarios"][0]
+    assert [m["lap"] for m in scenario["nominal_laps"]] == [1]
+    assert scenario["nominal_failure"] is None and "comparison" in scenario
+    assert (tmp_path / "lap_01.npz").is_file() and (tmp_path / "nominal_lap_01.npz").is_file()
+    assert load_laps(tmp_path)[0].num_scenarios == 1          # refit input: the GP arm only
+
+
+def test_a_failed_arm_does_not_stop_its_twin(tmp_path):
+    # A GP that claims a large yaw-rate residual the plant does not have: the GP arm
+    # counter-acts it and fails; its nominal twin drives on.
+    from torchdrift.gp.checkpoint import save_checkpoint
+    from torchdrift.sim.synthetic import lqr_lap
+
+    lap = lqr_lap(torch.tensor([15.0]), steps=60, seed=1)
+    trainer = GPTrainer(1, TrainerSettings(capacity=20, iterations=30, restarts=0))
+    fake = lap.x_next + torch.tensor([0.0, 0.0, -0.4])
+    assert trainer.update(lap.x, lap.u, fake, lap.valid).accepted
+    save_checkpoint(trainer, tmp_path / "bad.pt")
+    cfg = small_config(protocol={"max_steps": 50, "nominal_arm": True})
+    res = ClosedLoop(cfg, gp_checkpoint=tmp_path / "bad.pt", progress=False).run()
+    assert res.failure[0] is not None and res.nominal_failure[0] is None
+    assert bool(res.records["alive"][-1, 1]) and res.records["x"].shape[0] == 50
+
+
+def test_arm_comparison_ratios():
+    from torchdrift.sim.metrics import arm_comparison
+
+    def lap(n, rmse):
+        return {"lap": n, "steps": 10, "rmse_lateral_m": rmse, "max_lateral_m": 2 * rmse,
+                "avg_cost": rmse}
+
+    gp = [lap(1, 1.0), lap(2, 0.5), lap(3, 0.7)]
+    nominal = [lap(1, 1.0), lap(2, 1.0), lap(3, 1.4)]
+    c = arm_comparison(gp, nominal)
+    assert c["controlled"]["rmse_lateral_m"] == pytest.approx(0.6 / 1.2)
+    assert c["paper"]["rmse_lateral_m"] == pytest.approx(0.6)
+    assert [p["rmse_lateral_m"] for p in c["per_lap"]] == pytest.approx([0.5, 0.5])
+    assert not c["gp_failed_where_nominal_survived"]
+    failed = arm_comparison(gp[:1], nominal)
+    assert failed["gp_failed_where_nominal_survived"]
+    assert failed["controlled"]["rmse_lateral_m"] is None

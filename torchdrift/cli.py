@@ -122,15 +122,37 @@ def _run_experiment(args: argparse.Namespace, mu) -> tuple:
 
 
 def _print_laps(result) -> None:
-    for mu, laps, why in zip(result.mu, result.laps, result.failure):
-        print(f"mu = {mu:.2f}" + (f"  FAILED: {why}" if why else ""))
+    from torchdrift.sim.metrics import arm_comparison
+
+    twin = result.nominal_laps is not None
+    nominal_laps = result.nominal_laps or [[] for _ in result.mu]
+    nominal_failure = result.nominal_failure or [None for _ in result.mu]
+    for mu, laps, why, nom, nom_why in zip(result.mu, result.laps, result.failure,
+                                           nominal_laps, nominal_failure):
+        print(f"mu = {mu:.2f}" + (f"  FAILED: {why}" if why else "")
+              + (f"  nominal arm FAILED: {nom_why}" if nom_why else ""))
         print(f"  {'lap':>3s} {'RMSE e':>8s} {'max e':>7s} {'avg cost':>9s} {'pred err':>9s} "
-              f"{'solve ms':>9s} {'conv':>5s} drifting")
+              f"{'solve ms':>9s} {'conv':>5s} drifting"
+              + (f" | {'nominal RMSE':>12s} {'max e':>7s} drifting" if twin else ""))
+        twin_by_lap = {m["lap"]: m for m in nom}
         for m in laps:
-            print(f"  {m['lap']:3d} {m['rmse_lateral_m']:8.3f} {m['max_lateral_m']:7.3f} "
-                  f"{m['avg_cost']:9.4f} {m['avg_prediction_error']:9.4f} "
-                  f"{m['solve_time_ms']['median']:9.1f} "
-                  f"{m.get('solver_converged_fraction', float('nan')):5.2f} {m['drifting']}")
+            line = (f"  {m['lap']:3d} {m['rmse_lateral_m']:8.3f} {m['max_lateral_m']:7.3f} "
+                    f"{m['avg_cost']:9.4f} {m['avg_prediction_error']:9.4f} "
+                    f"{m['solve_time_ms']['median']:9.1f} "
+                    f"{m.get('solver_converged_fraction', float('nan')):5.2f} "
+                    f"{m['drifting']!s:8s}")
+            n = twin_by_lap.get(m["lap"])
+            if n is not None:
+                line += f" | {n['rmse_lateral_m']:12.3f} {n['max_lateral_m']:7.3f} {n['drifting']}"
+            print(line)
+        if twin:
+            c = arm_comparison(laps, nom)
+            fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+            print(f"  laps 2+: GP / nominal arm RMSE {fmt(c['controlled']['rmse_lateral_m'])}, "
+                  f"max {fmt(c['controlled']['max_lateral_m'])} (controlled); "
+                  f"GP / lap 1 RMSE {fmt(c['paper']['rmse_lateral_m'])} (paper's measure)"
+                  + ("; GP arm failed where the nominal arm survived"
+                     if c["gp_failed_where_nominal_survived"] else ""))
 
 
 def cmd_laps(args: argparse.Namespace) -> int:

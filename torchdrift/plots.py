@@ -113,3 +113,22 @@ def timing_figure(laps, admm_ms, ipopt_ms, path) -> Path:
     ax.legend()
     ax.grid(alpha=0.3)
     return _save(fig, path)
+
+
+def arm_comparison_figure(mu: list[float], laps: list[list[dict]],
+                          nominal_laps: list[list[dict]], path,
+                          key: str = "rmse_lateral_m") -> Path:
+    """RMSE lateral error per lap of the GP arm (solid) and its nominal twin (dashed), one
+    colour per friction; a line that ends early is an arm that failed."""
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    cmap = plt.get_cmap("tab10")
+    for i, (m, gp, nom) in enumerate(zip(mu, laps, nominal_laps)):
+        for arm, style, name in ((gp, "-o", "GP"), (nom, "--s", "nominal")):
+            ax.plot([r["lap"] for r in arm], [r[key] for r in arm], style, color=cmap(i % 10),
+                    label=f"mu = {m:.2f} {name}", ms=4)
+    ax.set_xlabel("lap")
+    ax.set_ylabel("RMSE lateral error (m)" if key == "rmse_lateral_m" else key)
+    ax.set_title("GP arm vs nominal arm (same plant, track and start)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=2, loc="best")
+    return _save(fig, path)

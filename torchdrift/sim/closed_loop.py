@@ -8,12 +8,21 @@ One Python loop over control steps (``T_s``), none over scenarios::
 
 Laps are counted per scenario. When scenario ``b`` completes lap ``L`` its GP is refit
 on that lap's transitions (the other scenarios keep theirs) and its residual is switched
-on from lap 2 on (lap 1 is nominal, paper Sec. V-A). A scenario that spins out
+on from lap 2 on (lap 1 is nominal, paper Sec. V-A).
+
+**Two arms.** With ``protocol.nominal_arm`` (default) every scenario also runs, in the
+same batch, as a *nominal arm*: the same plant, track and start with the GP never
+switched on. The batch has ``2B`` rows, the learning arm first (rows ``0..B-1``), its
+nominal twin at ``B + b``; the arms do not interact, so the nominal arm equals a separate
+run with ``protocol.learn = false``. Comparing GP lap ``L`` with nominal lap ``L`` is the
+controlled measure of what the GP does (lap 1 is easier than the later laps for both
+arms, which confounds the paper's measure, GP lap vs lap 1). A scenario that spins out
 (``|beta| > max_abs_beta``), stops (``V < min_speed``, or a lap longer than
 ``max_lap_time``), leaves the track (``|e| > max_lateral_error``) or breaks down (NaN) is
-marked failed and frozen; the others go on. Lap ``L``'s log (``lap_LL.npz``) and metrics
-are written once every running scenario has finished lap ``L``, and the GP checkpoint
-after every refit, so an interrupted run keeps its finished laps.
+marked failed and frozen; the others go on. Lap ``L``'s log (``lap_LL.npz``, the nominal
+arm's ``nominal_lap_LL.npz``) and metrics are written once every running scenario has
+finished lap ``L``, and the GP checkpoint after every refit, so an interrupted run keeps
+its finished laps.
 """
 
 from __future__ import annotations
@@ -30,6 +39,7 @@ from tqdm import tqdm
 
 from torchdrift.control.mpc import MPC
 from torchdrift.control.result import SolverStatus
+from torchdrift.dynamics.belief import ZeroResidual
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.dynamics.plant import make_plant
 from torchdrift.equilibrium import solve_drift_equilibrium
@@ -43,7 +53,7 @@ from torchdrift.path.tracking import (
     reference_curvature,
 )
 from torchdrift.sim.logs import LapLog
-from torchdrift.sim.metrics import lap_metrics
+from torchdrift.sim.metrics import arm_comparison, lap_metrics
 from torchdrift.sim.scenarios import ExperimentConfig
 
 log = logging.getLogger(__name__)
@@ -53,29 +63,45 @@ _RECORDED = ("x", "u", "x_next", "pose", "x_ref", "u_ref", "e", "pred_err", "mod
 
 
 class MaskedResidual:
-    """A batched residual switched on per scenario (zero where ``enabled[b]`` is False)."""
+    """A residual of ``S`` scenarios on a batch of rows, switched on per row.
 
-    def __init__(self, residual, enabled: torch.Tensor):
+    Row ``i`` uses scenario ``source[i]`` of ``residual`` where ``enabled[i]``, and is
+    zero elsewhere; only the enabled rows are evaluated.
+
+    Args:
+        residual: A batched residual of ``S`` scenarios (e.g. a ``GPPosterior``).
+        enabled: ``[rows]`` bool.
+        source: ``[rows]`` long scenario of each row (default ``arange(rows)``).
+    """
+
+    def __init__(self, residual, enabled: torch.Tensor, source: torch.Tensor | None = None):
         self.residual, self.enabled = residual, enabled.clone()
+        self.source = torch.arange(len(enabled)) if source is None else source.clone()
+        self._rows = self.enabled.nonzero().flatten()
+        self._part = residual.select(self.source[self._rows]) if len(self._rows) else None
 
-    def _mask(self, t: torch.Tensor) -> torch.Tensor:
-        return self.enabled.to(t).reshape(-1, *([1] * (t.ndim - 1)))
+    def _scatter(self, method: str, x, u) -> tuple[torch.Tensor, ...]:
+        if self._part is None:
+            return getattr(ZeroResidual(), method)(x, u)
+        part = getattr(self._part, method)(x[self._rows], u[self._rows])
+        return tuple(t.new_zeros((x.shape[0], *t.shape[1:])).index_copy(0, self._rows, t)
+                     for t in part)
 
     def __call__(self, x, u):
-        return tuple(t * self._mask(t) for t in self.residual(x, u))
+        return self._scatter("__call__", x, u)
 
     def jacobians(self, x, u):
-        return tuple(t * self._mask(t) for t in self.residual.jacobians(x, u))
+        return self._scatter("jacobians", x, u)
 
     def hessians(self, x, u):
-        return tuple(t * self._mask(t) for t in self.residual.hessians(x, u))
+        return self._scatter("hessians", x, u)
 
     def select(self, index: torch.Tensor) -> MaskedResidual:
-        return MaskedResidual(self.residual.select(index), self.enabled[index])
+        return MaskedResidual(self.residual, self.enabled[index], self.source[index])
 
     def casadi_export(self):
         fn, theta = self.residual.casadi_export()
-        theta = theta.copy()
+        theta = theta[self.source.numpy()].copy()
         theta[~self.enabled.numpy(), -3:] = 0.0    # the target scale: mean and var vanish
         return fn, theta
 
@@ -86,11 +112,14 @@ class RunResult:
 
     Attributes:
         mu: ``[B]`` plant friction per scenario.
-        laps: Per scenario, the list of per-lap metric dicts (see
+        laps: Per scenario, the list of per-lap metric dicts of the learning arm (see
             :func:`~torchdrift.sim.metrics.lap_metrics`), with ``lap`` numbers.
-        failure: Per scenario ``None`` or the reason it was stopped.
+        failure: Per scenario ``None`` or the reason its learning arm was stopped.
         wall_time: Seconds of the run.
-        records: The recorded per-step tensors ``{name: [steps, B, ...]}``.
+        records: The recorded per-step tensors ``{name: [steps, rows, ...]}``: rows
+            ``0..B-1`` the learning arm, ``B..2B-1`` the nominal arm (if it ran).
+        nominal_laps, nominal_failure: The same for the nominal arm (``None``: not run).
+        learning: The first arm learned (``protocol.learn``); ``False``: it is nominal too.
     """
 
     mu: list[float]
@@ -98,6 +127,9 @@ class RunResult:
     failure: list[str | None]
     wall_time: float
     records: dict[str, torch.Tensor] = field(repr=False, default_factory=dict)
+    nominal_laps: list[list[dict]] | None = None
+    nominal_failure: list[str | None] | None = None
+    learning: bool = True
 
 
 class ClosedLoop:
@@ -120,28 +152,36 @@ class ClosedLoop:
         self.compare_ipopt, self.progress = compare_ipopt, progress
 
     # --- set-up -------------------------------------------------------------------------
+    @property
+    def rows(self) -> int:
+        """Rows of the batch: ``B`` scenarios times the arms."""
+        return len(self.config.mu) * (2 if self.config.protocol.nominal_arm else 1)
+
     def _build(self):
         cfg = self.config
         B = len(cfg.mu)
-        mu = torch.tensor(cfg.mu, dtype=torch.float64)
+        mu = torch.tensor(cfg.mu, dtype=torch.float64).repeat(self.rows // B)
         plant_params = cfg.force_plant if cfg.plant_kind == "force" else cfg.wheel_plant
         self.plant = make_plant(cfg.plant_kind, plant_params, mu=mu)
         self.nominal = NominalModel(cfg.nominal)
         self.track = cfg.track.build()
+        # The GP of scenario b drives row b only; the nominal twins (rows >= B) never learn.
+        learns = cfg.protocol.learn
         if self.gp_checkpoint is not None:
             self.trainer = load_checkpoint(self.gp_checkpoint, num_scenarios=B)
-            self.gp_enabled = torch.ones(B, dtype=torch.bool)
         else:
             self.trainer = GPTrainer(B, cfg.gp, self.nominal)
-            self.gp_enabled = torch.zeros(B, dtype=torch.bool)
+        self.gp_enabled = torch.full((B,), learns and self.gp_checkpoint is not None)
         self.mpc = MPC(self.nominal, self._residual(), cfg.ocp, cfg.admm)
-        self.pid = LookAheadPID(cfg.path, (B,))
+        self.pid = LookAheadPID(cfg.path, (self.rows,))
         self.ipopt = self._ipopt() if self.compare_ipopt else None
 
     def _residual(self):
         if not self.gp_enabled.any():
             return None
-        return MaskedResidual(self.trainer.posterior(), self.gp_enabled)
+        B = len(self.config.mu)
+        enabled = torch.cat((self.gp_enabled, torch.zeros(self.rows - B, dtype=torch.bool)))
+        return MaskedResidual(self.trainer.posterior(), enabled, torch.arange(self.rows) % B)
 
     def _ipopt(self):
         from torchdrift.control.ipopt import IpoptSolver
@@ -149,7 +189,7 @@ class ClosedLoop:
         return IpoptSolver(self.mpc.solver.ocp)
 
     def _initial_state(self):
-        cfg, B = self.config, len(self.config.mu)
+        cfg, B = self.config, self.rows
         s0 = cfg.protocol.start_s
         if s0 is None:
             s0 = self.track.tightest_point()
@@ -167,7 +207,7 @@ class ClosedLoop:
         t_start = time.perf_counter()
         self._build()
         cfg, proto = self.config, self.config.protocol
-        B, dt = len(cfg.mu), proto.dt
+        B, dt = self.rows, proto.dt
         state, eq0 = self._initial_state()
         tracker = FrenetTracker(self.track, self.plant.measure(state).pose[:, :2])
         stages = cfg.ocp.horizon + 1 if cfg.path.stage_references else 1
@@ -179,7 +219,7 @@ class ClosedLoop:
         alive = torch.ones(B, dtype=torch.bool)
         failure: list[str | None] = [None] * B
         rec: dict[str, list[torch.Tensor]] = {k: [] for k in _RECORDED}
-        self._laps: list[list[dict]] = [[] for _ in range(B)]
+        self._laps: list[list[dict]] = [[] for _ in range(B)]      # per row
         written = 0
         max_steps = math.ceil(proto.laps * proto.max_lap_time / dt)
         if proto.max_steps is not None:
@@ -232,7 +272,8 @@ class ClosedLoop:
             for mask, why in reasons:
                 for b in (mask & alive).nonzero().flatten().tolist():
                     failure[b] = f"lap {int(lap[b])}: {why}"
-                    log.warning("scenario %d (mu=%.2f) failed in %s", b, cfg.mu[b], failure[b])
+                    log.warning("%s (mu=%.2f) failed in %s", self._row_name(b),
+                                float(self.plant.mu[b]), failure[b])
                 alive = alive & ~mask
             # laps
             done = alive & (tracker.distance >= lap.double() * self.track.length)
@@ -251,8 +292,13 @@ class ClosedLoop:
             self._write_lap(written, rec)
         bar.close()
         records = {k: torch.stack(v) for k, v in rec.items()}
-        result = RunResult(mu=list(cfg.mu), laps=self._laps, failure=failure,
-                           wall_time=time.perf_counter() - t_start, records=records)
+        n = len(cfg.mu)
+        twin = proto.nominal_arm
+        result = RunResult(mu=list(cfg.mu), laps=self._laps[:n], failure=failure[:n],
+                           wall_time=time.perf_counter() - t_start, records=records,
+                           nominal_laps=self._laps[n:] if twin else None,
+                           nominal_failure=failure[n:] if twin else None,
+                           learning=proto.learn)
         if self.out is not None:
             self._write_metrics(result)
         return result
@@ -290,17 +336,23 @@ class ClosedLoop:
         arrays["t"] = torch.arange(first, last, dtype=torch.float64) * self.config.protocol.dt
         return arrays
 
+    def _row_name(self, row: int) -> str:
+        B = len(self.config.mu)
+        return f"scenario {row % B}" + (" (nominal arm)" if row >= B else "")
+
     def _end_laps(self, done: torch.Tensor, lap: torch.Tensor, rec) -> None:
-        """Refit the GP of the scenarios that just finished a lap (lap 1 data included)."""
+        """Refit the GP of the scenarios whose learning arm just finished a lap."""
         cfg = self.config
+        B = len(cfg.mu)
         for number in sorted(set(lap[done].tolist())):
             who = done & (lap == number)
             a = self._lap_arrays(number, rec)
-            if number < cfg.protocol.laps:
-                report = self.trainer.update(a["x"], a["u"], a["x_next"], a["valid"],
-                                             scenarios=who)
+            learners = who[:B]
+            if number < cfg.protocol.laps and cfg.protocol.learn and learners.any():
+                report = self.trainer.update(a["x"][:B], a["u"][:B], a["x_next"][:B],
+                                             a["valid"][:B], scenarios=learners)
                 if report.accepted:
-                    self.gp_enabled = self.gp_enabled | who
+                    self.gp_enabled = self.gp_enabled | learners
                     self.mpc.set_residual(self._residual())
                     if self.compare_ipopt:
                         self.ipopt = self._ipopt()
@@ -328,21 +380,34 @@ class ClosedLoop:
         if self.out is None or not any(r["lap"] == number for laps in self._laps for r in laps):
             return
         a = self._lap_arrays(number, rec)
-        LapLog(lap=number, t=a["t"], x=a["x"], u=a["u"], x_next=a["x_next"], pose=a["pose"],
-               x_ref=a["x_ref"], u_ref=a["u_ref"], valid=a["valid"],
-               mu=torch.tensor(self.config.mu, dtype=torch.float64)).save(
-            self.out / f"lap_{number:02d}.npz")
+        B = len(self.config.mu)
+        for name, rows in (("lap", slice(0, B)), ("nominal_lap", slice(B, self.rows))):
+            if rows.start == rows.stop:
+                continue
+            LapLog(lap=number, t=a["t"], x=a["x"][rows], u=a["u"][rows],
+                   x_next=a["x_next"][rows], pose=a["pose"][rows], x_ref=a["x_ref"][rows],
+                   u_ref=a["u_ref"][rows], valid=a["valid"][rows],
+                   mu=torch.tensor(self.config.mu, dtype=torch.float64)).save(
+                self.out / f"{name}_{number:02d}.npz")
         self._write_metrics(None)
 
     def _write_metrics(self, result: RunResult | None) -> None:
-        """``metrics.json``: per scenario its laps (rewritten as laps finish)."""
+        """``metrics.json``: per scenario the laps of its arms (rewritten as laps finish)."""
         self.out.mkdir(parents=True, exist_ok=True)
-        payload = {"mu": list(self.config.mu),
-                   "scenarios": [{"mu": m, "laps": laps} for m, laps in
-                                 zip(self.config.mu, self._laps)]}
+        B = len(self.config.mu)
+        scenarios = []
+        for b, mu in enumerate(self.config.mu):
+            s = {"mu": mu, "laps": self._laps[b]}
+            if self.config.protocol.nominal_arm:
+                s["nominal_laps"] = self._laps[B + b]
+                s["comparison"] = arm_comparison(self._laps[b], self._laps[B + b])
+            scenarios.append(s)
+        payload = {"mu": list(self.config.mu), "scenarios": scenarios}
         if result is not None:
-            for s, why in zip(payload["scenarios"], result.failure):
-                s["failure"] = why
+            for b, s in enumerate(scenarios):
+                s["failure"] = result.failure[b]
+                if result.nominal_failure is not None:
+                    s["nominal_failure"] = result.nominal_failure[b]
             payload["wall_time_s"] = result.wall_time
         tmp = self.out / "metrics.json.tmp"
         tmp.write_text(json.dumps(payload, indent=2))

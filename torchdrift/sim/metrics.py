@@ -11,6 +11,8 @@ For one lap of one scenario (the steps where it was running):
   default) with the sign opposite to the yaw rate (the counter-steered drift of
   ``delta_eq < 0`` in a left turn has ``beta < 0 < r``) on at least ``drift_fraction``
   (90 %) of its steps.
+
+:func:`arm_comparison` sets a learning arm's laps against its nominal twin's.
 """
 
 from __future__ import annotations
@@ -60,4 +62,48 @@ def lap_metrics(e: torch.Tensor, x: torch.Tensor, u: torch.Tensor, x_ref: torch.
                           "max": float(t_ms.max())},
         "drifting_fraction": float(drifting_steps.double().mean()),
         "drifting": bool(drifting_steps.double().mean() >= drift_fraction),
+    }
+
+
+def _mean(laps: list[dict], key: str) -> float | None:
+    values = [m[key] for m in laps if m.get("steps")]
+    return float(np.mean(values)) if values else None
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None or b == 0 else a / b
+
+
+def arm_comparison(laps: list[dict], nominal_laps: list[dict], first_learning_lap: int = 2,
+                   keys=("rmse_lateral_m", "max_lateral_m", "avg_cost")) -> dict:
+    """The learning arm against its nominal twin, over the laps from ``first_learning_lap``.
+
+    Two measures of what the GP does:
+
+    * ``controlled``: mean over laps ``L >= first_learning_lap`` of the learning arm divided
+      by the same mean of the nominal arm (same laps, same plant and start): below 1 the
+      GP helps. Laps the learning arm did not finish count as missing (``complete``);
+    * ``paper``: the same mean divided by the arm's own lap 1 (paper Sec. V-B), which
+      mixes the GP's effect with how hard lap 1 is compared with the others.
+
+    Returns:
+        ``{"laps": [L...], "complete": bool, "gp_failed_where_nominal_survived": bool,
+        "controlled": {key: ratio}, "paper": {key: ratio}, "per_lap": [{lap, key: ratio}]}``;
+        a ratio is ``None`` where a side has no lap.
+    """
+    later = lambda ls: [m for m in ls if m["lap"] >= first_learning_lap]  # noqa: E731
+    gp, nom = later(laps), later(nominal_laps)
+    gp_laps, nom_laps = {m["lap"] for m in gp}, {m["lap"] for m in nom}
+    lap1 = [m for m in laps if m["lap"] == 1]
+    by_lap = {m["lap"]: m for m in gp}
+    nominal_by_lap = {m["lap"]: m for m in nom}
+    return {
+        "laps": sorted(gp_laps),
+        "complete": nom_laps <= gp_laps,
+        "gp_failed_where_nominal_survived": bool(nom_laps - gp_laps),
+        "controlled": {k: _ratio(_mean(gp, k), _mean(nom, k)) for k in keys},
+        "paper": {k: _ratio(_mean(gp, k), _mean(lap1, k)) for k in keys},
+        "per_lap": [{"lap": n, **{k: _ratio(by_lap[n].get(k), nominal_by_lap[n].get(k))
+                                  for k in keys}}
+                    for n in sorted(gp_laps & nom_laps)],
     }

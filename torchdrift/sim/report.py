@@ -3,80 +3,123 @@
 from __future__ import annotations
 
 import csv
+import io
 import json
 from pathlib import Path
 
 import numpy as np
 
 from torchdrift import plots
+from torchdrift._io import atomic_write
 from torchdrift.path.frenet import project
 from torchdrift.sim.closed_loop import RunResult
-from torchdrift.sim.metrics import tracking_cost
+from torchdrift.sim.metrics import arm_comparison, tracking_cost
 
 TABLE_METRICS = (("rmse_lateral_m", "RMSE lateral error (m)"),
                  ("max_lateral_m", "Max. lateral error (m)"),
                  ("avg_cost", "Avg. cost"),
                  ("avg_prediction_error", "Avg. prediction error"))
 
-CSV_FIELDS = ("mu", "lap", "steps", "rmse_lateral_m", "max_lateral_m", "avg_cost",
+CSV_FIELDS = ("mu", "arm", "lap", "steps", "rmse_lateral_m", "max_lateral_m", "avg_cost",
               "avg_prediction_error", "solve_time_median_ms", "solve_time_p95_ms",
               "solve_time_max_ms", "solver_converged_fraction", "drifting_fraction", "drifting")
 
+def arms(result: RunResult) -> list[tuple[str, list[list[dict]]]]:
+    """``[(arm name, per-scenario laps)]`` of the arms that ran (learning arm first)."""
+    out = [("GP" if result.learning else "nominal", result.laps)]
+    if result.nominal_laps is not None:
+        out.append(("nominal", result.nominal_laps))
+    return out
+
 
 def metrics_rows(result: RunResult) -> list[dict]:
-    """One flat row per scenario and lap."""
+    """One flat row per scenario, arm and lap."""
     rows = []
-    for mu, laps in zip(result.mu, result.laps):
-        for m in laps:
-            t = m.get("solve_time_ms", {})
-            rows.append({"mu": mu, "lap": m["lap"], "steps": m["steps"],
-                         **{k: m.get(k) for k, _ in TABLE_METRICS},
-                         "solve_time_median_ms": t.get("median"), "solve_time_p95_ms": t.get("p95"),
-                         "solve_time_max_ms": t.get("max"),
-                         "solver_converged_fraction": m.get("solver_converged_fraction"),
-                         "drifting_fraction": m.get("drifting_fraction"),
-                         "drifting": m.get("drifting")})
+    for arm, per_scenario in arms(result):
+        for mu, laps in zip(result.mu, per_scenario):
+            for m in laps:
+                t = m.get("solve_time_ms", {})
+                rows.append({"mu": mu, "arm": arm, "lap": m["lap"], "steps": m["steps"],
+                             **{k: m.get(k) for k, _ in TABLE_METRICS},
+                             "solve_time_median_ms": t.get("median"),
+                             "solve_time_p95_ms": t.get("p95"), "solve_time_max_ms": t.get("max"),
+                             "solver_converged_fraction": m.get("solver_converged_fraction"),
+                             "drifting_fraction": m.get("drifting_fraction"),
+                             "drifting": m.get("drifting")})
     return rows
 
 
 def write_metrics_csv(result: RunResult, path) -> Path:
-    with open(path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
-        writer.writeheader()
-        writer.writerows(metrics_rows(result))
-    return Path(path)
+    return atomic_write(path, lambda fh: fh.write(_csv_text(metrics_rows(result)).encode()))
+
+
+def _csv_text(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=CSV_FIELDS)
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def _cell(m: dict | None, key: str) -> str:
+    if m is None:
+        return "failed"
+    return f"{m[key]:.4f}" + ("" if m["drifting"] else " (no drift)")
 
 
 def table_markdown(result: RunResult) -> str:
-    """Table I: metric x lap rows, one column per friction; ``(no drift)`` marks laps that
-    did not drift, ``failed`` laps a scenario never finished."""
-    laps = sorted({m["lap"] for laps in result.laps for m in laps})
-    header = "| Metric | Lap | " + " | ".join(f"mu = {mu:.2f}" for mu in result.mu) + " |"
-    lines = [header, "|" + "---|" * (2 + len(result.mu))]
+    """Table I: metric x lap x arm rows, one column per friction.
+
+    ``(no drift)`` marks laps that did not drift, ``failed`` laps an arm never finished;
+    with a nominal arm each lap also has the row ``GP / nominal`` (the controlled ratio).
+    """
+    ran = arms(result)
+    laps = sorted({m["lap"] for _, per in ran for laps in per for m in laps})
+    header = ("| Metric | Lap | Arm | " + " | ".join(f"mu = {mu:.2f}" for mu in result.mu)
+              + " |")
+    lines = [header, "|" + "---|" * (3 + len(result.mu))]
+    find = lambda scenario, lap: next((m for m in scenario if m["lap"] == lap), None)  # noqa: E731
     for key, title in TABLE_METRICS:
         for lap in laps:
-            cells = []
-            for scenario in result.laps:
-                m = next((m for m in scenario if m["lap"] == lap), None)
-                if m is None:
-                    cells.append("failed")
-                else:
-                    mark = "" if m["drifting"] else " (no drift)"
-                    cells.append(f"{m[key]:.4f}{mark}")
-            lines.append(f"| {title} | {lap} | " + " | ".join(cells) + " |")
+            for arm, per in ran:
+                cells = [_cell(find(scenario, lap), key) for scenario in per]
+                lines.append(f"| {title} | {lap} | {arm} | " + " | ".join(cells) + " |")
+            if len(ran) == 2:
+                cells = []
+                for gp, nom in zip(ran[0][1], ran[1][1]):
+                    a, b = find(gp, lap), find(nom, lap)
+                    cells.append("-" if a is None or b is None or not b[key]
+                                 else f"{a[key] / b[key]:.2f}")
+                lines.append(f"| {title} | {lap} | GP / nominal | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def comparison_markdown(result: RunResult) -> str:
+    """Per friction: laps 2.. of the GP arm against the nominal arm (controlled) and
+    against the GP arm's own lap 1 (the paper's measure)."""
+    lines = ["| mu | GP/nominal RMSE | GP/nominal max | GP/lap 1 RMSE | GP failed, nominal not |",
+             "|---|---|---|---|---|"]
+    fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    for mu, gp, nom in zip(result.mu, result.laps, result.nominal_laps or []):
+        c = arm_comparison(gp, nom)
+        lines.append(f"| {mu:.2f} | {fmt(c['controlled']['rmse_lateral_m'])} | "
+                     f"{fmt(c['controlled']['max_lateral_m'])} | "
+                     f"{fmt(c['paper']['rmse_lateral_m'])} | "
+                     f"{'yes' if c['gp_failed_where_nominal_survived'] else 'no'} |")
     return "\n".join(lines)
 
 
 def write_table(result: RunResult, out: Path) -> None:
-    """``table.md``, ``table.csv`` and ``table.json`` of :func:`table_markdown`'s layout."""
-    (out / "table.md").write_text(table_markdown(result) + "\n")
+    """``table.md`` (with the controlled comparison), ``table.csv`` and ``table.json``."""
+    text = table_markdown(result) + "\n"
+    if result.nominal_laps is not None:
+        text += "\n" + comparison_markdown(result) + "\n"
+    atomic_write(out / "table.md", lambda fh: fh.write(text.encode()))
     rows = metrics_rows(result)
-    with open(out / "table.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
-    (out / "table.json").write_text(json.dumps(
-        {"mu": result.mu, "failure": result.failure, "rows": rows}, indent=2))
+    atomic_write(out / "table.csv", lambda fh: fh.write(_csv_text(rows).encode()))
+    payload = {"mu": result.mu, "failure": result.failure,
+               "nominal_failure": result.nominal_failure, "rows": rows}
+    atomic_write(out / "table.json", lambda fh: fh.write(json.dumps(payload, indent=2).encode()))
 
 
 def write_figures(result: RunResult, track, out: Path, scenario: int = 0) -> list[Path]:
@@ -114,5 +157,8 @@ def write_figures(result: RunResult, track, out: Path, scenario: int = 0) -> lis
     ipopt = np.array([m.get("ipopt_time_ms", {}).get("median", np.nan)
                       for m in result.laps[scenario]])
     files.append(plots.timing_figure(done, admm, ipopt, out / "computation_time.png"))
+    if result.nominal_laps is not None:
+        files.append(plots.arm_comparison_figure(result.mu, result.laps, result.nominal_laps,
+                                                 out / "arms.png"))
     return files
 

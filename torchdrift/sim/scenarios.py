@@ -68,6 +68,10 @@ class ProtocolSettings:
         max_abs_beta: Larger body slip (rad) marks it failed (spun out).
         drift_beta_min_deg: Body slip (deg) counted as drifting (see metrics).
         max_steps: Optional cap on the control steps of the run (short runs, tests).
+        learn: Refit the GP after each lap and switch it on from lap 2 (``False``: the
+            run stays nominal, lap logs are still written).
+        nominal_arm: Also run every scenario as a nominal twin in the same batch, the
+            controlled comparison of the GP's effect (doubles the batch).
     """
 
     laps: int = 6
@@ -82,6 +86,8 @@ class ProtocolSettings:
     max_abs_beta: float = 1.3
     drift_beta_min_deg: float = 10.0
     max_steps: int | None = None
+    learn: bool = True
+    nominal_arm: bool = True
 
     def __post_init__(self):
         if not (isinstance(self.laps, int) and self.laps >= 1):
