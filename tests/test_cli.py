@@ -15,7 +15,7 @@ def test_refit_command_trains_from_lap_logs(tmp_path):
     import torch
 
     from torchdrift.gp import load_checkpoint
-    from torchdrift.sim.logs import LapLog, load_laps
+    from torchdrift.logs import LapLog, load_laps
     from torchdrift.sim.synthetic import lqr_lap
 
     for lap in (1, 2):
@@ -49,3 +49,39 @@ def test_threads_default_to_one_and_bad_counts_are_named_errors(tmp_path, capsys
         assert "--threads" in capsys.readouterr().err
     finally:
         torch.set_num_threads(before)
+
+
+def test_a_failed_refit_never_overwrites_a_checkpoint(tmp_path, capsys):
+    import torch
+
+    from torchdrift.gp import load_checkpoint
+    from torchdrift.sim.synthetic import lqr_lap
+
+    logs, one = tmp_path / "logs", tmp_path / "one"
+    for lap in (1, 2):
+        lqr_lap(torch.tensor([25.0, 35.0]), steps=40, lap=lap, seed=lap).save(
+            logs / f"lap_{lap:02d}.npz")
+    lqr_lap(torch.tensor([25.0]), steps=40, seed=3).save(one / "lap_01.npz")
+    good = tmp_path / "good.pt"
+    assert main(["refit", str(logs), "--out", str(good), "--iterations", "5"]) == 0
+    before = good.read_bytes()
+    bad = lqr_lap(torch.tensor([25.0, 35.0]), steps=40, lap=1, seed=1)
+    bad.x_next[1, 5, 0] = float("nan")                 # a valid sample of scenario 1
+    bad.save(logs / "lap_01.npz")
+    probes = (
+        (["refit", str(logs), "--out", str(good), "--iterations", "5"], "lap 1: scenarios [1]"),
+        (["refit", str(one), "--out", str(good), "--start", str(good)], "holds 2 scenarios"),
+        (["refit", str(logs), "--out", str(good), "--laps", "7"], r"no lap [7]"),
+        (["refit", str(logs), "--out", str(tmp_path)], "is a folder"),
+    )
+    for argv, message in probes:
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
+        assert good.read_bytes() == before
+    # --start honours --iterations (and keeps its dictionary capacity)
+    cont = tmp_path / "cont.pt"
+    assert main(["refit", str(logs), "--laps", "2", "--out", str(cont), "--start", str(good),
+                 "--iterations", "3"]) == 0
+    assert load_checkpoint(cont).settings.iterations == 3
+    assert load_checkpoint(cont).updates == 3

@@ -9,7 +9,7 @@ from torchdrift.control import SolverStatus
 from torchdrift.errors import ConfigError
 from torchdrift.gp import GPTrainer, TrainerSettings
 from torchdrift.sim.closed_loop import ClosedLoop
-from torchdrift.sim.logs import load_laps
+from torchdrift.logs import load_laps
 from torchdrift.sim.metrics import lap_metrics
 from torchdrift.sim.report import table_markdown
 from torchdrift.sim.scenarios import ExperimentConfig

@@ -5,7 +5,7 @@ import torch
 
 from torchdrift.control import MPC, SolverStatus
 from torchdrift.equilibrium import solve_drift_equilibrium
-from torchdrift.errors import CheckpointError, ParameterError
+from torchdrift.errors import CheckpointError, ParameterError, ShapeError
 from torchdrift.gp import (
     BatchResidualGP,
     DistanceDictionary,
@@ -145,23 +145,59 @@ def test_dictionary_invariants():
         DistanceDictionary(1, capacity=1)
 
 
-def test_trainer_rolls_back_on_a_poisoned_lap():
-    trainer, _, (_x, _u, _x_next) = trainer_on_known_residual(2, 60)
-    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
-    dict_before = trainer.dictionary.state()
+def _scenario_state(trainer, b):
+    model = {k: v[b].clone() for k, v in trainer.model.state_dict().items() if v.ndim}
+    return model, {k: v[b].clone() for k, v in trainer.dictionary.state().items()}
+
+
+def _assert_same_state(a, b):
+    for part_a, part_b in zip(a, b):
+        for k, v in part_a.items():
+            assert torch.equal(v, part_b[k]), k
+
+
+def test_a_poisoned_scenario_is_rolled_back_alone():
+    trainer, _, _ = trainer_on_known_residual(2, 60)
+    before = [_scenario_state(trainer, b) for b in (0, 1)]
     x2, u2 = random_transitions(2, 40, seed=5)
     poisoned = trainer.nominal.step(x2, u2) + known_residual(x2, u2)
     poisoned[1, 7, 2] = float("nan")
     report = trainer.update(x2, u2, poisoned)
+    assert report.accepted and report.rejected.tolist() == [False, True]
+    assert "[1]" in report.reason
+    _assert_same_state(_scenario_state(trainer, 1), before[1])      # untouched
+    assert trainer.fits.tolist() == [2, 1]                           # the clean one refit
+    # every selected scenario poisoned: the whole update is rolled back
+    snapshot = [_scenario_state(trainer, b) for b in (0, 1)]
+    report = trainer.update(x2, u2, poisoned, scenarios=torch.tensor([False, True]))
     assert not report.accepted and "NaN" in report.reason
-    for k, v in trainer.model.state_dict().items():
-        assert torch.equal(v, before[k])
-    for k, v in trainer.dictionary.state().items():
-        assert torch.equal(v, dict_before[k])
-    # invalid (masked) NaN samples are fine: a stopped scenario's tail
+    for b in (0, 1):
+        _assert_same_state(_scenario_state(trainer, b), snapshot[b])
+
+
+def test_masked_samples_never_enter_the_fit():
+    # NaN in the invalid (masked) rows of scenario 1 must not block scenario 0's update,
+    # selected alone or not: a stopped scenario's tail.
+    trainer, _, _ = trainer_on_known_residual(2, 60)
+    x2, u2 = random_transitions(2, 40, seed=5)
+    x_next = trainer.nominal.step(x2, u2) + known_residual(x2, u2)
+    x2[1, 7:], x_next[1, 7:] = float("nan"), float("nan")
     valid = torch.ones(2, 40, dtype=torch.bool)
     valid[1, 7:] = False
-    assert trainer.update(x2, u2, poisoned, valid).accepted
+    for scenarios in (torch.tensor([True, False]), None):
+        report = trainer.update(x2, u2, x_next, valid, scenarios=scenarios)
+        assert report.accepted and not report.rejected.any()
+    assert torch.isfinite(trainer.posterior()(x2[:, :7], u2[:, :7])[0]).all()
+
+
+def test_update_checks_shapes():
+    trainer, _, (x, u, x_next) = trainer_on_known_residual(2, 20)
+    with pytest.raises(ShapeError, match="holds 2 scenarios"):
+        trainer.update(x[:1], u[:1], x_next[:1])
+    with pytest.raises(ShapeError, match="u has"):
+        trainer.update(x, u[:, :5], x_next)
+    with pytest.raises(ShapeError, match=r"x must be \[B, T, 3\]"):
+        trainer.update(x[..., :2], u, x_next)
 
 
 def test_checkpoint_round_trip_is_bit_exact(tmp_path):
@@ -189,9 +225,18 @@ def test_corrupt_checkpoints_raise_the_named_error(tmp_path):
     payload["format_version"] = 1
     payload["model"] = {k: v[..., :1] if v.ndim else v for k, v in payload["model"].items()}
     torch.save(payload, tmp_path / "shapes.pt")
+    payload = torch.load(good, weights_only=True)
+    raw = next(k for k in payload["model"] if k.endswith("raw_lengthscale"))
+    payload["model"][raw] = torch.full_like(payload["model"][raw], float("nan"))
+    torch.save(payload, tmp_path / "nan_hyper.pt")
+    payload = torch.load(good, weights_only=True)
+    payload["normalization"]["scale"] = torch.zeros_like(payload["normalization"]["scale"])
+    torch.save(payload, tmp_path / "zero_scale.pt")
     for name, match in (("truncated", "corrupt or truncated"), ("garbage", "corrupt"),
                         ("foreign", "not a torchdrift"), ("future", "format version 99"),
-                        ("shapes", "incompatible"), ("missing", "not found")):
+                        ("shapes", "incompatible"), ("missing", "not found"),
+                        ("nan_hyper", "raw_lengthscale has NaN"),
+                        ("zero_scale", r"normalization.scale must be > 0")):
         with pytest.raises(CheckpointError, match=match):
             load_checkpoint(tmp_path / f"{name}.pt")
 
@@ -214,7 +259,7 @@ def test_checkpoint_loads_into_the_mpc_and_the_equilibrium_solver(tmp_path):
 
 def test_normalization_and_model_shapes():
     z = torch.randn(4, 10, 5)
-    with pytest.raises(Exception, match=r"\[B, M, 3\]"):
+    with pytest.raises(ShapeError, match=r"\[B, M, 3\]"):
         BatchResidualGP(z, torch.randn(4, 10, 2))
     y = torch.randn(4, 10, 3)
     nm = Normalization.from_data(z, y)
@@ -222,7 +267,6 @@ def test_normalization_and_model_shapes():
     torch.testing.assert_close(nm.offset[2], z[2].mean(0))          # per scenario
     torch.testing.assert_close(nm.scale[2], z[2].std(0).clamp(min=nm.scale.new_tensor(
         [0.1, 0.01, 0.01, 0.005, 50.0])))
-    assert isinstance(GPPosterior, type)
 
 
 def test_shipped_checkpoint_loads_and_replicates():

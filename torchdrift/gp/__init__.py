@@ -3,6 +3,7 @@
 from torchdrift.gp.checkpoint import load_checkpoint, load_posterior, save_checkpoint
 from torchdrift.gp.dictionary import DistanceDictionary
 from torchdrift.gp.posterior import GPPosterior
+from torchdrift.gp.refit import refit_from_logs
 from torchdrift.gp.residual import BatchResidualGP, Normalization
 from torchdrift.gp.trainer import GPTrainer, TrainerSettings, TrainReport
 
@@ -16,5 +17,6 @@ __all__ = [
     "TrainerSettings",
     "load_checkpoint",
     "load_posterior",
+    "refit_from_logs",
     "save_checkpoint",
 ]

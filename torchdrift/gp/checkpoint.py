@@ -100,11 +100,30 @@ def load_checkpoint(path: str | Path, num_scenarios: int | None = None) -> GPTra
         raise
     except Exception as exc:
         raise CheckpointError(f"checkpoint {path} is incompatible or inconsistent: {exc}") from exc
+    _check_values(path, trainer, model)
     trainer.model = model
     return trainer
 
 
-def load_posterior(path: str | Path) -> GPPosterior:
+def _check_values(path: Path, trainer: GPTrainer, model) -> None:
+    """Raise :class:`CheckpointError` naming the first non-finite or non-positive field."""
+    nm, d = trainer.normalization, trainer.dictionary
+    held = torch.arange(d.capacity)[None, :] < d.count[:, None]          # [B, M]
+    checks = [("normalization.offset", nm.offset, False), ("normalization.scale", nm.scale, True),
+              ("normalization.y_scale", nm.y_scale, True),
+              ("dictionary.z", d.z[held], False), ("dictionary.y", d.y[held], False)]
+    checks += [(f"model.{k}", v.detach(), False) for k, v in model.named_parameters()]
+    checks += [(f"hyperparameter {k}", v, True) for k, v in model.hyperparameters().items()]
+    for name, value, positive in checks:
+        if not torch.isfinite(value).all():
+            raise CheckpointError(f"checkpoint {path}: {name} has NaN or infinite entries")
+        if positive and (value <= 0).any():
+            raise CheckpointError(f"checkpoint {path}: {name} must be > 0, "
+                                  f"got min {float(value.min()):.3g}")
+
+
+def load_posterior(path: str | Path, num_scenarios: int | None = None) -> GPPosterior:
     """The controller-ready residual of a checkpoint (for :class:`~torchdrift.control.MPC`
-    and :func:`~torchdrift.equilibrium.solve_drift_equilibrium`)."""
-    return load_checkpoint(path).posterior()
+    and :func:`~torchdrift.equilibrium.solve_drift_equilibrium`); ``num_scenarios`` as in
+    :func:`load_checkpoint`."""
+    return load_checkpoint(path, num_scenarios).posterior()

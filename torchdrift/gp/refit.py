@@ -2,37 +2,77 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 
+from torchdrift.errors import DataError
 from torchdrift.gp.checkpoint import load_checkpoint, save_checkpoint
 from torchdrift.gp.trainer import GPTrainer, TrainerSettings, TrainReport
-from torchdrift.sim.logs import load_laps
+from torchdrift.logs import load_laps
 
 log = logging.getLogger(__name__)
 
 
 def refit_from_logs(logs: str | Path, out: str | Path, start: str | Path | None = None,
-                    settings: TrainerSettings | None = None,
-                    laps: list[int] | None = None) -> tuple[GPTrainer, list[TrainReport]]:
+                    settings: TrainerSettings | None = None, laps: list[int] | None = None,
+                    **overrides) -> tuple[GPTrainer, list[TrainReport]]:
     """Feed the lap logs of a folder, in lap order, to a trainer and save a checkpoint.
+
+    The checkpoint is written only when every lap's update was accepted for every
+    scenario: a failed refit never replaces a file that is already there.
 
     Args:
         logs: Folder with ``lap_*.npz`` files.
-        out: Checkpoint to write.
-        start: Optional checkpoint to continue from (its dictionary and hyperparameters).
-        settings: Trainer settings for a fresh trainer.
+        out: Checkpoint file to write.
+        start: Optional checkpoint to continue from (its dictionary and hyperparameters;
+            a one-scenario checkpoint is replicated to the logs' scenarios).
+        settings: Trainer settings of a fresh trainer (default :class:`TrainerSettings`).
         laps: Optional lap numbers to use (all by default).
+        overrides: :class:`TrainerSettings` fields to change, e.g. ``iterations=30``, in
+            ``settings`` or in the ``start``'s own settings (whose dictionary ``capacity``
+            cannot change).
 
     Returns:
         The trainer and one report per lap used.
+
+    Raises:
+        DataError: No such laps, logs of different batch sizes, a ``start`` for another
+            batch size, ``out`` is a folder, or an update was rolled back (nothing written).
     """
-    lap_logs = [lg for lg in load_laps(logs) if laps is None or lg.lap in laps]
-    trainer = load_checkpoint(start) if start else GPTrainer(lap_logs[0].num_scenarios, settings)
+    out = Path(out)
+    if out.is_dir():
+        raise DataError(f"--out {out} is a folder; give the checkpoint file to write")
+    available = load_laps(logs)
+    if laps is not None:
+        missing = sorted(set(laps) - {lg.lap for lg in available})
+        if missing:
+            raise DataError(f"no lap {missing} in {logs}; it has laps "
+                            f"{[lg.lap for lg in available]}")
+    lap_logs = [lg for lg in available if laps is None or lg.lap in laps]
+    sizes = {lg.num_scenarios for lg in lap_logs}
+    if len(sizes) > 1:
+        raise DataError(f"the lap logs in {logs} hold different numbers of scenarios "
+                        f"{sorted(sizes)}")
+    B = sizes.pop()
+    if start:
+        trainer = load_checkpoint(start, num_scenarios=B)
+        capacity = overrides.get("capacity", trainer.settings.capacity)
+        if capacity != trainer.settings.capacity:
+            raise DataError(f"--start {start} has a dictionary of {trainer.settings.capacity} "
+                            f"points; its capacity cannot change to {capacity}")
+        trainer.settings = dataclasses.replace(trainer.settings, **overrides)
+    else:
+        trainer = GPTrainer(B, dataclasses.replace(settings or TrainerSettings(), **overrides))
     reports = []
     for lap in lap_logs:
         report = trainer.update(lap.x, lap.u, lap.x_next, lap.valid)
         log.info("lap %d: %s", lap.lap, "accepted" if report.accepted else report.reason)
         reports.append(report)
+    failed = [f"lap {lg.lap}: {r.reason}" for lg, r in zip(lap_logs, reports)
+              if not r.accepted or r.rejected.any()]
+    if failed:
+        raise DataError(f"refit rolled back, nothing written to {out} ("
+                        + "; ".join(failed) + "); leave such laps out with --laps")
     save_checkpoint(trainer, out, config={"logs": str(logs), "laps": [lg.lap for lg in lap_logs]})
     return trainer, reports

@@ -2,7 +2,9 @@
 
 :meth:`GPTrainer.update` takes one lap of logged transitions for all scenarios,
 
-1. validates them (non-finite valid samples reject the whole update),
+1. validates them: a scenario with non-finite valid samples is left out of the update
+   (rolled back alone, ``TrainReport.rejected``); masked samples never enter the fit,
+   whatever they hold,
 2. forms the targets ``y = x_{i+1} - f_n(x_i, u_i)`` and offers the points to the
    distance dictionary (each scenario's normalization is fixed by its first lap),
 3. refits the hyperparameters by Adam on the exact marginal likelihood in float64,
@@ -25,7 +27,7 @@ from linear_operator.utils.errors import NotPSDError
 
 from torchdrift._checks import require_positive
 from torchdrift.dynamics.nominal import NominalModel
-from torchdrift.errors import DataError, ParameterError
+from torchdrift.errors import DataError, ParameterError, ShapeError
 from torchdrift.gp.dictionary import DistanceDictionary
 from torchdrift.gp.posterior import GPPosterior
 from torchdrift.gp.residual import BatchResidualGP, Normalization
@@ -52,6 +54,9 @@ class TrainerSettings:
     seed: int = 0
 
     def __post_init__(self):
+        if not (isinstance(self.capacity, int) and self.capacity >= 1):
+            raise ParameterError(f"TrainerSettings.capacity must be an int >= 1, "
+                                 f"got {self.capacity!r}")
         require_positive("TrainerSettings.learning_rate", self.learning_rate)
         if not (isinstance(self.iterations, int) and self.iterations >= 1):
             raise ParameterError("TrainerSettings.iterations must be an int >= 1")
@@ -69,6 +74,8 @@ class TrainReport:
         points: ``[B]`` dictionary sizes after the update.
         neg_mll: ``[B]`` final negative marginal log likelihood per scenario (sum of 3).
         kept_previous: ``[B]`` scenarios whose previous hyperparameters were kept.
+        rejected: ``[B]`` scenarios whose lap was left out (non-finite valid samples);
+            they are exactly as before the update.
     """
 
     accepted: bool
@@ -76,6 +83,7 @@ class TrainReport:
     points: torch.Tensor = field(default_factory=lambda: torch.zeros(0))
     neg_mll: torch.Tensor = field(default_factory=lambda: torch.zeros(0))
     kept_previous: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.bool))
+    rejected: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.bool))
 
 
 class GPTrainer:
@@ -122,22 +130,39 @@ class GPTrainer:
         """Add one lap of transitions ``[B, T, *]`` and refit (transactionally).
 
         ``scenarios [B]`` (bool), if given, restricts the refit to those scenarios; the
-        others keep their dictionary and hyperparameters exactly.
+        others keep their dictionary and hyperparameters exactly. A scenario whose valid
+        samples hold NaN or infinities is left out the same way (``report.rejected``).
 
         Returns:
             :class:`TrainReport`; on failure the trainer is exactly as before the call.
+
+        Raises:
+            ShapeError: ``x, u, x_next, valid`` are not ``[B, T, 3], [B, T, 2], [B, T, 3],
+                [B, T]`` with this trainer's ``B``.
         """
+        self._check_shapes(x, u, x_next, valid, scenarios)
         x, u, x_next = (t.to(torch.float64) for t in (x, u, x_next))
         valid = torch.ones(x.shape[:2], dtype=torch.bool) if valid is None else valid.bool()
-        if scenarios is not None:
-            valid = valid & scenarios[:, None]
+        selected = torch.ones(self.num_scenarios, dtype=torch.bool) if scenarios is None \
+            else scenarios.bool()
         snap = self._snapshot()
         try:
             y = self.targets(x, u, x_next)
             z = torch.cat((x, u), -1)
-            bad = valid & ~(torch.isfinite(z).all(-1) & torch.isfinite(y).all(-1))
-            if bad.any():
-                raise DataError(f"{int(bad.sum())} valid samples are NaN or infinite")
+            finite = torch.isfinite(z).all(-1) & torch.isfinite(y).all(-1)
+            rejected = selected & (valid & ~finite).any(1)
+            if rejected.any():
+                log.warning("GP update: scenarios %s have non-finite valid samples; their "
+                            "lap is left out", rejected.nonzero().flatten().tolist())
+            selected = selected & ~rejected
+            valid = valid & selected[:, None]
+            if not valid.any():
+                raise DataError("no finite valid samples to fit"
+                                + (" (every selected scenario's lap has NaN or inf)"
+                                   if rejected.any() else ""))
+            # masked samples never enter the fit (0 * NaN is NaN)
+            z = torch.where(valid[..., None], z, torch.zeros_like(z))
+            y = torch.where(valid[..., None], y, torch.zeros_like(y))
             # Each scenario's normalization is fixed by its first lap of data (the lap that
             # gives its still empty dictionary its first points).
             first = valid.any(1) & (self.dictionary.count == 0)
@@ -145,17 +170,37 @@ class GPTrainer:
             self.normalization = fresh if self.normalization is None else fresh.where(
                 first, self.normalization)
             self.dictionary.offer(self.normalization.inputs(z), y, valid)
-            report = self._refit(scenarios)
+            report = self._refit(selected)
         except (DataError, RuntimeError, ValueError, NotPSDError) as exc:
             self._restore(snap)
             log.warning("GP update rolled back: %s", exc)
             return TrainReport(accepted=False, reason=str(exc))
+        report.rejected = rejected
+        if rejected.any():
+            report.reason = (f"scenarios {rejected.nonzero().flatten().tolist()} left out: "
+                             "non-finite valid samples")
         self.updates += 1
-        self.fits += torch.ones_like(self.fits) if scenarios is None else scenarios.long()
+        self.fits += selected.long()
         log.info("GP update %d: %s points, -mll %s, kept previous for %d scenarios",
                  self.updates, self.dictionary.count.tolist(),
                  [round(v, 2) for v in report.neg_mll.tolist()], int(report.kept_previous.sum()))
         return report
+
+    def _check_shapes(self, x, u, x_next, valid, scenarios) -> None:
+        B = self.num_scenarios
+        for name, t, d in (("x", x, 3), ("u", u, 2), ("x_next", x_next, 3)):
+            if not isinstance(t, torch.Tensor) or t.ndim != 3 or t.shape[-1] != d:
+                raise ShapeError(f"GPTrainer.update: {name} must be [B, T, {d}], got "
+                                 f"{list(getattr(t, 'shape', []))}")
+        lead = tuple(x.shape[:2])
+        for name, t in (("u", u), ("x_next", x_next), ("valid", valid)):
+            if t is not None and tuple(t.shape[:2]) != lead:
+                raise ShapeError(f"GPTrainer.update: {name} has [B, T] = {list(t.shape[:2])}, "
+                                 f"x has {list(lead)}")
+        if lead[0] != B or (scenarios is not None and tuple(scenarios.shape) != (B,)):
+            raise ShapeError(f"GPTrainer.update: this trainer holds {B} scenarios, the data "
+                             f"has {lead[0]}" + ("" if scenarios is None else
+                                                 f" and scenarios {list(scenarios.shape)}"))
 
     def _new_model(self) -> BatchResidualGP:
         z, y = self.dictionary.padded()
@@ -179,7 +224,7 @@ class GPTrainer:
             opt.step()
         return self._neg_mll(model)
 
-    def _refit(self, scenarios: torch.Tensor | None = None) -> TrainReport:
+    def _refit(self, scenarios: torch.Tensor) -> TrainReport:
         st = self.settings
         B = self.num_scenarios
         # Restarts draw per scenario from (seed + its refit count): a batch refits each
@@ -208,9 +253,7 @@ class GPTrainer:
             old = self._new_model()
             old.load_state_dict(previous.state_dict(), strict=False)
             old_loss = self._neg_mll(old)
-            kept = ~(neg_mll <= old_loss)
-            if scenarios is not None:
-                kept |= ~scenarios
+            kept = ~(neg_mll <= old_loss) | ~scenarios
             _merge_per_scenario(fitted, [fitted, old], kept.long())
             neg_mll = torch.where(kept, old_loss, neg_mll)
         if not torch.isfinite(neg_mll).all():

@@ -1,1 +1,1 @@
-"""Simulation: lap logs, synthetic data, the batched closed loop and its metrics."""
+"""Simulation: synthetic data, the batched closed loop, its metrics and reports."""

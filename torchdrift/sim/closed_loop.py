@@ -52,7 +52,7 @@ from torchdrift.path.tracking import (
     look_ahead_error,
     reference_curvature,
 )
-from torchdrift.sim.logs import LapLog
+from torchdrift.logs import LapLog
 from torchdrift.sim.metrics import arm_comparison, lap_metrics
 from torchdrift.sim.scenarios import ExperimentConfig
 
@@ -352,7 +352,7 @@ class ClosedLoop:
                 report = self.trainer.update(a["x"][:B], a["u"][:B], a["x_next"][:B],
                                              a["valid"][:B], scenarios=learners)
                 if report.accepted:
-                    self.gp_enabled = self.gp_enabled | learners
+                    self.gp_enabled = self.gp_enabled | (learners & ~report.rejected)
                     self.mpc.set_residual(self._residual())
                     if self.compare_ipopt:
                         self.ipopt = self._ipopt()

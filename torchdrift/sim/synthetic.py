@@ -14,7 +14,7 @@ from torchdrift.control.lqr import drift_lqr_gains
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.dynamics.plant import Plant, make_plant
 from torchdrift.equilibrium import solve_drift_equilibrium
-from torchdrift.sim.logs import LapLog
+from torchdrift.logs import LapLog
 
 
 def lqr_lap(radius: torch.Tensor, steps: int = 150, plant: Plant | None = None,
