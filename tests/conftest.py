@@ -1,6 +1,10 @@
 import pytest
 import torch
 
+# One intra-op thread, as the CLI uses: tiny tensors run faster, and reductions split over
+# two threads round differently from run to run (1e-6 N in a 3 kN drive force).
+torch.set_num_threads(1)
+
 
 @pytest.fixture(autouse=True)
 def float64_default():

@@ -1,4 +1,5 @@
 import csv
+import json
 
 from torchdrift.cli import main
 
@@ -85,3 +86,85 @@ def test_a_failed_refit_never_overwrites_a_checkpoint(tmp_path, capsys):
                  "--iterations", "3"]) == 0
     assert load_checkpoint(cont).settings.iterations == 3
     assert load_checkpoint(cont).updates == 3
+
+
+def _small_toml(tmp_path, extra=""):
+    from test_closed_loop import SMALL
+
+    lines = []
+    for section, values in SMALL.items():
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
+    path = tmp_path / "small.toml"
+    path.write_text("\n".join(lines) + "\n" + extra)
+    return path
+
+
+def _message(err: str) -> str:
+    """The one line torchdrift printed (the progress bar, on stderr too, aside)."""
+    lines = [ln for ln in err.split("\n") if ln.strip() and "closed loop" not in ln]
+    assert len(lines) == 1 and lines[0].startswith("torchdrift:"), err
+    return lines[0]
+
+
+def _one_line_error(capsys, status, expected, *messages):
+    err = capsys.readouterr().err
+    assert status == expected, err
+    line = _message(err)
+    for m in messages:
+        assert m in line, err
+
+
+def test_bad_input_is_one_line_and_a_nonzero_exit(tmp_path, capsys):
+    small = _small_toml(tmp_path)
+    (tmp_path / "afile").write_text("x")
+    probes = [
+        (["laps", "--config", str(small), "--out", str(tmp_path / "afile")], "is a file"),
+        (["laps", "--config", str(small), "--out", "/proc/1/no/such/folder"], "/proc/1/no"),
+        (["equilibria", "--points", "0", "--out", str(tmp_path / "eq")], "--points"),
+    ]
+    for section, body, message in (
+            ("protocol", "max_steps = 0", "protocol.max_steps"),
+            ("protocol", 'dt = "0.1"', "'protocol.dt' must be a number"),
+            ("admm", "max_iterations = 0", "max_iterations"),
+            ("admm", "rho_update_every = 0", "rho_update_every"),
+            ("nominal", "dt = 0.05", "must equal nominal.dt")):
+        bad = tmp_path / f"{section}_{len(probes)}.toml"
+        bad.write_text(f"[{section}]\n{body}\n")
+        probes.append((["laps", "--config", str(bad), "--out", str(tmp_path / "o")], message))
+    for argv, message in probes:
+        _one_line_error(capsys, main(argv), 2, message)
+
+
+def test_a_run_folder_is_never_mixed_with_an_earlier_run(tmp_path, capsys):
+    small = _small_toml(tmp_path, "max_steps = 3\n")          # in [protocol]
+    out = tmp_path / "run"
+    argv = ["laps", "--laps", "1", "--config", str(small), "--out", str(out)]
+    assert main(argv) == 1                      # 3 steps: no lap finished -> not a success
+    assert "no lap finished" in _message(capsys.readouterr().err)
+    _one_line_error(capsys, main(argv), 2, "earlier run", "--overwrite")
+    (out / "lap_01.npz").write_bytes(b"stale")
+    (out / "mine.txt").write_text("kept")
+    assert main([*argv, "--overwrite"]) == 1
+    assert not (out / "lap_01.npz").exists() and (out / "mine.txt").read_text() == "kept"
+
+
+def test_ctrl_c_writes_what_the_finished_laps_allow(tmp_path, capsys, monkeypatch):
+    from torchdrift.sim.closed_loop import ClosedLoop
+
+    original = ClosedLoop._step
+
+    def step_until_lap_2(self, s):
+        if int(s.lap[0]) == 2 and s.step > s.lap_start[0] + 3:
+            raise KeyboardInterrupt
+        original(self, s)
+
+    monkeypatch.setattr(ClosedLoop, "_step", step_until_lap_2)
+    out = tmp_path / "run"
+    status = main(["laps", "--laps", "3", "--config", str(_small_toml(tmp_path)),
+                   "--out", str(out)])
+    assert status == 130 and "interrupted" in _message(capsys.readouterr().err)
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    assert [r["lap"] for r in rows] == ["1"]
+    assert (out / "lateral_error.png").is_file() and (out / "lap_01.npz").is_file()
+    assert json.loads((out / "metrics.json").read_text())["scenarios"][0]["failure"] is None

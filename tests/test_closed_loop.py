@@ -8,8 +8,8 @@ from torchdrift.cli import main
 from torchdrift.control import SolverStatus
 from torchdrift.errors import ConfigError
 from torchdrift.gp import GPTrainer, TrainerSettings
-from torchdrift.sim.closed_loop import ClosedLoop
 from torchdrift.logs import load_laps
+from torchdrift.sim.closed_loop import ClosedLoop
 from torchdrift.sim.metrics import lap_metrics
 from torchdrift.sim.report import table_markdown
 from torchdrift.sim.scenarios import ExperimentConfig
@@ -44,7 +44,7 @@ def test_short_batched_closed_loop_equals_per_scenario_runs():
         torch.testing.assert_close(batched.records["x"][:, b], single.records["x"][:, 0],
                                    rtol=0, atol=1e-8)
         torch.testing.assert_close(batched.records["u"][:, b], single.records["u"][:, 0],
-                                   rtol=0, atol=1e-6)
+                                   rtol=1e-9, atol=1e-9)
 
 
 def test_stage_references_on_a_circle_equal_one_reference():
@@ -141,8 +141,9 @@ def test_sweep_command_on_a_short_run(tmp_path):
         lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
     lines += ["max_steps = 15"]                   # still in [protocol]
     cfg.write_text("\n".join(lines) + "\n")
+    # 15 steps finish no lap: exit 1 ("no lap finished"), the table is written all the same
     assert main(["sweep", "--mu", "1.0", "0.9", "--laps", "1", "--config", str(cfg),
-                 "--out", str(tmp_path / "sweep")]) == 0
+                 "--out", str(tmp_path / "sweep")]) == 1
     table = (tmp_path / "sweep" / "table.md").read_text()
     assert "mu = 1.00" in table and "mu = 0.90" in table
     assert json.loads((tmp_path / "sweep" / "table.json").read_text())["mu"] == [1.0, 0.9]

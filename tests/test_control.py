@@ -15,13 +15,17 @@ from torchdrift.control import (
     QuadraticCost,
     SolverStatus,
 )
+from torchdrift.control.ipopt import IpoptSolver
 from torchdrift.control.qp import SmoothingQP
 from torchdrift.dynamics.belief import BeliefDynamics, belief
 from torchdrift.equilibrium import solve_drift_equilibrium
 from torchdrift.errors import ParameterError, ShapeError, StateError
 
-casadi = pytest.importorskip("casadi")
-from torchdrift.control.ipopt import IpoptSolver  # noqa: E402
+try:                                     # only the IPOPT comparisons need CasADi
+    import casadi
+except ImportError:                      # pragma: no cover - CI installs it
+    casadi = None
+needs_casadi = pytest.mark.skipif(casadi is None, reason="CasADi/IPOPT not installed")
 
 DELTA = math.radians(-20)
 TIGHT = ADMMSettings(max_iterations=400)
@@ -126,6 +130,7 @@ def test_qp_step_matches_an_independent_qp_solver():
 @pytest.mark.parametrize("split", ["exact", "paper"])
 @pytest.mark.parametrize("settings", [OCPSettings(), OCPSettings(u_min=(-0.6, -6000.0),
                                                                  u_max=(0.6, 2600.0))])
+@needs_casadi
 def test_admm_ilqr_matches_ipopt_on_the_nominal_ocp(settings, split):
     x0, x_ref, u_ref = scenarios()
     ocp = DriftOCP(settings=settings)
@@ -141,6 +146,7 @@ def test_admm_ilqr_matches_ipopt_on_the_nominal_ocp(settings, split):
         assert ((ours.u[..., 1] - 2600.0).abs() < 1e-6).any()
 
 
+@needs_casadi
 def test_an_optimum_inside_the_box_needs_no_admm_iteration():
     x0, x_ref, u_ref = scenarios()
     ocp = DriftOCP()
@@ -152,6 +158,7 @@ def test_an_optimum_inside_the_box_needs_no_admm_iteration():
     assert ((ours.cost - ref.cost) / ref.cost).abs().max() < 1e-6
 
 
+@needs_casadi
 def test_a_binding_box_converges_along_a_warm_started_sequence():
     # The steering bound binds (delta <= -0.30 rad at R = 20 m needs ~ -0.35 rad).
     settings = OCPSettings(u_min=(-0.30, -6000.0), u_max=(0.6, 8000.0))
@@ -188,6 +195,7 @@ def test_the_paper_split_takes_any_qpsolvers_solver_by_name():
         ADMMSettings(rho_update_every=0)
 
 
+@needs_casadi
 def test_admm_ilqr_keeps_the_drift_from_the_protocol_start():
     # The protocol's start (paper Sec. V-A): 12 m/s with the R = 20 m equilibrium's slip
     # and yaw rate, no warm start. u_ref open loop spins the car; a consensus that
@@ -201,6 +209,7 @@ def test_admm_ilqr_keeps_the_drift_from_the_protocol_start():
     assert (ours.x[0, :, 1] < -0.3).all()   # still drifting over the whole horizon
 
 
+@needs_casadi
 def test_admm_ilqr_matches_ipopt_with_per_stage_references():
     # A reference that moves over the horizon (the curvature ahead goes 20 -> 40 m).
     N = OCPSettings().horizon
@@ -251,6 +260,7 @@ class AnalyticResidual:
         return casadi.Function("g", [x, u, th], [mean, var]), self.scale[:, None].numpy()
 
 
+@needs_casadi
 def test_admm_ilqr_matches_ipopt_with_a_residual_model():
     x0, x_ref, u_ref = scenarios()
     residual = AnalyticResidual(torch.tensor([1.0, -1.0, 0.5, 2.0]))
@@ -389,6 +399,7 @@ def test_weighted_second_derivatives_match_finite_differences():
             torch.testing.assert_close(H[..., j], fd, rtol=1e-4, atol=1e-7)
 
 
+@needs_casadi
 def test_the_increment_from_the_applied_input_matches_ipopt():
     x0, x_ref, u_ref = scenarios((20.0, 35.0))
     ocp = DriftOCP()
@@ -425,3 +436,16 @@ def test_inactive_scenarios_are_skipped_and_the_others_solved_as_alone():
     for b in (0, 2):
         alone = ADMMiLQR(DriftOCP()).solve(x0[b:b + 1], x_ref[b:b + 1], u_ref[b:b + 1])
         torch.testing.assert_close(res.u[b], alone.u[0], rtol=0, atol=1e-10)
+
+
+def test_mpc_step_names_bad_shapes_and_promotes_dtypes():
+    eq = solve_drift_equilibrium(1 / torch.tensor([20.0, 30.0]), DELTA)
+    with pytest.raises(ShapeError, match="x_ref must have the batch size B = 2"):
+        MPC().step(eq.x, eq.x[:1], eq.u[:1])
+    with pytest.raises(ShapeError, match=r"x must be \[B, 3\]"):
+        MPC().step(eq.x[0], eq.x[0], eq.u[0])
+    with pytest.raises(ShapeError, match="float tensors"):
+        MPC().step(eq.x.long(), eq.x, eq.u)
+    single = MPC().step(eq.x.float(), eq.x, eq.u)           # float32 state: promoted
+    assert single.u.dtype == torch.float64
+    torch.testing.assert_close(single.u, MPC().step(eq.x.float().double(), eq.x, eq.u).u)

@@ -5,7 +5,7 @@ import torch
 
 from torchdrift.dynamics import NominalModel
 from torchdrift.equilibrium import solve_drift_equilibrium
-from torchdrift.errors import ParameterError
+from torchdrift.errors import ParameterError, ShapeError, StateError
 
 DELTA = math.radians(-20.0)
 
@@ -52,14 +52,25 @@ def test_residual_aware_equilibrium():
     assert (res.x - nominal.x).abs().max() > 1e-3
 
 
-def test_no_equilibrium_is_flagged_not_raised():
+def test_no_equilibrium_is_flagged_with_the_reason():
     res = solve_drift_equilibrium(torch.tensor([0.0, 1.0, 1 / 30.0]), DELTA)
     assert res.converged.tolist() == [False, False, True]
+    assert "straight line" in res.reason[0] and "cannot hold" in res.reason[1]
+    assert res.reason[2] == ""
+    wrong_sign = solve_drift_equilibrium(torch.tensor([1 / 30.0]), -DELTA)
+    assert not wrong_sign.converged[0] and "counter-steers" in wrong_sign.reason[0]
 
 
-def test_bad_inputs_raise():
+def test_bad_inputs_raise_named_errors():
+    k = torch.tensor([0.05, 0.04])
     with pytest.raises(ParameterError, match="finite"):
         solve_drift_equilibrium(torch.tensor([float("nan")]), DELTA)
+    with pytest.raises(ShapeError, match="steering"):
+        solve_drift_equilibrium(k, torch.tensor([DELTA] * 3))
+    with pytest.raises(ShapeError, match="initial_guess"):
+        solve_drift_equilibrium(k, DELTA, initial_guess=torch.zeros(3, 3))
+    with pytest.raises(StateError, match="initial_guess"):
+        solve_drift_equilibrium(k, DELTA, initial_guess=torch.full((2, 3), float("nan")))
 
 
 def test_float32():

@@ -9,7 +9,6 @@ from torchdrift.errors import CheckpointError, ParameterError, ShapeError
 from torchdrift.gp import (
     BatchResidualGP,
     DistanceDictionary,
-    GPPosterior,
     GPTrainer,
     Normalization,
     TrainerSettings,

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from torchdrift._io import atomic_write_text
 from torchdrift.control import ADMMiLQR, DriftOCP, OCPSettings
 from torchdrift.control.admm import ADMMSettings
 from torchdrift.dynamics.belief import BeliefDynamics
@@ -222,7 +223,7 @@ def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
             blap = lqr_lap(radii, steps=batch_steps, seed=seed + 2)
             bseq = [(blap.x[:, k], blap.x_ref[:, k], blap.u_ref[:, k])
                     for k in range(batch_steps)]
-            bres = None if residual is None else _replicate(gp, B)
+            bres = None if residual is None else gp.expand(B)
             bocp = DriftOCP(BeliefDynamics(residual=bres), OCPSettings())
             t_b, _, _, b_stats = admm_sequence(bocp, bseq, settings)
             med = float(np.median(t_b))
@@ -235,7 +236,7 @@ def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
             batched[str(batch_sizes[-1])]["per_scenario_ms"] / entry["ipopt"]["median_ms"])
         results["models"][name] = entry
     results["gp"] = gp_figures(capacity=capacity, seed=seed)
-    (out / "bench.json").write_text(json.dumps(results, indent=2))
+    atomic_write_text(out / "bench.json", json.dumps(results, indent=2))
     return results
 
 
@@ -260,7 +261,7 @@ def gp_figures(capacity: int = 50, batch_sizes=(1, 16, 256), seed: int = 0) -> d
     with_gp = (err - mean).norm(dim=-1).mean(1)
     timing = {}
     for B in batch_sizes:
-        dyn = BeliefDynamics(residual=_replicate(gp.select(torch.tensor([0])), B))
+        dyn = BeliefDynamics(residual=gp.select(torch.tensor([0])).expand(B))
         xbar = torch.cat((test.x[:1, :20], torch.zeros(1, 20, 3)), -1).expand(B, 20, 6)
         u = test.u[:1, :20].expand(B, 20, 2)
         times = []
@@ -274,17 +275,6 @@ def gp_figures(capacity: int = 50, batch_sizes=(1, 16, 256), seed: int = 0) -> d
             "heldout_prediction_error_gp": with_gp.tolist(),
             "reduction": (1 - with_gp / nominal).tolist(),
             "posterior_and_jacobian_20xB": timing}
-
-
-def _replicate(gp, B):
-    """The single-scenario GP posterior repeated for ``B`` scenarios."""
-    from torchdrift.gp.posterior import GPPosterior
-    from torchdrift.gp.residual import Normalization
-
-    rep = lambda t: t.expand(B, *t.shape[1:]).contiguous()  # noqa: E731
-    return GPPosterior(rep(gp.Z), rep(gp.alpha), rep(gp.K_inv), rep(gp.lengthscale),
-                       rep(gp.outputscale), Normalization(rep(gp.offset), rep(gp.scale),
-                                                          rep(gp.y_scale)))
 
 
 def format_table(results: dict) -> str:

@@ -6,7 +6,6 @@ Each subcommand only parses arguments and calls the package.
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import json
 import logging
@@ -16,6 +15,7 @@ from pathlib import Path
 
 import torch
 
+from torchdrift._io import atomic_write_csv, atomic_write_text
 from torchdrift.errors import TorchDriftError
 
 
@@ -37,8 +37,11 @@ def cmd_equilibria(args: argparse.Namespace) -> int:
     from torchdrift.equilibrium import solve_drift_equilibrium
     from torchdrift.plots import equilibrium_figure
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    if args.points < 1:
+        raise TorchDriftError(f"--points must be >= 1, got {args.points}")
+    if not 0 < args.r_min <= args.r_max:
+        raise TorchDriftError(f"need 0 < --r-min <= --r-max, got {args.r_min} and {args.r_max}")
+    out = _out_folder(args.out)
     radius = torch.linspace(args.r_min, args.r_max, args.points, dtype=torch.float64)
     res = solve_drift_equilibrium(1.0 / radius, math.radians(args.steering))
     rows = [
@@ -47,10 +50,7 @@ def cmd_equilibria(args: argparse.Namespace) -> int:
         for R, x, u, c in zip(radius.tolist(), res.x.tolist(), res.u.tolist(),
                               res.converged.tolist())
     ]
-    with open(out / "equilibria.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    atomic_write_csv(out / "equilibria.csv", rows, rows[0])
     fig = equilibrium_figure(radius.numpy(), res.x[:, 1].numpy(), res.x[:, 2].numpy(),
                              out / "equilibria.png", args.steering)
     print(f"{int(res.converged.sum())}/{len(rows)} equilibria converged; "
@@ -98,16 +98,46 @@ def _experiment_config(args: argparse.Namespace, mu: list[float]):
     return ExperimentConfig.from_dict(data)
 
 
+def _out_folder(path) -> Path:
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise TorchDriftError(f"--out {out} is a file, not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+# What a closed-loop run writes into its folder (and --overwrite removes first).
+RUN_OUTPUTS = ("metrics.json", "metrics.csv", "config.json", "table.*", "lap_*.npz",
+               "nominal_lap_*.npz", "gp_after_lap_*.pt", "*.png")
+
+
+def _run_folder(path, overwrite: bool) -> Path:
+    """The run's ``--out``: refuses to mix with an earlier run's outputs unless told to."""
+    out = _out_folder(path)
+    previous = sorted({f for pattern in RUN_OUTPUTS for f in out.glob(pattern)})
+    if previous and not overwrite:
+        names = ", ".join(f.name for f in previous[:4]) + (", ..." if len(previous) > 4 else "")
+        raise TorchDriftError(f"--out {out} holds an earlier run's outputs ({names}); choose "
+                              "another folder or pass --overwrite to replace them")
+    for f in previous:
+        f.unlink()
+    return out
+
+
 def _run_experiment(args: argparse.Namespace, mu) -> tuple:
+    """Run the closed loop and write its outputs; ``interrupted`` when Ctrl-C stopped it."""
+    from torchdrift.errors import RunInterrupted
     from torchdrift.sim.closed_loop import ClosedLoop
     from torchdrift.sim.report import write_figures, write_metrics_csv
 
     config = _experiment_config(args, mu)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
+    out = _run_folder(args.out, args.overwrite)
+    atomic_write_text(out / "config.json", json.dumps(dataclasses.asdict(config), indent=2))
     loop = ClosedLoop(config, out, gp_checkpoint=args.gp, compare_ipopt=args.compare_ipopt)
-    result = loop.run()
+    try:
+        result, interrupted = loop.run(), False
+    except RunInterrupted as stop:
+        result, interrupted = stop.result, True
     write_metrics_csv(result, out / "metrics.csv")
     figures = write_figures(result, loop.track, out)
     from torchdrift.equilibrium import solve_drift_equilibrium
@@ -117,7 +147,22 @@ def _run_experiment(args: argparse.Namespace, mu) -> tuple:
     eq = solve_drift_equilibrium(1 / radius, config.protocol.steering, config.nominal)
     figures.append(equilibrium_figure(radius.numpy(), eq.x[:, 1].numpy(), eq.x[:, 2].numpy(),
                                       out / "equilibria.png", config.protocol.steering_deg))
-    return config, result, figures
+    return result, figures, interrupted
+
+
+def _finish(result, out, interrupted: bool) -> int:
+    """Exit status of a closed-loop command: 130 on Ctrl-C, 1 when no lap finished."""
+    finished = sum(len(laps) for laps in result.laps)
+    if interrupted:
+        print(f"torchdrift: interrupted; wrote the {finished} finished laps to {out}",
+              file=sys.stderr)
+        return 130
+    if finished == 0:
+        why = "; ".join(f"mu = {m:.2f}: {f}" for m, f in zip(result.mu, result.failure) if f)
+        print(f"torchdrift: error: no lap finished ({why or 'step limit reached'})",
+              file=sys.stderr)
+        return 1
+    return 0
 
 
 def _print_laps(result) -> None:
@@ -156,22 +201,24 @@ def _print_laps(result) -> None:
 
 def cmd_laps(args: argparse.Namespace) -> int:
     """The paper's six-lap protocol on one friction (the main job)."""
-    _, result, figures = _run_experiment(args, [args.mu] if args.mu is not None else None)
+    result, figures, interrupted = _run_experiment(
+        args, [args.mu] if args.mu is not None else None)
     _print_laps(result)
     print(f"wall time {result.wall_time:.0f} s; wrote {args.out}/metrics.json, metrics.csv, "
           f"lap logs, GP checkpoints and {len(figures)} figures")
-    return 0 if all(f is None for f in result.failure) else 1
+    status = _finish(result, args.out, interrupted)
+    return status or (0 if all(f is None for f in result.failure) else 1)
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     """All frictions in one batched run: the paper's Table I."""
     from torchdrift.sim.report import table_markdown, write_table
 
-    _, result, _ = _run_experiment(args, args.mu)
+    result, _, interrupted = _run_experiment(args, args.mu)
     write_table(result, Path(args.out))
     print(table_markdown(result))
     print(f"wall time {result.wall_time:.0f} s; wrote {args.out}/table.md, table.csv, table.json")
-    return 0
+    return _finish(result, args.out, interrupted)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -215,6 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--compare-ipopt", action="store_true",
                        help="also time CasADi/IPOPT on every step's OCP")
         p.add_argument("--out", default=default_out, help="output folder")
+        p.add_argument("--overwrite", action="store_true",
+                       help="replace an earlier run's outputs in --out (default: refuse)")
 
     lp = sub.add_parser("laps", help="the six-lap protocol (the main job)")
     lp.add_argument("--mu", type=float, help="plant friction (default 1.0)")
@@ -240,6 +289,13 @@ def main(argv: list[str] | None = None) -> int:
     except TorchDriftError as exc:
         print(f"torchdrift: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:                     # unwritable --out, disk full, ...
+        where = f": {exc.filename}" if exc.filename else ""
+        print(f"torchdrift: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("torchdrift: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

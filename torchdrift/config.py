@@ -1,15 +1,18 @@
 """Settings as dataclasses, loaded from mappings or TOML files.
 
-Every settings dataclass in torchdrift has defaults equal to the paper's values.
+Every settings dataclass in torchdrift has documented defaults (the paper's values
+where the paper gives one; where torchdrift departs from it, e.g. the closed loop's
+real-time ADMM budget or the curvature preview, the field's docstring says so).
 :func:`from_mapping` builds one (recursively, for nested dataclasses) from a plain
-mapping and rejects unknown keys with a :class:`~torchdrift.errors.ConfigError`
-that names the full dotted key.
+mapping and rejects unknown keys and values of the wrong type with a
+:class:`~torchdrift.errors.ConfigError` that names the full dotted key.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import sys
+import types
 import typing
 from collections.abc import Mapping
 from pathlib import Path
@@ -59,10 +62,9 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "",
         if dataclasses.is_dataclass(hint):
             nested_base = getattr(base, key) if base is not None else None
             kwargs[key] = from_mapping(hint, value, prefix=f"{dotted}.", base=nested_base)
-        elif isinstance(value, list):
-            kwargs[key] = tuple(value)
         else:
-            kwargs[key] = value
+            _check_type(dotted, value, hint)
+            kwargs[key] = tuple(value) if isinstance(value, list) else value
     try:
         return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
     except ConfigError:
@@ -70,6 +72,46 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "",
     except (ValueError, TypeError) as exc:
         section = prefix or cls.__name__
         raise ConfigError(f"invalid value in config section '{section}': {exc}") from exc
+
+
+_TYPE_NAMES = {float: "a number", int: "an integer", bool: "true or false", str: "a string"}
+
+
+def _matches(value: Any, hint: Any) -> bool:
+    """Whether a TOML value fits the field annotation ``hint``."""
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_matches(value, h) for h in typing.get_args(hint))
+    if hint is type(None):
+        return value is None
+    if origin is tuple:
+        args = typing.get_args(hint)
+        item = args[0] if args else Any
+        return isinstance(value, list | tuple) and all(_matches(v, item) for v in value)
+    if hint is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint in (bool, str):
+        return isinstance(value, hint)
+    return True                                          # anything else: the dataclass checks
+
+
+def _describe(hint: Any) -> str:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(h) for h in typing.get_args(hint))
+    if hint is type(None):
+        return "absent"
+    if origin is tuple:
+        return f"a list of {_describe(typing.get_args(hint)[0]).removeprefix('a ')}s"
+    return _TYPE_NAMES.get(hint, getattr(hint, "__name__", str(hint)))
+
+
+def _check_type(dotted: str, value: Any, hint: Any) -> None:
+    if not _matches(value, hint):
+        raise ConfigError(f"config key '{dotted}' must be {_describe(hint)}, "
+                          f"got {value!r} ({type(value).__name__})")
 
 
 def _default_instance(cls):

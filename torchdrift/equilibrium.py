@@ -21,7 +21,7 @@ import torch
 
 from torchdrift._checks import require_positive
 from torchdrift.dynamics.nominal import NominalModel, NominalParams
-from torchdrift.errors import ParameterError
+from torchdrift.errors import ParameterError, ShapeError, StateError
 
 Residual = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -39,6 +39,7 @@ class EquilibriumResult:
         converged: ``[B]`` bool, residual below tolerance with ``V > 0``.
         residual_norm: ``[B]`` final residual ``||x_eq - f(x_eq, u_eq)||``.
         iterations: Newton iterations run.
+        reason: Per scenario ``""`` (converged) or why there is no drift equilibrium.
     """
 
     x: torch.Tensor
@@ -46,6 +47,27 @@ class EquilibriumResult:
     converged: torch.Tensor
     residual_norm: torch.Tensor
     iterations: int
+    reason: list[str]
+
+
+def _reasons(k, delta, z, norm, tol, converged) -> list[str]:
+    """Why each scenario has no drift equilibrium (``""`` where it converged)."""
+    out = []
+    for kb, db, (V, beta, _), nb, ok in zip(k.tolist(), delta.tolist(), z.tolist(),
+                                            norm.tolist(), converged.tolist()):
+        if ok:
+            out.append("")
+        elif kb == 0:
+            out.append("curvature 0: a straight line has no drift equilibrium")
+        elif db * kb > 0:
+            out.append("the steering turns into the curve: a drift equilibrium counter-steers "
+                       "(delta_eq and the curvature of opposite signs)")
+        elif not nb < tol:
+            out.append(f"no equilibrium found (residual {nb:.3g} > tol {tol:.3g}): the tires "
+                       "cannot hold this curvature at this steering angle")
+        else:
+            out.append(f"the solution is not a drift (V = {V:.3g} m/s, beta = {beta:.3g} rad)")
+    return out
 
 
 def solve_drift_equilibrium(
@@ -79,15 +101,29 @@ def solve_drift_equilibrium(
 
     Raises:
         ParameterError: Non-finite curvature or steering.
+        ShapeError: ``steering``, ``mu`` or ``initial_guess`` do not fit ``[B]``/``[B, 3]``.
+        StateError: A non-finite ``initial_guess``.
     """
     params = params or NominalParams()
     dtype = torch.get_default_dtype() if not isinstance(curvature, torch.Tensor) else None
     k = torch.as_tensor(curvature, dtype=dtype).reshape(-1)
     tol = (1e-10 if k.dtype == torch.float64 else 1e-5) if tol is None else tol
     require_positive("tol", tol)
-    delta = torch.as_tensor(steering, dtype=k.dtype).expand_as(k).clone()
+    delta = torch.as_tensor(steering, dtype=k.dtype)
+    if delta.numel() not in (1, k.numel()):
+        raise ShapeError(f"steering must be a scalar or [B] = [{k.numel()}], "
+                         f"got {list(delta.shape)}")
+    delta = delta.reshape(-1).expand_as(k).clone()
     if not (torch.isfinite(k).all() and torch.isfinite(delta).all()):
         raise ParameterError("curvature and steering must be finite")
+    if mu is not None and torch.as_tensor(mu).numel() not in (1, k.numel()):
+        raise ShapeError(f"mu must be a scalar or [B] = [{k.numel()}]")
+    if initial_guess is not None:
+        if tuple(initial_guess.shape) != (k.numel(), 3):
+            raise ShapeError(f"initial_guess must be [B, 3] = [{k.numel()}, 3] (V, beta, F_xr), "
+                             f"got {list(initial_guess.shape)}")
+        if not torch.isfinite(initial_guess).all():
+            raise StateError("initial_guess contains NaN or infinite entries")
     model = NominalModel(params, mu=mu)
     dt = params.dt
 
@@ -144,4 +180,5 @@ def solve_drift_equilibrium(
     x = torch.stack((V, beta, V * k), dim=-1)
     u = torch.stack((delta, F * FORCE_SCALE), dim=-1)
     return EquilibriumResult(x=x, u=u, converged=converged, residual_norm=norm,
-                             iterations=iterations)
+                             iterations=iterations,
+                             reason=_reasons(k, delta, z, norm, tol, converged))

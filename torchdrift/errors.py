@@ -35,3 +35,14 @@ class DataError(TorchDriftError, ValueError):
 
 class SolverError(TorchDriftError, RuntimeError):
     """A numerical solver (e.g. a pluggable QP solver) returned no solution."""
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """A closed-loop run stopped by Ctrl-C; ``result`` holds what it finished.
+
+    A :class:`KeyboardInterrupt`, so code that does not look for it stops as before.
+    """
+
+    def __init__(self, result):
+        super().__init__("run interrupted")
+        self.result = result

@@ -10,6 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from torchdrift._io import atomic_write
+
 
 def equilibrium_figure(radius, beta, r, path: str | Path, steering_deg: float) -> Path:
     """Paper Fig. 3: equilibrium ``beta`` (deg) and ``r`` (rad/s) over the radius ``R`` (m)."""
@@ -23,16 +25,13 @@ def equilibrium_figure(radius, beta, r, path: str | Path, steering_deg: float) -
     ax2.set_ylabel(r"$r^{eq}$ (rad/s)", color="tab:red")
     ax1.set_title(rf"Drift equilibria, $\delta^{{eq}}$ = {steering_deg:g} deg")
     ax1.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def _save(fig, path) -> Path:
     path = Path(path)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    atomic_write(path, lambda fh: fig.savefig(fh, dpi=120, format=path.suffix[1:]))
     plt.close(fig)
     return path
 

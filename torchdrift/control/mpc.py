@@ -64,12 +64,22 @@ class MPC:
         """Solve from the measured ``x [B, 3]`` toward ``(x_ref [B, 3], u_ref [B, 2])``.
 
         ``active [B]`` (optional): only these scenarios are solved (e.g. the ones still
-        driving); the others come back ``SKIPPED`` at no cost.
+        driving); the others come back ``SKIPPED`` at no cost. The references may also be
+        per stage (``[B, N+1, 3]``, ``[B, N, 2]``). Inputs of different float dtypes are
+        promoted to a common one.
 
         Raises:
-            ShapeError: The batch size changed without :meth:`reset`.
+            ShapeError: ``x`` is not ``[B, 3]``, the references have another ``B``, or the
+                batch size changed without :meth:`reset`.
             StateError: Non-finite or zero-speed state (from the solver).
         """
+        x, x_ref, u_ref = _common_dtype(x, x_ref, u_ref)
+        if x.ndim != 2 or x.shape[-1] != 3:
+            raise ShapeError(f"x must be [B, 3] (one state per scenario), got {list(x.shape)}")
+        for name, ref in (("x_ref", x_ref), ("u_ref", u_ref)):
+            if ref.ndim < 2 or ref.shape[0] != x.shape[0]:
+                raise ShapeError(f"{name} must have the batch size B = {x.shape[0]} of x first, "
+                                 f"got {list(ref.shape)}")
         if self._warm is not None and self._warm.u.shape[0] != x.shape[0]:
             raise ShapeError(f"batch size changed from {self._warm.u.shape[0]} to "
                              f"{x.shape[0]}: call reset() first")
@@ -84,3 +94,14 @@ class MPC:
         """``[B, 2]`` first control of the last step where the OCP weighs its increment
         (``OCPSettings.smooth_from_applied``), else ``None``."""
         return self._applied if self.ocp_settings.smooth_from_applied else None
+
+
+def _common_dtype(*tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    for t in tensors:
+        if not isinstance(t, torch.Tensor) or not t.is_floating_point():
+            raise ShapeError(f"MPC.step takes float tensors, got {type(t).__name__}"
+                             + (f" of {t.dtype}" if isinstance(t, torch.Tensor) else ""))
+    dtype = tensors[0].dtype
+    for t in tensors[1:]:
+        dtype = torch.promote_types(dtype, t.dtype)
+    return tuple(t.to(dtype) for t in tensors)

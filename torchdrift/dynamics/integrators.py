@@ -1,7 +1,7 @@
 """Discretization wrappers: a continuous model ``f(x, u) -> dx/dt`` becomes ``step(x, u) -> x+``.
 
 The continuous model is written once; every discrete variant is one of these
-wrappers around it (DESIGN.md §3).
+wrappers around it.
 """
 
 from __future__ import annotations

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import torch
 
+from torchdrift.errors import ShapeError
 from torchdrift.gp.residual import BatchResidualGP, Normalization
 
 
@@ -58,6 +59,13 @@ class GPPosterior(torch.nn.Module):
         b = lambda name: getattr(self, name)[index]  # noqa: E731
         return GPPosterior(b("Z"), b("alpha"), b("K_inv"), b("lengthscale"), b("outputscale"),
                            Normalization(b("offset"), b("scale"), b("y_scale")))
+
+    def expand(self, num_scenarios: int) -> GPPosterior:
+        """A one-scenario posterior repeated for ``num_scenarios`` scenarios."""
+        if self.num_scenarios != 1:
+            raise ShapeError(f"expand needs a one-scenario posterior, this one has "
+                             f"{self.num_scenarios}")
+        return self.select(torch.zeros(num_scenarios, dtype=torch.long))
 
     def _kernel(self, x: torch.Tensor, u: torch.Tensor):
         """Normalized inputs ``z [B,1,P,5]``, ``k_* [B,3,P,M]``, and the leading shape."""

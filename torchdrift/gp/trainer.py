@@ -175,6 +175,9 @@ class GPTrainer:
             self._restore(snap)
             log.warning("GP update rolled back: %s", exc)
             return TrainReport(accepted=False, reason=str(exc))
+        except BaseException:            # Ctrl-C mid-fit: leave the trainer as it was
+            self._restore(snap)
+            raise
         report.rejected = rejected
         if rejected.any():
             report.reason = (f"scenarios {rejected.nonzero().flatten().tolist()} left out: "

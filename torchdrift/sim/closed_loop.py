@@ -37,14 +37,17 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from torchdrift._io import atomic_write_text
 from torchdrift.control.mpc import MPC
 from torchdrift.control.result import SolverStatus
 from torchdrift.dynamics.belief import ZeroResidual
 from torchdrift.dynamics.nominal import NominalModel
-from torchdrift.dynamics.plant import make_plant
+from torchdrift.dynamics.plant import Measurement, make_plant
 from torchdrift.equilibrium import solve_drift_equilibrium
+from torchdrift.errors import RunInterrupted
 from torchdrift.gp.checkpoint import load_checkpoint, save_checkpoint
 from torchdrift.gp.trainer import GPTrainer
+from torchdrift.logs import LapLog
 from torchdrift.path.frenet import FrenetTracker
 from torchdrift.path.tracking import (
     LookAheadPID,
@@ -52,14 +55,34 @@ from torchdrift.path.tracking import (
     look_ahead_error,
     reference_curvature,
 )
-from torchdrift.logs import LapLog
 from torchdrift.sim.metrics import arm_comparison, lap_metrics
 from torchdrift.sim.scenarios import ExperimentConfig
 
 log = logging.getLogger(__name__)
 
 _RECORDED = ("x", "u", "x_next", "pose", "x_ref", "u_ref", "e", "pred_err", "model_error",
-             "solve_time", "solver_status", "ipopt_time", "gp_mean", "gp_var", "lap", "alive")
+             "solve_time", "solver_status", "ipopt_time", "gp_mean", "gp_var", "mu", "lap",
+             "alive")
+
+
+@dataclass
+class _LoopState:
+    """Everything that changes from one control period to the next (``rows`` = batch)."""
+
+    state: torch.Tensor                   # [rows, n] plant state
+    meas: Measurement | None              # what the controller sees of it
+    tracker: FrenetTracker
+    stage_times: torch.Tensor             # [S] s ahead of the foot point per reference
+    x_refs: torch.Tensor                  # [rows, S, 3] equilibrium references
+    u_refs: torch.Tensor                  # [rows, S, 2]
+    lap: torch.Tensor                     # [rows] current lap (1-based)
+    lap_start: torch.Tensor               # [rows] step the lap began
+    alive: torch.Tensor                   # [rows] still running
+    stepped: torch.Tensor                 # [rows] friction step applied
+    failure: list[str | None]
+    rec: dict[str, list[torch.Tensor]]
+    step: int = 0
+    written: int = 0
 
 
 class MaskedResidual:
@@ -161,8 +184,7 @@ class ClosedLoop:
         cfg = self.config
         B = len(cfg.mu)
         mu = torch.tensor(cfg.mu, dtype=torch.float64).repeat(self.rows // B)
-        plant_params = cfg.force_plant if cfg.plant_kind == "force" else cfg.wheel_plant
-        self.plant = make_plant(cfg.plant_kind, plant_params, mu=mu)
+        self.plant = make_plant(cfg.plant_kind, cfg.plant_params(), mu=mu)
         self.nominal = NominalModel(cfg.nominal)
         self.track = cfg.track.build()
         # The GP of scenario b drives row b only; the nominal twins (rows >= B) never learn.
@@ -203,105 +225,162 @@ class ClosedLoop:
 
     # --- the loop -----------------------------------------------------------------------
     def run(self) -> RunResult:
-        """Run the protocol; returns the per-lap metrics (and writes files under ``out``)."""
+        """Run the protocol; returns the per-lap metrics (and writes files under ``out``).
+
+        Raises:
+            RunInterrupted: Ctrl-C; its ``result`` holds the finished laps (already
+                written under ``out``).
+        """
         t_start = time.perf_counter()
         self._build()
-        cfg, proto = self.config, self.config.protocol
-        B, dt = self.rows, proto.dt
-        state, eq0 = self._initial_state()
-        tracker = FrenetTracker(self.track, self.plant.measure(state).pose[:, :2])
-        stages = cfg.ocp.horizon + 1 if cfg.path.stage_references else 1
-        stage_times = cfg.path.curvature_preview + dt * torch.arange(stages)
-        x_refs = eq0.x[:, None].expand(B, stages, 3)
-        u_refs = eq0.u[:, None].expand(B, stages, 2)
-        lap = torch.ones(B, dtype=torch.long)
-        lap_start = torch.zeros(B, dtype=torch.long)
-        alive = torch.ones(B, dtype=torch.bool)
-        failure: list[str | None] = [None] * B
-        rec: dict[str, list[torch.Tensor]] = {k: [] for k in _RECORDED}
-        self._laps: list[list[dict]] = [[] for _ in range(B)]      # per row
-        written = 0
-        max_steps = math.ceil(proto.laps * proto.max_lap_time / dt)
+        proto = self.config.protocol
+        s = self._start()
+        max_steps = math.ceil(proto.laps * proto.max_lap_time / proto.dt)
         if proto.max_steps is not None:
             max_steps = min(max_steps, proto.max_steps)
         bar = tqdm(range(max_steps), desc="closed loop", disable=not self.progress, unit="step")
-        for step in bar:
-            meas = self.plant.measure(state)
-            x, pose = meas.x, meas.pose
-            fr = tracker.update(pose[:, :2])
-            e_la = look_ahead_error(fr, pose[:, 2], x[:, 1], cfg.path.look_ahead)
-            k_p = curvature_ahead(self.track, fr, x[:, 0], stage_times)
-            k_eq = reference_curvature(k_p, self.pid(e_la, dt)[:, None], cfg.path)
-            x_refs, u_refs = self._equilibria(k_eq, x_refs, u_refs)
-            x_ref, u_ref = x_refs[:, 0], u_refs[:, 0]
-            x_safe = torch.where(alive[:, None], x, x_ref)
-            applied = self.mpc.applied_input      # the OCP's u_{-1}, for IPOPT too
-            if cfg.path.stage_references:
-                res = self.mpc.step(x_safe, x_refs, u_refs[:, :-1], active=alive)
-            else:
-                res = self.mpc.step(x_safe, x_ref, u_ref, active=alive)
-            u = res.u[:, 0]
-            ipopt_time = float("nan")
-            if self.ipopt is not None:
-                refs = (x_refs, u_refs[:, :-1]) if cfg.path.stage_references else (x_ref, u_ref)
-                ipopt_time = self.ipopt.solve(x_safe, *refs, u_applied=applied).solve_time / B
-            nxt = self.plant.step(state, u, dt)
-            state = torch.where(alive[:, None], nxt, state)
-            x_next = self.plant.measure(state).x
-            gm, gv = (self.mpc.residual or _zero)(x_safe, u)
-            model_error = x_next - self.nominal.step(x_safe, u)
-            pred_err = (model_error - gm).norm(dim=-1)
-            for key, value in (("x", x), ("u", u), ("x_next", x_next), ("pose", pose),
-                               ("x_ref", x_ref), ("u_ref", u_ref), ("e", fr.e),
-                               ("pred_err", pred_err), ("model_error", model_error),
-                               ("gp_mean", gm), ("gp_var", gv),
-                               ("solve_time", torch.full((B,), res.solve_time)),
-                               ("solver_status", res.status),
-                               ("ipopt_time", torch.full((B,), ipopt_time)),
-                               ("lap", lap.clone()), ("alive", alive.clone())):
-                rec[key].append(value.detach())
-            # failures
-            V, beta = x_next[:, 0], x_next[:, 1]
-            reasons = (
-                (~torch.isfinite(x_next).all(-1), "non-finite state"),
-                (V < proto.min_speed, "stopped (speed below min_speed)"),
-                (beta.abs() > proto.max_abs_beta, "spun out (|beta| > max_abs_beta)"),
-                (fr.e.abs() > proto.max_lateral_error, "left the track"),
-                ((step + 1 - lap_start) * dt > proto.max_lap_time, "lap took too long"),
-            )
-            for mask, why in reasons:
-                for b in (mask & alive).nonzero().flatten().tolist():
-                    failure[b] = f"lap {int(lap[b])}: {why}"
-                    log.warning("%s (mu=%.2f) failed in %s", self._row_name(b),
-                                float(self.plant.mu[b]), failure[b])
-                alive = alive & ~mask
-            # laps
-            done = alive & (tracker.distance >= lap.double() * self.track.length)
-            if done.any():
-                self._end_laps(done, lap, rec)
-                lap_start = torch.where(done, torch.full_like(lap_start, step + 1), lap_start)
-                lap = lap + done.long()
-            while written < proto.laps and bool(((lap > written + 1) | ~alive).all()):
-                written += 1
-                self._write_lap(written, rec)
-            bar.set_postfix(lap=lap.clamp(max=proto.laps).tolist(), alive=int(alive.sum()))
-            if not bool((alive & (lap <= proto.laps)).any()):
-                break
-        while written < proto.laps and bool(((lap > written + 1) | ~alive).all()):
-            written += 1
-            self._write_lap(written, rec)
-        bar.close()
-        records = {k: torch.stack(v) for k, v in rec.items()}
-        n = len(cfg.mu)
-        twin = proto.nominal_arm
-        result = RunResult(mu=list(cfg.mu), laps=self._laps[:n], failure=failure[:n],
-                           wall_time=time.perf_counter() - t_start, records=records,
-                           nominal_laps=self._laps[n:] if twin else None,
-                           nominal_failure=failure[n:] if twin else None,
-                           learning=proto.learn)
+        interrupted = None
+        try:
+            for s.step in bar:
+                self._step(s)
+                bar.set_postfix(lap=s.lap.clamp(max=proto.laps).tolist(), alive=int(s.alive.sum()))
+                if not bool((s.alive & (s.lap <= proto.laps)).any()):
+                    break
+        except KeyboardInterrupt as exc:
+            interrupted = exc
+            steps = min(len(v) for v in s.rec.values())       # drop a half-recorded step
+            s.rec = {k: v[:steps] for k, v in s.rec.items()}
+        finally:
+            bar.close()
+        self._write_finished_laps(s)
+        result = self._result(s, time.perf_counter() - t_start)
         if self.out is not None:
             self._write_metrics(result)
+        if interrupted is not None:
+            raise RunInterrupted(result) from interrupted
         return result
+
+    def _start(self) -> _LoopState:
+        cfg = self.config
+        rows, proto = self.rows, cfg.protocol
+        state, eq0 = self._initial_state()
+        stages = cfg.ocp.horizon + 1 if cfg.path.stage_references else 1
+        self._laps: list[list[dict]] = [[] for _ in range(rows)]          # per row
+        self._noise = torch.Generator().manual_seed(cfg.faults.noise_seed)
+        s = _LoopState(
+            state=state, meas=None,
+            tracker=FrenetTracker(self.track, self.plant.measure(state).pose[:, :2]),
+            stage_times=cfg.path.curvature_preview + proto.dt * torch.arange(stages),
+            x_refs=eq0.x[:, None].expand(rows, stages, 3),
+            u_refs=eq0.u[:, None].expand(rows, stages, 2),
+            lap=torch.ones(rows, dtype=torch.long), lap_start=torch.zeros(rows, dtype=torch.long),
+            alive=torch.ones(rows, dtype=torch.bool), stepped=torch.zeros(rows, dtype=torch.bool),
+            failure=[None] * rows, rec={k: [] for k in _RECORDED})
+        s.meas = self._measure(state)
+        return s
+
+    def _measure(self, state: torch.Tensor) -> Measurement:
+        """What the controller sees: the plant's state plus the configured sensor noise."""
+        meas = self.plant.measure(state)
+        f = self.config.faults
+        if not f.noisy:
+            return meas
+        sx = torch.tensor([f.noise_state[0], math.radians(f.noise_state[1]),
+                           math.radians(f.noise_state[2])], dtype=meas.x.dtype)
+        sp = torch.tensor([f.noise_position, f.noise_position, math.radians(f.noise_heading_deg)],
+                          dtype=meas.x.dtype)
+        noise = torch.randn(2, *meas.x.shape, generator=self._noise, dtype=meas.x.dtype)
+        return Measurement(meas.x + sx * noise[0], meas.pose + sp * noise[1])
+
+    def _step(self, s: _LoopState) -> None:
+        """One control period: references, MPC, plant, records, failures, laps."""
+        cfg, dt = self.config, self.config.protocol.dt
+        x, pose = s.meas.x, s.meas.pose
+        fr = s.tracker.update(pose[:, :2])
+        self._friction_step(s)
+        e_la = look_ahead_error(fr, pose[:, 2], x[:, 1], cfg.path.look_ahead)
+        k_p = curvature_ahead(self.track, fr, x[:, 0], s.stage_times)
+        k_eq = reference_curvature(k_p, self.pid(e_la, dt)[:, None], cfg.path)
+        s.x_refs, s.u_refs = self._equilibria(k_eq, s.x_refs, s.u_refs)
+        x_ref, u_ref = s.x_refs[:, 0], s.u_refs[:, 0]
+        x_safe = torch.where(s.alive[:, None], x, x_ref)
+        refs = (s.x_refs, s.u_refs[:, :-1]) if cfg.path.stage_references else (x_ref, u_ref)
+        applied = self.mpc.applied_input          # the OCP's u_{-1}, for IPOPT too
+        res = self.mpc.step(x_safe, *refs, active=s.alive)
+        u = res.u[:, 0]
+        ipopt_time = float("nan")
+        if self.ipopt is not None:
+            ipopt_time = self.ipopt.solve(x_safe, *refs, u_applied=applied).solve_time / self.rows
+        s.state = torch.where(s.alive[:, None], self.plant.step(s.state, u, dt), s.state)
+        truth = self.plant.measure(s.state).x
+        s.meas = self._measure(s.state)
+        x_next = s.meas.x
+        gm, gv = (self.mpc.residual or _zero)(x_safe, u)
+        model_error = x_next - self.nominal.step(x_safe, u)
+        B = self.rows
+        for key, value in (("x", x), ("u", u), ("x_next", x_next), ("pose", pose),
+                           ("x_ref", x_ref), ("u_ref", u_ref), ("e", fr.e),
+                           ("pred_err", (model_error - gm).norm(dim=-1)),
+                           ("model_error", model_error), ("gp_mean", gm), ("gp_var", gv),
+                           ("solve_time", torch.full((B,), res.solve_time)),
+                           ("solver_status", res.status),
+                           ("ipopt_time", torch.full((B,), ipopt_time)),
+                           ("mu", self.plant.mu.clone()),
+                           ("lap", s.lap.clone()), ("alive", s.alive.clone())):
+            s.rec[key].append(value.detach())
+        self._check_failures(s, truth, fr.e)
+        done = s.alive & (s.tracker.distance >= s.lap.double() * self.track.length)
+        if done.any():
+            self._end_laps(done, s.lap, s.rec)
+            s.lap_start = torch.where(done, torch.full_like(s.lap_start, s.step + 1), s.lap_start)
+            s.lap = s.lap + done.long()
+        self._write_finished_laps(s)
+
+    def _friction_step(self, s: _LoopState) -> None:
+        """``faults.friction_step_factor``: scale a scenario's plant friction once it has
+        driven ``friction_step_lap - 1 + friction_step_fraction`` laps."""
+        f = self.config.faults
+        if f.friction_step_factor is None:
+            return
+        at = (f.friction_step_lap - 1 + f.friction_step_fraction) * self.track.length
+        now = ~s.stepped & (s.tracker.distance >= at)
+        if now.any():
+            self.plant.mu = torch.where(now, self.plant.mu * f.friction_step_factor, self.plant.mu)
+            s.stepped = s.stepped | now
+
+    def _check_failures(self, s: _LoopState, x_next: torch.Tensor, e: torch.Tensor) -> None:
+        """Freeze the rows whose true state breaks a failure rule, with the reason."""
+        proto = self.config.protocol
+        V, beta = x_next[:, 0], x_next[:, 1]
+        reasons = (
+            (~torch.isfinite(x_next).all(-1), "non-finite state"),
+            (V < proto.min_speed, "stopped (speed below min_speed)"),
+            (beta.abs() > proto.max_abs_beta, "spun out (|beta| > max_abs_beta)"),
+            (e.abs() > proto.max_lateral_error, "left the track"),
+            ((s.step + 1 - s.lap_start) * proto.dt > proto.max_lap_time, "lap took too long"),
+        )
+        for mask, why in reasons:
+            for b in (mask & s.alive).nonzero().flatten().tolist():
+                s.failure[b] = f"lap {int(s.lap[b])}: {why}"
+                log.warning("%s (mu=%.2f) failed in %s", self._row_name(b),
+                            float(self.plant.mu[b]), s.failure[b])
+            s.alive = s.alive & ~mask
+
+    def _write_finished_laps(self, s: _LoopState) -> None:
+        """Write lap ``L`` once every row has finished it or stopped."""
+        while s.written < self.config.protocol.laps and bool(
+                ((s.lap > s.written + 1) | ~s.alive).all()):
+            s.written += 1
+            self._write_lap(s.written, s.rec)
+
+    def _result(self, s: _LoopState, wall_time: float) -> RunResult:
+        n, proto = len(self.config.mu), self.config.protocol
+        twin = proto.nominal_arm
+        records = {k: torch.stack(v) for k, v in s.rec.items() if v}
+        return RunResult(mu=list(self.config.mu), laps=self._laps[:n], failure=s.failure[:n],
+                         wall_time=wall_time, records=records,
+                         nominal_laps=self._laps[n:] if twin else None,
+                         nominal_failure=s.failure[n:] if twin else None, learning=proto.learn)
 
     def _equilibria(self, k_eq, x_refs, u_refs):
         """Drift equilibria ``[B, S, 3]``, ``[B, S, 2]`` for the curvatures ``k_eq [B, S]``.
@@ -409,9 +488,7 @@ class ClosedLoop:
                 if result.nominal_failure is not None:
                     s["nominal_failure"] = result.nominal_failure[b]
             payload["wall_time_s"] = result.wall_time
-        tmp = self.out / "metrics.json.tmp"
-        tmp.write_text(json.dumps(payload, indent=2))
-        tmp.replace(self.out / "metrics.json")
+        atomic_write_text(self.out / "metrics.json", json.dumps(payload, indent=2))
 
 
 def _zero(x, u):

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 from pathlib import Path
 
 import numpy as np
 
 from torchdrift import plots
-from torchdrift._io import atomic_write
+from torchdrift._io import atomic_write_csv, atomic_write_text
 from torchdrift.path.frenet import project
 from torchdrift.sim.closed_loop import RunResult
 from torchdrift.sim.metrics import arm_comparison, tracking_cost
@@ -50,15 +48,7 @@ def metrics_rows(result: RunResult) -> list[dict]:
 
 
 def write_metrics_csv(result: RunResult, path) -> Path:
-    return atomic_write(path, lambda fh: fh.write(_csv_text(metrics_rows(result)).encode()))
-
-
-def _csv_text(rows: list[dict]) -> str:
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=CSV_FIELDS)
-    writer.writeheader()
-    writer.writerows(rows)
-    return buf.getvalue()
+    return atomic_write_csv(path, metrics_rows(result), CSV_FIELDS)
 
 
 def _cell(m: dict | None, key: str) -> str:
@@ -114,22 +104,22 @@ def write_table(result: RunResult, out: Path) -> None:
     text = table_markdown(result) + "\n"
     if result.nominal_laps is not None:
         text += "\n" + comparison_markdown(result) + "\n"
-    atomic_write(out / "table.md", lambda fh: fh.write(text.encode()))
+    atomic_write_text(out / "table.md", text)
     rows = metrics_rows(result)
-    atomic_write(out / "table.csv", lambda fh: fh.write(_csv_text(rows).encode()))
+    atomic_write_csv(out / "table.csv", rows, CSV_FIELDS)
     payload = {"mu": result.mu, "failure": result.failure,
                "nominal_failure": result.nominal_failure, "rows": rows}
-    atomic_write(out / "table.json", lambda fh: fh.write(json.dumps(payload, indent=2).encode()))
+    atomic_write_text(out / "table.json", json.dumps(payload, indent=2))
 
 
 def write_figures(result: RunResult, track, out: Path, scenario: int = 0) -> list[Path]:
     """The paper's figures (Figs. 4-8) for one scenario of a run."""
-    R = result.records
-    lap_ids = R["lap"][:, scenario]
-    valid = R["alive"][:, scenario]
     done = [m["lap"] for m in result.laps[scenario]]
     if not done:
         return []
+    R = result.records
+    lap_ids = R["lap"][:, scenario]
+    valid = R["alive"][:, scenario]
     first, last = done[0], done[-1]
     sel = lambda n: ((lap_ids == n) & valid).nonzero().flatten()  # noqa: E731
     xy = R["pose"][:, scenario, :2]

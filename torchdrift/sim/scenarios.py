@@ -18,7 +18,7 @@ the key (see :mod:`torchdrift.config`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from torchdrift.config import from_mapping, load_toml
 from torchdrift.control.admm import ADMMSettings
@@ -94,12 +94,67 @@ class ProtocolSettings:
             raise ConfigError(f"protocol.laps must be an int >= 1, got {self.laps!r}")
         for name in ("initial_speed", "dt", "max_lap_time", "max_lateral_error", "min_speed",
                      "max_abs_beta"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"protocol.{name} must be > 0, got {getattr(self, name)!r}")
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ConfigError(f"protocol.{name} must be a finite number > 0, got {value!r}")
+        if self.max_steps is not None and not (isinstance(self.max_steps, int)
+                                               and self.max_steps >= 1):
+            raise ConfigError(f"protocol.max_steps must be an int >= 1 (or absent), "
+                              f"got {self.max_steps!r}")
 
     @property
     def steering(self) -> float:
         return math.radians(self.steering_deg)
+
+
+@dataclass(frozen=True)
+class FaultSettings:
+    """Faults injected into the closed loop, for robustness runs (all off by default).
+
+    Attributes:
+        friction_step_factor: Multiply each scenario's plant friction by this once it
+            reaches ``friction_step_fraction`` of lap ``friction_step_lap`` (e.g. 0.9 at
+            3 and 0.5: mu 1.0 -> 0.9 halfway through lap 3); ``None``: no step.
+        friction_step_lap, friction_step_fraction: Where the step happens.
+        noise_state: Standard deviations of Gaussian noise on the measured
+            ``[V (m/s), beta (deg), r (deg/s)]`` (the controller and the GP see it).
+        noise_position: Standard deviation on the measured ``X, Y`` in m.
+        noise_heading_deg: Standard deviation on the measured heading in deg.
+        noise_seed: Seed of the noise (one generator for the whole batch).
+        steering_rate_factor: Scale of the plant's steering rate limit (0.5: a servo
+            half as fast).
+    """
+
+    friction_step_factor: float | None = None
+    friction_step_lap: int = 3
+    friction_step_fraction: float = 0.5
+    noise_state: tuple[float, ...] = (0.0, 0.0, 0.0)
+    noise_position: float = 0.0
+    noise_heading_deg: float = 0.0
+    noise_seed: int = 0
+    steering_rate_factor: float = 1.0
+
+    def __post_init__(self):
+        f = self.friction_step_factor
+        if f is not None and not (math.isfinite(f) and f > 0):
+            raise ConfigError(f"faults.friction_step_factor must be > 0, got {f!r}")
+        if not (isinstance(self.friction_step_lap, int) and self.friction_step_lap >= 1):
+            raise ConfigError("faults.friction_step_lap must be an int >= 1")
+        if not 0 <= self.friction_step_fraction < 1:
+            raise ConfigError("faults.friction_step_fraction must be in [0, 1)")
+        if len(self.noise_state) != 3:
+            raise ConfigError("faults.noise_state needs 3 entries [V, beta, r]")
+        for name, value in (("noise_state", min(self.noise_state)),
+                            ("noise_position", self.noise_position),
+                            ("noise_heading_deg", self.noise_heading_deg)):
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"faults.{name} must be finite and >= 0")
+        if not (math.isfinite(self.steering_rate_factor) and self.steering_rate_factor > 0):
+            raise ConfigError("faults.steering_rate_factor must be > 0")
+
+    @property
+    def noisy(self) -> bool:
+        return any(self.noise_state) or self.noise_position > 0 or self.noise_heading_deg > 0
 
 
 def _realtime_admm() -> ADMMSettings:
@@ -112,7 +167,7 @@ class ExperimentConfig:
     """Everything a closed-loop run needs.
 
     Attributes:
-        mu: Plant friction per scenario (the batch).
+        mu: Plant friction per scenario (the batch; one number: one scenario).
         plant_kind: ``"force"`` (default plant) or ``"wheel"`` (CommonRoad STD).
         nominal: The controller's nominal model.
         force_plant, wheel_plant: Parameters of the two plants.
@@ -122,9 +177,10 @@ class ExperimentConfig:
         admm: Solver settings (a real-time iteration budget by default).
         gp: GP trainer settings.
         protocol: Laps, start and failure rules.
+        faults: Friction step, sensor noise, a slower steering servo (off by default).
     """
 
-    mu: tuple[float, ...] = (1.0,)
+    mu: tuple[float, ...] | float = (1.0,)
     plant_kind: str = "force"
     nominal: NominalParams = field(default_factory=NominalParams)
     force_plant: ForceActuatedPlantParams = field(default_factory=ForceActuatedPlantParams)
@@ -135,14 +191,29 @@ class ExperimentConfig:
     admm: ADMMSettings = field(default_factory=_realtime_admm)
     gp: TrainerSettings = field(default_factory=TrainerSettings)
     protocol: ProtocolSettings = field(default_factory=ProtocolSettings)
+    faults: FaultSettings = field(default_factory=FaultSettings)
 
     def __post_init__(self):
         if isinstance(self.mu, int | float):
             object.__setattr__(self, "mu", (float(self.mu),))
-        if len(self.mu) == 0 or not all(isinstance(m, int | float) and m > 0 for m in self.mu):
+        if len(self.mu) == 0 or not all(isinstance(m, int | float) and math.isfinite(m) and m > 0
+                                        for m in self.mu):
             raise ConfigError(f"mu must be a non-empty list of positive numbers, got {self.mu!r}")
         if self.plant_kind not in ("force", "wheel"):
             raise ConfigError(f"plant_kind must be 'force' or 'wheel', got {self.plant_kind!r}")
+        if not math.isclose(self.protocol.dt, self.nominal.dt, rel_tol=1e-9):
+            raise ConfigError(f"protocol.dt = {self.protocol.dt} s must equal nominal.dt = "
+                              f"{self.nominal.dt} s (the MPC's model steps once per control "
+                              "period)")
+
+    def plant_params(self):
+        """The plant's parameters, with the steering servo of ``faults`` applied."""
+        k = self.faults.steering_rate_factor
+        if self.plant_kind == "force":
+            return replace(self.force_plant,
+                           steering_rate_limit=self.force_plant.steering_rate_limit * k)
+        return replace(self.wheel_plant, steering_rate_min=self.wheel_plant.steering_rate_min * k,
+                       steering_rate_max=self.wheel_plant.steering_rate_max * k)
 
     @classmethod
     def from_toml(cls, path) -> ExperimentConfig:
