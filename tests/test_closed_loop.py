@@ -9,6 +9,7 @@ from torchdrift.control import SolverStatus
 from torchdrift.errors import ConfigError
 from torchdrift.gp import GPTrainer, TrainerSettings
 from torchdrift.logs import load_laps
+from torchdrift.path.frenet import FrenetTracker
 from torchdrift.sim.closed_loop import ClosedLoop
 from torchdrift.sim.metrics import lap_metrics
 from torchdrift.sim.report import table_markdown
@@ -239,3 +240,54 @@ def test_arm_comparison_ratios():
     failed = arm_comparison(gp[:1], nominal)
     assert failed["gp_failed_where_nominal_survived"]
     assert failed["controlled"]["rmse_lateral_m"] is None
+
+
+def test_friction_step_changes_the_plant_at_the_configured_place_only():
+    # A one-lap circle of ~94 m: step to 0.8 x mu halfway through lap 1, per scenario.
+    cfg = small_config(mu=[1.0, 0.9], protocol={"max_steps": 60},
+                       faults={"friction_step_factor": 0.8, "friction_step_lap": 1,
+                               "friction_step_fraction": 0.5})
+    loop = ClosedLoop(cfg, progress=False)
+    res = loop.run()
+    mu = res.records["mu"]                                         # [steps, rows]
+    length = loop.track.length
+    for b, mu0 in enumerate((1.0, 0.9)):
+        changed = (mu[:, b] != mu0).nonzero().flatten()
+        assert len(changed) > 0 and (mu[changed, b] == pytest.approx(0.8 * mu0))
+        first = int(changed[0])
+        assert (mu[:first, b] == mu0).all() and (mu[first:, b] == mu[-1, b]).all()
+        # where: at the first step whose position is past half a lap
+        xy = res.records["pose"][:, b, :2]
+        tracker, distance = FrenetTracker(loop.track, xy[:1]), []
+        for p in xy:
+            tracker.update(p[None])
+            distance.append(float(tracker.distance))
+        assert distance[first] >= 0.5 * length > distance[first - 1]
+
+
+def test_sensor_noise_reaches_the_controller_not_the_plant():
+    sigma = (0.05, 0.3, 0.3)
+    cfg = small_config(protocol={"max_steps": 40},
+                       faults={"noise_state": list(sigma), "noise_position": 0.05,
+                               "noise_heading_deg": 0.3, "noise_seed": 3})
+    loop = ClosedLoop(cfg, progress=False)
+    noisy = loop.run()
+    clean = ClosedLoop(small_config(protocol={"max_steps": 40}), progress=False).run()
+    # the measured x_next of step k is the x of step k + 1 (one measurement per period)
+    torch.testing.assert_close(noisy.records["x_next"][:-1], noisy.records["x"][1:])
+    # the plant itself is noise-free: its true state differs from the measurement by
+    # about sigma (checked on the first measurement, where both runs start equal)
+    err = noisy.records["x"][0, 0] - clean.records["x"][0, 0]
+    assert 0 < err.abs().max() < 5 * math.radians(0.3) + 5 * 0.05
+    assert noisy.failure[0] is None
+
+
+def test_a_slower_servo_scales_the_plant_steering_rate():
+    cfg = small_config(faults={"steering_rate_factor": 0.5})
+    assert cfg.plant_params().steering_rate_limit == pytest.approx(
+        0.5 * cfg.force_plant.steering_rate_limit)
+    wheel = small_config(plant_kind="wheel", faults={"steering_rate_factor": 0.5})
+    assert wheel.plant_params().steering_rate_max == pytest.approx(
+        0.5 * wheel.wheel_plant.steering_rate_max)
+    with pytest.raises(ConfigError, match="steering_rate_factor"):
+        small_config(faults={"steering_rate_factor": 0.0})

@@ -44,7 +44,7 @@ def test_residual_aware_equilibrium():
                             -0.002 * x[..., 0] / 10), -1)
 
     k = 1 / torch.tensor([25.0, 35.0])
-    res = solve_drift_equilibrium(k, DELTA, residual=g)
+    res = solve_drift_equilibrium(k, DELTA, residual=lambda x, u: (g(x, u), torch.zeros_like(x)))
     nominal = solve_drift_equilibrium(k, DELTA)
     assert res.converged.all()
     torch.testing.assert_close(NominalModel().step(res.x, res.u) + g(res.x, res.u), res.x,

@@ -247,7 +247,7 @@ def test_checkpoint_loads_into_the_mpc_and_the_equilibrium_solver(tmp_path):
     residual = load_posterior(save_checkpoint(trainer, tmp_path / "gp.pt"))
     k = 1 / torch.tensor([25.0, 35.0])
     eq_nom = solve_drift_equilibrium(k, math.radians(-20))
-    eq_gp = solve_drift_equilibrium(k, math.radians(-20), residual=lambda x, u: residual(x, u)[0])
+    eq_gp = solve_drift_equilibrium(k, math.radians(-20), residual=residual)
     assert eq_gp.converged.all()
     assert (eq_gp.x - eq_nom.x).abs().max() > 1e-3
     mpc = MPC(residual=residual)

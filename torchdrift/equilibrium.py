@@ -6,7 +6,8 @@ equilibrium solves, for the unknowns ``z = (V, beta, F_xr)`` with ``r = V k``,
     x_eq = f_n(x_eq, u_eq) + g(x_eq, u_eq),   x_eq = [V, beta, V k], u_eq = [delta_eq, F_xr],
 
 i.e. ``T_s dx/dt(x_eq, u_eq) + g(x_eq, u_eq) = 0`` for the Euler model ``f_n``. ``g`` is
-an optional differentiable residual (the GP mean, one-step, ``[*B, 3]``). The system
+the mean of an optional differentiable residual (a
+:class:`~torchdrift.dynamics.belief.Residual` such as the GP posterior: ``(mean, var)``). The system
 is solved by a batched damped Newton method with autograd Jacobians; each scenario
 has its own convergence flag.
 """
@@ -14,16 +15,14 @@ has its own convergence flag.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 
 from torchdrift._checks import require_positive
+from torchdrift.dynamics.belief import Residual
 from torchdrift.dynamics.nominal import NominalModel, NominalParams
 from torchdrift.errors import ParameterError, ShapeError, StateError
-
-Residual = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 # Newton works on (V, beta, F_xr / FORCE_SCALE) so that all unknowns are O(1).
 FORCE_SCALE = 1000.0
@@ -87,7 +86,8 @@ def solve_drift_equilibrium(
             direction (positive: left, with negative ``steering``, i.e. counter-steer).
         steering: ``delta_eq`` in rad, scalar or ``[B]``.
         params: Nominal model parameters (paper defaults).
-        residual: Optional one-step residual ``g(x [B,3], u [B,2]) -> [B, 3]``.
+        residual: Optional one-step :class:`~torchdrift.dynamics.belief.Residual`
+            ``g(x [B,3], u [B,2]) -> (mean [B, 3], var [B, 3])``; its mean enters.
         initial_guess: Optional ``[B, 3]`` starting ``(V, beta, F_xr)``; by default a
             guess from the steady-state geometry (or the previous solution in a loop).
         mu: Optional per-scenario friction ``[B]`` of the nominal model.
@@ -133,7 +133,7 @@ def solve_drift_equilibrium(
         u = torch.stack((delta, F * FORCE_SCALE), dim=-1)
         out = dt * model.derivatives(x, u)
         if residual is not None:
-            out = out + residual(x, u)
+            out = out + residual(x, u)[0]
         return out
 
     if initial_guess is None:

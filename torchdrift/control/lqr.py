@@ -10,17 +10,18 @@ from __future__ import annotations
 
 import torch
 
+from torchdrift.control.ocp import OCPSettings
 from torchdrift.dynamics.nominal import NominalModel
 
 
 def drift_lqr_gains(model: NominalModel, x_eq: torch.Tensor, u_eq: torch.Tensor,
-                    Q=(0.1, 1.0, 1.0), R=(1.0, 1e-7), iterations: int = 2000) -> torch.Tensor:
+                    Q=OCPSettings.Q, R=OCPSettings.R, iterations: int = 2000) -> torch.Tensor:
     """Gains ``K [B, 2, 3]`` (``u = u_eq - K (x - x_eq)``) of the model linearized at equilibria.
 
     Args:
         model: Discrete model with ``step``.
         x_eq, u_eq: ``[B, 3]``, ``[B, 2]`` equilibria.
-        Q, R: Diagonal weights (the paper's by default).
+        Q, R: Diagonal weights (the OCP's, :class:`OCPSettings`, by default).
         iterations: Riccati iterations.
     """
     with torch.enable_grad():

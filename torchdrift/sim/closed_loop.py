@@ -391,13 +391,14 @@ class ClosedLoop:
         cfg = self.config
         B, S = k_eq.shape
         residual = self.mpc.residual if cfg.protocol.gp_in_equilibrium else None
-        g_mean = None
+        per_stage = None
         if residual is not None:
-            def g_mean(x, u):
-                return residual(x.reshape(B, S, 3), u.reshape(B, S, 2))[0].reshape(-1, 3)
+            def per_stage(x, u):             # [B*S, *] rows -> the residual's [B, S, *]
+                return tuple(t.reshape(-1, 3) for t in residual(x.reshape(B, S, 3),
+                                                                 u.reshape(B, S, 2)))
         guess = torch.cat((x_refs[..., :2], u_refs[..., 1:]), -1).reshape(-1, 3)
         eq = solve_drift_equilibrium(k_eq.reshape(-1), cfg.protocol.steering, cfg.nominal,
-                                     residual=g_mean, initial_guess=guess)
+                                     residual=per_stage, initial_guess=guess)
         ok = eq.converged.reshape(B, S, 1)
         return (torch.where(ok, eq.x.reshape(B, S, 3), x_refs),
                 torch.where(ok, eq.u.reshape(B, S, 2), u_refs))

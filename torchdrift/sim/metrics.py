@@ -22,8 +22,10 @@ import math
 import numpy as np
 import torch
 
+from torchdrift.control.ocp import OCPSettings
 
-def tracking_cost(x, u, x_ref, u_ref, Q=(0.1, 1.0, 1.0), R=(1.0, 1e-7)) -> torch.Tensor:
+
+def tracking_cost(x, u, x_ref, u_ref, Q=OCPSettings.Q, R=OCPSettings.R) -> torch.Tensor:
     """Per-step equilibrium-tracking cost ``||x - x_ref||^2_Q + ||u - u_ref||^2_R``, ``[T]``."""
     Qt, Rt = torch.tensor(Q, dtype=x.dtype), torch.tensor(R, dtype=x.dtype)
     return ((x - x_ref) ** 2 * Qt).sum(-1) + ((u - u_ref) ** 2 * Rt).sum(-1)
@@ -31,7 +33,7 @@ def tracking_cost(x, u, x_ref, u_ref, Q=(0.1, 1.0, 1.0), R=(1.0, 1e-7)) -> torch
 
 def lap_metrics(e: torch.Tensor, x: torch.Tensor, u: torch.Tensor, x_ref: torch.Tensor,
                 u_ref: torch.Tensor, prediction_error: torch.Tensor,
-                solve_time: torch.Tensor, Q=(0.1, 1.0, 1.0), R=(1.0, 1e-7),
+                solve_time: torch.Tensor, Q=OCPSettings.Q, R=OCPSettings.R,
                 drift_beta_min: float = math.radians(10.0),
                 drift_fraction: float = 0.9) -> dict:
     """Metrics of one lap of one scenario.

@@ -11,6 +11,7 @@ import math
 import torch
 
 from torchdrift.control.lqr import drift_lqr_gains
+from torchdrift.control.ocp import DriftOCP
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.dynamics.plant import Plant, make_plant
 from torchdrift.equilibrium import solve_drift_equilibrium
@@ -27,6 +28,7 @@ def lqr_lap(radius: torch.Tensor, steps: int = 150, plant: Plant | None = None,
     """
     B = radius.shape[0]
     plant = plant or make_plant("force")
+    box = DriftOCP()                                   # the OCP's input box
     model = NominalModel()
     g = torch.Generator().manual_seed(seed)
     phase = 2 * math.pi * torch.rand(B, generator=g, dtype=radius.dtype)
@@ -43,7 +45,7 @@ def lqr_lap(radius: torch.Tensor, steps: int = 150, plant: Plant | None = None,
         u = eq.u - (K @ (meas.x - eq.x).unsqueeze(-1)).squeeze(-1)
         u = u + torch.stack((0.01 * torch.randn(B, generator=g, dtype=u.dtype),
                              torch.zeros(B, dtype=u.dtype)), -1)
-        u = torch.stack((u[:, 0].clamp(-0.6, 0.6), u[:, 1].clamp(-6000, 8000)), -1)
+        u = box.clamp(u)
         state = plant.step(state, u, dt)
         for key, value in (("x", meas.x), ("u", u), ("x_next", plant.measure(state).x),
                            ("pose", meas.pose), ("x_ref", eq.x), ("u_ref", eq.u)):
