@@ -359,8 +359,9 @@ def test_mpc_warm_starts_and_swaps_residual():
         mpc.step(x0[:1], x_ref[:1], u_ref[:1])
 
 
-def test_gp_jacobians_and_hessians_in_closed_form_match_autograd():
-    gp = AnalyticGP(2)
+@pytest.mark.parametrize("guard", [False, True], ids=["plain", "variance_guard"])
+def test_gp_jacobians_and_hessians_in_closed_form_match_autograd(guard):
+    gp = AnalyticGP(2).guarded() if guard else AnalyticGP(2)
     x0, _, u_ref = scenarios((22.0, 38.0))
     g = torch.Generator().manual_seed(5)          # off the dictionary points
     x = x0[:, None] + 0.05 * torch.randn(2, 4, 3, generator=g)

@@ -278,3 +278,32 @@ def test_shipped_checkpoint_loads_and_replicates():
     mean, var = trainer.posterior()(x.expand(3, 4, 3), u.expand(3, 4, 2))
     torch.testing.assert_close(mean[0], mean[2])       # replicated scenarios agree
     assert torch.isfinite(mean).all() and (var >= 0).all()
+
+
+@pytest.mark.parametrize("guard", [False, True], ids=["plain", "variance_guard"])
+def test_casadi_export_matches_the_torch_posterior(guard):
+    pytest.importorskip("casadi")
+    trainer, _, (x, u, _) = trainer_on_known_residual(2, 40)
+    gp = trainer.posterior().guarded() if guard else trainer.posterior()
+    fn, theta = gp.casadi_export()
+    far = x[:, :3] + torch.tensor([3.0, 0.2, 0.2])                # off the data too
+    for xs in (x[:, :3], far):
+        mean, var = gp(xs, u[:, :3])
+        for b in range(2):
+            for p in range(3):
+                m, v = fn(xs[b, p].numpy(), u[:, :3][b, p].numpy(), theta[b])
+                torch.testing.assert_close(torch.tensor(m.full()).flatten(), mean[b, p])
+                torch.testing.assert_close(torch.tensor(v.full()).flatten(), var[b, p])
+
+
+def test_the_variance_guard_keeps_the_mean_at_the_data_and_shrinks_it_away():
+    trainer, _, (x, u, _) = trainer_on_known_residual(1, 60)
+    gp = trainer.posterior()
+    prior = gp.outputscale * gp.y_scale ** 2
+    for xs, us in ((x[:, :10], u[:, :10]), (x[:, :10] + torch.tensor([4.0, 0.3, 0.3]), u[:, :10])):
+        mean, var = gp(xs, us)
+        guarded, _ = gp.guarded()(xs, us)
+        torch.testing.assert_close(guarded, mean * (1 - var / prior[:, None]))
+    near = (1 - gp(x[:, :10], u[:, :10])[1] / prior[:, None]).min()
+    far = (1 - gp(x[:, :10] + torch.tensor([4.0, 0.3, 0.3]), u[:, :10])[1] / prior[:, None]).max()
+    assert near > 0.5 and far < near

@@ -7,7 +7,10 @@ From a fitted :class:`~torchdrift.gp.residual.BatchResidualGP` it caches, per sc
     k_*   = sigma_f^2 exp(-1/2 ||(z - Z) / l||^2)            [B, 3, P, M]
     mean  = k_* alpha,    var = sigma_f^2 - k_* K_inv k_*^T   (latent, no noise)
 
-both scaled back by the target scale. It is plain torch (differentiable, so the
+both scaled back by the target scale. :meth:`GPPosterior.guarded` weighs the mean by
+the share of the prior variance the data explain, ``w = 1 - var / sigma_f^2`` (1 at the
+data, 0 far from it): where the posterior is unsure the model falls back towards the
+nominal one, with no tuning constant. It is plain torch (differentiable, so the
 solver's autograd Jacobians and the equilibrium's Newton steps go through it), a
 :class:`~torchdrift.dynamics.belief.Residual`, and exports itself to CasADi for the
 IPOPT baseline.
@@ -25,10 +28,13 @@ class GPPosterior(torch.nn.Module):
     """Batched residual posterior ``g(x, u) -> (mean, variance)``, ``[B, *T, 3]`` each.
 
     Build it with :meth:`from_model`; the leading dimension of the inputs is the scenario.
+    ``variance_guard``: the mean is weighed by ``1 - var / prior var`` (see :meth:`guarded`).
     """
 
-    def __init__(self, Z, alpha, K_inv, lengthscale, outputscale, normalization: Normalization):
+    def __init__(self, Z, alpha, K_inv, lengthscale, outputscale, normalization: Normalization,
+                 variance_guard: bool = False):
         super().__init__()
+        self.variance_guard = variance_guard
         for name, value in (("Z", Z), ("alpha", alpha), ("K_inv", K_inv),
                             ("lengthscale", lengthscale), ("outputscale", outputscale),
                             ("offset", normalization.offset), ("scale", normalization.scale),
@@ -58,7 +64,20 @@ class GPPosterior(torch.nn.Module):
         """The posterior of the scenarios ``index`` (``[K]`` long or ``[B]`` bool)."""
         b = lambda name: getattr(self, name)[index]  # noqa: E731
         return GPPosterior(b("Z"), b("alpha"), b("K_inv"), b("lengthscale"), b("outputscale"),
-                           Normalization(b("offset"), b("scale"), b("y_scale")))
+                           Normalization(b("offset"), b("scale"), b("y_scale")),
+                           self.variance_guard)
+
+    def guarded(self) -> GPPosterior:
+        """This posterior with the variance guard: mean ``w * mean``, ``w = 1 - var / prior``
+        (``prior = sigma_f^2`` in physical units), the variance unchanged."""
+        return GPPosterior(self.Z, self.alpha, self.K_inv, self.lengthscale, self.outputscale,
+                           Normalization(self.offset, self.scale, self.y_scale), True)
+
+    def _weight(self, var: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Guard weight ``w [*lead, 3]`` and ``1 / prior`` for the physical variance."""
+        prior = self.outputscale.to(var) * self.y_scale.to(var) ** 2             # [B, 3]
+        inv_prior = (1 / prior).reshape(prior.shape[0], *([1] * (var.ndim - 2)), 3)
+        return (1 - var * inv_prior).clamp(0.0, 1.0), inv_prior
 
     def expand(self, num_scenarios: int) -> GPPosterior:
         """A one-scenario posterior repeated for ``num_scenarios`` scenarios."""
@@ -92,7 +111,10 @@ class GPPosterior(torch.nn.Module):
         _, k, lead = self._kernel(x, u)
         mean = (k @ self.alpha.to(k).unsqueeze(-1)).squeeze(-1)    # [B, 3, P]
         var = self.outputscale.to(k)[..., None] - ((k @ self.K_inv.to(k)) * k).sum(-1)
-        return self._physical(mean, lead, 1), self._physical(var.clamp(min=0.0), lead, 2)
+        mean, var = self._physical(mean, lead, 1), self._physical(var.clamp(min=0.0), lead, 2)
+        if self.variance_guard:
+            mean = mean * self._weight(var)[0]
+        return mean, var
 
     def jacobians(self, x: torch.Tensor, u: torch.Tensor):
         """Mean, variance ``[B, *T, 3]`` and their Jacobians ``[B, *T, 3, 5]`` w.r.t. ``[x; u]``.
@@ -100,8 +122,17 @@ class GPPosterior(torch.nn.Module):
         Closed form: ``dk_m/dz = -k_m (z - Z_m) / l^2``, so with ``c = k * alpha`` and
         ``v = k * (k K_inv)`` (``[.., M]``) ``d mean/dz = -(sum(c) z - c Z) / l^2`` and
         ``d var/dz = 2 (sum(v) z - v Z) / l^2``; then the chain rule through the
-        normalization. Where the variance is clamped at 0 its Jacobian is 0.
+        normalization. Where the variance is clamped at 0 its Jacobian is 0. With the
+        variance guard, ``d(w mean) = w d mean - mean d var / prior``.
         """
+        mean, var, d_mean, d_var = self._jacobians(x, u)
+        if self.variance_guard:
+            w, inv_prior = self._weight(var)
+            d_mean = w[..., None] * d_mean - (mean * inv_prior)[..., None] * d_var
+            mean = w * mean
+        return mean, var, d_mean, d_var
+
+    def _jacobians(self, x: torch.Tensor, u: torch.Tensor):
         z, k, lead = self._kernel(x, u)
         Z, inv_l2 = self.Z.to(k), self.lengthscale.to(k)[:, :, None, :] ** -2
         c = k * self.alpha.to(k)[:, :, None, :]                     # [B, 3, P, M]
@@ -122,8 +153,20 @@ class GPPosterior(torch.nn.Module):
         Closed form: with ``r_m = (z - Z_m) / l^2`` and ``d2k_m = k_m (r_m r_m^T - diag(1/l^2))``,
         ``d2 mean = sum_m alpha_m d2k_m`` and ``d2 var = -2 (G^T K_inv G + sum_m v_m d2k_m)``,
         ``G = [k_m r_m]``, ``v = K_inv k``; then the normalization's chain rule. Where the
-        variance is clamped at 0 its Hessian is 0.
+        variance is clamped at 0 its Hessian is 0. With the variance guard,
+        ``H(w mean) = w H mean - (d mean d var^T + d var d mean^T + mean H var) / prior``.
         """
+        H_mean, H_var = self._hessians(x, u)
+        if self.variance_guard:
+            mean, var, d_mean, d_var = self._jacobians(x, u)
+            w, inv_prior = self._weight(var)
+            outer = d_mean[..., :, None] * d_var[..., None, :]
+            H_mean = (w[..., None, None] * H_mean
+                      - inv_prior[..., None, None] * (outer + outer.transpose(-1, -2)
+                                                      + mean[..., None, None] * H_var))
+        return H_mean, H_var
+
+    def _hessians(self, x: torch.Tensor, u: torch.Tensor):
         z, k, lead = self._kernel(x, u)
         inv_l2 = self.lengthscale.to(k)[:, :, None, :] ** -2                 # [B, 3, 1, 5]
         R = (z[..., None, :] - self.Z.to(k)[:, :, None]) * inv_l2[..., None, :]  # [B,3,P,M,5]
@@ -165,8 +208,10 @@ class GPPosterior(torch.nn.Module):
             diff = (ca.repmat(z, 1, M) - Zd) / ca.repmat(ls[d * nz:(d + 1) * nz], 1, M)
             k = sf2[d] * ca.exp(-0.5 * ca.sum1(diff**2))                   # 1 x M
             Kd = ca.reshape(K_inv[d * M * M:(d + 1) * M * M], M, M)
-            means.append(ys[d] * ca.mtimes(k, alpha[d * M:(d + 1) * M]))
-            variances.append(ys[d] ** 2 * ca.fmax(sf2[d] - ca.mtimes(ca.mtimes(k, Kd), k.T), 0))
+            latent_var = ca.fmax(sf2[d] - ca.mtimes(ca.mtimes(k, Kd), k.T), 0)
+            weight = 1 - latent_var / sf2[d] if self.variance_guard else 1
+            means.append(weight * ys[d] * ca.mtimes(k, alpha[d * M:(d + 1) * M]))
+            variances.append(ys[d] ** 2 * latent_var)
         fn = ca.Function("gp_residual", [x, u, theta],
                          [ca.vertcat(*means), ca.vertcat(*variances)])
         B = self.num_scenarios

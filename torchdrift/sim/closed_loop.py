@@ -203,7 +203,10 @@ class ClosedLoop:
             return None
         B = len(self.config.mu)
         enabled = torch.cat((self.gp_enabled, torch.zeros(self.rows - B, dtype=torch.bool)))
-        return MaskedResidual(self.trainer.posterior(), enabled, torch.arange(self.rows) % B)
+        gp = self.trainer.posterior()
+        if self.config.protocol.gp_variance_guard:
+            gp = gp.guarded()
+        return MaskedResidual(gp, enabled, torch.arange(self.rows) % B)
 
     def _ipopt(self):
         from torchdrift.control.ipopt import IpoptSolver

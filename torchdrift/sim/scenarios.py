@@ -72,6 +72,10 @@ class ProtocolSettings:
             run stays nominal, lap logs are still written).
         nominal_arm: Also run every scenario as a nominal twin in the same batch, the
             controlled comparison of the GP's effect (doubles the batch).
+        gp_variance_guard: Weigh the GP mean by the share of its prior variance the data
+            explain (:meth:`~torchdrift.gp.GPPosterior.guarded`), in the equilibrium and
+            the MPC: the model falls back to the nominal one where the GP is unsure
+            (``False``: the paper's plain GP mean).
     """
 
     laps: int = 6
@@ -88,6 +92,7 @@ class ProtocolSettings:
     max_steps: int | None = None
     learn: bool = True
     nominal_arm: bool = True
+    gp_variance_guard: bool = False
 
     def __post_init__(self):
         if not (isinstance(self.laps, int) and self.laps >= 1):

@@ -1,0 +1,127 @@
+"""Batched sensitivity runs of the closed loop, judged by the controlled comparison.
+
+    python training/sensitivity.py --out out/sensitivity --jobs 2 \\
+        baseline \\
+        guard:protocol.gp_variance_guard=true \\
+        no_gp_eq:protocol.gp_in_equilibrium=false \\
+        preview1:path.curvature_preview=1.0
+
+Each variant ``NAME[:key=value,key=value...]`` (dotted keys of the TOML config, values in
+TOML syntax) runs ``torchdrift sweep`` (every friction with its nominal twin, one batch)
+in ``OUT/NAME``; ``--base FILE.toml`` adds settings to all. The summary
+(``OUT/summary.md``, ``summary.json``) gives per variant and friction the failures of both
+arms and the GP arm's laps 2+ RMSE over the nominal arm's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tomllib
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from statistics import median
+
+from torchdrift.config import read_toml
+from torchdrift.sim.metrics import arm_comparison
+
+
+def variant_config(spec: str, base: dict) -> tuple[str, dict]:
+    """``NAME[:a.b=1,c=true]`` -> (name, the base mapping with those keys set)."""
+    name, _, assignments = spec.partition(":")
+    data = json.loads(json.dumps(base))
+    for item in filter(None, assignments.split(",")):
+        key, _, text = item.partition("=")
+        *sections, leaf = key.strip().split(".")
+        node = data
+        for section in sections:
+            node = node.setdefault(section, {})
+        node[leaf] = tomllib.loads(f"v = {text.strip()}")["v"]
+    return name, data
+
+
+def to_toml(data: dict) -> str:
+    """A plain mapping (two levels, TOML-representable values) as TOML text."""
+    top = [f"{k} = {json.dumps(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    tables = [f"[{k}]\n" + "\n".join(f"{kk} = {json.dumps(vv)}" for kk, vv in v.items())
+              for k, v in data.items() if isinstance(v, dict)]
+    return "\n".join(top + tables) + "\n"
+
+
+def run_variant(name: str, data: dict, out: Path, mu: list[str]) -> dict:
+    folder = out / name
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "variant.toml").write_text(to_toml(data))
+    argv = [sys.executable, "-m", "torchdrift.cli", "sweep", "--config",
+            str(folder / "variant.toml"), "--out", str(folder), "--overwrite"]
+    if mu:
+        argv += ["--mu", *mu]
+    with open(folder / "log.txt", "w") as log:
+        status = subprocess.call(argv, stdout=log, stderr=subprocess.STDOUT)
+    return summarize(name, folder, status)
+
+
+def summarize(name: str, folder: Path, status: int) -> dict:
+    metrics = json.loads((folder / "metrics.json").read_text())
+    rows = []
+    for s in metrics["scenarios"]:
+        c = arm_comparison(s["laps"], s.get("nominal_laps", []))
+        rows.append({"mu": s["mu"], "gp_failure": s.get("failure"),
+                     "nominal_failure": s.get("nominal_failure"),
+                     "gp_rmse_laps2": _mean_rmse(s["laps"]),
+                     "nominal_rmse_laps2": _mean_rmse(s.get("nominal_laps", [])),
+                     "controlled_rmse": c["controlled"]["rmse_lateral_m"],
+                     "gp_worse_survival": c["gp_failed_where_nominal_survived"]})
+    ratios = [r["controlled_rmse"] if r["controlled_rmse"] is not None and not r["gp_failure"]
+              else float("inf") for r in rows]
+    return {"variant": name, "exit": status, "wall_time_s": metrics.get("wall_time_s"),
+            "gp_failures": sum(bool(r["gp_failure"]) for r in rows),
+            "nominal_failures": sum(bool(r["nominal_failure"]) for r in rows),
+            "median_controlled_rmse": median(ratios), "scenarios": rows}
+
+
+def _mean_rmse(laps: list[dict]) -> float | None:
+    later = [m["rmse_lateral_m"] for m in laps if m["lap"] >= 2]
+    return sum(later) / len(later) if later else None
+
+
+def summary_markdown(results: list[dict]) -> str:
+    lines = ["| variant | GP arms failed | nominal arms failed | median GP/nominal RMSE (laps 2+, "
+             "failed = inf) | per mu: GP / nominal RMSE laps 2+ (F = failed) | wall s |",
+             "|---|---|---|---|---|---|"]
+    f = lambda v, failed: "F" if failed else ("-" if v is None else f"{v:.2f}")  # noqa: E731
+    for r in results:
+        cells = ", ".join(f"{s['mu']:.2f}: {f(s['gp_rmse_laps2'], s['gp_failure'])}/"
+                          f"{f(s['nominal_rmse_laps2'], s['nominal_failure'])}"
+                          for s in r["scenarios"])
+        lines.append(f"| {r['variant']} | {r['gp_failures']} | {r['nominal_failures']} | "
+                     f"{r['median_controlled_rmse']:.2f} | {cells} | "
+                     f"{r['wall_time_s'] or float('nan'):.0f} |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("variants", nargs="+", help="NAME[:dotted.key=value,...]")
+    parser.add_argument("--out", default="out/sensitivity")
+    parser.add_argument("--base", help="TOML settings shared by every variant")
+    parser.add_argument("--mu", nargs="+", help="frictions (default: the sweep's five)")
+    parser.add_argument("--jobs", type=int, default=1, help="variants run at once")
+    args = parser.parse_args()
+    base = read_toml(args.base) if args.base else {}
+    out = Path(args.out)
+    variants = [variant_config(spec, base) for spec in args.variants]
+    with ThreadPoolExecutor(args.jobs) as pool:
+        results = list(pool.map(lambda v: run_variant(*v, out, args.mu or []), variants))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(results, indent=2))
+    text = summary_markdown(results)
+    (out / "summary.md").write_text(text + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
