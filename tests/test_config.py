@@ -29,3 +29,15 @@ def test_toml_file(tmp_path):
         load_toml(NominalParams, f)
     with pytest.raises(ConfigError, match="not found"):
         load_toml(NominalParams, tmp_path / "missing.toml")
+
+
+def test_the_readme_config_example_is_a_valid_config():
+    import tomllib
+    from pathlib import Path
+
+    from torchdrift.sim.scenarios import ExperimentConfig
+
+    text = (Path(__file__).parents[1] / "README.md").read_text()
+    block = text.split("```toml", 1)[1].split("```", 1)[0]
+    cfg = ExperimentConfig.from_dict(tomllib.loads(block))
+    assert cfg.faults.friction_step_factor == 0.9 and cfg.protocol.nominal_arm
