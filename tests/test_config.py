@@ -32,8 +32,9 @@ def test_toml_file(tmp_path):
 
 
 def test_the_readme_config_example_is_a_valid_config():
-    import tomllib
     from pathlib import Path
+
+    import tomllib
 
     from torchdrift.sim.scenarios import ExperimentConfig
 

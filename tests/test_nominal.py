@@ -106,3 +106,33 @@ def test_zero_speed_and_bad_shapes_raise_in_checked_step():
         model.checked_step(torch.tensor([[10.0, float("nan"), 0.2]]), torch.zeros(1, 2))
     with pytest.raises(ShapeError, match=r"\[\*B, 2\]"):
         model.checked_step(torch.tensor([[10.0, 0.1, 0.2]]), torch.zeros(1, 3))
+
+
+def test_the_optional_rear_friction_ellipse_costs_lateral_grip_for_drive_force():
+    from torchdrift.dynamics.nominal import nominal_rates, single_track_rates
+    from torchdrift.dynamics.tires import simplified_pacejka, slip_angles
+
+    x, u = random_drift_states(50)
+    paper, ellipse = NominalParams(), NominalParams(friction_ellipse_ratio=1.0)
+    V, beta, r = x.unbind(-1)
+    delta, F_xr = u.unbind(-1)
+    veh = paper.vehicle
+    F_zf, F_zr = veh.static_axle_loads()
+    alpha_f, alpha_r = slip_angles(V, beta, r, delta, veh.a, veh.b)
+    F_yf = simplified_pacejka(alpha_f, F_zf, 1.0, paper.B, paper.C)
+    share = (F_xr / F_zr).abs()
+    moderate = share < 0.9                        # away from the smooth floor
+    derated = simplified_pacejka(alpha_r, F_zr, 1.0, paper.B, paper.C) * torch.sqrt(
+        (1 - share**2).clamp(min=0.01))
+    expected = torch.stack(single_track_rates(V, beta, r, delta, F_xr, F_yf, derated, veh), -1)
+    got = NominalModel(ellipse).derivatives(x, u)
+    torch.testing.assert_close(got[moderate], expected[moderate], rtol=1e-6, atol=1e-6)
+    assert not torch.allclose(got, NominalModel(paper).derivatives(x, u))
+    assert torch.isfinite(NominalModel(ellipse).derivatives(x, u * 10)).all()   # saturated
+    casadi = pytest.importorskip("casadi")
+    s = casadi.SX.sym("s", 5)
+    fn = casadi.Function("f", [s], [casadi.vertcat(*nominal_rates(*[s[i] for i in range(5)],
+                                                                   ellipse, 1.0, xp=casadi))])
+    for i in range(5):
+        z = torch.cat((x[i], u[i])).tolist()
+        torch.testing.assert_close(torch.tensor(fn(z).full()).flatten(), got[i])

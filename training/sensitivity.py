@@ -19,10 +19,11 @@ import argparse
 import json
 import subprocess
 import sys
-import tomllib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from statistics import median
+
+import tomllib
 
 from torchdrift.config import read_toml
 from torchdrift.sim.metrics import arm_comparison

@@ -9,6 +9,10 @@ State ``x = [V, beta, r]`` (m/s, rad, rad/s), input ``u = [delta, F_xr]`` (rad, 
 with ``F_y{f,r} = -mu F_z{f,r} sin(C atan(B alpha_{f,r}))`` and static axle loads
 ``F_zf = m g b / (a + b)``, ``F_zr = m g a / (a + b)``. The discrete model
 ``f_n`` (eq. 18) is explicit Euler with ``T_s = 0.1 s``.
+
+Option beyond the paper (``NominalParams.friction_ellipse_ratio``): the rear tire's
+friction ellipse, ``F_yr * sqrt(1 - (F_xr / (k mu F_zr))^2)`` (smoothly floored), the
+coupling that makes drive force cost rear lateral grip; the paper's model has none.
 """
 
 from __future__ import annotations
@@ -67,6 +71,8 @@ class NominalParams:
         mu: Friction coefficient ``mu_f`` assumed by the model.
         B, C: Simplified-Pacejka stiffness and shape factors.
         dt: Sampling time ``T_s`` of the discrete model in s.
+        friction_ellipse_ratio: ``k``, the longitudinal/lateral semi-axis ratio of a rear
+            friction ellipse (1: the friction circle); ``None``: the paper's uncoupled model.
     """
 
     vehicle: VehicleParams = field(default_factory=VehicleParams)
@@ -74,10 +80,13 @@ class NominalParams:
     B: float = 12.55
     C: float = 1.494
     dt: float = 0.1
+    friction_ellipse_ratio: float | None = None
 
     def __post_init__(self):
         for name in ("mu", "B", "C", "dt"):
             require_positive(f"NominalParams.{name}", getattr(self, name))
+        if self.friction_ellipse_ratio is not None:
+            require_positive("NominalParams.friction_ellipse_ratio", self.friction_ellipse_ratio)
 
 
 def single_track_rates(V, beta, r, delta, F_xr, F_yf, F_yr, vehicle: VehicleParams, xp=torch):
@@ -112,7 +121,16 @@ def nominal_rates(V, beta, r, delta, F_xr, params: NominalParams, mu, xp=torch):
     alpha_f, alpha_r = slip_angles(V, beta, r, delta, veh.a, veh.b, xp)
     F_yf = simplified_pacejka(alpha_f, F_zf, mu, params.B, params.C, xp)
     F_yr = simplified_pacejka(alpha_r, F_zr, mu, params.B, params.C, xp)
+    if params.friction_ellipse_ratio is not None:
+        used = (F_xr / (params.friction_ellipse_ratio * mu * F_zr)) ** 2
+        F_yr = F_yr * xp.sqrt(_soft_floor(1 - used, xp))
     return single_track_rates(V, beta, r, delta, F_xr, F_yf, F_yr, veh, xp)
+
+
+def _soft_floor(value, xp, floor: float = 0.01, sharpness: float = 100.0):
+    """``max(value, floor)``, smooth (a softplus that cannot overflow), in any namespace."""
+    z = sharpness * (value - floor)
+    return floor + ((z + abs(z)) / 2 + xp.log(1 + xp.exp(-abs(z)))) / sharpness
 
 
 class NominalModel:

@@ -460,7 +460,11 @@ class ClosedLoop:
         return {"lap": number, **m}
 
     def _write_lap(self, number: int, rec) -> None:
-        if self.out is None or not any(r["lap"] == number for laps in self._laps for r in laps):
+        """``lap_LL.npz`` (and ``nominal_lap_LL.npz``): every step any row drove in lap
+        ``number``, a failed row's partial lap included."""
+        if self.out is None or not rec["lap"]:
+            return
+        if not ((torch.stack(rec["lap"]) == number) & torch.stack(rec["alive"])).any():
             return
         a = self._lap_arrays(number, rec)
         B = len(self.config.mu)
