@@ -240,6 +240,10 @@ def test_arm_comparison_ratios():
     failed = arm_comparison(gp[:1], nominal)
     assert failed["gp_failed_where_nominal_survived"]
     assert failed["controlled"]["rmse_lateral_m"] is None
+    # the nominal arm failed after lap 2: only lap 2 is compared
+    nominal_failed = arm_comparison(gp, nominal[:2])
+    assert nominal_failed["nominal_failed_where_gp_survived"]
+    assert nominal_failed["controlled"]["rmse_lateral_m"] == pytest.approx(0.5)
 
 
 def test_friction_step_changes_the_plant_at_the_configured_place_only():

@@ -192,11 +192,14 @@ def _print_laps(result) -> None:
         if twin:
             c = arm_comparison(laps, nom)
             fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
-            print(f"  laps 2+: GP / nominal arm RMSE {fmt(c['controlled']['rmse_lateral_m'])}, "
+            print(f"  laps {c['laps']}: GP / nominal arm RMSE "
+                  f"{fmt(c['controlled']['rmse_lateral_m'])}, "
                   f"max {fmt(c['controlled']['max_lateral_m'])} (controlled); "
                   f"GP / lap 1 RMSE {fmt(c['paper']['rmse_lateral_m'])} (paper's measure)"
                   + ("; GP arm failed where the nominal arm survived"
-                     if c["gp_failed_where_nominal_survived"] else ""))
+                     if c["gp_failed_where_nominal_survived"] else "")
+                  + ("; nominal arm failed where the GP arm survived"
+                     if c["nominal_failed_where_gp_survived"] else ""))
 
 
 def cmd_laps(args: argparse.Namespace) -> int:

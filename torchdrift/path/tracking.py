@@ -41,6 +41,13 @@ class PathTrackingParams:
             curvature at ``s + V (curvature_preview + i T_s)`` (True), or one equilibrium
             for the whole horizon (False, the paper; True lost the drift in lap 1 on the
             default track).
+        yaw_rate_from_speed: The MPC's yaw-rate reference is ``V k_eq`` at the measured
+            speed ``V`` (the yaw rate that follows the path at the speed the car has)
+            instead of the equilibrium's ``V_eq k_eq`` (False, the paper).
+        correct_equilibrium: The PID correction ``dk`` enters the drift equilibrium
+            (True, the paper); False: the equilibrium is taken at ``k_p`` and ``dk`` acts
+            through the yaw-rate reference only (with ``yaw_rate_from_speed``), so a lateral
+            correction does not also move the speed reference.
     """
 
     look_ahead: float = 30.0
@@ -52,6 +59,8 @@ class PathTrackingParams:
     k_eq_max: float = 1 / 16
     curvature_preview: float = 0.7
     stage_references: bool = False
+    yaw_rate_from_speed: bool = False
+    correct_equilibrium: bool = True
 
     def __post_init__(self):
         require_positive("PathTrackingParams.dk_max", self.dk_max)
@@ -59,6 +68,9 @@ class PathTrackingParams:
             raise ParameterError("PathTrackingParams needs 0 < k_eq_min < k_eq_max")
         for name in ("look_ahead", "kp", "ki", "kd", "curvature_preview"):
             require_nonnegative(f"PathTrackingParams.{name}", getattr(self, name))
+        if not (self.correct_equilibrium or self.yaw_rate_from_speed):
+            raise ParameterError("PathTrackingParams.correct_equilibrium = False needs "
+                                 "yaw_rate_from_speed = True (else dk acts nowhere)")
 
 
 def look_ahead_error(frenet: FrenetState, psi: torch.Tensor, beta: torch.Tensor,

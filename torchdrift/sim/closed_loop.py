@@ -304,10 +304,15 @@ class ClosedLoop:
         e_la = look_ahead_error(fr, pose[:, 2], x[:, 1], cfg.path.look_ahead)
         k_p = curvature_ahead(self.track, fr, x[:, 0], s.stage_times)
         k_eq = reference_curvature(k_p, self.pid(e_la, dt)[:, None], cfg.path)
-        s.x_refs, s.u_refs = self._equilibria(k_eq, s.x_refs, s.u_refs)
-        x_ref, u_ref = s.x_refs[:, 0], s.u_refs[:, 0]
+        k_eqm = k_eq if cfg.path.correct_equilibrium else reference_curvature(
+            k_p, torch.zeros_like(k_eq), cfg.path)
+        s.x_refs, s.u_refs = self._equilibria(k_eqm, s.x_refs, s.u_refs)
+        x_refs = s.x_refs
+        if cfg.path.yaw_rate_from_speed:        # r_ref = V k_eq: the path's yaw rate at V
+            x_refs = torch.cat((x_refs[..., :2], (x[:, 0, None] * k_eq)[..., None]), -1)
+        x_ref, u_ref = x_refs[:, 0], s.u_refs[:, 0]
         x_safe = torch.where(s.alive[:, None], x, x_ref)
-        refs = (s.x_refs, s.u_refs[:, :-1]) if cfg.path.stage_references else (x_ref, u_ref)
+        refs = (x_refs, s.u_refs[:, :-1]) if cfg.path.stage_references else (x_ref, u_ref)
         applied = self.mpc.applied_input          # the OCP's u_{-1}, for IPOPT too
         res = self.mpc.step(x_safe, *refs, active=s.alive)
         u = res.u[:, 0]

@@ -82,30 +82,30 @@ def arm_comparison(laps: list[dict], nominal_laps: list[dict], first_learning_la
 
     Two measures of what the GP does:
 
-    * ``controlled``: mean over laps ``L >= first_learning_lap`` of the learning arm divided
-      by the same mean of the nominal arm (same laps, same plant and start): below 1 the
-      GP helps. Laps the learning arm did not finish count as missing (``complete``);
-    * ``paper``: the same mean divided by the arm's own lap 1 (paper Sec. V-B), which
-      mixes the GP's effect with how hard lap 1 is compared with the others.
+    * ``controlled``: mean over the laps ``L >= first_learning_lap`` that *both* arms
+      finished, learning arm over nominal arm (same laps, same plant and start): below 1
+      the GP helps. Which arm failed first is reported beside it;
+    * ``paper``: the learning arm's mean over its own laps ``L >= first_learning_lap``
+      divided by its lap 1 (paper Sec. V-B), which mixes the GP's effect with how hard
+      lap 1 is compared with the others.
 
     Returns:
-        ``{"laps": [L...], "complete": bool, "gp_failed_where_nominal_survived": bool,
-        "controlled": {key: ratio}, "paper": {key: ratio}, "per_lap": [{lap, key: ratio}]}``;
-        a ratio is ``None`` where a side has no lap.
+        ``{"laps": [common L...], "gp_failed_where_nominal_survived": bool,
+        "nominal_failed_where_gp_survived": bool, "controlled": {key: ratio},
+        "paper": {key: ratio}, "per_lap": [{lap, key: ratio}]}``; a ratio is ``None``
+        where a side has no lap.
     """
-    later = lambda ls: [m for m in ls if m["lap"] >= first_learning_lap]  # noqa: E731
+    later = lambda ls: {m["lap"]: m for m in ls if m["lap"] >= first_learning_lap}  # noqa: E731
     gp, nom = later(laps), later(nominal_laps)
-    gp_laps, nom_laps = {m["lap"] for m in gp}, {m["lap"] for m in nom}
+    common = sorted(gp.keys() & nom.keys())
     lap1 = [m for m in laps if m["lap"] == 1]
-    by_lap = {m["lap"]: m for m in gp}
-    nominal_by_lap = {m["lap"]: m for m in nom}
     return {
-        "laps": sorted(gp_laps),
-        "complete": nom_laps <= gp_laps,
-        "gp_failed_where_nominal_survived": bool(nom_laps - gp_laps),
-        "controlled": {k: _ratio(_mean(gp, k), _mean(nom, k)) for k in keys},
-        "paper": {k: _ratio(_mean(gp, k), _mean(lap1, k)) for k in keys},
-        "per_lap": [{"lap": n, **{k: _ratio(by_lap[n].get(k), nominal_by_lap[n].get(k))
-                                  for k in keys}}
-                    for n in sorted(gp_laps & nom_laps)],
+        "laps": common,
+        "gp_failed_where_nominal_survived": bool(nom.keys() - gp.keys()),
+        "nominal_failed_where_gp_survived": bool(gp.keys() - nom.keys()),
+        "controlled": {k: _ratio(_mean([gp[n] for n in common], k),
+                                 _mean([nom[n] for n in common], k)) for k in keys},
+        "paper": {k: _ratio(_mean(list(gp.values()), k), _mean(lap1, k)) for k in keys},
+        "per_lap": [{"lap": n, **{k: _ratio(gp[n].get(k), nom[n].get(k)) for k in keys}}
+                    for n in common],
     }

@@ -87,15 +87,17 @@ def table_markdown(result: RunResult) -> str:
 def comparison_markdown(result: RunResult) -> str:
     """Per friction: laps 2.. of the GP arm against the nominal arm (controlled) and
     against the GP arm's own lap 1 (the paper's measure)."""
-    lines = ["| mu | GP/nominal RMSE | GP/nominal max | GP/lap 1 RMSE | GP failed, nominal not |",
-             "|---|---|---|---|---|"]
+    lines = ["| mu | laps compared | GP/nominal RMSE | GP/nominal max | GP/lap 1 RMSE | "
+             "failed first |", "|---|---|---|---|---|---|"]
     fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
     for mu, gp, nom in zip(result.mu, result.laps, result.nominal_laps or []):
         c = arm_comparison(gp, nom)
-        lines.append(f"| {mu:.2f} | {fmt(c['controlled']['rmse_lateral_m'])} | "
+        first = ("GP arm" if c["gp_failed_where_nominal_survived"] else
+                 "nominal arm" if c["nominal_failed_where_gp_survived"] else "-")
+        lines.append(f"| {mu:.2f} | {', '.join(map(str, c['laps'])) or '-'} | "
+                     f"{fmt(c['controlled']['rmse_lateral_m'])} | "
                      f"{fmt(c['controlled']['max_lateral_m'])} | "
-                     f"{fmt(c['paper']['rmse_lateral_m'])} | "
-                     f"{'yes' if c['gp_failed_where_nominal_survived'] else 'no'} |")
+                     f"{fmt(c['paper']['rmse_lateral_m'])} | {first} |")
     return "\n".join(lines)
 
 
