@@ -261,10 +261,11 @@ class AnalyticResidual:
 
 
 @needs_casadi
-def test_admm_ilqr_matches_ipopt_with_a_residual_model():
+@pytest.mark.parametrize("variance_weight", [1.0, 50.0])
+def test_admm_ilqr_matches_ipopt_with_a_residual_model(variance_weight):
     x0, x_ref, u_ref = scenarios()
     residual = AnalyticResidual(torch.tensor([1.0, -1.0, 0.5, 2.0]))
-    ocp = DriftOCP(BeliefDynamics(residual=residual))
+    ocp = DriftOCP(BeliefDynamics(residual=residual), OCPSettings(variance_weight=variance_weight))
     ours = ADMMiLQR(ocp, TIGHT).solve(x0, x_ref, u_ref)
     ref = IpoptSolver(ocp).solve(x0, x_ref, u_ref)
     assert ours.statuses() == [SolverStatus.CONVERGED] * 4

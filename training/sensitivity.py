@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -33,7 +34,7 @@ def variant_config(spec: str, base: dict) -> tuple[str, dict]:
     """``NAME[:a.b=1,c=true]`` -> (name, the base mapping with those keys set)."""
     name, _, assignments = spec.partition(":")
     data = json.loads(json.dumps(base))
-    for item in filter(None, assignments.split(",")):
+    for item in filter(None, re.split(r",(?=[\w.]+=)", assignments)):   # commas in lists
         key, _, text = item.partition("=")
         *sections, leaf = key.strip().split(".")
         node = data

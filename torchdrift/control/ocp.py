@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import torch
 
+from torchdrift._checks import require_nonnegative
 from torchdrift.control.ilqr import QuadraticCost
 from torchdrift.dynamics.belief import MEAN, VAR, BeliefDynamics, belief
 from torchdrift.dynamics.integrators import rollout
@@ -41,6 +42,8 @@ class OCPSettings:
             input applied at the previous control step (the MPC's; not in the paper, whose
             smoothing runs within the horizon only, so a plan may start with a jump the
             steering servo cannot make).
+        variance_weight: Scale of the belief cost ``tr(Q Sigma)`` (1: the paper's); larger
+            values keep the plan where the GP has data (its variance is small).
         u_min, u_max: Input box. Steering +-0.6 rad (34 deg, a drift car's lock);
             drive force -6 kN (braking) to +8 kN (traction limit of the rear axle
             with load transfer, about 105 kW at 13 m/s).
@@ -54,8 +57,10 @@ class OCPSettings:
     u_min: tuple[float, float] = (-0.6, -6000.0)
     u_max: tuple[float, float] = (0.6, 8000.0)
     smooth_from_applied: bool = False
+    variance_weight: float = 1.0
 
     def __post_init__(self):
+        require_nonnegative("OCPSettings.variance_weight", self.variance_weight)
         if not isinstance(self.horizon, int) or self.horizon < 2:
             raise ParameterError(f"OCPSettings.horizon must be an int >= 2, got {self.horizon!r}")
         for name, n in (("Q", 3), ("Qf", 3), ("R", 2), ("P", 2), ("u_min", 2), ("u_max", 2)):
@@ -116,7 +121,8 @@ class DriftOCP:
             u_min, u_max = t(s.u_min), t(s.u_max)
             self._weights[key] = {"Q": t(s.Q), "Qf": t(s.Qf), "R": t(s.R), "P": t(s.P),
                                   "u_min": u_min, "u_max": u_max,
-                                  "scale": 0.5 * (u_max - u_min)}
+                                  "scale": 0.5 * (u_max - u_min),
+                                  "variance": t(s.variance_weight)}
         return self._weights[key]
 
     def with_dynamics(self, dynamics: BeliefDynamics) -> DriftOCP:
@@ -132,8 +138,9 @@ class DriftOCP:
                        u_applied: torch.Tensor | None = None) -> QuadraticCost:
         """The OCP cost as a :class:`~torchdrift.control.ilqr.QuadraticCost` on beliefs.
 
-        ``||mu - x_ref||^2_Q`` on the mean, ``tr(Q Sigma)`` as the linear term on the
-        variance entries, ``||u - u_ref||^2_R`` and (``smoothing``) ``||du||^2_P``.
+        ``||mu - x_ref||^2_Q`` on the mean, ``tr(Q Sigma)`` (times ``variance_weight``) as
+        the linear term on the variance entries, ``||u - u_ref||^2_R`` and (``smoothing``)
+        ``||du||^2_P``.
 
         Args:
             x_ref, u_ref: ``[B, 3]``/``[B, 2]`` or per stage (:func:`stage_references`).
@@ -146,8 +153,8 @@ class DriftOCP:
         w = self.weights(x_ref)
         zeros3 = torch.zeros_like(w["Q"])
         return QuadraticCost(
-            Q=torch.cat((w["Q"], zeros3)), q=torch.cat((zeros3, w["Q"])),
-            Qf=torch.cat((w["Qf"], zeros3)), qf=torch.cat((zeros3, w["Qf"])),
+            Q=torch.cat((w["Q"], zeros3)), q=torch.cat((zeros3, w["variance"] * w["Q"])),
+            Qf=torch.cat((w["Qf"], zeros3)), qf=torch.cat((zeros3, w["variance"] * w["Qf"])),
             x_target=belief(x_ref), R=w["R"], u_target=u_ref,
             P=w["P"] if smoothing else None, u_prev=u_applied)
 
@@ -170,13 +177,13 @@ class DriftOCP:
         Q, Qf, R, P = (ca.DM(list(v)) for v in (s.Q, s.Qf, s.R, s.P))
         J = 0
         for i in range(N):
-            J += ca.dot(Q, (X[MEAN, i] - x_ref[:, i]) ** 2 + X[VAR, i])
+            J += ca.dot(Q, (X[MEAN, i] - x_ref[:, i]) ** 2 + s.variance_weight * X[VAR, i])
             J += ca.dot(R, (U[:, i] - u_ref[:, i]) ** 2)
             if i < N - 1:
                 J += ca.dot(P, (U[:, i + 1] - U[:, i]) ** 2)
         if u_applied is not None:
             J += applied_weight * ca.dot(P, (U[:, 0] - u_applied) ** 2)
-        return J + ca.dot(Qf, (X[MEAN, N] - x_ref[:, N]) ** 2 + X[VAR, N])
+        return J + ca.dot(Qf, (X[MEAN, N] - x_ref[:, N]) ** 2 + s.variance_weight * X[VAR, N])
 
     def clamp(self, u: torch.Tensor) -> torch.Tensor:
         """``u`` projected onto the box."""
