@@ -181,6 +181,16 @@ def test_masked_residual_masks_values_derivatives_and_selections():
             assert (p[1] == 0).all()
     one = masked.select(torch.tensor([1]))
     assert (one(x[1:], u[1:])[0] == 0).all()
+    # twin rows: row 2 reuses scenario 0 switched off; the CasADi export (IPOPT's residual)
+    # agrees with the torch one row by row
+    rows = MaskedResidual(gp, torch.tensor([True, False, False]), torch.tensor([0, 1, 0]))
+    mean = rows(torch.cat((x, x[:1])), torch.cat((u, u[:1])))[0]
+    assert (mean[0] == gp(x, u)[0][0]).all() and (mean[1:] == 0).all()
+    pytest.importorskip("casadi")
+    fn, theta = rows.casadi_export()
+    for row, b in ((0, 0), (1, 1), (2, 0)):
+        m, _ = fn(x[b, 0].numpy(), u[b, 0].numpy(), theta[row])
+        torch.testing.assert_close(torch.tensor(m.full()).flatten(), mean[row, 0])
 
 
 def test_nominal_arm_equals_a_nominal_only_run(tmp_path):

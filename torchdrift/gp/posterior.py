@@ -67,6 +67,13 @@ class GPPosterior(torch.nn.Module):
                            Normalization(b("offset"), b("scale"), b("y_scale")),
                            self.variance_guard)
 
+    def masked(self, enabled: torch.Tensor) -> GPPosterior:
+        """This posterior switched off (mean and variance 0) where ``enabled [B]`` is False
+        (its target scale is zeroed; for exports such as :meth:`casadi_export`)."""
+        y_scale = torch.where(enabled[:, None], self.y_scale, torch.zeros_like(self.y_scale))
+        return GPPosterior(self.Z, self.alpha, self.K_inv, self.lengthscale, self.outputscale,
+                           Normalization(self.offset, self.scale, y_scale), self.variance_guard)
+
     def guarded(self) -> GPPosterior:
         """This posterior with the variance guard: mean ``w * mean``, ``w = 1 - var / prior``
         (``prior = sigma_f^2`` in physical units), the variance unchanged."""

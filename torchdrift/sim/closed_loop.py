@@ -123,10 +123,7 @@ class MaskedResidual:
         return MaskedResidual(self.residual, self.enabled[index], self.source[index])
 
     def casadi_export(self):
-        fn, theta = self.residual.casadi_export()
-        theta = theta[self.source.numpy()].copy()
-        theta[~self.enabled.numpy(), -3:] = 0.0    # the target scale: mean and var vanish
-        return fn, theta
+        return self.residual.select(self.source).masked(self.enabled).casadi_export()
 
 
 @dataclass
