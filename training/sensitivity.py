@@ -76,12 +76,12 @@ def summarize(name: str, folder: Path, status: int) -> dict:
                      "nominal_rmse_laps2": _mean_rmse(s.get("nominal_laps", [])),
                      "controlled_rmse": c["controlled"]["rmse_lateral_m"],
                      "gp_worse_survival": c["gp_failed_where_nominal_survived"]})
-    ratios = [r["controlled_rmse"] if r["controlled_rmse"] is not None and not r["gp_failure"]
-              else float("inf") for r in rows]
+    common = [r["controlled_rmse"] for r in rows if r["controlled_rmse"] is not None]
     return {"variant": name, "exit": status, "wall_time_s": metrics.get("wall_time_s"),
             "gp_failures": sum(bool(r["gp_failure"]) for r in rows),
             "nominal_failures": sum(bool(r["nominal_failure"]) for r in rows),
-            "median_controlled_rmse": median(ratios), "scenarios": rows}
+            "gp_failed_first": sum(r["gp_worse_survival"] for r in rows),
+            "median_controlled_rmse": median(common) if common else None, "scenarios": rows}
 
 
 def _mean_rmse(laps: list[dict]) -> float | None:
@@ -90,16 +90,18 @@ def _mean_rmse(laps: list[dict]) -> float | None:
 
 
 def summary_markdown(results: list[dict]) -> str:
-    lines = ["| variant | GP arms failed | nominal arms failed | median GP/nominal RMSE (laps 2+, "
-             "failed = inf) | per mu: GP / nominal RMSE laps 2+ (F = failed) | wall s |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| variant | GP arms failed | nominal arms failed | GP arm failed first | median "
+             "GP/nominal RMSE (laps both finished) | per mu: GP / nominal mean RMSE laps 2+ "
+             "(F = failed) | wall s |", "|---|---|---|---|---|---|---|"]
     f = lambda v, failed: "F" if failed else ("-" if v is None else f"{v:.2f}")  # noqa: E731
     for r in results:
         cells = ", ".join(f"{s['mu']:.2f}: {f(s['gp_rmse_laps2'], s['gp_failure'])}/"
                           f"{f(s['nominal_rmse_laps2'], s['nominal_failure'])}"
                           for s in r["scenarios"])
+        ratio = r["median_controlled_rmse"]
         lines.append(f"| {r['variant']} | {r['gp_failures']} | {r['nominal_failures']} | "
-                     f"{r['median_controlled_rmse']:.2f} | {cells} | "
+                     f"{r['gp_failed_first']} | {'-' if ratio is None else f'{ratio:.2f}'} | "
+                     f"{cells} | "
                      f"{r['wall_time_s'] or float('nan'):.0f} |")
     return "\n".join(lines)
 
