@@ -294,6 +294,11 @@ def test_sensor_noise_reaches_the_controller_not_the_plant():
     err = noisy.records["x"][0, 0] - clean.records["x"][0, 0]
     assert 0 < err.abs().max() < 5 * math.radians(0.3) + 5 * 0.05
     assert noisy.failure[0] is None
+    # both arms of a scenario see the same draw: equal in lap 1, where both are nominal
+    twins = ClosedLoop(small_config(protocol={"max_steps": 20, "nominal_arm": True},
+                                    faults={"noise_state": list(sigma), "noise_seed": 3}),
+                       progress=False).run()
+    torch.testing.assert_close(twins.records["x"][:, 0], twins.records["x"][:, 1])
 
 
 def test_a_slower_servo_scales_the_plant_steering_rate():

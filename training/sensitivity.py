@@ -111,7 +111,8 @@ def main() -> int:
     parser.add_argument("variants", nargs="+", help="NAME[:dotted.key=value,...]")
     parser.add_argument("--out", default="out/sensitivity")
     parser.add_argument("--base", help="TOML settings shared by every variant")
-    parser.add_argument("--mu", nargs="+", help="frictions (default: the sweep's five)")
+    parser.add_argument("--mu", type=lambda text: text.split(","),
+                        help="frictions, comma-separated, e.g. 1.0,0.9 (default: the sweep's)")
     parser.add_argument("--jobs", type=int, default=1, help="variants run at once")
     args = parser.parse_args()
     base = read_toml(args.base) if args.base else {}

@@ -280,7 +280,8 @@ class ClosedLoop:
         return s
 
     def _measure(self, state: torch.Tensor) -> Measurement:
-        """What the controller sees: the plant's state plus the configured sensor noise."""
+        """What the controller sees: the plant's state plus the configured sensor noise
+        (the same draw for a scenario's two arms)."""
         meas = self.plant.measure(state)
         f = self.config.faults
         if not f.noisy:
@@ -289,7 +290,11 @@ class ClosedLoop:
                            math.radians(f.noise_state[2])], dtype=meas.x.dtype)
         sp = torch.tensor([f.noise_position, f.noise_position, math.radians(f.noise_heading_deg)],
                           dtype=meas.x.dtype)
-        noise = torch.randn(2, *meas.x.shape, generator=self._noise, dtype=meas.x.dtype)
+        # one draw per scenario, shared by its arms (common random numbers: the twins
+        # see the same noise, so the comparison measures the GP, not the draw)
+        B = len(self.config.mu)
+        noise = torch.randn(2, B, 3, generator=self._noise, dtype=meas.x.dtype)
+        noise = noise.repeat(1, self.rows // B, 1)
         return Measurement(meas.x + sx * noise[0], meas.pose + sp * noise[1])
 
     def _step(self, s: _LoopState) -> None:
