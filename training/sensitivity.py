@@ -44,12 +44,14 @@ def variant_config(spec: str, base: dict) -> tuple[str, dict]:
     return name, data
 
 
-def to_toml(data: dict) -> str:
-    """A plain mapping (two levels, TOML-representable values) as TOML text."""
-    top = [f"{k} = {json.dumps(v)}" for k, v in data.items() if not isinstance(v, dict)]
-    tables = [f"[{k}]\n" + "\n".join(f"{kk} = {json.dumps(vv)}" for kk, vv in v.items())
-              for k, v in data.items() if isinstance(v, dict)]
-    return "\n".join(top + tables) + "\n"
+def to_toml(data: dict, prefix: str = "") -> str:
+    """A plain mapping (nested tables, TOML-representable leaves) as TOML text."""
+    leaves = [f"{k} = {json.dumps(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    text = (f"[{prefix[:-1]}]\n" if prefix and leaves else "") + "".join(f"{ln}\n" for ln in leaves)
+    for k, v in data.items():
+        if isinstance(v, dict):
+            text += to_toml(v, f"{prefix}{k}.")
+    return text
 
 
 def run_variant(name: str, data: dict, out: Path, mu: list[str]) -> dict:
