@@ -42,3 +42,23 @@ def test_the_readme_config_example_is_a_valid_config():
     block = text.split("```toml", 1)[1].split("```", 1)[0]
     cfg = ExperimentConfig.from_dict(tomllib.loads(block))
     assert cfg.faults.friction_step_factor == 0.9 and cfg.protocol.nominal_arm
+
+
+def test_sensitivity_variants_round_trip_to_a_config():
+    import sys
+    from pathlib import Path
+
+    import tomllib
+
+    from torchdrift.sim.scenarios import ExperimentConfig
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "training"))
+    from sensitivity import to_toml, variant_config
+
+    name, data = variant_config(
+        "heavy:force_plant.vehicle.m=1400.0,faults.noise_state=[0.05,0.3,0.3],"
+        "path.yaw_rate_from_speed=true", {"protocol": {"laps": 2}})
+    cfg = ExperimentConfig.from_dict(tomllib.loads(to_toml(data)))
+    assert name == "heavy" and cfg.force_plant.vehicle.m == 1400.0
+    assert cfg.faults.noise_state == (0.05, 0.3, 0.3) and cfg.path.yaw_rate_from_speed
+    assert cfg.protocol.laps == 2
