@@ -310,3 +310,19 @@ def test_a_slower_servo_scales_the_plant_steering_rate():
         0.5 * wheel.wheel_plant.steering_rate_max)
     with pytest.raises(ConfigError, match="steering_rate_factor"):
         small_config(faults={"steering_rate_factor": 0.0})
+
+
+def test_a_row_that_finished_its_laps_waits_frozen_for_the_others():
+    # Two frictions drift at different speeds on the same circle: the row that finishes
+    # its lap first must then neither drive on, nor count more laps, nor fail.
+    cfg = small_config(mu=[1.0, 0.9], protocol={"laps": 1, "max_steps": 200})
+    res = ClosedLoop(cfg, progress=False).run()
+    assert [len(laps) for laps in res.laps] == [1, 1] and res.failure == [None, None]
+    laps, x = res.records["lap"], res.records["x"]
+    waited = [b for b in (0, 1) if (laps[:, b] == 2).any()]
+    assert len(waited) == 1                                         # one finished first
+    b = waited[0]
+    finished = int((laps[:, b] == 2).nonzero()[0])
+    assert laps.shape[0] - finished > 1                             # and did wait
+    assert (x[finished:, b] == x[finished, b]).all()               # frozen
+    assert (res.records["solver_status"][finished:, b] == SolverStatus.SKIPPED).all()

@@ -84,6 +84,11 @@ class _LoopState:
     step: int = 0
     written: int = 0
 
+    def driving(self, laps: int) -> torch.Tensor:
+        """``[rows]`` still running and not yet through all ``laps`` (a row that finished
+        its laps waits, frozen, for the others: no more laps, no failure)."""
+        return self.alive & (self.lap <= laps)
+
 
 class MaskedResidual:
     """A residual of ``S`` scenarios on a batch of rows, switched on per row.
@@ -244,7 +249,7 @@ class ClosedLoop:
             for s.step in bar:
                 self._step(s)
                 bar.set_postfix(lap=s.lap.clamp(max=proto.laps).tolist(), alive=int(s.alive.sum()))
-                if not bool((s.alive & (s.lap <= proto.laps)).any()):
+                if not bool(s.driving(proto.laps).any()):
                     break
         except KeyboardInterrupt as exc:
             interrupted = exc
@@ -313,15 +318,16 @@ class ClosedLoop:
         if cfg.path.yaw_rate_from_speed:        # r_ref = V k_eq: the path's yaw rate at V
             x_refs = torch.cat((x_refs[..., :2], (x[:, 0, None] * k_eq)[..., None]), -1)
         x_ref, u_ref = x_refs[:, 0], s.u_refs[:, 0]
-        x_safe = torch.where(s.alive[:, None], x, x_ref)
+        driving = s.driving(cfg.protocol.laps)
+        x_safe = torch.where(driving[:, None], x, x_ref)
         refs = (x_refs, s.u_refs[:, :-1]) if cfg.path.stage_references else (x_ref, u_ref)
         applied = self.mpc.applied_input          # the OCP's u_{-1}, for IPOPT too
-        res = self.mpc.step(x_safe, *refs, active=s.alive)
+        res = self.mpc.step(x_safe, *refs, active=driving)
         u = res.u[:, 0]
         ipopt_time = float("nan")
         if self.ipopt is not None:
             ipopt_time = self.ipopt.solve(x_safe, *refs, u_applied=applied).solve_time / self.rows
-        s.state = torch.where(s.alive[:, None], self.plant.step(s.state, u, dt), s.state)
+        s.state = torch.where(driving[:, None], self.plant.step(s.state, u, dt), s.state)
         truth = self.plant.measure(s.state).x
         s.meas = self._measure(s.state)
         x_next = s.meas.x
@@ -338,8 +344,8 @@ class ClosedLoop:
                            ("mu", self.plant.mu.clone()),
                            ("lap", s.lap.clone()), ("alive", s.alive.clone())):
             s.rec[key].append(value.detach())
-        self._check_failures(s, truth, fr.e)
-        done = s.alive & (s.tracker.distance >= s.lap.double() * self.track.length)
+        self._check_failures(s, truth, fr.e, driving)
+        done = s.alive & driving & (s.tracker.distance >= s.lap.double() * self.track.length)
         if done.any():
             self._end_laps(done, s.lap, s.rec)
             s.lap_start = torch.where(done, torch.full_like(s.lap_start, s.step + 1), s.lap_start)
@@ -358,8 +364,9 @@ class ClosedLoop:
             self.plant.mu = torch.where(now, self.plant.mu * f.friction_step_factor, self.plant.mu)
             s.stepped = s.stepped | now
 
-    def _check_failures(self, s: _LoopState, x_next: torch.Tensor, e: torch.Tensor) -> None:
-        """Freeze the rows whose true state breaks a failure rule, with the reason."""
+    def _check_failures(self, s: _LoopState, x_next: torch.Tensor, e: torch.Tensor,
+                        driving: torch.Tensor) -> None:
+        """Freeze the driving rows whose true state breaks a failure rule, with the reason."""
         proto = self.config.protocol
         V, beta = x_next[:, 0], x_next[:, 1]
         reasons = (
@@ -370,6 +377,7 @@ class ClosedLoop:
             ((s.step + 1 - s.lap_start) * proto.dt > proto.max_lap_time, "lap took too long"),
         )
         for mask, why in reasons:
+            mask = mask & driving
             for b in (mask & s.alive).nonzero().flatten().tolist():
                 s.failure[b] = f"lap {int(s.lap[b])}: {why}"
                 log.warning("%s (mu=%.2f) failed in %s", self._row_name(b),
