@@ -166,7 +166,7 @@ def _finish(result, out, interrupted: bool) -> int:
 
 
 def _print_laps(result) -> None:
-    from torchdrift.sim.metrics import arm_comparison
+    from torchdrift.sim.metrics import arm_comparison, format_ratio
 
     twin = result.nominal_laps is not None
     nominal_laps = result.nominal_laps or [[] for _ in result.mu]
@@ -191,11 +191,10 @@ def _print_laps(result) -> None:
             print(line)
         if twin:
             c = arm_comparison(laps, nom)
-            fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
             print(f"  laps {c['laps']}: GP / nominal arm RMSE "
-                  f"{fmt(c['controlled']['rmse_lateral_m'])}, "
-                  f"max {fmt(c['controlled']['max_lateral_m'])} (controlled); "
-                  f"GP / lap 1 RMSE {fmt(c['paper']['rmse_lateral_m'])} (paper's measure)"
+                  f"{format_ratio(c['controlled']['rmse_lateral_m'])}, "
+                  f"max {format_ratio(c['controlled']['max_lateral_m'])} (controlled); "
+                  f"GP / lap 1 RMSE {format_ratio(c['paper']['rmse_lateral_m'])} (paper's measure)"
                   + ("; GP arm failed where the nominal arm survived"
                      if c["gp_failed_where_nominal_survived"] else "")
                   + ("; nominal arm failed where the GP arm survived"

@@ -311,9 +311,10 @@ class ClosedLoop:
         e_la = look_ahead_error(fr, pose[:, 2], x[:, 1], cfg.path.look_ahead)
         k_p = curvature_ahead(self.track, fr, x[:, 0], s.stage_times)
         k_eq = reference_curvature(k_p, self.pid(e_la, dt)[:, None], cfg.path)
-        k_eqm = k_eq if cfg.path.correct_equilibrium else reference_curvature(
-            k_p, torch.zeros_like(k_eq), cfg.path)
-        s.x_refs, s.u_refs = self._equilibria(k_eqm, s.x_refs, s.u_refs)
+        # the curvature whose drift equilibrium is the reference (the PID's dk in it or not)
+        k_equilibrium = k_eq if cfg.path.correct_equilibrium else reference_curvature(
+            k_p, 0.0, cfg.path)
+        s.x_refs, s.u_refs = self._equilibria(k_equilibrium, s.x_refs, s.u_refs)
         x_refs = s.x_refs
         if cfg.path.yaw_rate_from_speed:        # r_ref = V k_eq: the path's yaw rate at V
             x_refs = torch.cat((x_refs[..., :2], (x[:, 0, None] * k_eq)[..., None]), -1)

@@ -72,6 +72,11 @@ def _mean(laps: list[dict], key: str) -> float | None:
     return float(np.mean(values)) if values else None
 
 
+def format_ratio(value: float | None) -> str:
+    """A ratio of :func:`arm_comparison` for a table: two decimals, ``-`` when missing."""
+    return "-" if value is None else f"{value:.2f}"
+
+
 def _ratio(a: float | None, b: float | None) -> float | None:
     return None if a is None or b is None or b == 0 else a / b
 

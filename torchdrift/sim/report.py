@@ -11,7 +11,7 @@ from torchdrift import plots
 from torchdrift._io import atomic_write_csv, atomic_write_text
 from torchdrift.path.frenet import project
 from torchdrift.sim.closed_loop import RunResult
-from torchdrift.sim.metrics import arm_comparison, tracking_cost
+from torchdrift.sim.metrics import arm_comparison, format_ratio, tracking_cost
 
 TABLE_METRICS = (("rmse_lateral_m", "RMSE lateral error (m)"),
                  ("max_lateral_m", "Max. lateral error (m)"),
@@ -89,15 +89,14 @@ def comparison_markdown(result: RunResult) -> str:
     against the GP arm's own lap 1 (the paper's measure)."""
     lines = ["| mu | laps compared | GP/nominal RMSE | GP/nominal max | GP/lap 1 RMSE | "
              "failed first |", "|---|---|---|---|---|---|"]
-    fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
     for mu, gp, nom in zip(result.mu, result.laps, result.nominal_laps or []):
         c = arm_comparison(gp, nom)
         first = ("GP arm" if c["gp_failed_where_nominal_survived"] else
                  "nominal arm" if c["nominal_failed_where_gp_survived"] else "-")
         lines.append(f"| {mu:.2f} | {', '.join(map(str, c['laps'])) or '-'} | "
-                     f"{fmt(c['controlled']['rmse_lateral_m'])} | "
-                     f"{fmt(c['controlled']['max_lateral_m'])} | "
-                     f"{fmt(c['paper']['rmse_lateral_m'])} | {first} |")
+                     f"{format_ratio(c['controlled']['rmse_lateral_m'])} | "
+                     f"{format_ratio(c['controlled']['max_lateral_m'])} | "
+                     f"{format_ratio(c['paper']['rmse_lateral_m'])} | {first} |")
     return "\n".join(lines)
 
 
