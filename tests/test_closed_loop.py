@@ -264,15 +264,15 @@ def test_friction_step_changes_the_plant_at_the_configured_place_only():
     loop = ClosedLoop(cfg, progress=False)
     res = loop.run()
     mu = res.records["mu"]                                         # [steps, rows]
-    length = loop.track.length
     for b, mu0 in enumerate((1.0, 0.9)):
+        length = float(loop.track.length[b])
         changed = (mu[:, b] != mu0).nonzero().flatten()
         assert len(changed) > 0 and (mu[changed, b] == pytest.approx(0.8 * mu0))
         first = int(changed[0])
         assert (mu[:first, b] == mu0).all() and (mu[first:, b] == mu[-1, b]).all()
         # where: at the first step whose position is past half a lap
         xy = res.records["pose"][:, b, :2]
-        tracker, distance = FrenetTracker(loop.track, xy[:1]), []
+        tracker, distance = FrenetTracker(loop.scenario_track(b), xy[:1]), []
         for p in xy:
             tracker.update(p[None])
             distance.append(float(tracker.distance))

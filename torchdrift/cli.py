@@ -139,7 +139,7 @@ def _run_experiment(args: argparse.Namespace, mu) -> tuple:
     except RunInterrupted as stop:
         result, interrupted = stop.result, True
     write_metrics_csv(result, out / "metrics.csv")
-    figures = write_figures(result, loop.track, out)
+    figures = write_figures(result, loop.scenario_track(0), out)
     from torchdrift.equilibrium import solve_drift_equilibrium
     from torchdrift.plots import equilibrium_figure
 

@@ -19,6 +19,8 @@ import torch
 from torchdrift.control.ocp import DriftOCP, stage_references
 from torchdrift.control.result import SolverResult, SolverStatus
 from torchdrift.dynamics.nominal import nominal_rates
+from torchdrift.errors import ConfigError
+from torchdrift.params import scenario_params, tensor_fields
 
 IPOPT_OPTIONS = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
                  "expand": True, "record_time": True}
@@ -52,6 +54,11 @@ class IpoptSolver:
         theta = ca.SX.sym("theta", n_theta)
         u_applied, applied_on = ca.SX.sym("u_applied", 2), ca.SX.sym("applied_on")
         params = dyn.nominal.params
+        per_scenario = [k for k in tensor_fields(params) if k != "mu"]
+        if per_scenario:
+            raise ConfigError("the IPOPT comparison builds one nominal car for the batch; "
+                              f"nominal.{per_scenario[0]} differs between its scenarios")
+        params = scenario_params(params, 0)                  # mu is a parameter of the NLP
 
         def step(xb, u):
             rates = nominal_rates(xb[0], xb[1], xb[2], u[0], u[1], params, mu, xp=ca)
@@ -76,8 +83,9 @@ class IpoptSolver:
         self._previous: dict[int, np.ndarray] = {}
 
     def _mu(self, b: int) -> float:
-        mu = self.ocp.dynamics.nominal.mu
-        return float(self.ocp.dynamics.nominal.params.mu if mu is None else mu[b])
+        nominal = self.ocp.dynamics.nominal
+        mu = nominal.params.mu if nominal.mu is None else nominal.mu
+        return float(mu[b] if isinstance(mu, torch.Tensor) else mu)
 
     def solve(self, x0: torch.Tensor, x_ref: torch.Tensor, u_ref: torch.Tensor,
               warm_start: bool = True, u_applied: torch.Tensor | None = None) -> SolverResult:

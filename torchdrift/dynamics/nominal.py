@@ -18,6 +18,7 @@ coupling that makes drive force cost rear lateral grip; the paper's model has no
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import torch
 
@@ -28,6 +29,7 @@ from torchdrift._checks import (
     require_positive_tensor,
 )
 from torchdrift.dynamics.tires import simplified_pacejka, slip_angles
+from torchdrift.params import batch_size, params_like, select_params
 
 
 @dataclass(frozen=True)
@@ -81,6 +83,9 @@ class NominalParams:
     C: float = 1.494
     dt: float = 0.1
     friction_ellipse_ratio: float | None = None
+
+    # equal within one batch of scenarios (one model step per control period)
+    BATCH_UNIFORM: ClassVar[tuple[str, ...]] = ("dt",)
 
     def __post_init__(self):
         for name in ("mu", "B", "C", "dt"):
@@ -137,7 +142,8 @@ class NominalModel:
     """The nominal drift model, batched over any leading dimensions.
 
     Args:
-        params: Model parameters.
+        params: Model parameters; a :func:`~torchdrift.params.stack_params` instance
+            gives every scenario (the first dimension of ``x``) its own car.
         mu: Optional per-scenario friction ``[*B]`` (tensor) overriding ``params.mu``;
             it broadcasts against the leading dimensions of ``x``.
 
@@ -155,20 +161,33 @@ class NominalModel:
             require_positive_tensor("mu", torch.as_tensor(mu))
         self.mu = mu
         self.dt = self.params.dt
+        self.batch_size = batch_size(self.params)
+        self._views: dict = {}
 
-    def _mu(self, like: torch.Tensor):
-        return self.params.mu if self.mu is None else self.mu.to(like)
+    def _params(self, like: torch.Tensor) -> NominalParams:
+        """The parameters against ``like [B, *T, n]`` (per-scenario fields viewed to fit)."""
+        if self.batch_size is None:
+            return self.params
+        key = (like.ndim, like.dtype, like.device)
+        if key not in self._views:
+            self._views[key] = params_like(self.params, like)
+        return self._views[key]
+
+    def _mu(self, like: torch.Tensor, params: NominalParams):
+        return params.mu if self.mu is None else self.mu.to(like)
 
     def select(self, index: torch.Tensor) -> NominalModel:
-        """The model of the scenarios ``index`` (a per-scenario ``mu [B]`` is indexed)."""
-        if self.mu is None or self.mu.ndim == 0:
+        """The model of the scenarios ``index`` (per-scenario ``mu`` and parameters indexed)."""
+        if self.batch_size is None and (self.mu is None or self.mu.ndim == 0):
             return self
-        return NominalModel(self.params, self.mu[index])
+        mu = self.mu if self.mu is None or self.mu.ndim == 0 else self.mu[index]
+        return NominalModel(select_params(self.params, index), mu)
 
     def derivatives(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Continuous dynamics ``dx/dt [*B, 3]`` for ``x [*B, 3]``, ``u [*B, 2]`` (no checks)."""
-        return torch.stack(nominal_rates(*x.unbind(-1), *u.unbind(-1), self.params, self._mu(x)),
-                           dim=-1)
+        params = self._params(x)
+        return torch.stack(nominal_rates(*x.unbind(-1), *u.unbind(-1), params,
+                                         self._mu(x, params)), dim=-1)
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Discrete nominal model ``f_n`` (Euler, eq. 18): ``x + T_s dx/dt``, shape ``[*B, 3]``."""

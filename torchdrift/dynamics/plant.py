@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import torch
 
@@ -54,6 +54,7 @@ from torchdrift.dynamics.tires import (
     slip_angles,
 )
 from torchdrift.errors import ConfigError, ParameterError
+from torchdrift.params import params_like
 
 
 class Measurement(NamedTuple):
@@ -102,6 +103,10 @@ class ForceActuatedPlantParams:
     steering_rate_limit: float = 1.5
     drive_time_constant: float = 0.05
     max_substep: float = 0.01
+
+    # equal within one batch of scenarios (they choose code paths; see torchdrift.params)
+    BATCH_UNIFORM: ClassVar[tuple[str, ...]] = (
+        "max_substep", "steering_time_constant", "drive_time_constant")
 
     def __post_init__(self):
         for name in ("mu", "B", "C", "max_substep", "longitudinal_friction_ratio"):
@@ -164,6 +169,8 @@ class WheelDynamicsPlantParams:
     steering_time_constant: float = 0.04
     max_substep: float = 0.001
 
+    BATCH_UNIFORM: ClassVar[tuple[str, ...]] = ("max_substep",)
+
     def __post_init__(self):
         for name in ("mu", "wheel_radius", "wheel_inertia", "accel_max", "v_switch",
                      "steering_time_constant", "max_substep"):
@@ -189,9 +196,17 @@ class Plant:
             mu = torch.as_tensor(mu)
             require_positive_tensor("mu", mu)
         self.mu = mu
+        self._views: dict = {}
+
+    def _params(self, like: torch.Tensor):
+        """The parameters against ``like [B, n]`` (per-scenario fields viewed to fit)."""
+        key = (like.ndim, like.dtype, like.device)
+        if key not in self._views:
+            self._views[key] = params_like(self.params, like)
+        return self._views[key]
 
     def _mu(self, like: torch.Tensor):
-        return self.params.mu if self.mu is None else self.mu.to(like)
+        return self._params(like).mu if self.mu is None else self.mu.to(like)
 
     def derivatives(self, state: torch.Tensor, u_cmd: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
@@ -249,13 +264,13 @@ class ForceActuatedPlant(Plant):
         if time_constant == 0.0:
             return command, torch.zeros_like(actual)
         rate = (command - actual) / time_constant
-        if math.isfinite(rate_limit):
-            rate = rate.clamp(-rate_limit, rate_limit)
-        return actual, rate
+        limit = torch.as_tensor(rate_limit, dtype=rate.dtype, device=rate.device)
+        return actual, torch.minimum(torch.maximum(rate, -limit), limit)
 
     def derivatives(self, state, u_cmd):
         """``d state / dt [B, 8]`` for ``state [B, 8]`` and ``u_cmd [B, 2]``."""
-        p, veh = self.params, self.params.vehicle
+        p = self._params(state)
+        veh = p.vehicle
         psi = state[..., 2]
         x = state[..., 3:6]
         V, beta, r = x.unbind(-1)
@@ -326,10 +341,10 @@ def std_derivatives(x: torch.Tensor, u: torch.Tensor, p: WheelDynamicsPlantParam
     # Acceleration constraints: positive limit falls as 1/V above v_switch.
     acc = u[..., 1]
     pos_limit = torch.where(V > p.v_switch, p.accel_max * p.v_switch / V,
-                            torch.full_like(V, p.accel_max))
+                            p.accel_max * torch.ones_like(V))
     acc_cut = ((V <= p.v_min) & (acc <= 0)) | ((V >= p.v_max) & (acc >= 0))
     acc = torch.where(acc_cut, torch.zeros_like(acc),
-                      torch.minimum(torch.maximum(acc, torch.full_like(acc, -p.accel_max)),
+                      torch.minimum(torch.maximum(acc, -p.accel_max * torch.ones_like(acc)),
                                     pos_limit))
 
     moving = V > v_min
@@ -412,7 +427,8 @@ class WheelDynamicsPlant(Plant):
         pose0, u0 = _initial_inputs(x0, pose0, u0)
         V, beta, r = x0.unbind(-1)
         delta = u0[..., 0]
-        Rw, lf = self.params.wheel_radius, self.params.vehicle.a
+        p = self._params(x0)
+        Rw, lf = p.wheel_radius, p.vehicle.a
         u_wf = (V * torch.cos(beta) * torch.cos(delta)
                 + (V * torch.sin(beta) + lf * r) * torch.sin(delta))
         u_wr = V * torch.cos(beta)
@@ -426,7 +442,7 @@ class WheelDynamicsPlant(Plant):
 
     def derivatives(self, state, u_cmd):
         """``d state / dt [B, 9]``: servo rate from ``delta_cmd``, acceleration ``F_xr_cmd / m``."""
-        p = self.params
+        p = self._params(state)
         steer_rate = (u_cmd[..., 0] - state[..., 2]) / p.steering_time_constant
         acc = u_cmd[..., 1] / p.vehicle.m
         return std_derivatives(state, torch.stack((steer_rate, acc), dim=-1), p, self._mu(state))

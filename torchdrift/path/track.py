@@ -1,4 +1,4 @@
-"""Closed tracks from a curvature profile ``k(s)`` or from waypoints.
+"""Closed tracks from a curvature profile ``k(s)`` or from waypoints; batches of tracks.
 
 A track is stored as a dense table over arclength ``s in [0, L)``: position ``(X, Y)``,
 path angle ``phi_p`` and curvature ``k``. From a curvature profile the table is the
@@ -10,6 +10,9 @@ The default :func:`clothoid_track` is point-symmetric (its second half is its fi
 half turned by pi), so it closes exactly once its half turns by pi: radius between
 45 m and 20 m, joined by clothoids, always turning left (the drift direction of
 ``delta_eq = -20 deg``).
+
+A :class:`TrackSet` holds the tracks of a batch of scenarios (each its own track, of any
+length) for the batched Frenet projection and curvature look-ups.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ class Track:
     def __init__(self, s, xy, phi, k, length: float):
         self.s, self.xy, self.phi, self.k = s, xy, phi, k
         self.length = float(length)
+        self._as_set: TrackSet | None = None
 
     @property
     def ds(self) -> float:
@@ -148,18 +152,88 @@ class Track:
 
         ``s`` may be any real number; it wraps modulo the length.
         """
-        sw = torch.remainder(s.to(torch.float64), self.length)
-        idx = torch.clamp((sw / self.ds).floor().long(), 0, len(self.s) - 1)
-        nxt = (idx + 1) % len(self.s)
-        t = ((sw - self.s[idx]) / self.ds).unsqueeze(-1)
-        xy_next = torch.where((nxt == 0).unsqueeze(-1), self.end_xy.expand_as(self.xy[idx]),
-                              self.xy[nxt])
-        phi_next = torch.where(nxt == 0, torch.full_like(sw, self.end_phi), self.phi[nxt])
-        laps = torch.floor(s.to(torch.float64) / self.length)
-        xy = (1 - t) * self.xy[idx] + t * xy_next
-        phi = (1 - t[..., 0]) * self.phi[idx] + t[..., 0] * phi_next + laps * self.total_turn
-        k = (1 - t[..., 0]) * self.k[idx] + t[..., 0] * self.k[nxt]
+        if self._as_set is None:
+            self._as_set = TrackSet([self])
+        return self._as_set.lookup(torch.zeros_like(s, dtype=torch.long), s)
+
+
+class TrackSet:
+    """A batch of closed tracks of any lengths, one per row (scenario) of a batch.
+
+    The tracks' tables are padded to the longest (``[T, M]``); ``rows`` maps each row to
+    its track, so scenarios that share a track share its table. Its methods are the
+    per-row versions of :class:`Track`'s: ``s`` arguments are ``[rows, *]``.
+
+    Args:
+        tracks: ``T`` tracks.
+        rows: ``[rows]`` long index into ``tracks`` (default: one row per track).
+
+    Attributes:
+        length: ``[rows]`` lap length of each row's track in m.
+    """
+
+    def __init__(self, tracks, rows: torch.Tensor | None = None):
+        self.tracks = list(tracks)
+        self.rows = torch.arange(len(self.tracks)) if rows is None else rows.clone()
+        count = torch.tensor([len(t.s) for t in self.tracks])
+        M = int(count.max())
+
+        def padded(name, *tail):
+            table = torch.zeros(len(self.tracks), M, *tail, dtype=torch.float64)
+            for i, t in enumerate(self.tracks):
+                table[i, : len(t.s)] = getattr(t, name)
+            return table
+
+        self.s, self.xy = padded("s"), padded("xy", 2)
+        self.phi, self.k = padded("phi"), padded("k")
+        self.count = count
+        self.ds = torch.tensor([t.ds for t in self.tracks], dtype=torch.float64)
+        self.track_length = torch.tensor([t.length for t in self.tracks], dtype=torch.float64)
+        self.end_xy = torch.stack([t.end_xy for t in self.tracks])
+        self.end_phi = torch.tensor([t.end_phi for t in self.tracks], dtype=torch.float64)
+        self.turn = self.end_phi - self.phi[:, 0]
+        self.length = self.track_length[self.rows]
+        # segment j runs from point j to point j + 1 (the end point after the last)
+        nxt = torch.cat((self.xy[:, 1:], self.xy[:, :1]), 1)
+        nxt[torch.arange(len(self.tracks)), count - 1] = self.end_xy
+        self.segments = nxt - self.xy                                   # [T, M, 2]
+        self.padding = torch.arange(M)[None] >= count[:, None]          # [T, M]
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def lookup(self, track: torch.Tensor, s: torch.Tensor):
+        """Position, angle and curvature of tracks ``track`` (long, shaped like ``s``) at ``s``."""
+        s = s.to(torch.float64)
+        length, ds = self.track_length[track], self.ds[track]
+        sw = torch.remainder(s, length)
+        count = self.count[track]
+        idx = torch.minimum((sw / ds).floor().long().clamp(min=0), count - 1)
+        nxt = idx + 1
+        wraps = nxt == count
+        nxt = torch.where(wraps, torch.zeros_like(nxt), nxt)
+        t = (sw - self.s[track, idx]) / ds
+        xy_next = torch.where(wraps[..., None], self.end_xy[track], self.xy[track, nxt])
+        phi_next = torch.where(wraps, self.end_phi[track], self.phi[track, nxt])
+        laps = torch.floor(s / length)
+        xy = (1 - t[..., None]) * self.xy[track, idx] + t[..., None] * xy_next
+        phi = (1 - t) * self.phi[track, idx] + t * phi_next + laps * self.turn[track]
+        k = (1 - t) * self.k[track, idx] + t * self.k[track, nxt]
         return xy, phi, k
+
+    def at(self, s: torch.Tensor):
+        """Each row's position ``[rows, *, 2]``, angle and curvature ``[rows, *]`` at ``s``."""
+        track = self.rows.reshape(-1, *([1] * (s.ndim - 1))).expand(s.shape)
+        return self.lookup(track, s)
+
+    def tightest_point(self) -> torch.Tensor:
+        """``[rows]`` arclength of each row's :meth:`Track.tightest_point` in m."""
+        points = torch.tensor([t.tightest_point() for t in self.tracks], dtype=torch.float64)
+        return points[self.rows]
+
+    def select(self, rows: torch.Tensor) -> TrackSet:
+        """The rows ``rows`` (long)."""
+        return TrackSet(self.tracks, self.rows[rows])
 
 
 def clothoid_track(r_min: float = 20.0, r_max: float = 45.0, transition: float = 40.0,

@@ -48,7 +48,9 @@ from torchdrift.errors import RunInterrupted
 from torchdrift.gp.checkpoint import load_checkpoint, save_checkpoint
 from torchdrift.gp.trainer import GPTrainer
 from torchdrift.logs import LapLog
+from torchdrift.params import select_params, stack_params
 from torchdrift.path.frenet import FrenetTracker
+from torchdrift.path.track import Track, TrackSet
 from torchdrift.path.tracking import (
     LookAheadPID,
     curvature_ahead,
@@ -56,7 +58,7 @@ from torchdrift.path.tracking import (
     reference_curvature,
 )
 from torchdrift.sim.metrics import arm_comparison, lap_metrics
-from torchdrift.sim.scenarios import ExperimentConfig
+from torchdrift.sim.scenarios import ExperimentConfig, ScenarioBatch
 
 log = logging.getLogger(__name__)
 
@@ -84,9 +86,9 @@ class _LoopState:
     step: int = 0
     written: int = 0
 
-    def driving(self, laps: int) -> torch.Tensor:
-        """``[rows]`` still running and not yet through all ``laps`` (a row that finished
-        its laps waits, frozen, for the others: no more laps, no failure)."""
+    def driving(self, laps: torch.Tensor) -> torch.Tensor:
+        """``[rows]`` still running and not yet through its ``laps [rows]`` (a row that
+        finished its laps waits, frozen, for the others: no more laps, no failure)."""
         return self.alive & (self.lap <= laps)
 
 
@@ -145,6 +147,7 @@ class RunResult:
             ``0..B-1`` the learning arm, ``B..2B-1`` the nominal arm (if it ran).
         nominal_laps, nominal_failure: The same for the nominal arm (``None``: not run).
         learning: The first arm learned (``protocol.learn``); ``False``: it is nominal too.
+        parameters: Per scenario, the settings that set it apart (dotted names).
     """
 
     mu: list[float]
@@ -155,23 +158,29 @@ class RunResult:
     nominal_laps: list[list[dict]] | None = None
     nominal_failure: list[str | None] | None = None
     learning: bool = True
+    parameters: list[dict] = field(default_factory=list)
 
 
 class ClosedLoop:
     """The batched lap simulator.
 
     Args:
-        config: The experiment (scenarios are ``config.mu``).
+        config: The experiment: an :class:`ExperimentConfig` (one scenario per friction of
+            ``config.mu``) or a :class:`ScenarioBatch` (each scenario its own car, friction,
+            track, start and lap count).
         out: Output folder for lap logs, metrics and checkpoints (``None``: nothing written).
         gp_checkpoint: Start from this GP (GP-enhanced from lap 1) instead of a nominal lap.
         compare_ipopt: Also solve each step's OCP with IPOPT and record its time.
         progress: Show a tqdm progress bar.
     """
 
-    def __init__(self, config: ExperimentConfig | None = None, out: str | Path | None = None,
-                 gp_checkpoint: str | Path | None = None, compare_ipopt: bool = False,
-                 progress: bool = True):
-        self.config = config or ExperimentConfig()
+    def __init__(self, config: ExperimentConfig | ScenarioBatch | None = None,
+                 out: str | Path | None = None, gp_checkpoint: str | Path | None = None,
+                 compare_ipopt: bool = False, progress: bool = True):
+        config = config or ExperimentConfig()
+        self.batch = config if isinstance(config, ScenarioBatch) else \
+            ScenarioBatch.from_config(config)
+        self.config = self.batch.shared               # the settings every scenario shares
         self.out = Path(out) if out is not None else None
         self.gp_checkpoint = gp_checkpoint
         self.compare_ipopt, self.progress = compare_ipopt, progress
@@ -180,21 +189,30 @@ class ClosedLoop:
     @property
     def rows(self) -> int:
         """Rows of the batch: ``B`` scenarios times the arms."""
-        return len(self.config.mu) * (2 if self.config.protocol.nominal_arm else 1)
+        return len(self.batch) * (2 if self.config.protocol.nominal_arm else 1)
 
     def _build(self):
-        cfg = self.config
-        B = len(cfg.mu)
-        mu = torch.tensor(cfg.mu, dtype=torch.float64).repeat(self.rows // B)
-        self.plant = make_plant(cfg.plant_kind, cfg.plant_params(), mu=mu)
-        self.nominal = NominalModel(cfg.nominal)
-        self.track = cfg.track.build()
+        cfg, B = self.config, len(self.batch)
+        # row i runs scenario i % B (rows >= B: the nominal twins)
+        row_scenarios = [self.batch.scenarios[i % B] for i in range(self.rows)]
+        mu = torch.tensor(self.batch.mu, dtype=torch.float64).repeat(self.rows // B)
+        self.plant = make_plant(cfg.plant_kind,
+                                stack_params([c.plant_params() for c in row_scenarios]), mu=mu)
+        self.nominal = NominalModel(stack_params([c.nominal for c in row_scenarios]))
+        tracks = list(dict.fromkeys(c.track for c in self.batch.scenarios))
+        self.track = TrackSet([t.build() for t in tracks],
+                              torch.tensor([tracks.index(c.track) for c in row_scenarios]))
+        self.laps = torch.tensor([c.protocol.laps for c in row_scenarios])
+        self.steering = torch.tensor([c.protocol.steering for c in row_scenarios],
+                                     dtype=torch.float64)
         # The GP of scenario b drives row b only; the nominal twins (rows >= B) never learn.
         learns = cfg.protocol.learn
+        learner_model = NominalModel(stack_params([c.nominal for c in self.batch.scenarios]))
         if self.gp_checkpoint is not None:
             self.trainer = load_checkpoint(self.gp_checkpoint, num_scenarios=B)
+            self.trainer.nominal = learner_model
         else:
-            self.trainer = GPTrainer(B, cfg.gp, self.nominal)
+            self.trainer = GPTrainer(B, cfg.gp, learner_model)
         self.gp_enabled = torch.full((B,), learns and self.gp_checkpoint is not None)
         self.mpc = MPC(self.nominal, self._residual(), cfg.ocp, cfg.admm)
         self.pid = LookAheadPID(cfg.path, (self.rows,))
@@ -203,12 +221,16 @@ class ClosedLoop:
     def _residual(self):
         if not self.gp_enabled.any():
             return None
-        B = len(self.config.mu)
+        B = len(self.batch)
         enabled = torch.cat((self.gp_enabled, torch.zeros(self.rows - B, dtype=torch.bool)))
         gp = self.trainer.posterior()
         if self.config.protocol.gp_variance_guard:
             gp = gp.guarded()
         return MaskedResidual(gp, enabled, torch.arange(self.rows) % B)
+
+    def scenario_track(self, b: int) -> Track:
+        """The track of scenario ``b`` (after :meth:`run`)."""
+        return self.track.tracks[int(self.track.rows[b])]
 
     def _ipopt(self):
         from torchdrift.control.ipopt import IpoptSolver
@@ -216,13 +238,14 @@ class ClosedLoop:
         return IpoptSolver(self.mpc.solver.ocp)
 
     def _initial_state(self):
-        cfg, B = self.config, self.rows
-        s0 = cfg.protocol.start_s
-        if s0 is None:
-            s0 = self.track.tightest_point()
-        xy0, phi0, k0 = self.track.at(torch.full((B,), s0, dtype=torch.float64))
-        eq0 = solve_drift_equilibrium(k0, cfg.protocol.steering, cfg.nominal)
-        v0 = torch.full((B,), cfg.protocol.initial_speed, dtype=torch.float64)
+        B = len(self.batch)
+        protocols = [self.batch.scenarios[i % B].protocol for i in range(self.rows)]
+        tightest = self.track.tightest_point()
+        s0 = torch.tensor([tightest[i] if p.start_s is None else p.start_s
+                           for i, p in enumerate(protocols)], dtype=torch.float64)
+        xy0, phi0, k0 = self.track.at(s0)
+        eq0 = solve_drift_equilibrium(k0, self.steering, self.nominal.params)
+        v0 = torch.tensor([p.initial_speed for p in protocols], dtype=torch.float64)
         beta0 = eq0.x[:, 1]
         x0 = torch.stack((v0, beta0, eq0.x[:, 2]), -1)
         pose0 = torch.cat((xy0, (phi0 - beta0)[:, None]), -1)
@@ -240,7 +263,7 @@ class ClosedLoop:
         self._build()
         proto = self.config.protocol
         s = self._start()
-        max_steps = math.ceil(proto.laps * proto.max_lap_time / proto.dt)
+        max_steps = math.ceil(int(self.laps.max()) * proto.max_lap_time / proto.dt)
         if proto.max_steps is not None:
             max_steps = min(max_steps, proto.max_steps)
         bar = tqdm(range(max_steps), desc="closed loop", disable=not self.progress, unit="step")
@@ -248,8 +271,9 @@ class ClosedLoop:
         try:
             for s.step in bar:
                 self._step(s)
-                bar.set_postfix(lap=s.lap.clamp(max=proto.laps).tolist(), alive=int(s.alive.sum()))
-                if not bool(s.driving(proto.laps).any()):
+                bar.set_postfix(lap=torch.minimum(s.lap, self.laps).tolist(),
+                                alive=int(s.alive.sum()))
+                if not bool(s.driving(self.laps).any()):
                     break
         except KeyboardInterrupt as exc:
             interrupted = exc
@@ -297,7 +321,7 @@ class ClosedLoop:
                           dtype=meas.x.dtype)
         # one draw per scenario, shared by its arms (common random numbers: the twins
         # see the same noise, so the comparison measures the GP, not the draw)
-        B = len(self.config.mu)
+        B = len(self.batch)
         noise = torch.randn(2, B, 3, generator=self._noise, dtype=meas.x.dtype)
         noise = noise.repeat(1, self.rows // B, 1)
         return Measurement(meas.x + sx * noise[0], meas.pose + sp * noise[1])
@@ -319,7 +343,7 @@ class ClosedLoop:
         if cfg.path.yaw_rate_from_speed:        # r_ref = V k_eq: the path's yaw rate at V
             x_refs = torch.cat((x_refs[..., :2], (x[:, 0, None] * k_eq)[..., None]), -1)
         x_ref, u_ref = x_refs[:, 0], s.u_refs[:, 0]
-        driving = s.driving(cfg.protocol.laps)
+        driving = s.driving(self.laps)
         x_safe = torch.where(driving[:, None], x, x_ref)
         refs = (x_refs, s.u_refs[:, :-1]) if cfg.path.stage_references else (x_ref, u_ref)
         applied = self.mpc.applied_input          # the OCP's u_{-1}, for IPOPT too
@@ -386,18 +410,19 @@ class ClosedLoop:
             s.alive = s.alive & ~mask
 
     def _write_finished_laps(self, s: _LoopState) -> None:
-        """Write lap ``L`` once every row has finished it or stopped."""
-        while s.written < self.config.protocol.laps and bool(
-                ((s.lap > s.written + 1) | ~s.alive).all()):
+        """Write lap ``L`` once every row has finished it, stopped, or has fewer laps."""
+        while s.written < int(self.laps.max()) and bool(
+                ((s.lap > s.written + 1) | ~s.alive | (self.laps <= s.written)).all()):
             s.written += 1
             self._write_lap(s.written, s.rec)
 
     def _result(self, s: _LoopState, wall_time: float) -> RunResult:
-        n, proto = len(self.config.mu), self.config.protocol
+        n, proto = len(self.batch), self.config.protocol
         twin = proto.nominal_arm
         records = {k: torch.stack(v) for k, v in s.rec.items() if v}
-        return RunResult(mu=list(self.config.mu), laps=self._laps[:n], failure=s.failure[:n],
+        return RunResult(mu=self.batch.mu, laps=self._laps[:n], failure=s.failure[:n],
                          wall_time=wall_time, records=records,
+                         parameters=list(self.batch.parameters),
                          nominal_laps=self._laps[n:] if twin else None,
                          nominal_failure=s.failure[n:] if twin else None, learning=proto.learn)
 
@@ -416,7 +441,9 @@ class ClosedLoop:
                 return tuple(t.reshape(-1, 3) for t in residual(x.reshape(B, S, 3),
                                                                  u.reshape(B, S, 2)))
         guess = torch.cat((x_refs[..., :2], u_refs[..., 1:]), -1).reshape(-1, 3)
-        eq = solve_drift_equilibrium(k_eq.reshape(-1), cfg.protocol.steering, cfg.nominal,
+        per_row = torch.arange(B).repeat_interleave(S)
+        eq = solve_drift_equilibrium(k_eq.reshape(-1), self.steering[per_row],
+                                     select_params(self.nominal.params, per_row),
                                      residual=per_stage, initial_guess=guess)
         ok = eq.converged.reshape(B, S, 1)
         return (torch.where(ok, eq.x.reshape(B, S, 3), x_refs),
@@ -436,18 +463,18 @@ class ClosedLoop:
         return arrays
 
     def _row_name(self, row: int) -> str:
-        B = len(self.config.mu)
+        B = len(self.batch)
         return f"scenario {row % B}" + (" (nominal arm)" if row >= B else "")
 
     def _end_laps(self, done: torch.Tensor, lap: torch.Tensor, rec) -> None:
         """Refit the GP of the scenarios whose learning arm just finished a lap."""
         cfg = self.config
-        B = len(cfg.mu)
+        B = len(self.batch)
         for number in sorted(set(lap[done].tolist())):
             who = done & (lap == number)
             a = self._lap_arrays(number, rec)
-            learners = who[:B]
-            if number < cfg.protocol.laps and cfg.protocol.learn and learners.any():
+            learners = who[:B] & (number < self.laps[:B])       # a next lap to learn for
+            if cfg.protocol.learn and learners.any():
                 report = self.trainer.update(a["x"][:B], a["u"][:B], a["x_next"][:B],
                                              a["valid"][:B], scenarios=learners)
                 if report.accepted:
@@ -457,7 +484,7 @@ class ClosedLoop:
                         self.ipopt = self._ipopt()
                     if self.out is not None:
                         save_checkpoint(self.trainer, self.out / f"gp_after_lap_{number:02d}.pt",
-                                        config={"mu": list(cfg.mu), "lap": number})
+                                        config={"mu": self.batch.mu, "lap": number})
             for b in who.nonzero().flatten().tolist():
                 self._laps[b].append(self._metrics(a, b, number))
 
@@ -483,29 +510,29 @@ class ClosedLoop:
         if not ((torch.stack(rec["lap"]) == number) & torch.stack(rec["alive"])).any():
             return
         a = self._lap_arrays(number, rec)
-        B = len(self.config.mu)
+        B = len(self.batch)
         for name, rows in (("lap", slice(0, B)), ("nominal_lap", slice(B, self.rows))):
             if rows.start == rows.stop:
                 continue
             LapLog(lap=number, t=a["t"], x=a["x"][rows], u=a["u"][rows],
                    x_next=a["x_next"][rows], pose=a["pose"][rows], x_ref=a["x_ref"][rows],
                    u_ref=a["u_ref"][rows], valid=a["valid"][rows],
-                   mu=torch.tensor(self.config.mu, dtype=torch.float64)).save(
+                   mu=torch.tensor(self.batch.mu, dtype=torch.float64)).save(
                 self.out / f"{name}_{number:02d}.npz")
         self._write_metrics(None)
 
     def _write_metrics(self, result: RunResult | None) -> None:
         """``metrics.json``: per scenario the laps of its arms (rewritten as laps finish)."""
         self.out.mkdir(parents=True, exist_ok=True)
-        B = len(self.config.mu)
+        B = len(self.batch)
         scenarios = []
-        for b, mu in enumerate(self.config.mu):
-            s = {"mu": mu, "laps": self._laps[b]}
+        for b, mu in enumerate(self.batch.mu):
+            s = {"mu": mu, "parameters": self.batch.parameters[b], "laps": self._laps[b]}
             if self.config.protocol.nominal_arm:
                 s["nominal_laps"] = self._laps[B + b]
                 s["comparison"] = arm_comparison(self._laps[b], self._laps[B + b])
             scenarios.append(s)
-        payload = {"mu": list(self.config.mu), "scenarios": scenarios}
+        payload = {"mu": self.batch.mu, "scenarios": scenarios}
         if result is not None:
             for b, s in enumerate(scenarios):
                 s["failure"] = result.failure[b]

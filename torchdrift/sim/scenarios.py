@@ -17,6 +17,7 @@ the key (see :mod:`torchdrift.config`).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field, replace
 
@@ -27,24 +28,42 @@ from torchdrift.dynamics.nominal import NominalParams
 from torchdrift.dynamics.plant import ForceActuatedPlantParams, WheelDynamicsPlantParams
 from torchdrift.errors import ConfigError
 from torchdrift.gp.trainer import TrainerSettings
-from torchdrift.path.track import clothoid_track
+from torchdrift.path.track import Track, clothoid_track
 from torchdrift.path.tracking import PathTrackingParams
 
 
 @dataclass(frozen=True)
 class TrackSettings:
-    """The experiment's clothoid track (:func:`~torchdrift.path.track.clothoid_track`).
+    """The experiment's track: the clothoid track (:func:`~torchdrift.path.track.clothoid_track`)
+    or, with ``waypoints``, a closed spline through them (:meth:`Track.from_waypoints`).
 
     Long transitions (40 m): with 25 m clothoids the drift equilibrium speed must change
     between 13.7 and 20.6 m/s within 1.5 s, which the drift controller cannot follow.
+
+    Attributes:
+        r_min, r_max: Smallest and largest radius of the clothoid track in m.
+        transition: Clothoid length between them in m.
+        tight_arc: Length of the ``r_min`` arc in m.
+        waypoints: ``[[X, Y], ...]`` in m of a closed track driven counter-clockwise
+            (the drift direction of a negative ``delta_eq``); replaces the clothoid track.
     """
 
     r_min: float = 20.0
     r_max: float = 45.0
     transition: float = 40.0
     tight_arc: float = 4.0
+    waypoints: tuple[tuple[float, ...], ...] | None = None
 
-    def build(self):
+    def __post_init__(self):
+        if self.waypoints is not None:
+            points = tuple(tuple(float(c) for c in p) for p in self.waypoints)
+            if len(points) < 3 or any(len(p) != 2 for p in points):
+                raise ConfigError("track.waypoints must be a list of >= 3 [X, Y] pairs")
+            object.__setattr__(self, "waypoints", points)
+
+    def build(self) -> Track:
+        if self.waypoints is not None:
+            return Track.from_waypoints(self.waypoints)
         return clothoid_track(self.r_min, self.r_max, self.transition, self.tight_arc)
 
 
@@ -227,3 +246,79 @@ class ExperimentConfig:
     @classmethod
     def from_dict(cls, data) -> ExperimentConfig:
         return from_mapping(cls, data)
+
+
+# Settings that may differ between the scenarios of one batch (dotted names; a section
+# name covers all its keys). Any other setting is shared by a batch.
+SCENARIO_KEYS = ("mu", "nominal", "force_plant", "wheel_plant", "track", "protocol.laps",
+                 "protocol.initial_speed", "protocol.start_s", "protocol.steering_deg")
+
+
+def is_scenario_key(dotted: str) -> bool:
+    """Whether the setting ``dotted`` may differ within one batch (see ``SCENARIO_KEYS``)."""
+    return any(dotted == k or dotted.startswith(f"{k}.") for k in SCENARIO_KEYS)
+
+
+def flatten(value, prefix: str = "") -> dict[str, object]:
+    """``{dotted name: value}`` of a (nested) dataclass's leaf settings."""
+    if not dataclasses.is_dataclass(value):
+        return {prefix.removesuffix("."): value}
+    out: dict[str, object] = {}
+    for f in dataclasses.fields(value):
+        out.update(flatten(getattr(value, f.name), f"{prefix}{f.name}."))
+    return out
+
+
+def shared_settings(config: ExperimentConfig) -> tuple:
+    """The settings a batch's scenarios must share, as a hashable key."""
+    return tuple((k, v) for k, v in flatten(config).items() if not is_scenario_key(k))
+
+
+@dataclass(frozen=True)
+class ScenarioBatch:
+    """Scenarios that run in one batch, each with its own car, friction, track and start.
+
+    Attributes:
+        scenarios: One :class:`ExperimentConfig` per scenario (one ``mu`` each); they may
+            differ only in the ``SCENARIO_KEYS`` settings.
+        parameters: Per scenario, the settings that set it apart (dotted names; for the
+            reports), e.g. ``{"mu": 0.9, "track.r_min": 30.0}``.
+
+    Raises:
+        ConfigError: A scenario with several frictions, or scenarios that differ in a
+            shared setting (the message names it).
+    """
+
+    scenarios: tuple[ExperimentConfig, ...]
+    parameters: tuple[dict, ...]
+
+    def __post_init__(self):
+        if not self.scenarios or len(self.parameters) != len(self.scenarios):
+            raise ConfigError("a ScenarioBatch needs >= 1 scenario and one parameter dict each")
+        if any(len(c.mu) != 1 for c in self.scenarios):
+            raise ConfigError("each scenario of a ScenarioBatch has one friction mu")
+        first = dict(shared_settings(self.scenarios[0]))
+        for c in self.scenarios[1:]:
+            for key, value in shared_settings(c):
+                if value != first[key]:
+                    raise ConfigError(f"'{key}' differs between the scenarios of one batch "
+                                      f"({first[key]!r} vs {value!r}); only "
+                                      f"{', '.join(SCENARIO_KEYS)} may differ within a batch")
+
+    @classmethod
+    def from_config(cls, config: ExperimentConfig) -> ScenarioBatch:
+        """One scenario per friction of ``config.mu`` (the classic friction sweep)."""
+        return cls(tuple(replace(config, mu=(m,)) for m in config.mu),
+                   tuple({"mu": m} for m in config.mu))
+
+    def __len__(self) -> int:
+        return len(self.scenarios)
+
+    @property
+    def shared(self) -> ExperimentConfig:
+        """The settings all scenarios share (those of scenario 0)."""
+        return self.scenarios[0]
+
+    @property
+    def mu(self) -> list[float]:
+        return [c.mu[0] for c in self.scenarios]
