@@ -1,6 +1,8 @@
 import pytest
 import torch
 
+from torchdrift.sim.scenarios import ExperimentConfig
+
 # One intra-op thread, as the CLI uses: tiny tensors run faster, and reductions split over
 # two threads round differently from run to run (1e-6 N in a 3 kN drive force).
 torch.set_num_threads(1)
@@ -25,3 +27,27 @@ def random_drift_states(n, generator=None):
     u = torch.stack((-0.5 + 0.6 * torch.rand(n, generator=g),
                      -1000 + 6000 * torch.rand(n, generator=g)), -1)
     return x, u
+
+
+# A small, fast version of the protocol: short horizon, few ADMM iterations, a near-circle
+# of radius 15 m (about 94 m, 7-8 s a lap).
+# Single-arm unless a test asks for the nominal twin.
+SMALL = {"ocp": {"horizon": 8}, "admm": {"max_iterations": 12},
+         "track": {"r_min": 15.0, "r_max": 15.0, "transition": 1.0, "tight_arc": 1.0},
+         "gp": {"capacity": 20, "iterations": 30, "restarts": 0},
+         "protocol": {"nominal_arm": False}}
+
+
+def small_mapping(**overrides) -> dict:
+    """``SMALL`` with ``overrides`` (tables merged key by key)."""
+    data = {k: dict(v) for k, v in SMALL.items()}
+    for key, value in overrides.items():
+        if isinstance(value, dict):
+            data.setdefault(key, {}).update(value)
+        else:
+            data[key] = value
+    return data
+
+
+def small_config(**overrides) -> ExperimentConfig:
+    return ExperimentConfig.from_dict(small_mapping(**overrides))

@@ -164,7 +164,7 @@ def test_ctrl_c_writes_what_the_finished_laps_allow(tmp_path, capsys, monkeypatc
     status = main(["laps", "--laps", "3", "--config", str(_small_toml(tmp_path)),
                    "--out", str(out)])
     assert status == 130 and "interrupted" in _message(capsys.readouterr().err)
-    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    rows = list(csv.DictReader(open(out / "laps.csv")))
     assert [r["lap"] for r in rows] == ["1"]
     assert (out / "lateral_error.png").is_file() and (out / "lap_01.npz").is_file()
     assert json.loads((out / "metrics.json").read_text())["scenarios"][0]["failure"] is None

@@ -3,6 +3,7 @@ import math
 
 import pytest
 import torch
+from conftest import SMALL, small_config
 
 from torchdrift.cli import main
 from torchdrift.control import SolverStatus
@@ -14,24 +15,6 @@ from torchdrift.sim.closed_loop import ClosedLoop
 from torchdrift.sim.metrics import lap_metrics
 from torchdrift.sim.report import table_markdown
 from torchdrift.sim.scenarios import ExperimentConfig
-
-# A small, fast version of the protocol: short horizon, few ADMM iterations, a near-circle
-# of radius 15 m (about 94 m, 7-8 s a lap).
-# Single-arm unless a test asks for the nominal twin.
-SMALL = {"ocp": {"horizon": 8}, "admm": {"max_iterations": 12},
-         "track": {"r_min": 15.0, "r_max": 15.0, "transition": 1.0, "tight_arc": 1.0},
-         "gp": {"capacity": 20, "iterations": 30, "restarts": 0},
-         "protocol": {"nominal_arm": False}}
-
-
-def small_config(**overrides):
-    data = {k: dict(v) for k, v in SMALL.items()}
-    for key, value in overrides.items():
-        if isinstance(value, dict):
-            data.setdefault(key, {}).update(value)
-        else:
-            data[key] = value
-    return ExperimentConfig.from_dict(data)
 
 
 def test_short_batched_closed_loop_equals_per_scenario_runs():

@@ -10,6 +10,7 @@ import dataclasses
 import json
 import logging
 import math
+import shutil
 import sys
 from pathlib import Path
 
@@ -84,9 +85,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _experiment_config(args: argparse.Namespace, mu: list[float]):
+def _scenario_set(args: argparse.Namespace, mu: list[float] | None):
+    """The run's scenarios: ``--config`` (with ``--laps``, ``--plant``) as the base, one
+    scenario per friction, or the ``--grid`` / ``--scenarios`` file's."""
     from torchdrift.config import read_toml
-    from torchdrift.sim.scenarios import ExperimentConfig
+    from torchdrift.sim.scenario_set import ScenarioSet
 
     data = read_toml(args.config) if args.config else {}
     if mu is not None:
@@ -95,7 +98,14 @@ def _experiment_config(args: argparse.Namespace, mu: list[float]):
         data.setdefault("protocol", {})["laps"] = args.laps
     if args.plant is not None:
         data["plant_kind"] = args.plant
-    return ExperimentConfig.from_dict(data)
+    grid, table = getattr(args, "grid", None), getattr(args, "scenarios", None)
+    if grid and table:
+        raise TorchDriftError("--grid and --scenarios exclude each other")
+    if grid:
+        return ScenarioSet.from_grid_file(grid, data)
+    if table:
+        return ScenarioSet.from_csv(table, data)
+    return ScenarioSet.from_config(data)
 
 
 def _out_folder(path) -> Path:
@@ -107,8 +117,8 @@ def _out_folder(path) -> Path:
 
 
 # What a closed-loop run writes into its folder (and --overwrite removes first).
-RUN_OUTPUTS = ("metrics.json", "metrics.csv", "config.json", "table.*", "lap_*.npz",
-               "nominal_lap_*.npz", "gp_after_lap_*.pt", "*.png")
+RUN_OUTPUTS = ("metrics.json", "laps.csv", "set.json", "config.json", "table.*", "lap_*.npz",
+               "nominal_lap_*.npz", "gp_after_lap_*.pt", "*.png", "batch_*")
 
 
 def _run_folder(path, overwrite: bool) -> Path:
@@ -120,49 +130,75 @@ def _run_folder(path, overwrite: bool) -> Path:
         raise TorchDriftError(f"--out {out} holds an earlier run's outputs ({names}); choose "
                               "another folder or pass --overwrite to replace them")
     for f in previous:
-        f.unlink()
+        shutil.rmtree(f) if f.is_dir() else f.unlink()
     return out
 
 
-def _run_experiment(args: argparse.Namespace, mu) -> tuple:
-    """Run the closed loop and write its outputs; ``interrupted`` when Ctrl-C stopped it."""
-    from torchdrift.errors import RunInterrupted
-    from torchdrift.sim.closed_loop import ClosedLoop
-    from torchdrift.sim.report import write_figures, write_metrics_csv
+def _run_set(args: argparse.Namespace, scenarios) -> tuple:
+    """Run the scenario set and write its outputs; ``interrupted`` when Ctrl-C stopped it.
 
-    config = _experiment_config(args, mu)
+    Always ``laps.csv`` (the tidy table); one batch: its run's figures; several
+    scenarios: ``set.json`` and ``scenario_map.png``.
+    """
+    from torchdrift.errors import RunInterrupted
+    from torchdrift.plots import scenario_map_figure
+    from torchdrift.sim.report import write_figures, write_laps_csv
+    from torchdrift.sim.sweep import run_scenario_set
+
+    configs = scenarios.configs()                       # named errors before any work
     out = _run_folder(args.out, args.overwrite)
-    atomic_write_text(out / "config.json", json.dumps(dataclasses.asdict(config), indent=2))
-    loop = ClosedLoop(config, out, gp_checkpoint=args.gp, compare_ipopt=args.compare_ipopt)
+    atomic_write_text(out / "config.json", json.dumps(
+        {"shared": dataclasses.asdict(configs[0]), "scenarios": list(scenarios.overrides)},
+        indent=2, default=str))
     try:
-        result, interrupted = loop.run(), False
+        result, interrupted = run_scenario_set(
+            scenarios, out, max_batch=getattr(args, "max_batch", None), gp_checkpoint=args.gp,
+            compare_ipopt=args.compare_ipopt, ray_address=getattr(args, "ray", None)), False
     except RunInterrupted as stop:
         result, interrupted = stop.result, True
-    write_metrics_csv(result, out / "metrics.csv")
-    figures = write_figures(result, loop.scenario_track(0), out)
+    write_laps_csv(result.rows(), out / "laps.csv", result.keys)
+    figures = []
+    if len(result.batches) == 1 and result.batches[0][1].records:
+        indices, run = result.batches[0]
+        figures = write_figures(run, configs[indices[0]].track.build(), out)
+        figures.append(_equilibrium_figure(configs[indices[0]], out))
+    if len(scenarios) > 1 and result.batches:
+        summaries = result.summaries()
+        atomic_write_text(out / "set.json", json.dumps(
+            {"keys": result.keys, "wall_time_s": result.wall_time, "scenarios": summaries,
+             "errors": [{"scenarios": i, "reason": why} for i, why in result.errors]},
+            indent=2, default=str))
+        figures.append(scenario_map_figure(summaries, result.keys, out / "scenario_map.png"))
+    return result, figures, interrupted
+
+
+def _equilibrium_figure(config, out: Path) -> Path:
     from torchdrift.equilibrium import solve_drift_equilibrium
     from torchdrift.plots import equilibrium_figure
 
     radius = torch.linspace(20.0, 45.0, 26, dtype=torch.float64)
     eq = solve_drift_equilibrium(1 / radius, config.protocol.steering, config.nominal)
-    figures.append(equilibrium_figure(radius.numpy(), eq.x[:, 1].numpy(), eq.x[:, 2].numpy(),
-                                      out / "equilibria.png", config.protocol.steering_deg))
-    return result, figures, interrupted
+    return equilibrium_figure(radius.numpy(), eq.x[:, 1].numpy(), eq.x[:, 2].numpy(),
+                              out / "equilibria.png", config.protocol.steering_deg)
 
 
 def _finish(result, out, interrupted: bool) -> int:
-    """Exit status of a closed-loop command: 130 on Ctrl-C, 1 when no lap finished."""
-    finished = sum(len(laps) for laps in result.laps)
+    """Exit status of a closed-loop command: 130 on Ctrl-C, 1 when no lap finished or a
+    batch could not run."""
+    finished = sum(len(laps) for _, run in result.batches for laps in run.laps)
+    for indices, why in result.errors:
+        print(f"torchdrift: error: scenarios {indices} did not run: {why}", file=sys.stderr)
     if interrupted:
         print(f"torchdrift: interrupted; wrote the {finished} finished laps to {out}",
               file=sys.stderr)
         return 130
     if finished == 0:
-        why = "; ".join(f"mu = {m:.2f}: {f}" for m, f in zip(result.mu, result.failure) if f)
+        why = "; ".join(f"mu = {m:.2f}: {f}" for _, run in result.batches
+                        for m, f in zip(run.mu, run.failure) if f)
         print(f"torchdrift: error: no lap finished ({why or 'step limit reached'})",
               file=sys.stderr)
         return 1
-    return 0
+    return 1 if result.errors else 0
 
 
 def _print_laps(result) -> None:
@@ -203,24 +239,54 @@ def _print_laps(result) -> None:
 
 def cmd_laps(args: argparse.Namespace) -> int:
     """The paper's six-lap protocol on one friction (the main job)."""
-    result, figures, interrupted = _run_experiment(
-        args, [args.mu] if args.mu is not None else None)
-    _print_laps(result)
-    print(f"wall time {result.wall_time:.0f} s; wrote {args.out}/metrics.json, metrics.csv, "
+    result, figures, interrupted = _run_set(
+        args, _scenario_set(args, [args.mu] if args.mu is not None else None))
+    run = result.batches[0][1]
+    _print_laps(run)
+    print(f"wall time {run.wall_time:.0f} s; wrote {args.out}/metrics.json, laps.csv, "
           f"lap logs, GP checkpoints and {len(figures)} figures")
     status = _finish(result, args.out, interrupted)
-    return status or (0 if all(f is None for f in result.failure) else 1)
+    return status or (0 if all(f is None for f in run.failure) else 1)
+
+
+SWEEP_FRICTIONS = [1.10, 1.05, 1.00, 0.95, 0.90]
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    """All frictions in one batched run: the paper's Table I."""
+    """A scenario set in batched runs: the frictions of the paper's Table I by default,
+    or a ``--grid`` / ``--scenarios`` file."""
     from torchdrift.sim.report import table_markdown, write_table
 
-    result, _, interrupted = _run_experiment(args, args.mu)
-    write_table(result, Path(args.out))
-    print(table_markdown(result))
-    print(f"wall time {result.wall_time:.0f} s; wrote {args.out}/table.md, table.csv, table.json")
+    mu = args.mu
+    if mu is None and not (args.grid or args.scenarios or args.config):
+        mu = SWEEP_FRICTIONS
+    scenarios = _scenario_set(args, mu)
+    result, _, interrupted = _run_set(args, scenarios)
+    if result.keys == ["mu"] and len(result.batches) == 1:       # the paper's Table I
+        run = result.batches[0][1]
+        write_table(run, Path(args.out))
+        print(table_markdown(run))
+        print(f"wall time {result.wall_time:.0f} s; wrote {args.out}/table.md, table.json, "
+              "laps.csv")
+    else:
+        _print_set(result)
+        print(f"{len(scenarios)} scenarios in {len(result.batches)} batches, wall time "
+              f"{result.wall_time:.0f} s; wrote {args.out}/laps.csv, set.json, scenario_map.png")
     return _finish(result, args.out, interrupted)
+
+
+def _print_set(result) -> None:
+    """One line per scenario: its parameters, laps finished and failures of both arms."""
+    for s in result.summaries():
+        params = ", ".join(f"{k} = {v}" for k, v in s["parameters"].items())
+        gp = s["failure"] or f"{s['laps']} laps"
+        nominal = s["nominal_failure"] or (f"{s['nominal_laps']} laps"
+                                           if s["nominal_laps"] is not None else "-")
+        rmse = s["gp_rmse_later_laps_m"]
+        ratio = (s["comparison"] or {}).get("controlled", {}).get("rmse_lateral_m")
+        print(f"  {s['scenario']:4d}  {params}: GP arm {gp}, nominal arm {nominal}"
+              + (f"; GP RMSE laps 2+ {rmse:.2f} m" if rmse is not None else "")
+              + (f", GP / nominal {ratio:.2f}" if ratio is not None else ""))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -272,9 +338,22 @@ def build_parser() -> argparse.ArgumentParser:
     experiment_options(lp, "out/laps")
     lp.set_defaults(func=cmd_laps)
 
-    sw = sub.add_parser("sweep", help="friction sweep in one batched run (paper Table I)")
-    sw.add_argument("--mu", type=float, nargs="+", default=[1.10, 1.05, 1.00, 0.95, 0.90],
-                    help="plant frictions, one scenario each")
+    sw = sub.add_parser("sweep", help="scenario sets in batched runs (default: the frictions "
+                                      "of paper Table I)")
+    sw.add_argument("--mu", type=float, nargs="+",
+                    help="plant frictions, one scenario each (default: 1.10 1.05 1.00 0.95 "
+                         "0.90; with --grid or --scenarios: every scenario without its own mu "
+                         "runs at each)")
+    sw.add_argument("--grid", help="TOML grid: the Cartesian product of listed values, keyed "
+                                   "by dotted config names (e.g. \"track.r_min\" = [20.0, 30.0])")
+    sw.add_argument("--scenarios", help="CSV: one scenario per row, dotted config names as "
+                                        "columns")
+    sw.add_argument("--max-batch", type=int,
+                    help="largest batch of scenarios in one process (default: all that can "
+                         "share one; with --ray: the set split over the cluster's CPUs)")
+    sw.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
+                    help="run the batches as Ray tasks (no ADDRESS: a local cluster; needs "
+                         "the [ray] extra)")
     experiment_options(sw, "out/sweep")
     sw.set_defaults(func=cmd_sweep)
     return parser

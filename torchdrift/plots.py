@@ -131,3 +131,63 @@ def arm_comparison_figure(mu: list[float], laps: list[list[dict]],
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2, loc="best")
     return _save(fig, path)
+
+
+def _cell_axes(summaries: list[dict], keys: list[str]) -> tuple[str | None, str | None]:
+    """The first two parameters that take more than one value in the set."""
+    varying = [k for k in keys
+               if len({repr(s["parameters"].get(k)) for s in summaries}) > 1]
+    first, second, *_ = [*varying, None, None]
+    return first, second
+
+
+def scenario_map_figure(summaries: list[dict], keys: list[str], path) -> Path:
+    """A scenario set at a glance, over its first two varying parameters (cells average
+    the scenarios that differ in the other ones): the GP arm's RMSE over its laps >= 2,
+    the controlled ratio GP / nominal arm, and the share of scenarios whose GP arm and
+    whose nominal arm failed. Grey: no finished lap to show."""
+    x_key, y_key = _cell_axes(summaries, keys)
+    label = lambda v: f"{v:g}" if isinstance(v, float) else str(v)  # noqa: E731
+    xs = list(dict.fromkeys(label(s["parameters"].get(x_key)) for s in summaries))
+    ys = list(dict.fromkeys(label(s["parameters"].get(y_key)) for s in summaries))
+
+    def grid(value):
+        total, count = np.zeros((len(ys), len(xs))), np.zeros((len(ys), len(xs)))
+        for s in summaries:
+            v = value(s)
+            if v is None:
+                continue
+            i = ys.index(label(s["parameters"].get(y_key)))
+            j = xs.index(label(s["parameters"].get(x_key)))
+            total[i, j] += v
+            count[i, j] += 1
+        with np.errstate(invalid="ignore"):
+            return np.where(count > 0, total / np.maximum(count, 1), np.nan)
+
+    controlled = lambda s: (s["comparison"] or {}).get("controlled", {}).get(  # noqa: E731
+        "rmse_lateral_m")
+    panels = [("GP arm RMSE, laps >= 2 (m)", grid(lambda s: s["gp_rmse_later_laps_m"]),
+               "viridis", None),
+              ("GP / nominal RMSE (controlled)", grid(controlled), "RdBu_r", (0.5, 1.5)),
+              ("GP arm failed (share)", grid(lambda s: float(s["failure"] is not None)),
+               "Reds", (0, 1))]
+    if any(s["nominal_failure"] is not None or s["nominal_laps"] for s in summaries):
+        panels.append(("nominal arm failed (share)",
+                       grid(lambda s: float(s["nominal_failure"] is not None)), "Reds", (0, 1)))
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.4), squeeze=False)
+    for ax, (title, values, cmap, limits) in zip(axes[0], panels):
+        cm = plt.get_cmap(cmap).with_extremes(bad="0.85")
+        vmin, vmax = limits or (np.nanmin(values) if np.isfinite(values).any() else 0,
+                                np.nanmax(values) if np.isfinite(values).any() else 1)
+        im = ax.imshow(np.ma.masked_invalid(values), cmap=cm, vmin=vmin, vmax=vmax,
+                       origin="lower", aspect="auto")
+        for (i, j), v in np.ndenumerate(values):
+            if np.isfinite(v):
+                ax.text(j, i, f"{v:.2f}", ha="center", va="center", fontsize=7)
+        ax.set_xticks(range(len(xs)), xs, fontsize=7)
+        ax.set_yticks(range(len(ys)), ys, fontsize=7)
+        ax.set_xlabel(x_key or "")
+        ax.set_ylabel(y_key or "")
+        ax.set_title(title, fontsize=9)
+        fig.colorbar(im, ax=ax, shrink=0.8)
+    return _save(fig, path)

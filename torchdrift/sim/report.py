@@ -18,37 +18,61 @@ TABLE_METRICS = (("rmse_lateral_m", "RMSE lateral error (m)"),
                  ("avg_cost", "Avg. cost"),
                  ("avg_prediction_error", "Avg. prediction error"))
 
-CSV_FIELDS = ("mu", "arm", "lap", "steps", "rmse_lateral_m", "max_lateral_m", "avg_cost",
-              "avg_prediction_error", "solve_time_median_ms", "solve_time_p95_ms",
-              "solve_time_max_ms", "solver_converged_fraction", "drifting_fraction", "drifting")
+METRIC_FIELDS = ("steps", "rmse_lateral_m", "max_lateral_m", "avg_cost", "avg_prediction_error",
+                 "solve_time_median_ms", "solve_time_p95_ms", "solve_time_max_ms",
+                 "solver_converged_fraction", "drifting_fraction", "drifting")
 
-def arms(result: RunResult) -> list[tuple[str, list[list[dict]]]]:
-    """``[(arm name, per-scenario laps)]`` of the arms that ran (learning arm first)."""
-    out = [("GP" if result.learning else "nominal", result.laps)]
+
+def arms(result: RunResult) -> list[tuple[str, list[list[dict]], list[str | None]]]:
+    """``[(arm name, per-scenario laps, per-scenario failure)]`` of the arms that ran
+    (learning arm first)."""
+    out = [("GP" if result.learning else "nominal", result.laps, result.failure)]
     if result.nominal_laps is not None:
-        out.append(("nominal", result.nominal_laps))
+        out.append(("nominal", result.nominal_laps, result.nominal_failure))
     return out
 
 
-def metrics_rows(result: RunResult) -> list[dict]:
-    """One flat row per scenario, arm and lap."""
+def _metric_cells(m: dict) -> dict:
+    t = m.get("solve_time_ms", {})
+    return {**{k: m.get(k) for k, _ in TABLE_METRICS}, "steps": m["steps"],
+            "solve_time_median_ms": t.get("median"), "solve_time_p95_ms": t.get("p95"),
+            "solve_time_max_ms": t.get("max"),
+            "solver_converged_fraction": m.get("solver_converged_fraction"),
+            "drifting_fraction": m.get("drifting_fraction"), "drifting": m.get("drifting")}
+
+
+def tidy_rows(result: RunResult, scenarios=None, keys=("mu",)) -> list[dict]:
+    """One row per scenario x arm x lap (the tidy table ``laps.csv``).
+
+    Columns: ``scenario`` (its number in the set: ``scenarios[b]``, default ``b``), the
+    scenario's parameters under their dotted names (``keys``), ``arm``, ``lap``,
+    ``finished``, ``failure`` and every lap metric. A failed arm has one more row, for the
+    lap it did not finish (``finished = False``, the reason in ``failure``, no metrics).
+    """
     rows = []
-    for arm, per_scenario in arms(result):
-        for mu, laps in zip(result.mu, per_scenario):
+    for arm, per_scenario, failures in arms(result):
+        for b, (laps, failure) in enumerate(zip(per_scenario, failures)):
+            params = result.parameters[b] if result.parameters else {"mu": result.mu[b]}
+            head = {"scenario": b if scenarios is None else scenarios[b],
+                    **{k: params.get(k, "") for k in keys}, "mu": result.mu[b], "arm": arm}
             for m in laps:
-                t = m.get("solve_time_ms", {})
-                rows.append({"mu": mu, "arm": arm, "lap": m["lap"], "steps": m["steps"],
-                             **{k: m.get(k) for k, _ in TABLE_METRICS},
-                             "solve_time_median_ms": t.get("median"),
-                             "solve_time_p95_ms": t.get("p95"), "solve_time_max_ms": t.get("max"),
-                             "solver_converged_fraction": m.get("solver_converged_fraction"),
-                             "drifting_fraction": m.get("drifting_fraction"),
-                             "drifting": m.get("drifting")})
+                rows.append({**head, "lap": m["lap"], "finished": True, "failure": "",
+                             **_metric_cells(m)})
+            if failure is not None:
+                rows.append({**head, "lap": len(laps) + 1, "finished": False,
+                             "failure": failure})
     return rows
 
 
-def write_metrics_csv(result: RunResult, path) -> Path:
-    return atomic_write_csv(path, metrics_rows(result), CSV_FIELDS)
+def tidy_fields(keys=("mu",)) -> list[str]:
+    """The columns of :func:`tidy_rows`."""
+    return ["scenario", *dict.fromkeys([*keys, "mu"]), "arm", "lap", "finished", "failure",
+            *METRIC_FIELDS]
+
+
+def write_laps_csv(rows: list[dict], path, keys=("mu",)) -> Path:
+    """``laps.csv``: the tidy table of :func:`tidy_rows`."""
+    return atomic_write_csv(path, rows, tidy_fields(keys))
 
 
 def _cell(m: dict | None, key: str) -> str:
@@ -64,14 +88,14 @@ def table_markdown(result: RunResult) -> str:
     with a nominal arm each lap also has the row ``GP / nominal`` (the controlled ratio).
     """
     ran = arms(result)
-    laps = sorted({m["lap"] for _, per in ran for laps in per for m in laps})
+    laps = sorted({m["lap"] for _, per, _ in ran for laps in per for m in laps})
     header = ("| Metric | Lap | Arm | " + " | ".join(f"mu = {mu:.2f}" for mu in result.mu)
               + " |")
     lines = [header, "|" + "---|" * (3 + len(result.mu))]
     find = lambda scenario, lap: next((m for m in scenario if m["lap"] == lap), None)  # noqa: E731
     for key, title in TABLE_METRICS:
         for lap in laps:
-            for arm, per in ran:
+            for arm, per, _ in ran:
                 cells = [_cell(find(scenario, lap), key) for scenario in per]
                 lines.append(f"| {title} | {lap} | {arm} | " + " | ".join(cells) + " |")
             if len(ran) == 2:
@@ -101,13 +125,12 @@ def comparison_markdown(result: RunResult) -> str:
 
 
 def write_table(result: RunResult, out: Path) -> None:
-    """``table.md`` (with the controlled comparison), ``table.csv`` and ``table.json``."""
+    """``table.md`` (with the controlled comparison) and ``table.json``."""
     text = table_markdown(result) + "\n"
     if result.nominal_laps is not None:
         text += "\n" + comparison_markdown(result) + "\n"
     atomic_write_text(out / "table.md", text)
-    rows = metrics_rows(result)
-    atomic_write_csv(out / "table.csv", rows, CSV_FIELDS)
+    rows = tidy_rows(result)
     payload = {"mu": result.mu, "failure": result.failure,
                "nominal_failure": result.nominal_failure, "rows": rows}
     atomic_write_text(out / "table.json", json.dumps(payload, indent=2))
