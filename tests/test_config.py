@@ -44,6 +44,24 @@ def test_the_readme_config_example_is_a_valid_config():
     assert cfg.faults.friction_step_factor == 0.9 and cfg.protocol.nominal_arm
 
 
+def test_the_readme_scenario_sets_expand(tmp_path):
+    from pathlib import Path
+
+    import tomllib
+
+    from torchdrift.sim.scenario_set import ScenarioSet
+
+    text = (Path(__file__).parents[1] / "README.md").read_text()
+    grid = ScenarioSet.from_grid(tomllib.loads(text.split("```toml")[2].split("```", 1)[0]))
+    configs = grid.configs()
+    assert len(configs) == 8 and configs[-1].force_plant.vehicle.m == 1300.0
+    assert {c.nominal.vehicle.m for c in configs} == {1140.0}
+    table = tmp_path / "set.csv"
+    table.write_text(text.split("```csv", 1)[1].split("```", 1)[0].lstrip())
+    _, second = ScenarioSet.from_csv(table).configs()
+    assert (second.mu, second.track.r_min, second.protocol.laps) == ((0.9,), 30, 3)
+
+
 def test_sensitivity_variants_round_trip_to_a_config():
     import sys
     from pathlib import Path

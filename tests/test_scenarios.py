@@ -126,15 +126,15 @@ def test_grids_expand_to_the_product_and_bad_grids_name_the_problem(tmp_path):
     assert [o["mu"] for o in ScenarioSet.from_grid({"track.r_min": [20.0]},
                                                    {"mu": [1.0, 0.8]}).overrides] == [1.0, 0.8]
 
-    with pytest.raises(ConfigError, match="unknown config key 'track.r_mim'"):
+    with pytest.raises(ConfigError, match=r"unknown config key 'track\.r_mim'"):
         ScenarioSet.from_grid({"track.r_mim": [20.0]}).configs()
     with pytest.raises(ConfigError, match="'mu' has an empty list"):
         ScenarioSet.from_grid({"mu": []})
     with pytest.raises(ConfigError, match="must list its values"):
         ScenarioSet.from_grid({"mu": 0.9})
-    with pytest.raises(ConfigError, match=r"scenario 1 \(mu = -0.5\).*positive"):
+    with pytest.raises(ConfigError, match=r"scenario 1 \(mu = -0\.5\).*positive"):
         ScenarioSet.from_grid({"mu": [1.0, -0.5]}).configs()
-    with pytest.raises(ConfigError, match="protocol.laps' must be an integer"):
+    with pytest.raises(ConfigError, match=r"protocol\.laps' must be an integer"):
         ScenarioSet.from_grid({"protocol.laps": [2.5]}).configs()
     bad = tmp_path / "bad.toml"
     bad.write_text("mu = [1.0,\n")

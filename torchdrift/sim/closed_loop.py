@@ -10,6 +10,11 @@ Laps are counted per scenario. When scenario ``b`` completes lap ``L`` its GP is
 on that lap's transitions (the other scenarios keep theirs) and its residual is switched
 on from lap 2 on (lap 1 is nominal, paper Sec. V-A).
 
+**Scenarios are data.** A :class:`~torchdrift.sim.scenarios.ScenarioBatch` gives every
+scenario its own plant friction and car (stacked parameters, see :mod:`torchdrift.params`),
+nominal model, track (a :class:`~torchdrift.path.track.TrackSet`), start and lap count; a
+scenario that finished its laps waits, frozen, for the others.
+
 **Two arms.** With ``protocol.nominal_arm`` (default) every scenario also runs, in the
 same batch, as a *nominal arm*: the same plant, track and start with the GP never
 switched on. The batch has ``2B`` rows, the learning arm first (rows ``0..B-1``), its
@@ -271,8 +276,9 @@ class ClosedLoop:
         try:
             for s.step in bar:
                 self._step(s)
-                bar.set_postfix(lap=torch.minimum(s.lap, self.laps).tolist(),
-                                alive=int(s.alive.sum()))
+                lap = torch.minimum(s.lap, self.laps)
+                bar.set_postfix(lap=f"{int(lap.min())}-{int(lap.max())}" if len(lap) > 4
+                                else lap.tolist(), alive=int(s.alive.sum()))
                 if not bool(s.driving(self.laps).any()):
                     break
         except KeyboardInterrupt as exc:

@@ -1,0 +1,126 @@
+"""What a scenario costs: batched grids against single runs, Ray workers, memory.
+
+    OMP_NUM_THREADS=1 python training/scenario_scaling.py --out out/scaling [--steps 100]
+
+Every measurement runs in a fresh process (wall time, CPU time, peak RSS of that
+process), on the first ``--steps`` control steps of the protocol (lap 1, both arms), so
+the figures compare the same work:
+
+* ``single``: a few scenarios of the 64-grid, one process each; their mean, times 64,
+  is what 64 single runs cost;
+* ``grid8`` (2 frictions x 2 radius ranges x 2 masses) and ``grid64`` (4 x 4 x 4), each
+  one batched process;
+* ``ray``: 16 scenarios as 2 Ray tasks on a local cluster of 1 and of 2 CPUs (the
+  driver's RSS only), and whether the merged table equals the in-process one;
+* ``memory``: a 1,000-scenario batch for a few steps.
+
+Writes ``OUT/scaling.json`` and prints the ratios of the targets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+GRID64 = {"mu": [1.1, 1.0, 0.9, 0.8], "track.r_min": [20.0, 25.0, 30.0, 35.0],
+          "force_plant.vehicle.m": [1000.0, 1140.0, 1300.0, 1450.0]}
+GRID8 = {"mu": [1.0, 0.9], "track.r_min": [20.0, 30.0], "force_plant.vehicle.m": [1140.0, 1300.0]}
+
+
+def child(spec: dict) -> dict:
+    """Run one measurement in this process; its figures."""
+    import torch
+
+    from torchdrift.sim.scenario_set import ScenarioSet
+    from torchdrift.sim.sweep import run_scenario_set
+
+    torch.set_num_threads(1)
+    torch.set_default_dtype(torch.float64)
+    base = {"protocol": {"max_steps": spec["steps"]}}
+    if "repeat" in spec:                        # the first scenario of GRID64, many times
+        sset = ScenarioSet.from_grid({"protocol.initial_speed": [12.0] * spec["repeat"]}, base)
+    else:
+        sset = ScenarioSet.from_grid(spec["grid"], base)
+        if spec.get("only") is not None:
+            sset = ScenarioSet(sset.base, tuple(sset.overrides[i] for i in spec["only"]))
+    ray_address = None
+    if spec.get("ray_cpus"):
+        import ray
+
+        ray.init(num_cpus=spec["ray_cpus"], include_dashboard=False, log_to_driver=False)
+        ray_address = "local"
+    t, c = time.perf_counter(), time.process_time()
+    result = run_scenario_set(sset, None, max_batch=spec.get("max_batch"), progress=False,
+                              ray_address=ray_address)
+    wall, cpu = time.perf_counter() - t, time.process_time() - c
+    rows = [{k: v for k, v in r.items() if not k.startswith("solve_time")}
+            for r in result.rows()]
+    return {"scenarios": len(sset), "wall_s": wall, "cpu_s": cpu,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "failed_gp_arms": sum(f is not None for _, run in result.batches
+                                  for f in run.failure),
+            "rows": rows}
+
+
+def measure(spec: dict) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--child", json.dumps(spec)],
+                         capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="out/scaling")
+    parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--singles", type=int, default=3, help="single runs to average")
+    parser.add_argument("--memory-scenarios", type=int, default=1000)
+    parser.add_argument("--child", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        print(json.dumps(child(json.loads(args.child))))
+        return 0
+    steps = args.steps
+    figures: dict = {"steps": steps}
+    picks = [0, 21, 42, 63][: args.singles]
+    figures["single"] = [measure({"grid": GRID64, "only": [i], "steps": steps}) for i in picks]
+    figures["grid8"] = measure({"grid": GRID8, "steps": steps})
+    figures["grid8_single"] = measure({"grid": GRID8, "only": [0], "steps": steps})
+    figures["grid64"] = measure({"grid": GRID64, "steps": steps})
+    ray16 = {"grid": GRID64, "only": list(range(0, 64, 4)), "steps": steps // 2, "max_batch": 8}
+    figures["in_process16"] = measure(ray16)
+    figures["ray1"] = measure({**ray16, "ray_cpus": 1})
+    figures["ray2"] = measure({**ray16, "ray_cpus": 2})
+    figures["memory"] = [measure({"repeat": n, "steps": 3})
+                         for n in (100, args.memory_scenarios)]
+
+    single = sum(m["wall_s"] for m in figures["single"]) / len(figures["single"])
+    ratios = {
+        "grid64 / (64 x mean single)": figures["grid64"]["wall_s"] / (64 * single),
+        "grid8 / its scenario 0 alone": figures["grid8"]["wall_s"]
+        / figures["grid8_single"]["wall_s"],
+        "ray throughput 2 CPUs / 1 CPU": figures["ray1"]["wall_s"] / figures["ray2"]["wall_s"],
+        "ray table equals in-process": figures["ray2"]["rows"] == figures["in_process16"]["rows"]
+        and figures["ray1"]["rows"] == figures["in_process16"]["rows"],
+        "peak RSS MB per 100 scenarios": (figures["memory"][1]["peak_rss_mb"]
+                                          - figures["memory"][0]["peak_rss_mb"])
+        / ((args.memory_scenarios - 100) / 100),
+        f"peak RSS MB of {args.memory_scenarios} scenarios": figures["memory"][1]["peak_rss_mb"],
+    }
+    figures["ratios"] = ratios
+    for m in [*figures["single"], figures["grid8"], figures["grid8_single"], figures["grid64"],
+              figures["in_process16"], figures["ray1"], figures["ray2"], *figures["memory"]]:
+        m.pop("rows")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "scaling.json").write_text(json.dumps(figures, indent=2))
+    print(json.dumps(ratios, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
