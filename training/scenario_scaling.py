@@ -6,8 +6,8 @@ Every measurement runs in a fresh process (wall time, CPU time, peak RSS of that
 process), on the first ``--steps`` control steps of the protocol (lap 1, both arms), so
 the figures compare the same work:
 
-* ``single``: a few scenarios of the 64-grid, one process each; their mean, times 64,
-  is what 64 single runs cost;
+* ``single``: ``--singles`` scenarios of the 64-grid (evenly spaced; 64: all), one
+  process each; their mean, times 64, is what 64 single runs cost;
 * ``grid8`` (2 frictions x 2 radius ranges x 2 masses) and ``grid64`` (4 x 4 x 4), each
   one batched process;
 * ``ray``: 16 scenarios as 2 Ray tasks on a local cluster of 1 and of 2 CPUs (the
@@ -77,7 +77,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="out/scaling")
     parser.add_argument("--steps", type=int, default=100)
-    parser.add_argument("--singles", type=int, default=3, help="single runs to average")
+    parser.add_argument("--singles", type=int, default=4,
+                        help="single runs of the 64-grid to average (64: every one)")
     parser.add_argument("--memory-scenarios", type=int, default=1000)
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -86,7 +87,7 @@ def main() -> int:
         return 0
     steps = args.steps
     figures: dict = {"steps": steps}
-    picks = [0, 21, 42, 63][: args.singles]
+    picks = sorted({round(i * 63 / max(args.singles - 1, 1)) for i in range(args.singles)})
     figures["single"] = [measure({"grid": GRID64, "only": [i], "steps": steps}) for i in picks]
     figures["grid8"] = measure({"grid": GRID8, "steps": steps})
     figures["grid8_single"] = measure({"grid": GRID8, "only": [0], "steps": steps})
