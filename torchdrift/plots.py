@@ -190,4 +190,8 @@ def scenario_map_figure(summaries: list[dict], keys: list[str], path) -> Path:
         ax.set_ylabel(y_key or "")
         ax.set_title(title, fontsize=9)
         fig.colorbar(im, ax=ax, shrink=0.8)
+    others = [k for k in keys if k not in (x_key, y_key)
+              and len({repr(s["parameters"].get(k)) for s in summaries}) > 1]
+    if others:
+        fig.suptitle(f"each cell: the mean over {', '.join(others)}", fontsize=9)
     return _save(fig, path)

@@ -62,9 +62,18 @@ class TrackSettings:
             object.__setattr__(self, "waypoints", points)
 
     def build(self) -> Track:
-        if self.waypoints is not None:
-            return Track.from_waypoints(self.waypoints)
-        return clothoid_track(self.r_min, self.r_max, self.transition, self.tight_arc)
+        """The track.
+
+        Raises:
+            ConfigError: Waypoints that run clockwise (the drift controller turns left).
+        """
+        if self.waypoints is None:
+            return clothoid_track(self.r_min, self.r_max, self.transition, self.tight_arc)
+        track = Track.from_waypoints(self.waypoints)
+        if track.total_turn < 0:
+            raise ConfigError("track.waypoints run clockwise; list them counter-clockwise "
+                              "(the drift controller turns left, delta_eq < 0)")
+        return track
 
 
 @dataclass(frozen=True)
