@@ -122,6 +122,8 @@ def test_grids_expand_to_the_product_and_bad_grids_name_the_problem(tmp_path):
     # a batch-level setting splits the set into batches
     split = ScenarioSet.from_grid({"ocp.horizon": [8, 10], "mu": [1.0, 0.9]})
     assert [i for i, _ in split.batches()] == [[0, 1], [2, 3]]
+    with pytest.raises(ConfigError, match="starts one batch"):
+        run_scenario_set(split, None, gp_checkpoint=tmp_path / "any.pt", progress=False)
     # frictions of the base config multiply scenarios that have none
     assert [o["mu"] for o in ScenarioSet.from_grid({"track.r_min": [20.0]},
                                                    {"mu": [1.0, 0.8]}).overrides] == [1.0, 0.8]

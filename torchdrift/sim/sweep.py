@@ -119,7 +119,7 @@ def run_scenario_set(scenario_set: ScenarioSet, out: str | Path | None = None, *
     if ray_address is not None:
         return _run_with_ray(scenario_set, out, max_batch, gp_checkpoint, compare_ipopt,
                              progress, ray_address, ray_retries, t0)
-    batches = scenario_set.batches(max_batch)
+    batches = _checked_batches(scenario_set, max_batch, gp_checkpoint)
     result = SetResult(keys=scenario_set.keys(), batches=[])
     bar = tqdm(batches, desc="scenario set", unit="batch",
                disable=not progress or len(batches) == 1)
@@ -143,6 +143,15 @@ def run_scenario_set(scenario_set: ScenarioSet, out: str | Path | None = None, *
         result.folders.append(folder)
     result.wall_time = time.perf_counter() - t0
     return result
+
+
+def _checked_batches(scenario_set, max_batch, gp_checkpoint):
+    batches = scenario_set.batches(max_batch)
+    if gp_checkpoint is not None and len(batches) > 1:
+        raise ConfigError(f"a GP checkpoint (--gp) starts one batch, but this set runs as "
+                          f"{len(batches)} batches (they differ in a shared setting, or "
+                          "max_batch splits them)")
+    return batches
 
 
 def _ray_task(batch, folder, gp_checkpoint, compare_ipopt):
@@ -172,7 +181,7 @@ def _run_with_ray(scenario_set, out, max_batch, gp_checkpoint, compare_ipopt, pr
         if max_batch is None:
             cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
             max_batch = max(1, math.ceil(len(scenario_set) / cpus))
-        batches = scenario_set.batches(max_batch)
+        batches = _checked_batches(scenario_set, max_batch, gp_checkpoint)
         task = ray.remote(num_cpus=1, max_retries=retries)(_ray_task)
         pending = {task.remote(batch, _batch_folder(out, k, len(batches)), gp_checkpoint,
                                compare_ipopt): k for k, (_, batch) in enumerate(batches)}
