@@ -210,3 +210,16 @@ def test_sweep_grid_on_the_command_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("torchdrift: error: scenario 0 (mu = 1, track.rmin = 20): "
                               "unknown config key 'track.rmin'")
+
+
+def test_a_scenario_can_start_at_its_own_drift_equilibrium():
+    from torchdrift.equilibrium import solve_drift_equilibrium
+
+    paper = small_config(protocol={"max_steps": 1})
+    equilibrium = small_config(protocol={"max_steps": 1, "start_at_equilibrium": True},
+                               track={"r_min": 25.0, "r_max": 25.0})
+    result = ClosedLoop(ScenarioBatch((paper, equilibrium), ({}, {})), progress=False).run()
+    x0 = result.records["x"][0]
+    assert float(x0[0, 0]) == pytest.approx(12.0)           # the paper's start speed
+    eq = solve_drift_equilibrium(torch.tensor([1 / 25.0]), math.radians(-20.0))
+    torch.testing.assert_close(x0[1], eq.x[0], rtol=0, atol=1e-3)

@@ -251,6 +251,8 @@ class ClosedLoop:
         xy0, phi0, k0 = self.track.at(s0)
         eq0 = solve_drift_equilibrium(k0, self.steering, self.nominal.params)
         v0 = torch.tensor([p.initial_speed for p in protocols], dtype=torch.float64)
+        at_equilibrium = torch.tensor([p.start_at_equilibrium for p in protocols])
+        v0 = torch.where(at_equilibrium & eq0.converged, eq0.x[:, 0], v0)
         beta0 = eq0.x[:, 1]
         x0 = torch.stack((v0, beta0, eq0.x[:, 2]), -1)
         pose0 = torch.cat((xy0, (phi0 - beta0)[:, None]), -1)

@@ -84,6 +84,9 @@ class ProtocolSettings:
         laps: Laps per scenario (lap 1 nominal, then GP-enhanced).
         initial_speed: Start speed in m/s (body slip and yaw rate start at the start
             curvature's equilibrium values).
+        start_at_equilibrium: Start at the whole drift equilibrium of the start curvature
+            (its speed instead of ``initial_speed``), so a scenario whose track or car
+            needs another speed does not start in a transient (``False``: the paper).
         start_s: Start position along the track in m; ``None``: the middle of the
             tightest arc, where the equilibrium speed (13.7 m/s at R = 20 m) is closest
             to the initial speed.
@@ -108,6 +111,7 @@ class ProtocolSettings:
 
     laps: int = 6
     initial_speed: float = 12.0
+    start_at_equilibrium: bool = False
     start_s: float | None = None
     steering_deg: float = -20.0
     dt: float = 0.1
@@ -260,7 +264,8 @@ class ExperimentConfig:
 # Settings that may differ between the scenarios of one batch (dotted names; a section
 # name covers all its keys). Any other setting is shared by a batch.
 SCENARIO_KEYS = ("mu", "nominal", "force_plant", "wheel_plant", "track", "protocol.laps",
-                 "protocol.initial_speed", "protocol.start_s", "protocol.steering_deg")
+                 "protocol.initial_speed", "protocol.start_at_equilibrium", "protocol.start_s",
+                 "protocol.steering_deg")
 
 
 def is_scenario_key(dotted: str) -> bool:
