@@ -147,7 +147,7 @@ def scenario_map_figure(summaries: list[dict], keys: list[str], path) -> Path:
     the controlled ratio GP / nominal arm, and the share of scenarios whose GP arm and
     whose nominal arm failed. Grey: no finished lap to show."""
     x_key, y_key = _cell_axes(summaries, keys)
-    label = lambda v: f"{v:g}" if isinstance(v, float) else str(v)  # noqa: E731
+    label = lambda v: f"{v:g}" if isinstance(v, float) else "" if v is None else str(v)  # noqa: E731
     xs = list(dict.fromkeys(label(s["parameters"].get(x_key)) for s in summaries))
     ys = list(dict.fromkeys(label(s["parameters"].get(y_key)) for s in summaries))
 

@@ -10,8 +10,9 @@ the figures compare the same work:
   process each; their mean, times 64, is what 64 single runs cost;
 * ``grid8`` (2 frictions x 2 radius ranges x 2 masses) and ``grid64`` (4 x 4 x 4), each
   one batched process;
-* ``ray``: 16 scenarios as 2 Ray tasks on a local cluster of 1 and of 2 CPUs (the
-  driver's RSS only), and whether the merged table equals the in-process one;
+* ``ray``: 16 scenarios as 2 Ray tasks on a local cluster of 1 and of 2 CPUs, timed once
+  its workers have started (the driver's RSS only), and whether the merged table equals
+  the in-process one;
 * ``memory``: a 1,000-scenario batch for a few steps.
 
 Writes ``OUT/scaling.json`` and prints the ratios of the targets.
@@ -54,6 +55,9 @@ def child(spec: dict) -> dict:
 
         ray.init(num_cpus=spec["ray_cpus"], include_dashboard=False, log_to_driver=False)
         ray_address = "local"
+        # start the workers (a Python with torch and torchdrift imported) before the clock
+        warm = ray.remote(num_cpus=1)(_import_torchdrift)
+        ray.get([warm.remote() for _ in range(spec["ray_cpus"])])
     t, c = time.perf_counter(), time.process_time()
     result = run_scenario_set(sset, None, max_batch=spec.get("max_batch"), progress=False,
                               ray_address=ray_address)
@@ -65,6 +69,10 @@ def child(spec: dict) -> dict:
             "failed_gp_arms": sum(f is not None for _, run in result.batches
                                   for f in run.failure),
             "rows": rows}
+
+
+def _import_torchdrift() -> None:
+    import torchdrift.sim.sweep  # noqa: F401
 
 
 def measure(spec: dict) -> dict:
