@@ -20,6 +20,7 @@ from torchdrift.path import Track, clothoid_track
 from torchdrift.path.frenet import project
 from torchdrift.path.track import TrackSet
 from torchdrift.sim.closed_loop import ClosedLoop
+from torchdrift.sim.report import rows_match
 from torchdrift.sim.scenario_set import ScenarioSet
 from torchdrift.sim.scenarios import ScenarioBatch
 from torchdrift.sim.sweep import run_scenario_set
@@ -162,10 +163,6 @@ def test_a_scenario_csv_gives_one_scenario_per_row(tmp_path):
         ScenarioSet.from_csv(tmp_path / "empty.csv")
 
 
-def _without_timing(rows):
-    return [{k: v for k, v in r.items() if not k.startswith("solve_time")} for r in rows]
-
-
 def test_a_failing_batch_leaves_the_others_and_ray_gives_the_same_table(tmp_path):
     ray = pytest.importorskip("ray")
     base = small_mapping(protocol={"max_steps": 110, "laps": 1})
@@ -182,7 +179,10 @@ def test_a_failing_batch_leaves_the_others_and_ray_gives_the_same_table(tmp_path
                                   ray_address="local")
     finally:
         ray.shutdown()
-    assert _without_timing(remote.rows()) == _without_timing(local.rows())
+    assert rows_match(remote.rows(), local.rows())
+    changed = [dict(r) for r in local.rows()]
+    changed[0]["rmse_lateral_m"] *= 1.001
+    assert not rows_match(remote.rows(), changed)
     assert [i for i, _ in remote.errors] == [[1]]
 
 

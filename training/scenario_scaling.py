@@ -28,6 +28,8 @@ import sys
 import time
 from pathlib import Path
 
+from torchdrift.sim.report import rows_match
+
 GRID64 = {"mu": [1.1, 1.0, 0.9, 0.8], "track.r_min": [20.0, 25.0, 30.0, 35.0],
           "force_plant.vehicle.m": [1000.0, 1140.0, 1300.0, 1450.0]}
 GRID8 = {"mu": [1.0, 0.9], "track.r_min": [20.0, 30.0], "force_plant.vehicle.m": [1140.0, 1300.0]}
@@ -62,8 +64,7 @@ def child(spec: dict) -> dict:
     result = run_scenario_set(sset, None, max_batch=spec.get("max_batch"), progress=False,
                               ray_address=ray_address)
     wall, cpu = time.perf_counter() - t, time.process_time() - c
-    rows = [{k: v for k, v in r.items() if not k.startswith("solve_time")}
-            for r in result.rows()]
+    rows = result.rows()
     return {"scenarios": len(sset), "wall_s": wall, "cpu_s": cpu,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "failed_gp_arms": sum(f is not None for _, run in result.batches
@@ -113,8 +114,9 @@ def main() -> int:
         "grid8 / its scenario 0 alone": figures["grid8"]["wall_s"]
         / figures["grid8_single"]["wall_s"],
         "ray throughput 2 CPUs / 1 CPU": figures["ray1"]["wall_s"] / figures["ray2"]["wall_s"],
-        "ray table equals in-process": figures["ray2"]["rows"] == figures["in_process16"]["rows"]
-        and figures["ray1"]["rows"] == figures["in_process16"]["rows"],
+        "ray table equals in-process (numbers to 1e-6)":
+        rows_match(figures["ray2"]["rows"], figures["in_process16"]["rows"])
+        and rows_match(figures["ray1"]["rows"], figures["in_process16"]["rows"]),
         "peak RSS MB per 100 scenarios": (figures["memory"][1]["peak_rss_mb"]
                                           - figures["memory"][0]["peak_rss_mb"])
         / ((args.memory_scenarios - 100) / 100),

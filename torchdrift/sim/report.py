@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -176,3 +177,22 @@ def write_figures(result: RunResult, track, out: Path, scenario: int = 0) -> lis
                                                  out / "arms.png"))
     return files
 
+
+
+def rows_match(a: list[dict], b: list[dict], rel: float = 1e-6,
+               ignore_prefix: str = "solve_time") -> bool:
+    """Whether two tidy tables agree: the same rows and columns, numbers to ``rel``
+    (runs in different processes round differently: allocation-dependent linear algebra,
+    amplified by the solver's stopping tests), timing columns ignored."""
+    if len(a) != len(b):
+        return False
+    for x, y in zip(a, b):
+        keys = {k for k in (*x, *y) if not k.startswith(ignore_prefix)}
+        for k in keys:
+            u, v = x.get(k), y.get(k)
+            numbers = all(isinstance(t, int | float) and not isinstance(t, bool) for t in (u, v))
+            if numbers and not math.isclose(u, v, rel_tol=rel, abs_tol=rel):
+                return False
+            if not numbers and u != v:
+                return False
+    return True
