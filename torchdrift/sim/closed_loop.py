@@ -486,7 +486,8 @@ class ClosedLoop:
                 report = self.trainer.update(a["x"][:B], a["u"][:B], a["x_next"][:B],
                                              a["valid"][:B], scenarios=learners)
                 if report.accepted:
-                    self.gp_enabled = self.gp_enabled | (learners & ~report.rejected)
+                    if number + 1 >= cfg.protocol.gp_from_lap:
+                        self.gp_enabled = self.gp_enabled | (learners & ~report.rejected)
                     self.mpc.set_residual(self._residual())
                     if self.compare_ipopt:
                         self.ipopt = self._ipopt()

@@ -101,6 +101,9 @@ class ProtocolSettings:
         max_steps: Optional cap on the control steps of the run (short runs, tests).
         learn: Refit the GP after each lap and switch it on from lap 2 (``False``: the
             run stays nominal, lap logs are still written).
+        gp_from_lap: The first lap driven with the GP (paper: 2, after one nominal lap);
+            later: the GP is refit after every lap but switched on only once it has the
+            data of ``gp_from_lap - 1`` nominal laps.
         nominal_arm: Also run every scenario as a nominal twin in the same batch, the
             controlled comparison of the GP's effect (doubles the batch).
         gp_variance_guard: Weigh the GP mean by the share of its prior variance the data
@@ -123,6 +126,7 @@ class ProtocolSettings:
     drift_beta_min_deg: float = 10.0
     max_steps: int | None = None
     learn: bool = True
+    gp_from_lap: int = 2
     nominal_arm: bool = True
     gp_variance_guard: bool = False
 
@@ -134,6 +138,9 @@ class ProtocolSettings:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"protocol.{name} must be a finite number > 0, got {value!r}")
+        if not (isinstance(self.gp_from_lap, int) and self.gp_from_lap >= 2):
+            raise ConfigError(f"protocol.gp_from_lap must be an int >= 2 (lap 1 is nominal), "
+                              f"got {self.gp_from_lap!r}")
         if self.max_steps is not None and not (isinstance(self.max_steps, int)
                                                and self.max_steps >= 1):
             raise ConfigError(f"protocol.max_steps must be an int >= 1 (or absent), "
