@@ -169,6 +169,18 @@ def test_masked_residual_masks_values_derivatives_and_selections():
     rows = MaskedResidual(gp, torch.tensor([True, False, False]), torch.tensor([0, 1, 0]))
     mean = rows(torch.cat((x, x[:1])), torch.cat((u, u[:1])))[0]
     assert (mean[0] == gp(x, u)[0][0]).all() and (mean[1:] == 0).all()
+    # blend weights scale the mean terms only, and follow the tensor (updated in place)
+    weight = torch.tensor([0.25, 1.0])
+    blended = MaskedResidual(gp, torch.tensor([True, True]), weight=weight)
+    for full, part, means in ((gp.jacobians(x, u), blended.jacobians(x, u), (0, 2)),
+                              (gp.hessians(x, u), blended.hessians(x, u), (0,)),
+                              (gp(x, u), blended(x, u), (0,))):
+        for i, (f, p) in enumerate(zip(full, part)):
+            torch.testing.assert_close(p[0], f[0] * (0.25 if i in means else 1.0))
+            torch.testing.assert_close(p[1], f[1])
+    weight[0] = 0.0
+    assert (blended(x, u)[0][0] == 0).all() and (blended.select(torch.tensor([0]))(
+        x[:1], u[:1])[1] > 0).any()
     pytest.importorskip("casadi")
     fn, theta = rows.casadi_export()
     for row, b in ((0, 0), (1, 1), (2, 0)):
@@ -209,6 +221,26 @@ def test_the_gp_waits_for_gp_from_lap(tmp_path):
     torch.testing.assert_close(res.records["x"][:, 0], res.records["x"][:, 1], rtol=0, atol=0)
     with pytest.raises(ConfigError, match="gp_from_lap"):
         small_config(protocol={"gp_from_lap": 1})
+
+
+def test_a_blended_gp_starts_at_zero_mean_and_full_variance(tmp_path):
+    from torchdrift.gp.checkpoint import save_checkpoint
+    from torchdrift.sim.synthetic import lqr_lap
+
+    lap = lqr_lap(torch.tensor([15.0]), steps=60, seed=1)
+    trainer = GPTrainer(1, TrainerSettings(capacity=20, iterations=30, restarts=0))
+    assert trainer.update(lap.x, lap.u, lap.x_next, lap.valid).accepted
+    save_checkpoint(trainer, tmp_path / "gp.pt")
+    runs = [ClosedLoop(small_config(protocol={"max_steps": 4, "gp_blend_laps": blend}),
+                       gp_checkpoint=tmp_path / "gp.pt", progress=False).run().records
+            for blend in (0.0, 1.0)]
+    at_once, blended = runs
+    assert (blended["gp_mean"][0] == 0).all() and (blended["gp_var"][0] > 0).all()
+    assert (at_once["gp_mean"][0] != 0).any()
+    ratio = blended["gp_mean"][1, 0] / at_once["gp_mean"][1, 0]   # about 1 m of ~94 m
+    assert 0 < float(ratio.mean()) < 0.05
+    with pytest.raises(ConfigError, match="gp_blend_laps"):
+        small_config(protocol={"gp_blend_laps": -1.0})
 
 
 def test_a_failed_arm_does_not_stop_its_twin(tmp_path):

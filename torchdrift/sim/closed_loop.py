@@ -49,7 +49,7 @@ from torchdrift.dynamics.belief import ZeroResidual
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.dynamics.plant import Measurement, make_plant
 from torchdrift.equilibrium import solve_drift_equilibrium
-from torchdrift.errors import RunInterrupted
+from torchdrift.errors import ConfigError, RunInterrupted
 from torchdrift.gp.checkpoint import load_checkpoint, save_checkpoint
 from torchdrift.gp.trainer import GPTrainer
 from torchdrift.logs import LapLog
@@ -101,40 +101,54 @@ class MaskedResidual:
     """A residual of ``S`` scenarios on a batch of rows, switched on per row.
 
     Row ``i`` uses scenario ``source[i]`` of ``residual`` where ``enabled[i]``, and is
-    zero elsewhere; only the enabled rows are evaluated.
+    zero elsewhere; only the enabled rows are evaluated. With ``weight``, row ``i``'s mean
+    (and its derivatives) is scaled by ``weight[i]``, its variance is not (a GP blended in).
 
     Args:
         residual: A batched residual of ``S`` scenarios (e.g. a ``GPPosterior``).
         enabled: ``[rows]`` bool.
         source: ``[rows]`` long scenario of each row (default ``arange(rows)``).
+        weight: Optional ``[rows]`` mean weights in ``[0, 1]``, read at every call (the
+            caller may update the tensor in place; :meth:`select` takes a copy).
     """
 
-    def __init__(self, residual, enabled: torch.Tensor, source: torch.Tensor | None = None):
+    def __init__(self, residual, enabled: torch.Tensor, source: torch.Tensor | None = None,
+                 weight: torch.Tensor | None = None):
         self.residual, self.enabled = residual, enabled.clone()
         self.source = torch.arange(len(enabled)) if source is None else source.clone()
+        self.weight = weight
         self._rows = self.enabled.nonzero().flatten()
         self._part = residual.select(self.source[self._rows]) if len(self._rows) else None
 
-    def _scatter(self, method: str, x, u) -> tuple[torch.Tensor, ...]:
+    def _scatter(self, method: str, x, u, means: tuple[int, ...]) -> tuple[torch.Tensor, ...]:
+        """``method``'s outputs on all rows; those at positions ``means`` are mean terms."""
         if self._part is None:
             return getattr(ZeroResidual(), method)(x, u)
         part = getattr(self._part, method)(x[self._rows], u[self._rows])
+        if self.weight is not None:
+            w = self.weight[self._rows]
+            part = tuple(t * w.to(t).reshape(-1, *([1] * (t.ndim - 1))) if i in means else t
+                         for i, t in enumerate(part))
         return tuple(t.new_zeros((x.shape[0], *t.shape[1:])).index_copy(0, self._rows, t)
                      for t in part)
 
     def __call__(self, x, u):
-        return self._scatter("__call__", x, u)
+        return self._scatter("__call__", x, u, means=(0,))
 
     def jacobians(self, x, u):
-        return self._scatter("jacobians", x, u)
+        return self._scatter("jacobians", x, u, means=(0, 2))
 
     def hessians(self, x, u):
-        return self._scatter("hessians", x, u)
+        return self._scatter("hessians", x, u, means=(0,))
 
     def select(self, index: torch.Tensor) -> MaskedResidual:
-        return MaskedResidual(self.residual, self.enabled[index], self.source[index])
+        return MaskedResidual(self.residual, self.enabled[index], self.source[index],
+                              None if self.weight is None else self.weight[index])
 
     def casadi_export(self):
+        if self.weight is not None:
+            raise ConfigError("the CasADi export has no GP blend weights "
+                              "(protocol.gp_blend_laps with --compare-ipopt)")
         return self.residual.select(self.source).masked(self.enabled).casadi_export()
 
 
@@ -219,6 +233,13 @@ class ClosedLoop:
         else:
             self.trainer = GPTrainer(B, cfg.gp, learner_model)
         self.gp_enabled = torch.full((B,), learns and self.gp_checkpoint is not None)
+        # where (distance driven, m) each row's GP was switched on, for the blend-in
+        self._gp_on_at = torch.full((self.rows,), math.inf, dtype=torch.float64)
+        self._gp_on_at[:B] = torch.where(self.gp_enabled, 0.0, math.inf)
+        self._blend = torch.ones(self.rows, dtype=torch.float64) \
+            if cfg.protocol.gp_blend_laps > 0 else None
+        if self._blend is not None and self.compare_ipopt:
+            raise ConfigError("--compare-ipopt does not model protocol.gp_blend_laps")
         self.mpc = MPC(self.nominal, self._residual(), cfg.ocp, cfg.admm)
         self.pid = LookAheadPID(cfg.path, (self.rows,))
         self.ipopt = self._ipopt() if self.compare_ipopt else None
@@ -231,7 +252,7 @@ class ClosedLoop:
         gp = self.trainer.posterior()
         if self.config.protocol.gp_variance_guard:
             gp = gp.guarded()
-        return MaskedResidual(gp, enabled, torch.arange(self.rows) % B)
+        return MaskedResidual(gp, enabled, torch.arange(self.rows) % B, self._blend)
 
     def scenario_track(self, b: int) -> Track:
         """The track of scenario ``b`` (after :meth:`run`)."""
@@ -340,6 +361,10 @@ class ClosedLoop:
         x, pose = s.meas.x, s.meas.pose
         fr = s.tracker.update(pose[:, :2])
         self._friction_step(s)
+        if self._blend is not None:            # the GP fades in over gp_blend_laps laps
+            into = (s.tracker.distance - self._gp_on_at) / (
+                cfg.protocol.gp_blend_laps * self.track.length)
+            self._blend.copy_(into.clamp(0.0, 1.0))
         e_la = look_ahead_error(fr, pose[:, 2], x[:, 1], cfg.path.look_ahead)
         k_p = curvature_ahead(self.track, fr, x[:, 0], s.stage_times)
         k_eq = reference_curvature(k_p, self.pid(e_la, dt)[:, None], cfg.path)
@@ -487,7 +512,11 @@ class ClosedLoop:
                                              a["valid"][:B], scenarios=learners)
                 if report.accepted:
                     if number + 1 >= cfg.protocol.gp_from_lap:
-                        self.gp_enabled = self.gp_enabled | (learners & ~report.rejected)
+                        now = learners & ~report.rejected & ~self.gp_enabled
+                        self.gp_enabled = self.gp_enabled | now
+                        on = torch.cat((now, torch.zeros(self.rows - B, dtype=torch.bool)))
+                        self._gp_on_at = torch.where(on, number * self.track.length,
+                                                     self._gp_on_at)
                     self.mpc.set_residual(self._residual())
                     if self.compare_ipopt:
                         self.ipopt = self._ipopt()

@@ -104,6 +104,8 @@ class ProtocolSettings:
         gp_from_lap: The first lap driven with the GP (paper: 2, after one nominal lap);
             later: the GP is refit after every lap but switched on only once it has the
             data of ``gp_from_lap - 1`` nominal laps.
+        gp_blend_laps: Fade the GP's mean in linearly over this many laps after it is
+            switched on (its variance at once); 0: at once (the paper).
         nominal_arm: Also run every scenario as a nominal twin in the same batch, the
             controlled comparison of the GP's effect (doubles the batch).
         gp_variance_guard: Weigh the GP mean by the share of its prior variance the data
@@ -127,6 +129,7 @@ class ProtocolSettings:
     max_steps: int | None = None
     learn: bool = True
     gp_from_lap: int = 2
+    gp_blend_laps: float = 0.0
     nominal_arm: bool = True
     gp_variance_guard: bool = False
 
@@ -141,6 +144,8 @@ class ProtocolSettings:
         if not (isinstance(self.gp_from_lap, int) and self.gp_from_lap >= 2):
             raise ConfigError(f"protocol.gp_from_lap must be an int >= 2 (lap 1 is nominal), "
                               f"got {self.gp_from_lap!r}")
+        if not (isinstance(self.gp_blend_laps, int | float) and self.gp_blend_laps >= 0):
+            raise ConfigError(f"protocol.gp_blend_laps must be >= 0, got {self.gp_blend_laps!r}")
         if self.max_steps is not None and not (isinstance(self.max_steps, int)
                                                and self.max_steps >= 1):
             raise ConfigError(f"protocol.max_steps must be an int >= 1 (or absent), "
