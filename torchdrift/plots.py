@@ -133,12 +133,9 @@ def arm_comparison_figure(mu: list[float], laps: list[list[dict]],
     return _save(fig, path)
 
 
-def _cell_axes(summaries: list[dict], keys: list[str]) -> tuple[str | None, str | None]:
-    """The first two parameters that take more than one value in the set."""
-    varying = [k for k in keys
-               if len({repr(s["parameters"].get(k)) for s in summaries}) > 1]
-    first, second, *_ = [*varying, None, None]
-    return first, second
+def _varying(summaries: list[dict], keys: list[str]) -> list[str]:
+    """The parameters that take more than one value in the set."""
+    return [k for k in keys if len({repr(s["parameters"].get(k)) for s in summaries}) > 1]
 
 
 def scenario_map_figure(summaries: list[dict], keys: list[str], path) -> Path:
@@ -146,7 +143,8 @@ def scenario_map_figure(summaries: list[dict], keys: list[str], path) -> Path:
     the scenarios that differ in the other ones): the GP arm's RMSE over its laps >= 2,
     the controlled ratio GP / nominal arm, and the share of scenarios whose GP arm and
     whose nominal arm failed. Grey: no finished lap to show."""
-    x_key, y_key = _cell_axes(summaries, keys)
+    varying = _varying(summaries, keys)
+    x_key, y_key, *others = [*varying, None, None][: max(len(varying), 2)]
     label = lambda v: f"{v:g}" if isinstance(v, float) else "" if v is None else str(v)  # noqa: E731
     xs = list(dict.fromkeys(label(s["parameters"].get(x_key)) for s in summaries))
     ys = list(dict.fromkeys(label(s["parameters"].get(y_key)) for s in summaries))
@@ -190,8 +188,6 @@ def scenario_map_figure(summaries: list[dict], keys: list[str], path) -> Path:
         ax.set_ylabel(y_key or "")
         ax.set_title(title, fontsize=9)
         fig.colorbar(im, ax=ax, shrink=0.8)
-    others = [k for k in keys if k not in (x_key, y_key)
-              and len({repr(s["parameters"].get(k)) for s in summaries}) > 1]
     if others:
         fig.suptitle(f"each cell: the mean over {', '.join(others)}", fontsize=9)
     return _save(fig, path)

@@ -213,7 +213,8 @@ class ClosedLoop:
     def _build(self):
         cfg, B = self.config, len(self.batch)
         # row i runs scenario i % B (rows >= B: the nominal twins)
-        row_scenarios = [self.batch.scenarios[i % B] for i in range(self.rows)]
+        self._row_scenarios = row_scenarios = [self.batch.scenarios[i % B]
+                                               for i in range(self.rows)]
         mu = torch.tensor(self.batch.mu, dtype=torch.float64).repeat(self.rows // B)
         self.plant = make_plant(cfg.plant_kind,
                                 stack_params([c.plant_params() for c in row_scenarios]), mu=mu)
@@ -232,10 +233,10 @@ class ClosedLoop:
             self.trainer.nominal = learner_model
         else:
             self.trainer = GPTrainer(B, cfg.gp, learner_model)
-        self.gp_enabled = torch.full((B,), learns and self.gp_checkpoint is not None)
-        # where (distance driven, m) each row's GP was switched on, for the blend-in
+        # where (distance driven, m) each row's GP was switched on (inf: off)
         self._gp_on_at = torch.full((self.rows,), math.inf, dtype=torch.float64)
-        self._gp_on_at[:B] = torch.where(self.gp_enabled, 0.0, math.inf)
+        if learns and self.gp_checkpoint is not None:
+            self._gp_on_at[:B] = 0.0
         self._blend = torch.ones(self.rows, dtype=torch.float64) \
             if cfg.protocol.gp_blend_laps > 0 else None
         if self._blend is not None and self.compare_ipopt:
@@ -244,11 +245,16 @@ class ClosedLoop:
         self.pid = LookAheadPID(cfg.path, (self.rows,))
         self.ipopt = self._ipopt() if self.compare_ipopt else None
 
+    @property
+    def gp_enabled(self) -> torch.Tensor:
+        """``[B]`` whether each scenario's learning arm drives with its GP."""
+        return torch.isfinite(self._gp_on_at[: len(self.batch)])
+
     def _residual(self):
-        if not self.gp_enabled.any():
+        enabled = torch.isfinite(self._gp_on_at)
+        if not enabled.any():
             return None
         B = len(self.batch)
-        enabled = torch.cat((self.gp_enabled, torch.zeros(self.rows - B, dtype=torch.bool)))
         gp = self.trainer.posterior()
         if self.config.protocol.gp_variance_guard:
             gp = gp.guarded()
@@ -264,8 +270,7 @@ class ClosedLoop:
         return IpoptSolver(self.mpc.solver.ocp)
 
     def _initial_state(self):
-        B = len(self.batch)
-        protocols = [self.batch.scenarios[i % B].protocol for i in range(self.rows)]
+        protocols = [c.protocol for c in self._row_scenarios]
         tightest = self.track.tightest_point()
         s0 = torch.tensor([tightest[i] if p.start_s is None else p.start_s
                            for i, p in enumerate(protocols)], dtype=torch.float64)
@@ -513,7 +518,6 @@ class ClosedLoop:
                 if report.accepted:
                     if number + 1 >= cfg.protocol.gp_from_lap:
                         now = learners & ~report.rejected & ~self.gp_enabled
-                        self.gp_enabled = self.gp_enabled | now
                         on = torch.cat((now, torch.zeros(self.rows - B, dtype=torch.bool)))
                         self._gp_on_at = torch.where(on, number * self.track.length,
                                                      self._gp_on_at)

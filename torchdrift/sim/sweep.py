@@ -56,6 +56,16 @@ class SetResult:
                 for r in tidy_rows(result, indices, self.keys)]
         return sorted(rows, key=lambda r: (r["scenario"], r["arm"] != "GP", r["lap"]))
 
+    def add(self, k: int, indices: list[int], outcome: RunResult | str,
+            folder: Path | None) -> None:
+        """Batch ``k``'s outcome: its result, or the reason it could not run."""
+        if isinstance(outcome, str):
+            log.error("batch %d (scenarios %s) failed: %s", k, indices, outcome)
+            self.errors.append((indices, outcome))
+        else:
+            self.batches.append((indices, outcome))
+            self.folders.append(folder)
+
     def summaries(self) -> list[dict]:
         """Per scenario that ran: its parameters, how each arm ended, the GP arm's mean
         RMSE over its laps >= 2 and the controlled comparison (``set.json``)."""
@@ -129,18 +139,14 @@ def run_scenario_set(scenario_set: ScenarioSet, out: str | Path | None = None, *
             run = _run_batch(batch, folder, gp_checkpoint, compare_ipopt, progress,
                              keep_records=len(batches) == 1)
         except RunInterrupted as stop:              # keep the finished laps of this batch
-            result.batches.append((indices, stop.result))
-            result.folders.append(folder)
+            result.add(k, indices, stop.result, folder)
             result.wall_time = time.perf_counter() - t0
             raise RunInterrupted(result) from stop
         except TorchDriftError as exc:
             if len(batches) == 1:
                 raise
-            log.error("batch %d (scenarios %s) failed: %s", k, indices, exc)
-            result.errors.append((indices, str(exc)))
-            continue
-        result.batches.append((indices, run))
-        result.folders.append(folder)
+            run = str(exc)
+        result.add(k, indices, run, folder)
     result.wall_time = time.perf_counter() - t0
     return result
 
@@ -202,11 +208,6 @@ def _run_with_ray(scenario_set, out, max_batch, gp_checkpoint, compare_ipopt, pr
             ray.shutdown()
     result = SetResult(keys=scenario_set.keys(), batches=[])
     for k, (indices, _) in enumerate(batches):
-        if isinstance(done[k], str):
-            log.error("batch %d (scenarios %s) failed: %s", k, indices, done[k])
-            result.errors.append((indices, done[k]))
-        else:
-            result.batches.append((indices, done[k]))
-            result.folders.append(_batch_folder(out, k, len(batches)))
+        result.add(k, indices, done[k], _batch_folder(out, k, len(batches)))
     result.wall_time = time.perf_counter() - t0
     return result
