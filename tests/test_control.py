@@ -451,3 +451,37 @@ def test_mpc_step_names_bad_shapes_and_promotes_dtypes():
     single = MPC().step(eq.x.float(), eq.x, eq.u)           # float32 state: promoted
     assert single.u.dtype == torch.float64
     torch.testing.assert_close(single.u, MPC().step(eq.x.float().double(), eq.x, eq.u).u)
+
+
+def test_compiled_kernels_solve_as_the_eager_ones():
+    # torch.compile of the rollouts, the Riccati recursion and the Jacobians (ILQRSettings.
+    # compile) gives the eager solution, for a GP residual and a binding steering box.
+    from torchdrift.control import kernels
+    from torchdrift.control.ilqr import ILQRSettings, lq_backward
+
+    x0, x_ref, u_ref = scenarios((22.0, 38.0))
+    ocp = DriftOCP(BeliefDynamics(residual=AnalyticGP(2)),
+                   OCPSettings(horizon=5, u_min=(-0.6, -6000.0), u_max=(-0.33, 8000.0)))
+    eager = ADMMiLQR(ocp).solve(x0, x_ref, u_ref)
+    compiled = ADMMiLQR(ocp, ADMMSettings(ilqr=ILQRSettings(compile=True))).solve(
+        x0, x_ref, u_ref)
+    assert kernels.kernel(lq_backward, True).failed is None   # it ran compiled
+    assert compiled.statuses() == eager.statuses() == [SolverStatus.CONVERGED] * 2
+    assert (eager.u[..., 0] == -0.33).any()                 # the box binds
+    torch.testing.assert_close(compiled.u, eager.u, rtol=1e-7, atol=1e-7)
+    torch.testing.assert_close(compiled.cost, eager.cost, rtol=1e-10, atol=0)
+
+
+def test_a_kernel_that_cannot_compile_runs_eagerly():
+    from torchdrift.control.kernels import CompiledKernel
+
+    def no_compiler(graph, example_inputs):
+        raise RuntimeError("no C++ compiler on this machine")
+
+    fn = lambda a, b: torch.sin(a) * b + 1  # noqa: E731
+    k = CompiledKernel(fn, backend=no_compiler)
+    a, b = torch.randn(3), torch.randn(3)
+    with pytest.warns(RuntimeWarning, match="running it eagerly"):
+        out = k(a, b)
+    assert torch.equal(out, fn(a, b)) and "no C++ compiler" in k.failed
+    assert torch.equal(k(b, a), fn(b, a))                     # stays eager, no new warning

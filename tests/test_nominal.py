@@ -136,3 +136,28 @@ def test_the_optional_rear_friction_ellipse_costs_lateral_grip_for_drive_force()
     for i in range(5):
         z = torch.cat((x[i], u[i])).tolist()
         torch.testing.assert_close(torch.tensor(fn(z).full()).flatten(), got[i])
+
+
+@pytest.mark.parametrize("ellipse", [None, 1.2], ids=["paper", "friction_ellipse"])
+def test_closed_form_derivatives_match_autograd(ellipse):
+    # The jets (forward mode through the model's own code) against reverse-mode autograd,
+    # for two cars stacked in one batch.
+    from torchdrift.params import stack_params
+
+    cars = [NominalParams(friction_ellipse_ratio=ellipse),
+            NominalParams(mu=0.8, friction_ellipse_ratio=ellipse,
+                          vehicle=VehicleParams(m=1400.0, I_z=1300.0))]
+    model = NominalModel(stack_params(cars))
+    x, u = random_drift_states(6)
+    x, u = x.reshape(2, 3, 3), u.reshape(2, 3, 2)
+    value, jac, hess = model.step_derivatives(x, u, second_order=True)
+    torch.testing.assert_close(value, model.step(x, u), rtol=0, atol=1e-12)
+    for b, car in enumerate(cars):
+        f = lambda z, car=car: NominalModel(car).step(z[:3], z[3:])  # noqa: E731
+        for p in range(3):
+            z0 = torch.cat((x[b, p], u[b, p]))
+            torch.testing.assert_close(jac[b, p], torch.autograd.functional.jacobian(f, z0),
+                                       rtol=1e-10, atol=1e-12)
+            for o in range(3):
+                ref = torch.autograd.functional.hessian(lambda z, o=o, f=f: f(z)[o], z0)
+                torch.testing.assert_close(hess[b, p, o], ref, rtol=1e-9, atol=1e-12)

@@ -83,11 +83,23 @@ def admm_sequence(ocp, seq, settings):
     return times, torch.cat(costs), us, stats
 
 
+def _warm_up(ocp, seq, settings) -> float:
+    """Wall time of an untimed pass along ``seq`` (compiles the kernels of a compiled
+    variant, so that its timed pass measures the solver, not the compiler); 0 if eager."""
+    if not settings.ilqr.compile:
+        return 0.0
+    t0 = time.perf_counter()
+    admm_sequence(ocp, seq, settings)
+    return time.perf_counter() - t0
+
+
 def _admm_entry(ocp, seq, settings, J_ipopt, t_ipopt) -> dict:
     """Timing, iterations, statuses and the gap of one ADMM-iLQR variant along ``seq``."""
+    warm_up_s = _warm_up(ocp, seq, settings)
     t_a, J_a, u_a, stats = admm_sequence(ocp, seq, settings)
     gap = ((J_a - J_ipopt) / J_ipopt.abs()).numpy()
     return {**_stats(t_a), "cpu_median_ms": float(np.median(stats["cpu_s"]) * 1e3),
+            "compile_warm_up_s": warm_up_s,
             "admm_iterations_median": float(np.median(stats["admm_iterations"])),
             "admm_iterations_max": max(stats["admm_iterations"]),
             "ilqr_iterations_median": float(np.median(stats["ilqr_iterations"])),
@@ -185,6 +197,10 @@ def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
     trainer.update(train.x, train.u, train.x_next, train.valid)
     gp = trainer.posterior()
     settings = ADMMSettings()
+    variants = {"admm_ilqr": settings,
+                "admm_ilqr_paper_split": replace(settings, split="paper"),
+                "admm_ilqr_compiled": replace(settings, ilqr=replace(settings.ilqr,
+                                                                     compile=True))}
     results: dict = {"machine": {"platform": platform.platform(), "torch": torch.__version__,
                                  "threads": torch.get_num_threads()},
                      "steps": steps, "gp_points_per_output": int(trainer.dictionary.count[0]),
@@ -200,10 +216,11 @@ def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
         t_i, J_i, u_i = ipopt_sequence(ocp, seq)
         entry = {"ipopt": {**_stats(t_i),
                            "max_bound_violation": max(_violation(ocp, u) for u in u_i)}}
-        for split in ("exact", "paper"):
-            key = "admm_ilqr" if split == "exact" else "admm_ilqr_paper_split"
-            entry[key] = _admm_entry(ocp, seq, replace(settings, split=split), J_i, t_i)
+        for key, variant in variants.items():
+            entry[key] = _admm_entry(ocp, seq, variant, J_i, t_i)
         entry["time_ratio_admm_over_ipopt"] = entry["admm_ilqr"]["time_ratio_over_ipopt"]
+        entry["time_ratio_compiled_over_ipopt"] = (
+            entry["admm_ilqr_compiled"]["time_ratio_over_ipopt"])
         if residual is None and name == "nominal":
             peer = locuslab_sequence(ocp, seq)
             if peer is not None:
@@ -217,23 +234,26 @@ def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
         if name == "nominal_binding_box":
             results["models"][name] = entry
             continue
-        batched = {}
-        for B in batch_sizes:
-            radii = torch.linspace(22.0, 42.0, B) if B > 1 else radius
-            blap = lqr_lap(radii, steps=batch_steps, seed=seed + 2)
-            bseq = [(blap.x[:, k], blap.x_ref[:, k], blap.u_ref[:, k])
-                    for k in range(batch_steps)]
-            bres = None if residual is None else gp.expand(B)
-            bocp = DriftOCP(BeliefDynamics(residual=bres), OCPSettings())
-            t_b, _, _, b_stats = admm_sequence(bocp, bseq, settings)
-            med = float(np.median(t_b))
-            batched[str(B)] = {"per_call_ms": med * 1e3, "per_scenario_ms": med * 1e3 / B,
-                               "cpu_per_call_ms": float(np.median(b_stats["cpu_s"]) * 1e3),
-                               "converged_fraction": b_stats["status"].count("CONVERGED")
-                               / len(b_stats["status"])}
-        entry["admm_ilqr_batched"] = batched
-        entry["batched256_per_scenario_over_ipopt"] = (
-            batched[str(batch_sizes[-1])]["per_scenario_ms"] / entry["ipopt"]["median_ms"])
+        for key, suffix in (("admm_ilqr", ""), ("admm_ilqr_compiled", "_compiled")):
+            batched = {}
+            for B in batch_sizes:
+                radii = torch.linspace(22.0, 42.0, B) if B > 1 else radius
+                blap = lqr_lap(radii, steps=batch_steps, seed=seed + 2)
+                bseq = [(blap.x[:, k], blap.x_ref[:, k], blap.u_ref[:, k])
+                        for k in range(batch_steps)]
+                bres = None if residual is None else gp.expand(B)
+                bocp = DriftOCP(BeliefDynamics(residual=bres), OCPSettings())
+                warm_up_s = _warm_up(bocp, bseq, variants[key])
+                t_b, _, _, b_stats = admm_sequence(bocp, bseq, variants[key])
+                med = float(np.median(t_b))
+                batched[str(B)] = {"per_call_ms": med * 1e3, "per_scenario_ms": med * 1e3 / B,
+                                   "cpu_per_call_ms": float(np.median(b_stats["cpu_s"]) * 1e3),
+                                   "converged_fraction": b_stats["status"].count("CONVERGED")
+                                   / len(b_stats["status"]),
+                                   "compile_warm_up_s": warm_up_s}
+            entry[f"{key}_batched"] = batched
+            entry[f"batched256_per_scenario_over_ipopt{suffix}"] = (
+                batched[str(batch_sizes[-1])]["per_scenario_ms"] / entry["ipopt"]["median_ms"])
         results["models"][name] = entry
     results["gp"] = gp_figures(capacity=capacity, seed=seed)
     atomic_write_text(out / "bench.json", json.dumps(results, indent=2))
@@ -282,7 +302,8 @@ def format_table(results: dict) -> str:
     lines = [f"{'model':20s} {'solver':16s} {'median ms':>10s} {'p95 ms':>9s} "
              f"{'ADMM it':>8s} {'conv':>5s} {'gap max':>10s}"]
     for name, e in results["models"].items():
-        for key, label in (("admm_ilqr", "ADMM-iLQR"), ("admm_ilqr_paper_split", "ADMM paper")):
+        for key, label in (("admm_ilqr", "ADMM-iLQR"), ("admm_ilqr_paper_split", "ADMM paper"),
+                           ("admm_ilqr_compiled", "ADMM compiled")):
             a = e[key]
             lines.append(f"{name:20s} {label:16s} {a['median_ms']:10.2f} {a['p95_ms']:9.2f} "
                          f"{a['admm_iterations_median']:8.1f} {a['converged_fraction']:5.2f} "
@@ -293,12 +314,16 @@ def format_table(results: dict) -> str:
             m = e["mpc_pytorch"]
             lines.append(f"{name:20s} {'mpc.pytorch':16s} {m['median_ms']:10.2f} "
                          f"{m['p95_ms']:9.2f} {'':8s} {'':5s} {m['gap_vs_ipopt_max_abs']:10.2e}")
-        for B, b in e.get("admm_ilqr_batched", {}).items():
-            lines.append(f"{name:20s} {'ADMM B=' + B:16s} {b['per_call_ms']:10.2f} "
-                         f"{'':9s} per scenario {b['per_scenario_ms']:.3f} ms")
-        line = f"{name:20s} ratio ADMM/IPOPT (B=1) {e['time_ratio_admm_over_ipopt']:.3f}"
+        for key, label in (("admm_ilqr_batched", "ADMM"),
+                           ("admm_ilqr_compiled_batched", "compiled")):
+            for B, b in e.get(key, {}).items():
+                lines.append(f"{name:20s} {label + ' B=' + B:16s} {b['per_call_ms']:10.2f} "
+                             f"{'':9s} per scenario {b['per_scenario_ms']:.3f} ms")
+        line = (f"{name:20s} ratio ADMM/IPOPT (B=1) {e['time_ratio_admm_over_ipopt']:.3f}, "
+                f"compiled {e['time_ratio_compiled_over_ipopt']:.3f}")
         if "batched256_per_scenario_over_ipopt" in e:
-            line += f", B=256 per scenario/IPOPT {e['batched256_per_scenario_over_ipopt']:.4f}"
+            line += (f", B=256 per scenario/IPOPT {e['batched256_per_scenario_over_ipopt']:.4f}"
+                     f" (compiled {e['batched256_per_scenario_over_ipopt_compiled']:.4f})")
         lines.append(line)
         parts = ", ".join(f"{k} {v:.2f}" for k, v in
                           e["admm_ilqr"]["breakdown_ms_per_step"].items())

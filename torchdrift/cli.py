@@ -98,6 +98,8 @@ def _scenario_set(args: argparse.Namespace, mu: list[float] | None):
         data.setdefault("protocol", {})["laps"] = args.laps
     if args.plant is not None:
         data["plant_kind"] = args.plant
+    if args.compile:
+        data.setdefault("admm", {}).setdefault("ilqr", {})["compile"] = True
     grid, table = getattr(args, "grid", None), getattr(args, "scenarios", None)
     if grid and table:
         raise TorchDriftError("--grid and --scenarios exclude each other")
@@ -327,6 +329,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--laps", type=int, help="laps per scenario (default 6)")
         p.add_argument("--plant", choices=("force", "wheel"), help="plant model (default force)")
         p.add_argument("--gp", help="start from this GP checkpoint instead of a nominal lap 1")
+        p.add_argument("--compile", action="store_true",
+                       help="run the solver's kernels compiled (torch.compile: a one-off "
+                            "compile of a few minutes, cached on disk; then a faster solver)")
         p.add_argument("--compare-ipopt", action="store_true",
                        help="also time CasADi/IPOPT on every step's OCP")
         p.add_argument("--out", default=default_out, help="output folder")

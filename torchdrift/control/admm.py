@@ -51,9 +51,6 @@ from torchdrift.control.ilqr import (
     ILQR,
     ILQRSettings,
     SubBatch,
-    augment,
-    closed_loop_rollout,
-    riccati,
 )
 from torchdrift.control.ocp import DriftOCP, stage_references
 from torchdrift.control.qp import SmoothingQP
@@ -161,7 +158,7 @@ class ADMMiLQR:
         xbar_ref, u0 = belief(x_ref), self.ocp.clamp(u_ref)
         A, Bm = self.ocp.dynamics.linearize(xbar_ref[:, :-1], u0)
         mu = xbar_ref.new_full((xbar_ref.shape[0],), self.settings.ilqr.mu_init)
-        K = riccati(augment(A, Bm), *cost.expansion(xbar_ref, u0), mu)[1]
+        K = self.ilqr.lq_backward(A, Bm, cost, xbar_ref, u0, mu)[1]
         return WarmStart(xbar_ref, u0, torch.zeros_like(u0), K)
 
     def _balance(self, rho, y, r_prim, r_dual):
@@ -231,8 +228,8 @@ class ADMMiLQR:
         cost = ocp.quadratic_cost(x_ref, u_ref, smoothing=exact, u_applied=u_applied)
         with prof("guess"):
             warm = self._cold_start(cost, x_ref, u_ref) if warm_start is None else warm_start
-            x_w, w = closed_loop_rollout(ocp.dynamics.step, xbar0, warm.x, warm.u, warm.u,
-                                         warm.K, clamp=ocp.clamp)
+            x_w, w = self.ilqr.closed_loop_rollout(ocp.dynamics.step, xbar0, warm.x, warm.u,
+                                                   warm.u, warm.K, clamp=ocp.clamp)
         # A model that breaks down along the guess: fall back to the open-loop warm start.
         w = torch.where(torch.isfinite(w), w, ocp.clamp(warm.u))
         u = w.clone()
@@ -399,7 +396,7 @@ class ADMMiLQR:
         if bool(exact_w.all()):
             return x_w, w, ocp.cost(x_w, w, x_ref, u_ref, u_applied)
         cand = torch.stack((ocp.clamp(u), ocp.clamp(w)), 1)                   # [B, 2, N, 2]
-        xs = ocp.rollout(xbar0[:, None].expand(-1, 2, -1), cand)
+        xs = self.ilqr.rollout(ocp.dynamics.step, xbar0[:, None].expand(-1, 2, -1), cand)
         Js = ocp.quadratic_cost(x_ref, u_ref, u_applied=u_applied).total(xs, cand)  # [B, 2]
         pick = (Js[:, 1] < Js[:, 0]).long()
         rows = torch.arange(len(pick), device=pick.device)

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field, replace
 import torch
 
 from torchdrift._checks import require_positive
+from torchdrift.control.kernels import kernel, matmul, solve_spd
 from torchdrift.control.result import Profile, SolverResult, SolverStatus, WarmStart
 from torchdrift.dynamics.integrators import rollout
 from torchdrift.errors import ParameterError
@@ -144,6 +145,9 @@ class ILQRSettings:
             the model is strongly curved (the GP residual).
         second_order_switch: Relative cost decrease of an accepted step below which a
             scenario switches from Gauss-Newton to second order (and stays there).
+        compile: Run the rollouts and the Riccati recursion as ``torch.compile`` kernels
+            (:mod:`torchdrift.control.kernels`: a one-off compile, then ~10 x fewer
+            dispatches; eager where compiling fails).
     """
 
     max_iterations: int = 50
@@ -156,6 +160,7 @@ class ILQRSettings:
     accept_ratio: float = 1e-4
     second_order: bool = True
     second_order_switch: float = 1e-3
+    compile: bool = False
 
     def __post_init__(self):
         if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
@@ -209,27 +214,29 @@ def riccati(F: torch.Tensor, lj, ljj, vx, vxx, mu: torch.Tensor,
     Vx, Vxx = vx.unsqueeze(-1), vxx
     Fs, Fts = F.unbind(1), F.transpose(-1, -2).unbind(1)
     ljs, ljjs = lj.unsqueeze(-1).unbind(1), ljj.unbind(1)
-    frees = None if free is None else torch.diag_embed(free).unbind(1)
+    if free is not None:                # F (Q_uu + mu I) F + (I - F) and F [Q_u Q_uz] per stage
+        frees = free.unsqueeze(-1).unbind(1)
+        pairs = (free.unsqueeze(-1) * free.unsqueeze(-2)).unbind(1)
+        holds = torch.diag_embed(1 - free).unbind(1)
     Czzs = None if Czz is None else Czz.unbind(1)
     n = nz - m
     gains, Qus, Quus, infos, costates = ([None] * N for _ in range(5))
     for i in reversed(range(N)):
-        Qj = ljs[i] + Fts[i] @ Vx                                  # [B, nj, 1]
-        Qjj = ljjs[i] + Fts[i] @ (Vxx @ Fs[i])                     # [B, nj, nj]
+        Qj = ljs[i] + matmul(Fts[i], Vx)                           # [B, nj, 1]
+        Qjj = ljjs[i] + matmul(Fts[i], matmul(Vxx, Fs[i]))         # [B, nj, nj]
         if Czzs is not None:
             Qjj = Qjj + Czzs[i]
         costates[i] = Vx[:, :n, 0]
         Qu, Quz, Quu = Qj[:, nz:], Qjj[:, nz:, :nz], Qjj[:, nz:, nz:]
         H = torch.cat((Qu, Quz), -1)                               # [B, m, 1+nz]
-        if frees is None:
-            L, infos[i] = torch.linalg.cholesky_ex(Quu + reg)
-            G = -torch.cholesky_solve(H, L)                        # [k K]
+        if free is None:
+            G, infos[i] = solve_spd(Quu + reg, H)                  # -[k K]
         else:
-            Fm = frees[i]
-            L, infos[i] = torch.linalg.cholesky_ex(Fm @ (Quu + reg) @ Fm + eye - Fm)
-            G = -torch.cholesky_solve(Fm @ H, L)
+            G, infos[i] = solve_spd((Quu + reg) * pairs[i] + holds[i], frees[i] * H)
+        G = -G
         # V = Q_z + K^T (Q_uu [k K] + [Q_u Q_uz]) + Q_uz^T [k K]  (full updates)
-        W = G[..., 1:].transpose(-1, -2) @ (Quu @ G + H) + Quz.transpose(-1, -2) @ G
+        W = (matmul(G[..., 1:].transpose(-1, -2), matmul(Quu, G) + H)
+             + matmul(Quz.transpose(-1, -2), G))
         Vx = Qj[:, :nz] + W[..., :1]
         Vxx = Qjj[:, :nz, :nz] + W[..., 1:]
         Vxx = 0.5 * (Vxx + Vxx.transpose(-1, -2))
@@ -241,6 +248,14 @@ def riccati(F: torch.Tensor, lj, ljj, vx, vxx, mu: torch.Tensor,
     dV2 = 0.5 * (k * (Quu @ k.unsqueeze(-1)).squeeze(-1)).sum((-1, -2))
     bad = (torch.stack(infos, 1) > 0).any(1)
     return k, K, dV1, dV2, bad, Qu, torch.stack(costates, 1)
+
+
+def lq_backward(A: torch.Tensor, Bm: torch.Tensor, cost: QuadraticCost, x: torch.Tensor,
+                u: torch.Tensor, mu: torch.Tensor, free: torch.Tensor | None = None,
+                Czz: torch.Tensor | None = None):
+    """:func:`riccati` of the Jacobians ``A [B, N, n, n]``, ``B [B, N, n, m]`` and the
+    expansion of ``cost`` along ``x [B, N+1, n]``, ``u [B, N, m]``."""
+    return riccati(augment(A, Bm), *cost.expansion(x, u), mu, free, Czz)
 
 
 def embed_hessian(H: torch.Tensor, m: int) -> torch.Tensor:
@@ -274,13 +289,50 @@ def closed_loop_rollout(step, x0: torch.Tensor, x: torch.Tensor, u: torch.Tensor
     du = torch.zeros_like(bases[0])
     for i, base in enumerate(bases):
         dz = torch.cat((xs[-1] - x_ref[i], du), -1).unsqueeze(-1)
-        ui = base + (Ks[i] @ dz).squeeze(-1)
+        ui = base + matmul(Ks[i], dz).squeeze(-1)
         if clamp is not None:
             ui = clamp(ui)
         du = ui - u_ref[i]
         us.append(ui)
         xs.append(step(xs[-1], ui))
     return torch.stack(xs, -2), torch.stack(us, -2)
+
+
+def linearize(dynamics, x: torch.Tensor, u: torch.Tensor,
+              second_order: torch.Tensor | None = None, costates: torch.Tensor | None = None):
+    """Jacobians along ``x [B, N+1, n]``, ``u [B, N, m]`` and the DDP term.
+
+    Returns:
+        ``A [B, N, n, n]``, ``B [B, N, n, m]`` and, for the scenarios flagged in
+        ``second_order [B]`` (where the dynamics offer ``weighted_hessian``), ``Czz``
+        (:func:`embed_hessian` of the Hessians weighted by ``costates [B, N, n]``; zero for
+        the other scenarios), else ``None``.
+    """
+    A, Bm = dynamics.linearize(x[:, :-1], u)
+    weighted = getattr(dynamics, "weighted_hessian", None)
+    if second_order is None or weighted is None:
+        return A, Bm, None
+    Czz = embed_hessian(weighted(x[:, :-1], u, costates), u.shape[-1])
+    return A, Bm, Czz * second_order.to(Czz).reshape(-1, 1, 1, 1)
+
+
+def line_search_candidates(step, cost: QuadraticCost, x: torch.Tensor, u: torch.Tensor,
+                           k: torch.Tensor, K: torch.Tensor, alphas: torch.Tensor):
+    """The iterates ``u + alpha k`` (tracked with ``K``) for every step size at once.
+
+    Args:
+        step: Dynamics ``step(x, u)``.
+        x, u: ``[B, N+1, n]``, ``[B, N, m]`` current trajectory.
+        k, K: ``[B, N, m]``, ``[B, N, m, n+m]`` from :func:`riccati`.
+        alphas: ``[S]`` step sizes.
+
+    Returns:
+        ``x' [B, S, N+1, n]``, ``u' [B, S, N, m]`` and their costs ``[B, S]``.
+    """
+    base = u[:, None] + alphas[:, None, None] * k[:, None]                 # [B, S, N, m]
+    xn, un = closed_loop_rollout(step, x[:, None, 0].expand(-1, len(alphas), -1), x, u,
+                                 base, K)
+    return xn, un, cost.total(xn, un)
 
 
 class SubBatch:
@@ -320,21 +372,24 @@ class ILQR:
     def __init__(self, dynamics, settings: ILQRSettings | None = None):
         self.dynamics = dynamics
         self.settings = settings or ILQRSettings()
+        compile = self.settings.compile
+        self.lq_backward = kernel(lq_backward, compile)
+        self.linearize = kernel(linearize, compile)
+        self.rollout = kernel(rollout, compile)
+        self.closed_loop_rollout = kernel(closed_loop_rollout, compile)
+        self._candidates = kernel(line_search_candidates, compile)
 
     def backward(self, dynamics, cost: QuadraticCost, x, u, mu, profile: Profile, free=None,
                  second_order=None, costates=None):
         """Linearize along ``(x, u)`` and run :func:`riccati`; for the scenarios flagged in
         ``second_order [B]`` with the dynamics' ``weighted_hessian`` (if it offers one) of
         the ``costates [B, N, n]`` of the previous pass."""
+        if second_order is not None and not bool(second_order.any()):
+            second_order = None
         with profile("linearize"):
-            A, Bm = dynamics.linearize(x[:, :-1], u)
-            Czz = None
-            weighted = getattr(dynamics, "weighted_hessian", None)
-            if second_order is not None and weighted is not None and bool(second_order.any()):
-                Czz = embed_hessian(weighted(x[:, :-1], u, costates), u.shape[-1])
-                Czz = Czz * second_order.to(Czz).reshape(-1, 1, 1, 1)
+            A, Bm, Czz = self.linearize(dynamics, x, u, second_order, costates)
         with profile("backward"):
-            return riccati(augment(A, Bm), *cost.expansion(x, u), mu, free, Czz)
+            return self.lq_backward(A, Bm, cost, x, u, mu, free, Czz)
 
     def _iterate(self, dynamics, cost, x, u, J, mu, delta, profile, free, second_order,
                  costates):
@@ -344,10 +399,7 @@ class ILQR:
             dynamics, cost, x, u, mu, profile, free, second_order, costates)
         alphas = torch.tensor(st.step_sizes, dtype=x.dtype, device=x.device)
         with profile("rollout"):
-            base = u[:, None] + alphas[:, None, None] * k[:, None]     # [B, S, N, m]
-            xn, un = closed_loop_rollout(dynamics.step, x[:, None, 0].expand(-1, len(alphas), -1),
-                                         x, u, base, K)
-            Jn = cost.total(xn, un)                                     # [B, S]
+            xn, un, Jn = self._candidates(dynamics.step, cost, x, u, k, K, alphas)
         expected = -(alphas * dV1[:, None] + alphas**2 * dV2[:, None])
         ratio = (J[:, None] - Jn) / expected.clamp(min=1e-300)
         ok = torch.isfinite(Jn) & (Jn < J[:, None]) & (ratio > st.accept_ratio) & ~bad[:, None]
@@ -407,7 +459,7 @@ class ILQR:
         u = u_init.clone()
         if x_init is None:
             with profile("rollout"):
-                x_init = rollout(dynamics.step, x0, u)
+                x_init = self.rollout(dynamics.step, x0, u)
         x = x_init.clone()
         J = cost.total(x, u)
         K = x0.new_zeros(B, N, m, n + m)

@@ -14,7 +14,8 @@ nominal model.
 Jacobians (:meth:`BeliefDynamics.linearize`) are taken for all points of the horizon in
 one call: the residual's own closed form where it offers ``jacobians`` (the GP
 posterior does), else one batched reverse-mode pass over its five inputs; the nominal
-model by one batched reverse-mode pass (``is_grads_batched``: the six output rows at once).
+model's in closed form by forward-mode jets through its own code
+(:meth:`~torchdrift.dynamics.nominal.NominalModel.step_derivatives`).
 """
 
 from __future__ import annotations
@@ -112,22 +113,24 @@ class BeliefDynamics:
 
         The second-order term of DDP (``w``: the costate of the next belief). The variance
         entries of ``xbar`` enter ``F`` linearly (their rows and columns are zero). The
-        nominal model's part by one double backward of the weighted sum over the whole
-        batch and horizon; the residual's in its closed form where it offers ``hessians``.
+        nominal model's part in closed form (its jets); the residual's in its closed form
+        where it offers ``hessians``, else by one double backward of the weighted sum.
         """
         x = xbar[..., MEAN]
+        H = (weights[..., :3, None, None] * self.nominal.step_derivatives(x, u, True)[2]
+             ).sum(-3)                                                    # [B, T, 5, 5]
         closed = getattr(self.residual, "hessians", None)
-        with torch.enable_grad():
-            z = torch.cat((x, u), -1).detach().requires_grad_(True)
-            h = (weights[..., :3] * self.nominal.step(z[..., :3], z[..., 3:])).sum(-1)
-            if closed is None:
-                h = h + (weights * torch.cat(self.residual(z[..., :3], z[..., 3:]), -1)).sum(-1)
-            (g,) = torch.autograd.grad(h.sum(), z, create_graph=True)
-            H = _rows(g, z).detach()                                      # [B, T, 5, 5]
         if closed is not None:
             H_mean, H_var = closed(x, u)
             H = H + (weights[..., :3, None, None] * H_mean).sum(-3) + (
                 weights[..., 3:, None, None] * H_var).sum(-3)
+        else:
+            with torch.enable_grad():
+                z = torch.cat((x, u), -1).detach().requires_grad_(True)
+                h = (weights * torch.cat(self.residual(z[..., :3], z[..., 3:]), -1)).sum()
+                if h.requires_grad:                       # else a constant residual
+                    (g,) = torch.autograd.grad(h, z, create_graph=True)
+                    H = H + _rows(g, z).detach()
         full = H.new_zeros(*H.shape[:-2], 8, 8)                           # [mean; var; u]
         full[..., :3, :3], full[..., :3, 6:] = H[..., :3, :3], H[..., :3, 3:]
         full[..., 6:, :3], full[..., 6:, 6:] = H[..., 3:, :3], H[..., 3:, 3:]
@@ -145,7 +148,7 @@ class BeliefDynamics:
             u: ``[B, T, 2]`` inputs.
         """
         x = xbar[..., MEAN]
-        J_n = _batched_jacobian(self.nominal.step, x, u)                   # [B, T, 3, 5]
+        J_n = self.nominal.step_derivatives(x, u)[1]                       # [B, T, 3, 5]
         jacobians = getattr(self.residual, "jacobians", None)
         if jacobians is not None:
             _, _, d_mean, d_var = jacobians(x, u)

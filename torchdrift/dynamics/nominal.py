@@ -28,6 +28,7 @@ from torchdrift._checks import (
     require_positive,
     require_positive_tensor,
 )
+from torchdrift.dynamics.jets import Jet, jet_math
 from torchdrift.dynamics.tires import simplified_pacejka, slip_angles
 from torchdrift.params import batch_size, params_like, select_params
 
@@ -192,6 +193,25 @@ class NominalModel:
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Discrete nominal model ``f_n`` (Euler, eq. 18): ``x + T_s dx/dt``, shape ``[*B, 3]``."""
         return x + self.dt * self.derivatives(x, u)
+
+    def step_derivatives(self, x: torch.Tensor, u: torch.Tensor, second_order: bool = False):
+        """:meth:`step` with its derivatives with respect to ``[x; u]``, in closed form.
+
+        Forward-mode jets (:mod:`torchdrift.dynamics.jets`) through the same model code: no
+        autograd graph, so it also runs inside ``torch.compile``.
+
+        Returns:
+            ``x+ [*B, 3]``, the Jacobian ``[*B, 3, 5]`` and, with ``second_order``, the
+            Hessians ``[*B, 3, 5, 5]`` of the three outputs (else ``None``).
+        """
+        params = self._params(x)
+        seeds = Jet.seeds(torch.cat((x, u), -1), second_order)
+        rates = nominal_rates(*seeds, params, self._mu(x, params), xp=jet_math)
+        select = torch.eye(3, 5, dtype=x.dtype, device=x.device)            # d x / d [x; u]
+        value = x + self.dt * torch.stack([r.v for r in rates], -1)
+        jacobian = select + self.dt * torch.stack([r.g for r in rates], -2)
+        hessians = self.dt * torch.stack([r.h for r in rates], -3) if second_order else None
+        return value, jacobian, hessians
 
     def checked_step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """:meth:`step` after validating shapes and the state's domain (``V > 0``, finite).
