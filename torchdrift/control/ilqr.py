@@ -373,7 +373,7 @@ class ILQR:
         self.dynamics = dynamics
         self.settings = settings or ILQRSettings()
         compile = self.settings.compile
-        self.lq_backward = kernel(lq_backward, compile)
+        self._lq_backward = kernel(lq_backward, compile)
         self.linearize = kernel(linearize, compile)
         self.rollout = kernel(rollout, compile)
         self.closed_loop_rollout = kernel(closed_loop_rollout, compile)
@@ -384,12 +384,25 @@ class ILQR:
         """Linearize along ``(x, u)`` and run :func:`riccati`; for the scenarios flagged in
         ``second_order [B]`` with the dynamics' ``weighted_hessian`` (if it offers one) of
         the ``costates [B, N, n]`` of the previous pass."""
-        if second_order is not None and not bool(second_order.any()):
+        if self.settings.compile:       # one graph per kernel: always the DDP flags
+            if second_order is None:
+                second_order = torch.zeros(u.shape[0], dtype=torch.bool, device=u.device)
+        elif second_order is not None and not bool(second_order.any()):
             second_order = None
         with profile("linearize"):
             A, Bm, Czz = self.linearize(dynamics, x, u, second_order, costates)
         with profile("backward"):
             return self.lq_backward(A, Bm, cost, x, u, mu, free, Czz)
+
+    def lq_backward(self, A, Bm, cost: QuadraticCost, x, u, mu, free=None, Czz=None):
+        """:func:`lq_backward`; compiled, every call has a mask and a second-order term
+        (ones, zeros), so that one graph serves every call."""
+        if self.settings.compile:
+            free = torch.ones_like(u) if free is None else free
+            if Czz is None:
+                nj = A.shape[-1] + 2 * u.shape[-1]
+                Czz = A.new_zeros(*A.shape[:-2], nj, nj)
+        return self._lq_backward(A, Bm, cost, x, u, mu, free, Czz)
 
     def _iterate(self, dynamics, cost, x, u, J, mu, delta, profile, free, second_order,
                  costates):

@@ -87,8 +87,8 @@ def stage_references(x_ref: torch.Tensor, u_ref: torch.Tensor,
     """
     out = []
     for name, ref, n, steps in (("x_ref", x_ref, 3, horizon + 1), ("u_ref", u_ref, 2, horizon)):
-        if ref.ndim == 2 and ref.shape[-1] == n:
-            ref = ref[:, None].expand(ref.shape[0], steps, n)
+        if ref.ndim == 2 and ref.shape[-1] == n:       # a copy: one memory layout for all
+            ref = ref[:, None].expand(ref.shape[0], steps, n).contiguous()
         elif ref.ndim != 3 or ref.shape[1:] != (steps, n):
             raise ShapeError(f"{name} must be [B, {n}] or [B, {steps}, {n}], "
                              f"got {list(ref.shape)}")
