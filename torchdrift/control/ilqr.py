@@ -145,9 +145,10 @@ class ILQRSettings:
             the model is strongly curved (the GP residual).
         second_order_switch: Relative cost decrease of an accepted step below which a
             scenario switches from Gauss-Newton to second order (and stays there).
-        compile: Run the rollouts and the Riccati recursion as ``torch.compile`` kernels
-            (:mod:`torchdrift.control.kernels`: a one-off compile, then ~10 x fewer
-            dispatches; eager where compiling fails).
+        compile: Run the rollouts, the linearization and the LQ backward pass as
+            ``torch.compile`` kernels (:mod:`torchdrift.control.kernels`: a one-off compile
+            of minutes, cached on disk; then ~5 x faster MPC steps; eager where compiling
+            fails).
     """
 
     max_iterations: int = 50
