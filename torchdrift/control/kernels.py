@@ -7,23 +7,21 @@ the horizon's few thousand ops into a handful of C++ loops (measured on a 20-ste
 6-candidate nominal rollout: 2.2 -> 0.25 ms; with a 50-point GP: 12 -> 1.2 ms).
 
 ``ILQRSettings.compile`` (``[admm.ilqr] compile = true``, ``--compile``) switches it on.
-The first call of each kernel compiles it (20-80 s on a laptop core; shapes that change,
-such as the batch size when scenarios leave it, recompile once with dynamic shapes); the
-compiled code is cached on disk by inductor (``TORCHINDUCTOR_CACHE_DIR``, by default
-under the system's temporary folder), so a second process loads it in a few seconds.
+The first call of each kernel compiles it (0.5-3 min per kernel on one core of a 2-core
+machine, most of it gcc; shapes that change, such as the batch size when scenarios leave
+it, recompile once with dynamic shapes); the compiled code is cached on disk by inductor
+(``TORCHINDUCTOR_CACHE_DIR``, by default under the system's temporary folder), so a second
+process loads it in seconds.
 Where compiling fails (no C++ compiler, an unsupported construct) the kernel warns once
 and runs eagerly: same results, eager speed.
 """
 
 from __future__ import annotations
 
-import logging
 import warnings
 from collections.abc import Callable
 
 import torch
-
-log = logging.getLogger(__name__)
 
 # Every recompile (a new batch size, GP dictionary size or set of GP rows) is one entry;
 # dynamo's default of 8 per kernel would fall back to eager within a long closed-loop run.
