@@ -183,9 +183,19 @@ def locuslab_sequence(ocp: DriftOCP, seq):
     return times, torch.cat(costs), us
 
 
+# The variants also run batched, and the suffix of their ratio keys.
+BATCHED_VARIANTS = (("admm_ilqr", "_admm"), ("admm_ilqr_compiled", "_compiled"))
+
+
 def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
-                  batch_steps: int = 8, capacity: int = 50, seed: int = 0) -> dict:
-    """Run the benchmark and write ``out/bench.json``; returns the figures."""
+                  batch_steps: int = 8, capacity: int = 50, seed: int = 0,
+                  compile: bool = False) -> dict:
+    """Run the benchmark and write ``out/bench.json``; returns the figures.
+
+    ``compile``: also the solver with compiled kernels (``admm_ilqr_compiled`` rows, its
+    compile time as ``compile_warm_up_s``); a cold inductor cache makes that an hour's run
+    on a 2-core machine (the GP kernels at every batch size), a warm one minutes.
+    """
     torch.set_default_dtype(torch.float64)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -198,9 +208,10 @@ def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
     gp = trainer.posterior()
     settings = ADMMSettings()
     variants = {"admm_ilqr": settings,
-                "admm_ilqr_paper_split": replace(settings, split="paper"),
-                "admm_ilqr_compiled": replace(settings, ilqr=replace(settings.ilqr,
-                                                                     compile=True))}
+                "admm_ilqr_paper_split": replace(settings, split="paper")}
+    if compile:
+        variants["admm_ilqr_compiled"] = replace(settings,
+                                                 ilqr=replace(settings.ilqr, compile=True))
     results: dict = {"machine": {"platform": platform.platform(), "torch": torch.__version__,
                                  "threads": torch.get_num_threads()},
                      "steps": steps, "gp_points_per_output": int(trainer.dictionary.count[0]),
@@ -218,9 +229,9 @@ def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
                            "max_bound_violation": max(_violation(ocp, u) for u in u_i)}}
         for key, variant in variants.items():
             entry[key] = _admm_entry(ocp, seq, variant, J_i, t_i)
-        entry["time_ratio_admm_over_ipopt"] = entry["admm_ilqr"]["time_ratio_over_ipopt"]
-        entry["time_ratio_compiled_over_ipopt"] = (
-            entry["admm_ilqr_compiled"]["time_ratio_over_ipopt"])
+        for key, suffix in BATCHED_VARIANTS:
+            if key in entry:
+                entry[f"time_ratio{suffix}_over_ipopt"] = entry[key]["time_ratio_over_ipopt"]
         if residual is None and name == "nominal":
             peer = locuslab_sequence(ocp, seq)
             if peer is not None:
@@ -234,7 +245,9 @@ def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
         if name == "nominal_binding_box":
             results["models"][name] = entry
             continue
-        for key, suffix in (("admm_ilqr", ""), ("admm_ilqr_compiled", "_compiled")):
+        for key, suffix in BATCHED_VARIANTS:
+            if key not in variants:
+                continue
             batched = {}
             for B in batch_sizes:
                 radii = torch.linspace(22.0, 42.0, B) if B > 1 else radius
@@ -252,7 +265,7 @@ def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
                                    / len(b_stats["status"]),
                                    "compile_warm_up_s": warm_up_s}
             entry[f"{key}_batched"] = batched
-            entry[f"batched256_per_scenario_over_ipopt{suffix}"] = (
+            entry[f"batched256{suffix}_per_scenario_over_ipopt"] = (
                 batched[str(batch_sizes[-1])]["per_scenario_ms"] / entry["ipopt"]["median_ms"])
         results["models"][name] = entry
     results["gp"] = gp_figures(capacity=capacity, seed=seed)
@@ -304,6 +317,8 @@ def format_table(results: dict) -> str:
     for name, e in results["models"].items():
         for key, label in (("admm_ilqr", "ADMM-iLQR"), ("admm_ilqr_paper_split", "ADMM paper"),
                            ("admm_ilqr_compiled", "ADMM compiled")):
+            if key not in e:
+                continue
             a = e[key]
             lines.append(f"{name:20s} {label:16s} {a['median_ms']:10.2f} {a['p95_ms']:9.2f} "
                          f"{a['admm_iterations_median']:8.1f} {a['converged_fraction']:5.2f} "
@@ -319,12 +334,15 @@ def format_table(results: dict) -> str:
             for B, b in e.get(key, {}).items():
                 lines.append(f"{name:20s} {label + ' B=' + B:16s} {b['per_call_ms']:10.2f} "
                              f"{'':9s} per scenario {b['per_scenario_ms']:.3f} ms")
-        line = (f"{name:20s} ratio ADMM/IPOPT (B=1) {e['time_ratio_admm_over_ipopt']:.3f}, "
-                f"compiled {e['time_ratio_compiled_over_ipopt']:.3f}")
-        if "batched256_per_scenario_over_ipopt" in e:
-            line += (f", B=256 per scenario/IPOPT {e['batched256_per_scenario_over_ipopt']:.4f}"
-                     f" (compiled {e['batched256_per_scenario_over_ipopt_compiled']:.4f})")
-        lines.append(line)
+        for _, suffix in BATCHED_VARIANTS:
+            if f"time_ratio{suffix}_over_ipopt" not in e:
+                continue
+            line = (f"{name:20s} ratio {suffix[1:]} / IPOPT (B=1) "
+                    f"{e[f'time_ratio{suffix}_over_ipopt']:.3f}")
+            if f"batched256{suffix}_per_scenario_over_ipopt" in e:
+                line += (", B=256 per scenario / IPOPT "
+                         f"{e[f'batched256{suffix}_per_scenario_over_ipopt']:.4f}")
+            lines.append(line)
         parts = ", ".join(f"{k} {v:.2f}" for k, v in
                           e["admm_ilqr"]["breakdown_ms_per_step"].items())
         lines.append(f"{name:20s} ADMM-iLQR ms per step: {parts}")
@@ -338,8 +356,8 @@ def format_table(results: dict) -> str:
     return "\n".join(lines)
 
 
-def main_bench(out, steps, batch_steps) -> dict:
-    results = run_benchmark(out, steps=steps, batch_steps=batch_steps)
+def main_bench(out, steps, batch_steps, compile: bool = False) -> dict:
+    results = run_benchmark(out, steps=steps, batch_steps=batch_steps, compile=compile)
     print(format_table(results))
     print(f"wrote {Path(out) / 'bench.json'}")
     return results

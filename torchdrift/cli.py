@@ -81,7 +81,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     """Solver benchmark: ADMM-iLQR vs IPOPT (and mpc.pytorch) -> bench.json."""
     from torchdrift.bench import main_bench
 
-    main_bench(args.out, args.steps, args.batch_steps)
+    main_bench(args.out, args.steps, args.batch_steps, args.compile)
     return 0
 
 
@@ -322,6 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--steps", type=int, default=15, help="MPC steps of the B=1 sequence")
     be.add_argument("--batch-steps", type=int, default=3, help="MPC steps of batched runs")
     be.add_argument("--out", default="out/bench", help="output folder")
+    be.add_argument("--compile", action="store_true",
+                    help="also the solver with compiled kernels (an hour on a cold inductor "
+                         "cache on 2 cores, minutes on a warm one)")
     be.set_defaults(func=cmd_bench)
 
     def experiment_options(p, default_out):
