@@ -333,8 +333,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--plant", choices=("force", "wheel"), help="plant model (default force)")
         p.add_argument("--gp", help="start from this GP checkpoint instead of a nominal lap 1")
         p.add_argument("--compile", action="store_true",
-                       help="run the solver's kernels compiled (torch.compile: a one-off "
-                            "compile of a few minutes, cached on disk; then a faster solver)")
+                       help="run the solver's kernels compiled (torch.compile: ~5 x faster "
+                            "MPC steps after a one-off compile, 10-20 min on 2 cores, cached "
+                            "on disk)")
         p.add_argument("--compare-ipopt", action="store_true",
                        help="also time CasADi/IPOPT on every step's OCP")
         p.add_argument("--out", default=default_out, help="output folder")

@@ -163,15 +163,14 @@ class BeliefDynamics:
         return A, torch.cat((top[..., 3:], d_var[..., 3:]), -2)
 
 
-def _rows(h: torch.Tensor, z: torch.Tensor, create_graph: bool = False) -> torch.Tensor:
+def _rows(h: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
     """Per-point Jacobian ``[*P, k, n]`` of ``h [*P, k]`` w.r.t. ``z [*P, n]``, in one pass."""
     k = h.shape[-1]
     if not h.requires_grad:                               # a constant function
         return z.new_zeros(*z.shape[:-1], k, z.shape[-1])
     eye = torch.eye(k, dtype=h.dtype, device=h.device)
     seeds = eye.reshape(k, *([1] * (h.ndim - 1)), k).expand(k, *h.shape)
-    (rows,) = torch.autograd.grad(h, z, seeds, is_grads_batched=True, allow_unused=True,
-                                  create_graph=create_graph)
+    (rows,) = torch.autograd.grad(h, z, seeds, is_grads_batched=True, allow_unused=True)
     if rows is None:
         return z.new_zeros(*z.shape[:-1], k, z.shape[-1])
     return rows.movedim(0, -2)
