@@ -336,6 +336,51 @@ def line_search_candidates(step, cost: QuadraticCost, x: torch.Tensor, u: torch.
     return xn, un, cost.total(xn, un)
 
 
+def line_search(step, cost: QuadraticCost, settings: ILQRSettings, x, u, J, k, K, dV1, dV2,
+                bad, mu, delta):
+    """The line search of one iteration and its bookkeeping (one kernel when compiled).
+
+    Rolls out every candidate of ``settings.step_sizes`` (:func:`line_search_candidates`),
+    takes the cheapest accepted one, tests convergence and updates the LM schedule.
+
+    Args:
+        x, u, J: ``[B, N+1, n]``, ``[B, N, m]``, ``[B]`` current iterate and its cost.
+        k, K, dV1, dV2, bad: from :func:`riccati` (``bad [B]``: ``Q_uu`` not positive
+            definite).
+        mu, delta: ``[B]`` LM regularization and its factor.
+
+    Returns:
+        ``x, u, J, mu, delta`` updated (unchanged where no step was accepted) and ``[B]``
+        flags ``converged``, ``failed`` and ``near`` (a step gained little: switch to DDP).
+    """
+    st = settings
+    alphas = torch.tensor(st.step_sizes, dtype=x.dtype, device=x.device)
+    xn, un, Jn = line_search_candidates(step, cost, x, u, k, K, alphas)
+    expected = -(alphas * dV1[:, None] + alphas**2 * dV2[:, None])
+    ratio = (J[:, None] - Jn) / expected.clamp(min=1e-300)
+    ok = torch.isfinite(Jn) & (Jn < J[:, None]) & (ratio > st.accept_ratio) & ~bad[:, None]
+    any_ok = ok.any(1)
+    # the cheapest accepted step (all candidates are rolled out anyway)
+    sel = torch.where(ok, Jn, torch.full_like(Jn, float("inf"))).argmin(1)
+    rows = torch.arange(x.shape[0], device=x.device)
+    x_new, u_new, J_new = xn[rows, sel], un[rows, sel], Jn[rows, sel]
+    scale = st.tol * J.abs().clamp(min=1e-12)
+    # Converged: the model predicts no decrease, or the accepted step gained nothing.
+    converged = ~bad & (((-expected[:, 0]).abs() <= scale) | (any_ok & (J - J_new <= scale)))
+    x = torch.where(any_ok[:, None, None], x_new, x)
+    u = torch.where(any_ok[:, None, None], u_new, u)
+    J_prev, J = J, torch.where(any_ok, J_new, J)
+    f = st.mu_factor
+    delta = torch.where(any_ok, torch.clamp(delta / f, max=1 / f), torch.clamp(delta * f, min=f))
+    mu = (mu * delta).clamp(st.mu_min, st.mu_max)
+    failed = ~any_ok & ~converged & (mu >= st.mu_max)
+    # Near a minimum (a step gained little) the Newton model of DDP converges fast; far
+    # from it Gauss-Newton keeps to the basin of the warm start (measured: DDP from the
+    # start fell into a far worse minimum on a drift OCP whose box binds).
+    near = any_ok & (J_prev - J <= st.second_order_switch * J.abs())
+    return x, u, J, mu, delta, converged, failed, near
+
+
 class SubBatch:
     """The dynamics of the scenarios still being solved (converged ones leave the batch).
 
@@ -378,7 +423,7 @@ class ILQR:
         self.linearize = kernel(linearize, compile)
         self.rollout = kernel(rollout, compile)
         self.closed_loop_rollout = kernel(closed_loop_rollout, compile)
-        self._candidates = kernel(line_search_candidates, compile)
+        self._line_search = kernel(line_search, compile)
 
     def backward(self, dynamics, cost: QuadraticCost, x, u, mu, profile: Profile, free=None,
                  second_order=None, costates=None):
@@ -408,35 +453,11 @@ class ILQR:
     def _iterate(self, dynamics, cost, x, u, J, mu, delta, profile, free, second_order,
                  costates):
         """One iteration for the scenarios in the batch; returns the new iterate and flags."""
-        st = self.settings
         k, K, dV1, dV2, bad, grad, costates = self.backward(
             dynamics, cost, x, u, mu, profile, free, second_order, costates)
-        alphas = torch.tensor(st.step_sizes, dtype=x.dtype, device=x.device)
         with profile("rollout"):
-            xn, un, Jn = self._candidates(dynamics.step, cost, x, u, k, K, alphas)
-        expected = -(alphas * dV1[:, None] + alphas**2 * dV2[:, None])
-        ratio = (J[:, None] - Jn) / expected.clamp(min=1e-300)
-        ok = torch.isfinite(Jn) & (Jn < J[:, None]) & (ratio > st.accept_ratio) & ~bad[:, None]
-        any_ok = ok.any(1)
-        # the cheapest accepted step (all candidates are rolled out anyway)
-        sel = torch.where(ok, Jn, torch.full_like(Jn, float("inf"))).argmin(1)
-        rows = torch.arange(x.shape[0], device=x.device)
-        x_new, u_new, J_new = xn[rows, sel], un[rows, sel], Jn[rows, sel]
-        scale = st.tol * J.abs().clamp(min=1e-12)
-        # Converged: the model predicts no decrease, or the accepted step gained nothing.
-        converged = ~bad & (((-expected[:, 0]).abs() <= scale) | (any_ok & (J - J_new <= scale)))
-        x = torch.where(any_ok[:, None, None], x_new, x)
-        u = torch.where(any_ok[:, None, None], u_new, u)
-        J_prev, J = J, torch.where(any_ok, J_new, J)
-        f = st.mu_factor
-        delta = torch.where(any_ok, torch.clamp(delta / f, max=1 / f), torch.clamp(delta * f,
-                                                                                  min=f))
-        mu = (mu * delta).clamp(st.mu_min, st.mu_max)
-        failed = ~any_ok & ~converged & (mu >= st.mu_max)
-        # Near a minimum (a step gained little) the Newton model of DDP converges fast; far
-        # from it Gauss-Newton keeps to the basin of the warm start (measured: DDP from the
-        # start fell into a far worse minimum on a drift OCP whose box binds).
-        near = any_ok & (J_prev - J <= st.second_order_switch * J.abs())
+            x, u, J, mu, delta, converged, failed, near = self._line_search(
+                dynamics.step, cost, self.settings, x, u, J, k, K, dV1, dV2, bad, mu, delta)
         return x, u, J, mu, delta, K, grad, converged, failed, near, costates
 
     def solve(self, x0: torch.Tensor, u_init: torch.Tensor, cost: QuadraticCost,
@@ -483,16 +504,25 @@ class ILQR:
         converged = torch.zeros_like(failed)
         iterations = torch.zeros(B, dtype=torch.long, device=x0.device)
         batch = SubBatch(dynamics, B)
+        second = st.second_order
         for _ in range(max_iterations):
             active = ~(converged | failed)
-            if not bool(active.any()):
+            index = active.nonzero().squeeze(1)
+            if len(index) == 0:
                 break
-            sub_dyn = batch.dynamics(active.nonzero().squeeze(1))
+            if len(index) == B:           # nobody has left yet: no gather, no scatter
+                x, u, J, mu, delta, K, grad, conv, fail, nears, costates = self._iterate(
+                    dynamics, cost, x, u, J, mu, delta, profile, free,
+                    near if second else None, costates)
+                converged, failed, near = converged | conv, failed | fail, near | nears
+                iterations += 1
+                continue
+            sub_dyn = batch.dynamics(index)
             idx = batch.index                       # every scenario where none can leave
             sub_cost = cost if len(idx) == B else cost.select(idx)
             xs, us, Js, mus, deltas, Ks, grads, conv, fail, nears, lams = self._iterate(
                 sub_dyn, sub_cost, x[idx], u[idx], J[idx], mu[idx], delta[idx], profile,
-                None if free is None else free[idx], near[idx] if st.second_order else None,
+                None if free is None else free[idx], near[idx] if second else None,
                 costates[idx])
             keep = active[idx]                               # scenarios frozen in place
             w3 = keep[:, None, None]
