@@ -91,7 +91,7 @@ class GPPosterior(torch.nn.Module):
         if self.num_scenarios != 1:
             raise ShapeError(f"expand needs a one-scenario posterior, this one has "
                              f"{self.num_scenarios}")
-        return self.select(torch.zeros(num_scenarios, dtype=torch.long))
+        return self.select(torch.zeros(num_scenarios, dtype=torch.long, device=self.Z.device))
 
     def _kernel(self, x: torch.Tensor, u: torch.Tensor):
         """Normalized inputs ``z [B,1,P,5]``, ``k_* [B,3,P,M]``, and the leading shape."""

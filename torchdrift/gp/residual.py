@@ -43,12 +43,13 @@ class Normalization:
         """Per scenario: mean/std of ``z [B, T, 5]`` and RMS of ``y [B, T, 3]`` over the
         ``valid [B, T]`` samples (floored; a scenario without samples gets offset 0 and the
         floors)."""
-        valid = torch.ones(z.shape[:2], dtype=torch.bool) if valid is None else valid
+        valid = torch.ones(z.shape[:2], dtype=torch.bool, device=z.device) if valid is None \
+            else valid
         w = valid.to(z.dtype).unsqueeze(-1)
         n = w.sum(1)                                                  # [B, 1]
         mean = (w * z).sum(1) / n.clamp(min=1)
         var = (w * (z - mean[:, None]) ** 2).sum(1) / (n - 1).clamp(min=1)
-        floor_z = torch.tensor([0.1, 0.01, 0.01, 0.005, 50.0], dtype=z.dtype)
+        floor_z = z.new_tensor([0.1, 0.01, 0.01, 0.005, 50.0])
         rms = ((w * y**2).sum(1) / n.clamp(min=1)).sqrt()
         return cls(offset=mean, scale=var.sqrt().clamp(min=floor_z),
                    y_scale=rms.clamp(min=1e-4))
