@@ -15,7 +15,10 @@ the figures compare the same work:
   the in-process one;
 * ``memory``: a 1,000-scenario batch for a few steps.
 
-Writes ``OUT/scaling.json`` and prints the ratios of the targets.
+``--parts`` picks some of them; ``--compile`` runs the solver's compiled kernels
+(``[admm.ilqr] compile``): every process then also loads (or, on a cold inductor cache,
+compiles) its kernels, which its wall time includes. Writes ``OUT/scaling.json`` and
+prints the ratios of the targets.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from torchdrift.sim.report import rows_match
 
 GRID64 = {"mu": [1.1, 1.0, 0.9, 0.8], "track.r_min": [20.0, 25.0, 30.0, 35.0],
           "force_plant.vehicle.m": [1000.0, 1140.0, 1300.0, 1450.0]}
+PARTS = ("single", "grid8", "grid64", "ray", "memory")
 GRID8 = {"mu": [1.0, 0.9], "track.r_min": [20.0, 30.0], "force_plant.vehicle.m": [1140.0, 1300.0]}
 
 
@@ -45,6 +49,8 @@ def child(spec: dict) -> dict:
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)
     base = {"protocol": {"max_steps": spec["steps"]}}
+    if spec.get("compile"):
+        base["admm"] = {"ilqr": {"compile": True}}
     if "repeat" in spec:                        # the first scenario of GRID64, many times
         sset = ScenarioSet.from_grid({"protocol.initial_speed": [12.0] * spec["repeat"]}, base)
     else:
@@ -89,43 +95,58 @@ def main() -> int:
     parser.add_argument("--singles", type=int, default=4,
                         help="single runs of the 64-grid to average (64: every one)")
     parser.add_argument("--memory-scenarios", type=int, default=1000)
+    parser.add_argument("--parts", default=",".join(PARTS),
+                        help=f"comma-separated, of {', '.join(PARTS)}")
+    parser.add_argument("--compile", action="store_true",
+                        help="the solver's compiled kernels in every process")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
         print(json.dumps(child(json.loads(args.child))))
         return 0
+    parts = set(args.parts.split(","))
+    if not parts <= set(PARTS):
+        parser.error(f"--parts: unknown {sorted(parts - set(PARTS))}, choose from {PARTS}")
     steps = args.steps
-    figures: dict = {"steps": steps}
-    picks = sorted({round(i * 63 / max(args.singles - 1, 1)) for i in range(args.singles)})
-    figures["single"] = [measure({"grid": GRID64, "only": [i], "steps": steps}) for i in picks]
-    figures["grid8"] = measure({"grid": GRID8, "steps": steps})
-    figures["grid8_single"] = measure({"grid": GRID8, "only": [0], "steps": steps})
-    figures["grid64"] = measure({"grid": GRID64, "steps": steps})
-    ray16 = {"grid": GRID64, "only": list(range(0, 64, 4)), "steps": steps // 2, "max_batch": 8}
-    figures["in_process16"] = measure(ray16)
-    figures["ray1"] = measure({**ray16, "ray_cpus": 1})
-    figures["ray2"] = measure({**ray16, "ray_cpus": 2})
-    figures["memory"] = [measure({"repeat": n, "steps": 3})
-                         for n in (100, args.memory_scenarios)]
-
-    single = sum(m["wall_s"] for m in figures["single"]) / len(figures["single"])
-    ratios = {
-        "grid64 / (64 x mean single)": figures["grid64"]["wall_s"] / (64 * single),
-        "grid8 / its scenario 0 alone": figures["grid8"]["wall_s"]
-        / figures["grid8_single"]["wall_s"],
-        "ray throughput 2 CPUs / 1 CPU": figures["ray1"]["wall_s"] / figures["ray2"]["wall_s"],
-        "ray table equals in-process (numbers to 1e-6)":
-        rows_match(figures["ray2"]["rows"], figures["in_process16"]["rows"])
-        and rows_match(figures["ray1"]["rows"], figures["in_process16"]["rows"]),
-        "peak RSS MB per 100 scenarios": (figures["memory"][1]["peak_rss_mb"]
-                                          - figures["memory"][0]["peak_rss_mb"])
-        / ((args.memory_scenarios - 100) / 100),
-        f"peak RSS MB of {args.memory_scenarios} scenarios": figures["memory"][1]["peak_rss_mb"],
-    }
+    figures: dict = {"steps": steps, "compile": args.compile}
+    run = lambda spec: measure({**spec, "compile": args.compile})  # noqa: E731
+    ratios: dict = {}
+    if "single" in parts:
+        picks = sorted({round(i * 63 / max(args.singles - 1, 1)) for i in range(args.singles)})
+        figures["single"] = [run({"grid": GRID64, "only": [i], "steps": steps}) for i in picks]
+    if "grid8" in parts:
+        figures["grid8"] = run({"grid": GRID8, "steps": steps})
+        figures["grid8_single"] = run({"grid": GRID8, "only": [0], "steps": steps})
+        ratios["grid8 / its scenario 0 alone"] = (figures["grid8"]["wall_s"]
+                                                  / figures["grid8_single"]["wall_s"])
+    if "grid64" in parts:
+        figures["grid64"] = run({"grid": GRID64, "steps": steps})
+    if "single" in parts and "grid64" in parts:
+        single = sum(m["wall_s"] for m in figures["single"]) / len(figures["single"])
+        ratios["grid64 / (64 x mean single)"] = figures["grid64"]["wall_s"] / (64 * single)
+    if "ray" in parts:
+        ray16 = {"grid": GRID64, "only": list(range(0, 64, 4)), "steps": steps // 2,
+                 "max_batch": 8}
+        figures["in_process16"] = run(ray16)
+        figures["ray1"] = run({**ray16, "ray_cpus": 1})
+        figures["ray2"] = run({**ray16, "ray_cpus": 2})
+        ratios["ray throughput 2 CPUs / 1 CPU"] = (figures["ray1"]["wall_s"]
+                                                   / figures["ray2"]["wall_s"])
+        ratios["ray table equals in-process (numbers to 1e-6)"] = (
+            rows_match(figures["ray2"]["rows"], figures["in_process16"]["rows"])
+            and rows_match(figures["ray1"]["rows"], figures["in_process16"]["rows"]))
+    if "memory" in parts:
+        figures["memory"] = [run({"repeat": n, "steps": 3})
+                             for n in (100, args.memory_scenarios)]
+        low, high = (m["peak_rss_mb"] for m in figures["memory"])
+        ratios["peak RSS MB per 100 scenarios"] = (high - low) / (
+            (args.memory_scenarios - 100) / 100)
+        ratios[f"peak RSS MB of {args.memory_scenarios} scenarios"] = high
     figures["ratios"] = ratios
-    for m in [*figures["single"], figures["grid8"], figures["grid8_single"], figures["grid64"],
-              figures["in_process16"], figures["ray1"], figures["ray2"], *figures["memory"]]:
-        m.pop("rows")
+    for m in figures.values():
+        for entry in (m if isinstance(m, list) else [m]):
+            if isinstance(entry, dict):
+                entry.pop("rows", None)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "scaling.json").write_text(json.dumps(figures, indent=2))
