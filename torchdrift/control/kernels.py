@@ -55,6 +55,11 @@ class CompiledKernel:
             cfg.cache_size_limit = max(cfg.cache_size_limit, RECOMPILE_LIMIT)
             cfg.accumulated_cache_size_limit = max(cfg.accumulated_cache_size_limit,
                                                    4 * RECOMPILE_LIMIT)
+            # The GP posterior is an nn.Module: with dynamo's defaults the shapes of its
+            # buffers are static, so every sub-batch size (scenarios leaving the batch)
+            # would recompile.
+            cfg.force_nn_module_property_static_shapes = False
+            cfg.force_parameter_static_shapes = False
             options = INDUCTOR_OPTIONS if self.backend == "inductor" else None
             self._compiled = torch.compile(self.fn, backend=self.backend, options=options)
         try:
