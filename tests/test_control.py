@@ -485,3 +485,27 @@ def test_a_kernel_that_cannot_compile_runs_eagerly():
         out = k(a, b)
     assert torch.equal(out, fn(a, b)) and "no C++ compiler" in k.failed
     assert torch.equal(k(b, a), fn(b, a))                     # stays eager, no new warning
+
+
+def test_a_shrinking_batch_of_nn_modules_compiles_one_dynamic_graph():
+    # Scenarios leave the batch as they converge, so a kernel sees many batch sizes, also
+    # in the buffers of the GP posterior (an nn.Module, whose buffer shapes dynamo keeps
+    # static by default): one graph per size would recompile at every sub-batch, and past
+    # the recompile limit the kernel would run eagerly.
+    from torch._C._dynamo.eval_frame import _debug_get_cache_entry_list
+
+    from torchdrift.control.kernels import CompiledKernel
+
+    class Weights(torch.nn.Module):
+        def __init__(self, B):
+            super().__init__()
+            self.register_buffer("w", torch.arange(3.0 * B).reshape(B, 3))
+
+    def weigh(module, x):
+        return module.w * x
+
+    k = CompiledKernel(weigh, backend="eager")
+    for B in (6, 5, 4, 3, 2):
+        x = torch.randn(B, 3)
+        assert torch.equal(k(Weights(B), x), weigh(Weights(B), x))
+    assert len(_debug_get_cache_entry_list(weigh.__code__)) == 2   # B = 6, then any B >= 2
