@@ -323,8 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--batch-steps", type=int, default=3, help="MPC steps of batched runs")
     be.add_argument("--out", default="out/bench", help="output folder")
     be.add_argument("--compile", action="store_true",
-                    help="also the solver with compiled kernels (an hour on a cold inductor "
-                         "cache on 2 cores, minutes on a warm one)")
+                    help="also the solver with compiled kernels (9 min measured on 2 cores "
+                         "with a mostly warm inductor cache, longer on a cold one)")
     be.set_defaults(func=cmd_bench)
 
     def experiment_options(p, default_out):
@@ -334,7 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--gp", help="start from this GP checkpoint instead of a nominal lap 1")
         p.add_argument("--compile", action="store_true",
                        help="run the solver's kernels compiled (torch.compile: ~5 x faster "
-                            "MPC steps after a one-off compile, 10-20 min on 2 cores, cached "
+                            "MPC steps after a one-off compile, ~11 min on 2 cores, cached "
                             "on disk)")
         p.add_argument("--compare-ipopt", action="store_true",
                        help="also time CasADi/IPOPT on every step's OCP")
