@@ -11,7 +11,8 @@ The first call of each kernel compiles it (0.5-3 min per kernel on one core of a
 machine, most of it gcc; shapes that change, such as the batch size when scenarios leave
 it, recompile once with dynamic shapes); the compiled code is cached on disk by inductor
 (``TORCHINDUCTOR_CACHE_DIR``, by default under the system's temporary folder), so a second
-process loads it in seconds.
+process skips the C++ compile; it still traces every kernel once per batch-size class
+(seconds each: ~10 s for a single closed-loop run, ~45 s for a 64-scenario grid).
 Where compiling fails (no C++ compiler, an unsupported construct) the kernel warns once
 and runs eagerly: same results, eager speed.
 """
