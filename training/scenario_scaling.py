@@ -35,8 +35,8 @@ from torchdrift.sim.report import rows_match
 
 GRID64 = {"mu": [1.1, 1.0, 0.9, 0.8], "track.r_min": [20.0, 25.0, 30.0, 35.0],
           "force_plant.vehicle.m": [1000.0, 1140.0, 1300.0, 1450.0]}
-PARTS = ("single", "grid8", "grid64", "ray", "memory")
 GRID8 = {"mu": [1.0, 0.9], "track.r_min": [20.0, 30.0], "force_plant.vehicle.m": [1140.0, 1300.0]}
+PARTS = ("single", "grid8", "grid64", "ray", "memory")
 
 
 def child(spec: dict) -> dict:
@@ -143,9 +143,9 @@ def main() -> int:
             (args.memory_scenarios - 100) / 100)
         ratios[f"peak RSS MB of {args.memory_scenarios} scenarios"] = high
     figures["ratios"] = ratios
-    for m in figures.values():
-        for entry in (m if isinstance(m, list) else [m]):
-            if isinstance(entry, dict):
+    for name, m in figures.items():                    # the tables were only for comparing
+        if name != "ratios" and isinstance(m, (dict, list)):
+            for entry in (m if isinstance(m, list) else [m]):
                 entry.pop("rows", None)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

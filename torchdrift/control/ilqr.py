@@ -146,9 +146,9 @@ class ILQRSettings:
         second_order_switch: Relative cost decrease of an accepted step below which a
             scenario switches from Gauss-Newton to second order (and stays there).
         compile: Run the rollouts, the line search, the linearization and the LQ backward
-            pass as ``torch.compile`` kernels (:mod:`torchdrift.control.kernels`: a one-off compile
-            of minutes, cached on disk; then ~5 x faster MPC steps; eager where compiling
-            fails).
+            pass as ``torch.compile`` kernels (:mod:`torchdrift.control.kernels`: a one-off
+            compile of minutes, cached on disk; then ~5 x faster MPC steps; eager where
+            compiling fails).
     """
 
     max_iterations: int = 50
