@@ -41,6 +41,31 @@ def test_stage_references_on_a_circle_equal_one_reference():
     torch.testing.assert_close(runs[1].records["x_ref"], runs[0].records["x_ref"])
 
 
+def test_path_error_states_in_a_batch_equal_the_single_runs():
+    # The MPC with path-error states gets each row's own preview (and sub-batch of it).
+    path = {"ocp": {"horizon": 8, "path_states": True, "path_weights": (0.05, 1.0)}}
+    batched = ClosedLoop(small_config(mu=[1.0, 0.95], protocol={"max_steps": 10}, **path),
+                         progress=False).run()
+    assert batched.failure == [None, None]
+    for b, mu in enumerate((1.0, 0.95)):
+        single = ClosedLoop(small_config(mu=[mu], protocol={"max_steps": 10}, **path),
+                            progress=False).run()
+        torch.testing.assert_close(batched.records["u"][:, b], single.records["u"][:, 0],
+                                   rtol=1e-9, atol=1e-9)
+    plain = ClosedLoop(small_config(mu=[1.0], protocol={"max_steps": 10}), progress=False).run()
+    assert (plain.records["u"] - batched.records["u"][:, :1]).abs().max() > 1e-4
+
+
+def test_braking_feed_forward_on_a_circle_changes_nothing():
+    # Nothing tighter ahead on a circle: the braking-limited curvature is the circle's own.
+    runs = [ClosedLoop(small_config(protocol={"max_steps": 6}, path={
+        "braking_deceleration": a, "curvature_preview": 0.0}), progress=False).run()
+        for a in (0.0, 1.5)]
+    torch.testing.assert_close(runs[1].records["u"], runs[0].records["u"], rtol=0, atol=1e-6)
+    with pytest.raises(ConfigError, match="braking_deceleration"):
+        small_config(path={"braking_deceleration": -1.0})
+
+
 def test_a_failing_scenario_does_not_stop_the_batch():
     cfg = small_config(mu=[1.0, 0.35], protocol={"max_steps": 40})
     res = ClosedLoop(cfg, progress=False).run()

@@ -18,6 +18,7 @@ from torchdrift.control import (
 from torchdrift.control.ipopt import IpoptSolver
 from torchdrift.control.qp import SmoothingQP
 from torchdrift.dynamics.belief import BeliefDynamics, belief
+from torchdrift.dynamics.path_errors import PathPreview
 from torchdrift.equilibrium import solve_drift_equilibrium
 from torchdrift.errors import ParameterError, ShapeError, StateError
 
@@ -509,3 +510,40 @@ def test_a_shrinking_batch_of_nn_modules_compiles_one_dynamic_graph():
         x = torch.randn(B, 3)
         assert torch.equal(k(Weights(B), x), weigh(Weights(B), x))
     assert len(_debug_get_cache_entry_list(weigh.__code__)) == 2   # B = 6, then any B >= 2
+
+
+def _circle_preview(radii, e0, chi0=0.0):
+    """Path previews of circles of ``radii`` with the cars ``e0`` m left of them."""
+    B = len(radii)
+    k = (1 / torch.tensor(radii))[:, None].expand(B, 41).contiguous()
+    return PathPreview(curvature=k, spacing=torch.ones(B), origin=torch.zeros(B),
+                       errors=torch.tensor([[e0, chi0, 0.0]] * B))
+
+
+def test_path_states_steer_the_prediction_back_to_the_path():
+    # At the drift equilibrium but 1.5 m beside a circle, the MPC with path-error weights
+    # plans a lateral error below the one it merely predicts with zero weights, and keeps
+    # the drift.
+    radii = (20.0, 30.0)
+    _, x_ref, u_ref = scenarios(radii)
+    squared = {}
+    for weights in ((0.0, 0.0), (0.2, 1.0)):
+        mpc = MPC(ocp_settings=OCPSettings(path_states=True, path_weights=weights))
+        res = mpc.step(x_ref, x_ref, u_ref, path=_circle_preview(radii, 1.5))
+        assert res.x.shape == (2, 21, 9)
+        assert (res.status == SolverStatus.CONVERGED).all()
+        # the predicted path errors are the path-error dynamics' rollout of the plan
+        torch.testing.assert_close(res.x, mpc.solver.ocp.rollout(res.x[:, 0], res.u))
+        squared[weights] = (res.x[:, :, 6] ** 2).sum(1)
+        assert (res.x[:, :, 1] < -0.3).all()                     # still drifting
+    assert (squared[(0.2, 1.0)] < 0.9 * squared[(0.0, 0.0)]).all()
+
+
+def test_path_states_need_their_preview_and_are_not_in_ipopt():
+    x0, x_ref, u_ref = scenarios((20.0,))
+    with pytest.raises(ParameterError, match="path_states"):
+        MPC(ocp_settings=OCPSettings(path_states=True)).step(x0, x_ref, u_ref)
+    with pytest.raises(ParameterError, match="path_states"):
+        MPC().step(x0, x_ref, u_ref, path=_circle_preview((20.0,), 0.0))
+    with pytest.raises(ParameterError, match="path-error"):
+        IpoptSolver(DriftOCP(settings=OCPSettings(path_states=True)))

@@ -3,11 +3,20 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import random_drift_states
 
-from torchdrift.errors import ParameterError
+from torchdrift.dynamics.belief import BeliefDynamics
+from torchdrift.dynamics.path_errors import PathErrorDynamics, PathPreview, path_error_step
+from torchdrift.dynamics.plant import make_plant
+from torchdrift.errors import ParameterError, ShapeError
 from torchdrift.path import FrenetTracker, LookAheadPID, PathTrackingParams, Track, clothoid_track
 from torchdrift.path.frenet import project
-from torchdrift.path.tracking import curvature_ahead, look_ahead_error
+from torchdrift.path.tracking import (
+    braking_curvature,
+    curvature_ahead,
+    look_ahead_error,
+    path_preview,
+)
 
 
 def test_default_track_closes_and_spans_the_paper_radii():
@@ -117,3 +126,119 @@ def test_curvature_ahead_reads_the_track_ahead():
                                            abs=1e-3)
     with pytest.raises(ParameterError):
         PathTrackingParams(curvature_preview=-1.0)
+
+
+def _preview_of(track, state, plant, distance, horizon_time=2.0):
+    meas = plant.measure(state)
+    fr = project(track, meas.pose[:, :2])
+    return path_preview(track, fr, distance, meas.pose[:, 2], meas.x[:, 1], meas.x[:, 0],
+                        horizon_time)
+
+
+def test_path_error_step_follows_the_plant_along_a_clothoid_track():
+    # The plant drives 1 s of a drift through a clothoid (curvature changing); the path
+    # errors predicted step by step from its measured [V, beta, r] match the projections of
+    # its true pose (to the Euler-midpoint error of 0.1 s steps).
+    track = clothoid_track(20.0, 45.0, transition=40.0, tight_arc=4.0)
+    plant = make_plant("force", mu=torch.tensor([1.0]))
+    s0 = torch.tensor([38.0])
+    xy, phi, _ = track.at(s0)
+    x0 = torch.tensor([[13.0, -0.45, 0.62]])
+    state = plant.initial_state(x0, torch.cat((xy + torch.tensor([[0.0, 0.6]]),
+                                              (phi + 0.45 + 0.05)[:, None]), -1),
+                                u0=torch.tensor([[-0.33, 3000.0]]))
+    preview = _preview_of(track, state, plant, s0)
+    s_start = project(track, plant.measure(state).pose[:, :2]).s[0]
+    errors = preview.errors[0].unbind()
+    dt = 0.1
+    for _ in range(10):
+        x = plant.measure(state).x
+        state = plant.step(state, torch.tensor([[-0.33, 3000.0]]), dt)
+        x_next = plant.measure(state).x
+        errors = path_error_step(x[0].unbind(), x_next[0].unbind(), errors,
+                                 lambda s: preview.select([0]).curvature_at(s[None])[0], dt)
+    truth = _preview_of(track, state, plant, s0).errors[0]
+    true_s = project(track, plant.measure(state).pose[:, :2]).s[0]
+    assert abs(float(errors[0] - truth[0])) < 0.05                 # lateral error, m
+    assert abs(float(errors[1] - truth[1])) < 0.01                 # course error, rad
+    assert abs(float(errors[2] - s0[0]) - float(true_s - s_start)) < 0.05  # distance, m
+    assert float(true_s - s_start) > 10.0                          # it did drive the bend
+
+
+def test_path_error_jacobians_match_autograd():
+    g = torch.Generator().manual_seed(3)
+    B, T, G = 3, 4, 12
+    preview = PathPreview(curvature=0.02 + 0.03 * torch.rand(B, G, generator=g),
+                          spacing=torch.tensor([2.0, 3.0, 4.0]),
+                          origin=torch.tensor([100.0, 5.0, 0.0]), errors=torch.zeros(B, 3))
+    dyn = PathErrorDynamics(BeliefDynamics(), preview)
+    x, u = random_drift_states(B * T, g)
+    xbar = torch.cat((x, 0.01 * torch.rand(B * T, 3, generator=g),
+                      torch.randn(B * T, 1, generator=g),
+                      0.1 * torch.randn(B * T, 1, generator=g),
+                      3.3 + 20 * torch.rand(B * T, 1, generator=g)), -1).reshape(B, T, 9)
+    xbar[..., 8] += preview.origin[:, None]
+    u = u.reshape(B, T, 2)
+    A, Bm = dyn.linearize(xbar, u)
+    z = torch.cat((xbar, u), -1)
+    J = torch.autograd.functional.jacobian(
+        lambda z: dyn.step(z[..., :9], z[..., 9:]).sum((0, 1)), z).permute(1, 2, 0, 3)
+    torch.testing.assert_close(A, J[..., :9], rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(Bm, J[..., 9:], rtol=1e-10, atol=1e-12)
+    # the mean and variance rows are the belief dynamics' own
+    A6, B6 = BeliefDynamics().linearize(xbar[..., :6], u)
+    torch.testing.assert_close(A[..., :6, :6], A6)
+    torch.testing.assert_close(Bm[..., :6, :], B6)
+
+
+def test_path_preview_curvature_interpolates_and_holds_past_the_table():
+    preview = PathPreview(curvature=torch.tensor([[0.0, 0.1, 0.3]]), spacing=torch.tensor([2.0]),
+                          origin=torch.tensor([10.0]), errors=torch.zeros(1, 3))
+    k = preview.curvature_at(torch.tensor([[10.0, 11.0, 13.0, 14.0, 30.0, 5.0]]))
+    torch.testing.assert_close(k, torch.tensor([[0.0, 0.05, 0.2, 0.3, 0.3, 0.0]]))
+    with pytest.raises(ShapeError):
+        PathPreview(curvature=torch.zeros(2, 1), spacing=torch.ones(2), origin=torch.zeros(2),
+                    errors=torch.zeros(2, 3))
+
+
+def test_path_error_weighted_hessian_matches_autograd():
+    g = torch.Generator().manual_seed(4)
+    B, T, G = 2, 3, 12
+    preview = PathPreview(curvature=0.02 + 0.03 * torch.rand(B, G, generator=g),
+                          spacing=torch.tensor([2.0, 3.0]), origin=torch.tensor([0.0, 7.0]),
+                          errors=torch.zeros(B, 3))
+    dyn = PathErrorDynamics(BeliefDynamics(), preview)
+    x, u = random_drift_states(B * T, g)
+    xbar = torch.cat((x, torch.zeros(B * T, 3), torch.randn(B * T, 1, generator=g),
+                      0.1 * torch.randn(B * T, 1, generator=g),
+                      9 + 20 * torch.rand(B * T, 1, generator=g)), -1).reshape(B, T, 9)
+    u = u.reshape(B, T, 2)
+    w = torch.randn(B, T, 9, generator=g)
+    H = dyn.weighted_hessian(xbar, u, w)
+    z = torch.cat((xbar, u), -1)
+    for b in range(B):
+        one = dyn.select(torch.tensor([b]))
+        for i in range(T):
+            def weighted(z, one=one, w=w[b, i]):
+                return (w * one.step(z[None, None, :9], z[None, None, 9:])[0, 0]).sum()
+            ref = torch.autograd.functional.hessian(weighted, z[b, i])
+            torch.testing.assert_close(H[b, i], ref, rtol=1e-8, atol=1e-9)
+
+
+def test_braking_curvature_slows_the_reference_in_time_for_a_tight_arc():
+    track = clothoid_track(20.0, 45.0, transition=40.0, tight_arc=4.0)
+    a_y, V = torch.tensor([9.0]), torch.tensor([18.0])
+    s_tight = track.tightest_point()
+    for before in (5.0, 30.0, 60.0):       # metres before the tight arc's middle
+        fr = project(track, track.at(torch.tensor([s_tight - before]))[0])
+        k = float(braking_curvature(track, fr, V, a_y, 2.0, points=400)[0])
+        # brute force: the slowest "brake from here to the drift speed there" over 0.5 m
+        d = torch.arange(0.0, float(V[0]) ** 2 / 4.0, 0.05)
+        k_d = track.at(fr.s + d)[2]
+        v_cap2 = (a_y / k_d + 2 * 2.0 * d).min()
+        assert k == pytest.approx(float(a_y / v_cap2), rel=2e-3)
+        assert float(fr.k_p) - 1e-9 <= k <= 1 / 20.0
+    # no need to brake at all: the foot point's own curvature
+    fr = project(track, track.at(torch.tensor([s_tight - 30.0]))[0])
+    k = braking_curvature(track, fr, V, a_y, 1e6)
+    torch.testing.assert_close(k, fr.k_p, atol=1e-9, rtol=0)

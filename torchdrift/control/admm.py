@@ -55,7 +55,6 @@ from torchdrift.control.ilqr import (
 from torchdrift.control.ocp import DriftOCP, stage_references
 from torchdrift.control.qp import SmoothingQP
 from torchdrift.control.result import Profile, SolverResult, SolverStatus, WarmStart
-from torchdrift.dynamics.belief import belief
 from torchdrift.errors import ParameterError, StateError
 
 SPLITS = ("exact", "paper")
@@ -155,7 +154,7 @@ class ADMMiLQR:
         The drift equilibrium is a saddle: an open-loop rollout of ``u_ref`` from a new
         ``x0`` can leave the drift; the gains keep the initial guess near the references.
         """
-        xbar_ref, u0 = belief(x_ref), self.ocp.clamp(u_ref)
+        xbar_ref, u0 = self.ocp.target_belief(x_ref), self.ocp.clamp(u_ref)
         A, Bm = self.ocp.dynamics.linearize(xbar_ref[:, :-1], u0)
         mu = xbar_ref.new_full((xbar_ref.shape[0],), self.settings.ilqr.mu_init)
         K = self.ilqr.lq_backward(A, Bm, cost, xbar_ref, u0, mu)[1]
@@ -224,7 +223,7 @@ class ADMMiLQR:
         exact = st.split == "exact"
         x_ref, u_ref = stage_references(x_ref, u_ref, N)
         s = ocp.weights(x0)["scale"]
-        xbar0 = belief(x0, sigma0)
+        xbar0 = ocp.initial_belief(x0, sigma0)
         cost = ocp.quadratic_cost(x_ref, u_ref, smoothing=exact, u_applied=u_applied)
         with prof("guess"):
             warm = self._cold_start(cost, x_ref, u_ref) if warm_start is None else warm_start

@@ -15,7 +15,8 @@ from torchdrift.control.ocp import DriftOCP, OCPSettings
 from torchdrift.control.result import SolverResult, WarmStart
 from torchdrift.dynamics.belief import BeliefDynamics, Residual
 from torchdrift.dynamics.nominal import NominalModel
-from torchdrift.errors import ShapeError
+from torchdrift.dynamics.path_errors import PathPreview
+from torchdrift.errors import ParameterError, ShapeError
 
 
 class MPC:
@@ -60,18 +61,21 @@ class MPC:
         self._applied = None
 
     def step(self, x: torch.Tensor, x_ref: torch.Tensor, u_ref: torch.Tensor,
-             active: torch.Tensor | None = None) -> SolverResult:
+             active: torch.Tensor | None = None,
+             path: PathPreview | None = None) -> SolverResult:
         """Solve from the measured ``x [B, 3]`` toward ``(x_ref [B, 3], u_ref [B, 2])``.
 
         ``active [B]`` (optional): only these scenarios are solved (e.g. the ones still
         driving); the others come back ``SKIPPED`` at no cost. The references may also be
         per stage (``[B, N+1, 3]``, ``[B, N, 2]``). Inputs of different float dtypes are
-        promoted to a common one.
+        promoted to a common one. ``path``: the path ahead and the path errors now, needed
+        exactly when ``OCPSettings.path_states`` is on.
 
         Raises:
             ShapeError: ``x`` is not ``[B, 3]``, the references have another ``B``, or the
                 batch size changed without :meth:`reset`.
             StateError: Non-finite or zero-speed state (from the solver).
+            ParameterError: ``path`` given without ``path_states`` or missing with it.
         """
         x, x_ref, u_ref = _common_dtype(x, x_ref, u_ref)
         if x.ndim != 2 or x.shape[-1] != 3:
@@ -83,6 +87,13 @@ class MPC:
         if self._warm is not None and self._warm.u.shape[0] != x.shape[0]:
             raise ShapeError(f"batch size changed from {self._warm.u.shape[0]} to "
                              f"{x.shape[0]}: call reset() first")
+        if self.ocp_settings.path_states != (path is not None):
+            raise ParameterError("MPC.step needs path=PathPreview(...) exactly when "
+                                 "OCPSettings.path_states is on")
+        if path is not None:
+            if path.errors.shape[0] != x.shape[0]:
+                raise ShapeError(f"path has {path.errors.shape[0]} scenarios, x {x.shape[0]}")
+            self.solver.ocp.dynamics.set_preview(path)
         result = self.solver.solve(x, x_ref, u_ref, warm_start=self._warm,
                                    u_applied=self.applied_input, active=active)
         self._warm = result.warm_start.shifted()

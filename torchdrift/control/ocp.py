@@ -8,6 +8,10 @@ Notation (one block for the whole control package; batch-first, SI units):
     L   = ||mu - x_ref||^2_Q + tr(Q Sigma) + ||u - u_ref||^2_R
     L_f = ||mu - x_ref||^2_Qf + tr(Qf Sigma)
 
+With ``OCPSettings.path_states`` the belief also carries the path errors ``[e, chi, s]``
+(:mod:`torchdrift.dynamics.path_errors`; not in the paper) and ``L`` gains
+``Q_e e^2 + Q_chi chi^2`` (``path_weights``, stage and terminal).
+
 ``x_ref``/``u_ref`` are either one equilibrium for the whole horizon (``[B, 3]``,
 ``[B, 2]``, the paper) or per stage (``[B, N+1, 3]``, ``[B, N, 2]``: the equilibria of the
 curvature ahead, see :func:`stage_references`).
@@ -26,6 +30,7 @@ from torchdrift._checks import require_nonnegative
 from torchdrift.control.ilqr import QuadraticCost
 from torchdrift.dynamics.belief import MEAN, VAR, BeliefDynamics, belief
 from torchdrift.dynamics.integrators import rollout
+from torchdrift.dynamics.path_errors import PathErrorDynamics
 from torchdrift.errors import ParameterError, ShapeError
 
 
@@ -44,6 +49,12 @@ class OCPSettings:
             steering servo cannot make).
         variance_weight: Scale of the belief cost ``tr(Q Sigma)`` (1: the paper's); larger
             values keep the plan where the GP has data (its variance is small).
+        path_states: Predict and weigh the lateral and course-angle errors along the
+            horizon (:mod:`torchdrift.dynamics.path_errors`, after Goh et al. 2020; not in
+            the paper, whose MPC sees the path only through its references). Each solve
+            then needs the path ahead (``MPC.step(..., path=PathPreview)``).
+        path_weights: ``(Q_e, Q_chi)``: weights of the lateral error (1/m^2) and the course
+            error (1/rad^2) at every stage and the terminal one (``path_states`` only).
         u_min, u_max: Input box. Steering +-0.6 rad (34 deg, a drift car's lock);
             drive force -6 kN (braking) to +8 kN (traction limit of the rear axle
             with load transfer, about 105 kW at 13 m/s).
@@ -58,15 +69,18 @@ class OCPSettings:
     u_max: tuple[float, float] = (0.6, 8000.0)
     smooth_from_applied: bool = False
     variance_weight: float = 1.0
+    path_states: bool = False
+    path_weights: tuple[float, float] = (0.02, 1.0)
 
     def __post_init__(self):
         require_nonnegative("OCPSettings.variance_weight", self.variance_weight)
         if not isinstance(self.horizon, int) or self.horizon < 2:
             raise ParameterError(f"OCPSettings.horizon must be an int >= 2, got {self.horizon!r}")
-        for name, n in (("Q", 3), ("Qf", 3), ("R", 2), ("P", 2), ("u_min", 2), ("u_max", 2)):
+        for name, n in (("Q", 3), ("Qf", 3), ("R", 2), ("P", 2), ("u_min", 2), ("u_max", 2),
+                        ("path_weights", 2)):
             if len(getattr(self, name)) != n:
                 raise ParameterError(f"OCPSettings.{name} must have {n} entries")
-        for name in ("Q", "Qf", "R", "P"):
+        for name in ("Q", "Qf", "R", "P", "path_weights"):
             for v in getattr(self, name):
                 if not v >= 0:
                     raise ParameterError(f"OCPSettings.{name} entries must be >= 0, got {v}")
@@ -100,14 +114,20 @@ class DriftOCP:
     """The OCP of one batch: settings, belief dynamics and the cost (written here once).
 
     Args:
-        dynamics: Belief dynamics (nominal model plus residual).
+        dynamics: Belief dynamics (nominal model plus residual); with
+            ``settings.path_states`` wrapped in a :class:`PathErrorDynamics` (if not already).
         settings: Weights, horizon and bounds.
     """
 
-    def __init__(self, dynamics: BeliefDynamics | None = None,
+    def __init__(self, dynamics: BeliefDynamics | PathErrorDynamics | None = None,
                  settings: OCPSettings | None = None):
-        self.dynamics = dynamics or BeliefDynamics()
         self.settings = settings or OCPSettings()
+        dynamics = dynamics or BeliefDynamics()
+        if self.settings.path_states and not isinstance(dynamics, PathErrorDynamics):
+            dynamics = PathErrorDynamics(dynamics)
+        elif not self.settings.path_states and isinstance(dynamics, PathErrorDynamics):
+            raise ParameterError("PathErrorDynamics needs OCPSettings.path_states = True")
+        self.dynamics = dynamics
         self.horizon = self.settings.horizon
         self.dt = self.dynamics.dt
         self._weights: dict = {}
@@ -120,6 +140,7 @@ class DriftOCP:
             t = lambda v: torch.tensor(v, dtype=like.dtype, device=like.device)  # noqa: E731
             u_min, u_max = t(s.u_min), t(s.u_max)
             self._weights[key] = {"Q": t(s.Q), "Qf": t(s.Qf), "R": t(s.R), "P": t(s.P),
+                                  "path": t((*s.path_weights, 0.0)),   # [e, chi, s]
                                   "u_min": u_min, "u_max": u_max,
                                   "scale": 0.5 * (u_max - u_min),
                                   "variance": t(s.variance_weight)}
@@ -128,6 +149,21 @@ class DriftOCP:
     def with_dynamics(self, dynamics: BeliefDynamics) -> DriftOCP:
         """The same OCP on other dynamics (e.g. a sub-batch of scenarios)."""
         return DriftOCP(dynamics, self.settings)
+
+    def initial_belief(self, x0: torch.Tensor, sigma0: torch.Tensor | None = None):
+        """The OCP's initial state ``[B, 6]`` (``[B, 9]`` with path states, their values from
+        the dynamics' preview) of the measured ``x0 [B, 3]`` and a variance."""
+        xbar0 = belief(x0, sigma0)
+        if self.settings.path_states:
+            xbar0 = torch.cat((xbar0, self.dynamics.initial(x0)), -1)
+        return xbar0
+
+    def target_belief(self, x_ref: torch.Tensor) -> torch.Tensor:
+        """The OCP state target ``[..., 6]`` (or ``[..., 9]``: path errors 0) of ``x_ref``."""
+        target = belief(x_ref)
+        if self.settings.path_states:
+            target = torch.cat((target, torch.zeros_like(x_ref)), -1)
+        return target
 
     def rollout(self, xbar0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Belief trajectory ``[*B, N+1, 6]`` from ``xbar0 [*B, 6]`` under ``u [*B, N, 2]``."""
@@ -152,10 +188,14 @@ class DriftOCP:
         x_ref, u_ref = stage_references(x_ref, u_ref, self.horizon)
         w = self.weights(x_ref)
         zeros3 = torch.zeros_like(w["Q"])
+        # [mean; var] (+ the path errors [e, chi, s]: quadratic weights, no linear term)
+        path, no_path = ((w["path"],), (zeros3,)) if self.settings.path_states else ((), ())
         return QuadraticCost(
-            Q=torch.cat((w["Q"], zeros3)), q=torch.cat((zeros3, w["variance"] * w["Q"])),
-            Qf=torch.cat((w["Qf"], zeros3)), qf=torch.cat((zeros3, w["variance"] * w["Qf"])),
-            x_target=belief(x_ref), R=w["R"], u_target=u_ref,
+            Q=torch.cat((w["Q"], zeros3, *path)),
+            q=torch.cat((zeros3, w["variance"] * w["Q"], *no_path)),
+            Qf=torch.cat((w["Qf"], zeros3, *path)),
+            qf=torch.cat((zeros3, w["variance"] * w["Qf"], *no_path)),
+            x_target=self.target_belief(x_ref), R=w["R"], u_target=u_ref,
             P=w["P"] if smoothing else None, u_prev=u_applied)
 
     def cost(self, x: torch.Tensor, u: torch.Tensor, x_ref: torch.Tensor,
@@ -174,6 +214,9 @@ class DriftOCP:
         import casadi as ca
 
         s, N = self.settings, self.horizon
+        if s.path_states:
+            raise ParameterError("the CasADi/IPOPT OCP has no path-error states "
+                                 "(OCPSettings.path_states)")
         Q, Qf, R, P = (ca.DM(list(v)) for v in (s.Q, s.Qf, s.R, s.P))
         J = 0
         for i in range(N):

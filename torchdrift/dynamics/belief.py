@@ -147,12 +147,19 @@ class BeliefDynamics:
             xbar: ``[B, T, 6]`` beliefs along a trajectory.
             u: ``[B, T, 2]`` inputs.
         """
+        return self.linearize_with_mean(xbar, u)[1:]
+
+    def linearize_with_mean(self, xbar: torch.Tensor, u: torch.Tensor):
+        """:meth:`linearize` with the next mean ``mu+ [B, T, 3]`` it evaluates on the way:
+        ``(mu+, A, B)`` (a path-error layer on top needs both, see
+        :mod:`torchdrift.dynamics.path_errors`)."""
         x = xbar[..., MEAN]
-        J_n = self.nominal.step_derivatives(x, u)[1]                       # [B, T, 3, 5]
+        x_n, J_n = self.nominal.step_derivatives(x, u)[:2]                  # [B, T, 3, 5]
         jacobians = getattr(self.residual, "jacobians", None)
         if jacobians is not None:
-            _, _, d_mean, d_var = jacobians(x, u)
+            mean, _, d_mean, d_var = jacobians(x, u)
         else:
+            mean = self.residual(x, u)[0]
             J_g = _batched_jacobian(lambda a, b: torch.cat(self.residual(a, b), -1), x, u)
             d_mean, d_var = J_g[..., :3, :], J_g[..., 3:, :]
         top = J_n + d_mean
@@ -160,7 +167,7 @@ class BeliefDynamics:
         A[..., :3, :3] = top[..., :3]
         A[..., 3:, :3] = d_var[..., :3]
         A[..., 3:, 3:] = torch.eye(3, dtype=xbar.dtype, device=xbar.device)
-        return A, torch.cat((top[..., 3:], d_var[..., 3:]), -2)
+        return x_n + mean, A, torch.cat((top[..., 3:], d_var[..., 3:]), -2)
 
 
 def _rows(h: torch.Tensor, z: torch.Tensor) -> torch.Tensor:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import torch
 
 from torchdrift._checks import require_nonnegative, require_positive
+from torchdrift.dynamics.path_errors import PathPreview
 from torchdrift.errors import ParameterError
 from torchdrift.path.frenet import FrenetState, wrap_angle
 from torchdrift.path.track import Track
@@ -44,6 +45,11 @@ class PathTrackingParams:
         yaw_rate_from_speed: The MPC's yaw-rate reference is ``V k_eq`` at the measured
             speed ``V`` (the yaw rate that follows the path at the speed the car has)
             instead of the equilibrium's ``V_eq k_eq`` (False, the paper).
+        braking_deceleration: Speed feed-forward from the curvature ahead (not in the
+            paper; 0: off): the reference curvature is at least the one whose drift speed
+            lets the car brake, at this many m/s^2, to the drift speed of every tighter
+            point ahead (:func:`braking_curvature`), so it slows down before a tight arc
+            instead of arriving too fast for it.
         correct_equilibrium: The PID correction ``dk`` enters the drift equilibrium
             (True, the paper); False: the equilibrium is taken at ``k_p`` and ``dk`` acts
             through the yaw-rate reference only (with ``yaw_rate_from_speed``), so a lateral
@@ -61,9 +67,12 @@ class PathTrackingParams:
     stage_references: bool = False
     yaw_rate_from_speed: bool = False
     correct_equilibrium: bool = True
+    braking_deceleration: float = 0.0
 
     def __post_init__(self):
         require_positive("PathTrackingParams.dk_max", self.dk_max)
+        require_nonnegative("PathTrackingParams.braking_deceleration",
+                            self.braking_deceleration)
         if not 0 < self.k_eq_min < self.k_eq_max:
             raise ParameterError("PathTrackingParams needs 0 < k_eq_min < k_eq_max")
         for name in ("look_ahead", "kp", "ki", "kd", "curvature_preview"):
@@ -89,6 +98,59 @@ def curvature_ahead(track: Track, frenet: FrenetState, speed: torch.Tensor,
     point's curvature (the paper's ``k_p``).
     """
     return track.at(frenet.s[:, None] + speed[:, None] * seconds.to(speed))[2]
+
+
+def braking_curvature(track: Track, frenet: FrenetState, speed: torch.Tensor,
+                      lateral_acceleration: torch.Tensor, deceleration: float,
+                      points: int = 40) -> torch.Tensor:
+    """The curvature ``[B]`` (1/m) whose drift speed lets the car brake in time for the
+    path ahead.
+
+    A drift at curvature ``k`` runs at about ``V^2 = a_y / k`` (``a_y``: the drift's
+    lateral acceleration, nearly the same along the family of equilibria). To reach the
+    drift speed of the point ``d`` ahead at the deceleration ``a`` the car must not be
+    faster than ``V^2 = a_y / k(d) + 2 a d`` now, the drift speed of the curvature
+    ``k(d) / (1 + 2 a d k(d) / a_y)``; the result is the largest of these over the
+    ``points`` samples up to the braking distance ``V^2 / (2 a)``.
+
+    Args:
+        track: The path (or each row's).
+        frenet: The projection of the cars now.
+        speed: ``[B]`` speed now (m/s).
+        lateral_acceleration: ``[B]`` ``a_y = V_eq r_eq`` of the drift reference (m/s^2).
+        deceleration: ``a`` in m/s^2 (> 0).
+        points: Samples ahead.
+    """
+    reach = speed.clamp(min=1.0) ** 2 / (2 * deceleration)
+    d = reach[:, None] * torch.linspace(0.0, 1.0, points).to(speed)        # [B, points]
+    k = track.at(frenet.s[:, None] + d)[2].to(speed).clamp(min=0.0)
+    a_y = lateral_acceleration.abs().clamp(min=1e-3)[:, None]
+    return (k / (1 + 2 * deceleration * d * k / a_y)).amax(-1)
+
+
+def path_preview(track: Track, frenet: FrenetState, distance: torch.Tensor,
+                 psi: torch.Tensor, beta: torch.Tensor, speed: torch.Tensor,
+                 horizon_time: float, points: int = 41) -> PathPreview:
+    """The path ahead for an MPC with path-error states (``OCPSettings.path_states``).
+
+    The curvature table reaches 1.5 times the distance the car covers over the horizon at
+    its speed now (``points`` samples from the foot point on); the errors are the lateral
+    error, the course-angle error ``psi + beta - phi_p`` and the cumulative ``distance``.
+
+    Args:
+        track: The path (or each row's, a ``TrackSet``).
+        frenet: The projection of the cars now (``[B]`` fields).
+        distance: ``[B]`` cumulative distance along the path (m), the table's origin.
+        psi, beta, speed: ``[B]`` heading (rad), slip angle (rad) and speed (m/s).
+        horizon_time: ``N T_s`` in s.
+        points: Table length ``G >= 2``.
+    """
+    spacing = 1.5 * speed.clamp(min=1.0) * horizon_time / (points - 1)
+    ahead = frenet.s[:, None] + spacing[:, None] * torch.arange(points).to(spacing)
+    chi = wrap_angle(psi + beta - frenet.phi_p)
+    return PathPreview(curvature=track.at(ahead)[2].to(speed), spacing=spacing,
+                       origin=distance.to(speed),
+                       errors=torch.stack((frenet.e, chi, distance.to(speed)), -1))
 
 
 def reference_curvature(k_p: torch.Tensor, dk: torch.Tensor,

@@ -47,6 +47,7 @@ from torchdrift.control.mpc import MPC
 from torchdrift.control.result import SolverStatus
 from torchdrift.dynamics.belief import ZeroResidual
 from torchdrift.dynamics.nominal import NominalModel
+from torchdrift.dynamics.path_errors import PathPreview
 from torchdrift.dynamics.plant import Measurement, make_plant
 from torchdrift.equilibrium import solve_drift_equilibrium
 from torchdrift.errors import ConfigError, RunInterrupted
@@ -58,8 +59,10 @@ from torchdrift.path.frenet import FrenetTracker
 from torchdrift.path.track import Track, TrackSet
 from torchdrift.path.tracking import (
     LookAheadPID,
+    braking_curvature,
     curvature_ahead,
     look_ahead_error,
+    path_preview,
     reference_curvature,
 )
 from torchdrift.sim.metrics import arm_comparison, lap_metrics
@@ -372,6 +375,10 @@ class ClosedLoop:
             self._blend.copy_(into.clamp(0.0, 1.0))
         e_la = look_ahead_error(fr, pose[:, 2], x[:, 1], cfg.path.look_ahead)
         k_p = curvature_ahead(self.track, fr, x[:, 0], s.stage_times)
+        if cfg.path.braking_deceleration > 0:       # slow down in time for a tight arc
+            k_p = torch.maximum(k_p, braking_curvature(
+                self.track, fr, x[:, 0], s.x_refs[:, 0, 0] * s.x_refs[:, 0, 2],
+                cfg.path.braking_deceleration)[:, None])
         k_eq = reference_curvature(k_p, self.pid(e_la, dt)[:, None], cfg.path)
         # the curvature whose drift equilibrium is the reference (the PID's dk in it or not)
         k_equilibrium = k_eq if cfg.path.correct_equilibrium else reference_curvature(
@@ -385,7 +392,17 @@ class ClosedLoop:
         x_safe = torch.where(driving[:, None], x, x_ref)
         refs = (x_refs, s.u_refs[:, :-1]) if cfg.path.stage_references else (x_ref, u_ref)
         applied = self.mpc.applied_input          # the OCP's u_{-1}, for IPOPT too
-        res = self.mpc.step(x_safe, *refs, active=driving)
+        preview = None
+        if cfg.ocp.path_states:
+            preview = path_preview(self.track, fr, s.tracker.distance, pose[:, 2], x[:, 1],
+                                   x[:, 0], cfg.ocp.horizon * dt)
+            # rows that stopped driving: finite placeholders (the solver skips them)
+            keep = driving[:, None]
+            preview = PathPreview(torch.where(keep, preview.curvature, 0.0),
+                                  torch.where(driving, preview.spacing, 1.0),
+                                  torch.where(driving, preview.origin, 0.0),
+                                  torch.where(keep, preview.errors, 0.0))
+        res = self.mpc.step(x_safe, *refs, active=driving, path=preview)
         u = res.u[:, 0]
         ipopt_time = float("nan")
         if self.ipopt is not None:

@@ -1,0 +1,213 @@
+"""Path-error states on top of the belief dynamics (an option beyond the paper).
+
+The paper's MPC sees the path only through its references (the drift equilibrium of the
+curvature the look-ahead PID asks for). With path-error states the MPC also predicts where
+the car goes relative to the path over its horizon and weighs the lateral error there, as
+in drift controllers on general paths (Goh, Goel & Gerdes 2020, with the lateral and
+course errors as states). The belief grows by three entries::
+
+    xbar = [mu (3), diag Sigma (3), e, chi, s]            [*B, 9]
+
+``e`` the lateral error (m, positive left of the path), ``chi = psi + beta - phi_p`` the
+course-angle error (rad; the direction of the velocity against the path's tangent) and
+``s`` the distance along the path (m, the closed loop's cumulative distance). In continuous
+time ``e' = V sin chi``, ``s' = V cos chi / (1 - k e)``, ``chi' = r + beta' - k s'`` with
+``k = k(s)`` the path curvature; one step of length ``T_s`` uses the step's mean speed and
+yaw rate and the exact change of ``beta`` (from ``mu -> mu+``), the sine and cosine at the
+step's middle course error (:func:`path_error_step`). The curvature ahead comes with each
+solve as a table (:class:`PathPreview`), linearly interpolated in ``s``.
+
+Jacobians and the DDP term in closed form by forward-mode jets through
+:func:`path_error_step`, chained with the belief dynamics' own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from torchdrift.dynamics.belief import BeliefDynamics
+from torchdrift.dynamics.jets import Jet, jet_math
+from torchdrift.errors import ShapeError
+
+PATH = slice(6, 9)
+"""Belief entries of the path errors ``[e, chi, s]``."""
+
+# z = [mu; e, chi, s; u] (8) into [xbar; u] = [mu; var; e, chi, s; u] (11)
+_EMBED = torch.zeros(11, 8, dtype=torch.float64)
+_EMBED[[0, 1, 2, 6, 7, 8, 9, 10], range(8)] = 1.0
+
+
+@dataclass(frozen=True)
+class PathPreview:
+    """The path ahead of each scenario, for one solve.
+
+    Attributes:
+        curvature: ``[B, G]`` path curvature (1/m) at the distances ``origin + j spacing``,
+            ``j = 0..G-1`` (beyond the last point the last value holds).
+        spacing: ``[B]`` distance between table points (m, > 0).
+        origin: ``[B]`` distance ``s`` of the table's first point (m).
+        errors: ``[B, 3]`` the path-error states now: ``[e (m), chi (rad), s (m)]``.
+    """
+
+    curvature: torch.Tensor
+    spacing: torch.Tensor
+    origin: torch.Tensor
+    errors: torch.Tensor
+
+    def __post_init__(self):
+        B = self.curvature.shape[0]
+        if (self.curvature.ndim != 2 or self.curvature.shape[1] < 2 or self.spacing.shape != (B,)
+                or self.origin.shape != (B,) or self.errors.shape != (B, 3)):
+            raise ShapeError("PathPreview needs curvature [B, G >= 2], spacing [B], origin [B] "
+                             f"and errors [B, 3]; got {list(self.curvature.shape)}, "
+                             f"{list(self.spacing.shape)}, {list(self.origin.shape)}, "
+                             f"{list(self.errors.shape)}")
+
+    def select(self, index: torch.Tensor) -> PathPreview:
+        """The preview of the scenarios ``index``."""
+        return PathPreview(self.curvature[index], self.spacing[index], self.origin[index],
+                           self.errors[index])
+
+    def curvature_at(self, s):
+        """Curvature at distances ``s [B, *T]`` (a tensor, or a :class:`Jet` of one).
+
+        Linear between table points, so its derivative is the segment's slope (zero where
+        ``s`` lies outside the table).
+        """
+        value = s.v if isinstance(s, Jet) else s
+        B, G = self.curvature.shape
+        view = (B,) + (1,) * (value.ndim - 1)
+        spacing = self.spacing.view(view)
+        pos = (value - self.origin.view(view)) / spacing
+        inside = (pos >= 0) & (pos <= G - 1)
+        pos = pos.clamp(0, G - 1)
+        i = pos.floor().clamp(max=G - 2)
+        frac = pos - i
+        flat = i.long().reshape(B, -1)
+        k0 = self.curvature.gather(1, flat).reshape(value.shape)
+        k1 = self.curvature.gather(1, flat + 1).reshape(value.shape)
+        k = k0 + frac * (k1 - k0)
+        if not isinstance(s, Jet):
+            return k
+        slope = torch.where(inside, (k1 - k0) / spacing, torch.zeros_like(k))
+        return s._chain(k, slope, torch.zeros_like(k))
+
+
+def path_error_step(x, x_next, errors, curvature, dt: float, xp=torch):
+    """One step of the path errors ``[e, chi, s]`` (see the module docstring).
+
+    Args:
+        x, x_next: ``(V, beta, r)`` now and after the step (tensors ``[*P]`` or jets).
+        errors: ``(e, chi, s)`` now.
+        curvature: ``s -> k(s)`` (e.g. :meth:`PathPreview.curvature_at`).
+        dt: Step length in s.
+        xp: Math namespace (``torch`` or :data:`~torchdrift.dynamics.jets.jet_math`).
+
+    Returns:
+        ``(e+, chi+, s+)``.
+    """
+    (V, beta, r), (V1, beta1, r1), (e, chi, s) = x, x_next, errors
+    speed, yaw = 0.5 * (V + V1), 0.5 * (r + r1)
+    k = curvature(s + 0.5 * dt * speed)
+    stretch = 1 / (1 - k * e)                      # path distance per distance at offset e
+    turn = dt * yaw + (beta1 - beta)               # change of the course angle psi + beta
+    chi_mid = chi + 0.5 * (turn - k * dt * speed * xp.cos(chi) * stretch)
+    ds = dt * speed * xp.cos(chi_mid) * stretch
+    return e + dt * speed * xp.sin(chi_mid), chi + turn - k * ds, s + ds
+
+
+class PathErrorDynamics:
+    """Belief dynamics with the path-error states ``[e, chi, s]`` appended (``[*B, 9]``).
+
+    Args:
+        base: The belief dynamics of ``[mu; diag Sigma]``.
+        preview: The path ahead (:meth:`set_preview` replaces it before each solve).
+    """
+
+    state_dim = 9
+    input_dim = 2
+
+    def __init__(self, base: BeliefDynamics, preview: PathPreview | None = None):
+        self.base, self.preview = base, preview
+        self.dt = base.dt
+        self.nominal, self.residual = base.nominal, base.residual
+
+    def set_preview(self, preview: PathPreview) -> None:
+        """Use ``preview`` (curvature table and initial errors) from the next solve on."""
+        self.preview = preview
+
+    def _require_preview(self) -> PathPreview:
+        if self.preview is None:
+            raise ShapeError("PathErrorDynamics has no PathPreview: pass the path ahead "
+                             "(MPC.step(..., path=PathPreview(...)))")
+        return self.preview
+
+    def initial(self, like: torch.Tensor) -> torch.Tensor:
+        """``[B, 3]`` path errors of the current preview, in ``like``'s dtype."""
+        return self._require_preview().errors.to(like)
+
+    def step(self, xbar: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``xbar+ [B, *T, 9]`` from ``xbar [B, *T, 9]`` and ``u [B, *T, 2]``."""
+        preview = self._require_preview()
+        head = self.base.step(xbar[..., :6], u)
+        path = path_error_step(xbar[..., :3].unbind(-1), head[..., :3].unbind(-1),
+                               xbar[..., PATH].unbind(-1), preview.curvature_at, self.dt)
+        return torch.cat((head, torch.stack(path, -1)), -1)
+
+    def _path_jets(self, xbar: torch.Tensor, mean_next: torch.Tensor, second_order: bool):
+        """Jets of ``[e+, chi+, s+]`` over ``q = [mu; mu+; e, chi, s]`` (9 seeds: ``mu+``
+        taken as a variable of its own, chained below)."""
+        q = torch.cat((xbar[..., :3], mean_next, xbar[..., PATH]), -1)
+        seeds = Jet.seeds(q, second_order)
+        return path_error_step(seeds[:3], seeds[3:6], seeds[6:], self._require_preview(
+            ).curvature_at, self.dt, jet_math)
+
+    def _chain(self, xbar, u):
+        """``mu+ [B, T, 3]`` and ``M = dq/dz [B, T, 9, 8]``, ``z = [mu; e, chi, s; u]``."""
+        mean_next, A6, B6 = self.base.linearize_with_mean(xbar[..., :6], u)
+        M = A6.new_zeros(*A6.shape[:-2], 9, 8)
+        M[..., :3, :3] = torch.eye(3, dtype=A6.dtype, device=A6.device)
+        M[..., 3:6, :3], M[..., 3:6, 6:] = A6[..., :3, :3], B6[..., :3, :]
+        M[..., 6:, 3:6] = torch.eye(3, dtype=A6.dtype, device=A6.device)
+        return mean_next, A6, B6, M
+
+    def linearize(self, xbar: torch.Tensor, u: torch.Tensor):
+        """Jacobians ``A [B, T, 9, 9]`` and ``B [B, T, 9, 2]`` along ``xbar [B, T, 9]``,
+        ``u [B, T, 2]``: the belief's, and the path errors' by jets chained with it."""
+        mean_next, A6, B6, M = self._chain(xbar, u)
+        path = self._path_jets(xbar, mean_next, second_order=False)
+        G = torch.stack([p.g for p in path], -2) @ M                       # [B, T, 3, 8]
+        A = A6.new_zeros(*A6.shape[:-2], 9, 9)
+        A[..., :6, :6] = A6
+        A[..., 6:, :3], A[..., 6:, 6:] = G[..., :3], G[..., 3:6]
+        return A, torch.cat((B6, G[..., 6:]), -2)
+
+    def weighted_hessian(self, xbar: torch.Tensor, u: torch.Tensor,
+                         weights: torch.Tensor) -> torch.Tensor:
+        """``sum_k w_k d2F_k`` ``[B, T, 11, 11]`` over ``[xbar; u]`` for weights
+        ``[B, T, 9]`` (DDP's term). With ``h`` the path step over ``q`` and ``M = dq/dz``:
+        ``sum_p w_p d2h_p = M^T (sum_p w_p H_p) M + sum_k (sum_p w_p dh_p/dmu+_k) d2mu+_k``,
+        the last sum the belief dynamics' own weighted Hessian with added weights."""
+        mean_next, _, _, M = self._chain(xbar, u)
+        path = self._path_jets(xbar, mean_next, second_order=True)
+        w = weights[..., PATH]
+        Hq = sum(w[..., p, None, None] * path[p].h for p in range(3))       # [B, T, 9, 9]
+        through = sum(w[..., p, None] * path[p].g[..., 3:6] for p in range(3))
+        head = weights[..., :6] + torch.cat((through, torch.zeros_like(through)), -1)
+        H = self.base.weighted_hessian(xbar[..., :6], u, head)             # [B, T, 8, 8]
+        full = H.new_zeros(*H.shape[:-2], 11, 11)
+        full[..., :6, :6], full[..., :6, 9:] = H[..., :6, :6], H[..., :6, 6:]
+        full[..., 9:, :6], full[..., 9:, 9:] = H[..., 6:, :6], H[..., 6:, 6:]
+        Hz = M.transpose(-1, -2) @ Hq @ M                          # [B, T, 8, 8] over z
+        E = _EMBED.to(Hz)                                          # z -> [xbar; u]
+        return full + E @ Hz @ E.T
+
+    def select(self, index: torch.Tensor) -> PathErrorDynamics | None:
+        """The dynamics of the scenarios ``index`` (``None`` if the base cannot select)."""
+        base = self.base.select(index)
+        if base is None:
+            return None
+        return PathErrorDynamics(base, None if self.preview is None
+                                 else self.preview.select(index))
