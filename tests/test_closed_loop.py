@@ -11,7 +11,7 @@ from torchdrift.errors import ConfigError
 from torchdrift.gp import GPTrainer, TrainerSettings
 from torchdrift.logs import load_laps
 from torchdrift.path.frenet import FrenetTracker
-from torchdrift.sim.closed_loop import ClosedLoop
+from torchdrift.sim.closed_loop import ClosedLoop, MaskedResidual
 from torchdrift.sim.metrics import lap_metrics
 from torchdrift.sim.report import table_markdown
 from torchdrift.sim.scenarios import ExperimentConfig
@@ -380,3 +380,43 @@ def test_a_row_that_finished_its_laps_waits_frozen_for_the_others():
     assert laps.shape[0] - finished > 1                             # and did wait
     assert (x[finished:, b] == x[finished, b]).all()               # frozen
     assert (res.records["solver_status"][finished:, b] == SolverStatus.SKIPPED).all()
+
+
+class ConstantResidual:
+    """A residual whose mean is one constant ``[3]`` per scenario (``mean [S, 3]``)."""
+
+    def __init__(self, mean):
+        self.mean = mean
+
+    def __call__(self, x, u):
+        mean = self.mean.to(x).reshape(x.shape[0], *[1] * (x.ndim - 2), 3).expand(x.shape)
+        return mean, torch.zeros_like(x)
+
+    def select(self, index):
+        return ConstantResidual(self.mean[index])
+
+
+def test_gp_trust_fades_a_gp_that_predicts_worse_than_the_nominal_model_and_back():
+    loop = ClosedLoop(small_config(mu=[1.0, 1.0], protocol={"gp_trust_steps": 2}),
+                      progress=False)
+    loop._build()
+    loop._gp_on_at[:] = 0.0
+    x, u = torch.tensor([[12.0, -0.4, 0.6]] * 2), torch.tensor([[-0.3, 2000.0]] * 2)
+    model_error = torch.tensor([[0.2, 0.0, 0.0]] * 2)       # the plant minus the nominal step
+    driving = torch.ones(2, dtype=torch.bool)
+    # row 0's GP predicts that error exactly, row 1's misses it by three times its size
+    loop.mpc.set_residual(MaskedResidual(ConstantResidual(torch.tensor(
+        [[0.2, 0.0, 0.0], [-0.4, 0.0, 0.0]])), driving))
+    for _ in range(3):
+        loop._update_trust(x, u, model_error, driving)
+    assert loop._trust.tolist() == [1.0, 0.0]
+    # row 1's GP refit to the truth: its average error falls below the nominal's, trust returns
+    loop.mpc.set_residual(MaskedResidual(ConstantResidual(torch.tensor(
+        [[0.2, 0.0, 0.0], [0.2, 0.0, 0.0]])), driving))
+    trust = []
+    for _ in range(4):
+        loop._update_trust(x, u, model_error, driving)
+        trust.append(float(loop._trust[1]))
+    assert trust[0] < 1.0 and trust[-1] == 1.0
+    with pytest.raises(ConfigError, match="gp_trust_steps"):
+        small_config(protocol={"gp_trust_steps": -1})

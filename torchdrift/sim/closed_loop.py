@@ -240,10 +240,15 @@ class ClosedLoop:
         self._gp_on_at = torch.full((self.rows,), math.inf, dtype=torch.float64)
         if learns and self.gp_checkpoint is not None:
             self._gp_on_at[:B] = 0.0
+        proto = cfg.protocol
+        # the GP mean's weight per row: fade-in (gp_blend_laps) x online trust (gp_trust_steps)
         self._blend = torch.ones(self.rows, dtype=torch.float64) \
-            if cfg.protocol.gp_blend_laps > 0 else None
+            if proto.gp_blend_laps > 0 or proto.gp_trust_steps > 0 else None
+        self._trust = torch.ones(self.rows, dtype=torch.float64)
+        self._errors = torch.zeros(2, self.rows, dtype=torch.float64)   # [nominal; GP] averages
         if self._blend is not None and self.compare_ipopt:
-            raise ConfigError("--compare-ipopt does not model protocol.gp_blend_laps")
+            raise ConfigError("--compare-ipopt does not model protocol.gp_blend_laps or "
+                              "gp_trust_steps")
         self.mpc = MPC(self.nominal, self._residual(), cfg.ocp, cfg.admm)
         self.pid = LookAheadPID(cfg.path, (self.rows,))
         self.ipopt = self._ipopt() if self.compare_ipopt else None
@@ -370,9 +375,10 @@ class ClosedLoop:
         fr = s.tracker.update(pose[:, :2])
         self._friction_step(s)
         if self._blend is not None:            # the GP fades in over gp_blend_laps laps
-            into = (s.tracker.distance - self._gp_on_at) / (
+            into = torch.ones_like(self._blend) if cfg.protocol.gp_blend_laps == 0 else (
+                s.tracker.distance - self._gp_on_at) / (
                 cfg.protocol.gp_blend_laps * self.track.length)
-            self._blend.copy_(into.clamp(0.0, 1.0))
+            self._blend.copy_(into.clamp(0.0, 1.0) * self._trust)
         e_la = look_ahead_error(fr, pose[:, 2], x[:, 1], cfg.path.look_ahead)
         k_p = curvature_ahead(self.track, fr, x[:, 0], s.stage_times)
         if cfg.path.braking_deceleration > 0:       # slow down in time for a tight arc
@@ -413,6 +419,8 @@ class ClosedLoop:
         x_next = s.meas.x
         gm, gv = (self.mpc.residual or _zero)(x_safe, u)
         model_error = x_next - self.nominal.step(x_safe, u)
+        if cfg.protocol.gp_trust_steps > 0:
+            self._update_trust(x_safe, u, model_error, driving)
         B = self.rows
         for key, value in (("x", x), ("u", u), ("x_next", x_next), ("pose", pose),
                            ("x_ref", x_ref), ("u_ref", u_ref), ("e", fr.e),
@@ -431,6 +439,23 @@ class ClosedLoop:
             s.lap_start = torch.where(done, torch.full_like(s.lap_start, s.step + 1), s.lap_start)
             s.lap = s.lap + done.long()
         self._write_finished_laps(s)
+
+    def _update_trust(self, x, u, model_error, driving) -> None:
+        """Average the one-step prediction errors of the nominal model and of nominal + the
+        full GP mean (rows with the GP on), and weigh the GP by how they compare."""
+        on = driving & torch.isfinite(self._gp_on_at)
+        residual = self.mpc.residual
+        if residual is None or not on.any():
+            return
+        full = MaskedResidual(residual.residual, residual.enabled, residual.source)
+        errors = torch.stack((model_error.norm(dim=-1),
+                              (model_error - full(x, u)[0]).norm(dim=-1)))
+        alpha = 1.0 / self.config.protocol.gp_trust_steps
+        fresh = on & (self._errors[0] == 0)                 # the GP's first step: start here
+        averaged = torch.where(fresh, errors, (1 - alpha) * self._errors + alpha * errors)
+        self._errors = torch.where(on, averaged, self._errors)
+        ratio = self._errors[1] / self._errors[0].clamp(min=1e-12)
+        self._trust = torch.where(on, (2.0 - ratio).clamp(0.0, 1.0), self._trust)
 
     def _friction_step(self, s: _LoopState) -> None:
         """``faults.friction_step_factor``: scale a scenario's plant friction once it has

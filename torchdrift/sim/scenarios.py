@@ -106,6 +106,12 @@ class ProtocolSettings:
             data of ``gp_from_lap - 1`` nominal laps.
         gp_blend_laps: Fade the GP's mean in linearly over this many laps after it is
             switched on (its variance at once); 0: at once (the paper).
+        gp_trust_steps: Online check of the GP against the nominal model (not in the
+            paper; 0: off): exponential averages over about this many control steps of
+            the one-step prediction errors of the nominal model and of nominal + GP; the GP
+            mean is weighted by ``clamp(2 - ratio, 0, 1)``, ``ratio`` the GP's average error
+            over the nominal's, so a GP that predicts the plant worse than the nominal model
+            fades out (and back in once it predicts better).
         nominal_arm: Also run every scenario as a nominal twin in the same batch, the
             controlled comparison of the GP's effect (doubles the batch).
         gp_variance_guard: Weigh the GP mean by the share of its prior variance the data
@@ -130,6 +136,7 @@ class ProtocolSettings:
     learn: bool = True
     gp_from_lap: int = 2
     gp_blend_laps: float = 0.0
+    gp_trust_steps: int = 0
     nominal_arm: bool = True
     gp_variance_guard: bool = False
 
@@ -146,6 +153,9 @@ class ProtocolSettings:
                               f"got {self.gp_from_lap!r}")
         if not (isinstance(self.gp_blend_laps, int | float) and self.gp_blend_laps >= 0):
             raise ConfigError(f"protocol.gp_blend_laps must be >= 0, got {self.gp_blend_laps!r}")
+        if not (isinstance(self.gp_trust_steps, int) and self.gp_trust_steps >= 0):
+            raise ConfigError(f"protocol.gp_trust_steps must be an int >= 0, "
+                              f"got {self.gp_trust_steps!r}")
         if self.max_steps is not None and not (isinstance(self.max_steps, int)
                                                and self.max_steps >= 1):
             raise ConfigError(f"protocol.max_steps must be an int >= 1 (or absent), "
