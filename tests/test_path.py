@@ -14,8 +14,10 @@ from torchdrift.path.frenet import project
 from torchdrift.path.tracking import (
     braking_curvature,
     curvature_ahead,
+    curvature_bounds,
     look_ahead_error,
     path_preview,
+    reference_curvature,
 )
 
 
@@ -242,3 +244,14 @@ def test_braking_curvature_slows_the_reference_in_time_for_a_tight_arc():
     fr = project(track, track.at(torch.tensor([s_tight - 30.0]))[0])
     k = braking_curvature(track, fr, V, a_y, 1e6)
     torch.testing.assert_close(k, fr.k_p, atol=1e-9, rtol=0)
+
+
+def test_curvature_bounds_cover_the_track_and_keep_the_configured_range_on_the_default():
+    p = PathTrackingParams()
+    assert curvature_bounds(clothoid_track(20.0, 45.0).k, p) == (1 / 50, 1 / 16)
+    lower, upper = curvature_bounds(clothoid_track(30.0, 60.0, transition=40.0).k, p)
+    assert lower == pytest.approx(0.9 / 60.0) and upper == 1 / 16
+    assert curvature_bounds(torch.tensor([0.0, 1 / 12]), p) == pytest.approx((0.5 / 50, 1.25 / 12))
+    k = reference_curvature(torch.tensor([[0.001, 0.03, 0.2]]), 0.0, torch.tensor([[0.01]]),
+                            torch.tensor([[0.1]]))
+    torch.testing.assert_close(k, torch.tensor([[0.01, 0.03, 0.1]]))

@@ -33,7 +33,9 @@ class PathTrackingParams:
         dk_max: Saturation of ``|dk|`` in 1/m.
         k_eq_min, k_eq_max: Range of the reference curvature ``k_eq`` in 1/m: a too small
             curvature asks for a very fast drift (``V_eq`` grows like ``sqrt(R)``), which
-            the MPC chases with full throttle into a spin.
+            the MPC chases with full throttle into a spin. A track that goes beyond the
+            range widens it (:func:`curvature_bounds`): a fixed range would make the car
+            turn tighter than a wider arc (R = 60 m with 1/50: it left the track inside).
         curvature_preview: ``k_p`` is read this many seconds ahead of the foot point
             (at ``s + V * curvature_preview``; 0: at the foot point, the paper). On the
             default track 0.7 s compensates the lag of the drift state behind a new
@@ -153,10 +155,22 @@ def path_preview(track: Track, frenet: FrenetState, distance: torch.Tensor,
                        errors=torch.stack((frenet.e, chi, distance.to(speed)), -1))
 
 
-def reference_curvature(k_p: torch.Tensor, dk: torch.Tensor,
-                        params: PathTrackingParams) -> torch.Tensor:
-    """``k_eq = k_p + dk`` limited to ``[k_eq_min, k_eq_max]`` (1/m), ``[B]``."""
-    return (k_p + dk).clamp(params.k_eq_min, params.k_eq_max)
+def curvature_bounds(track_curvature: torch.Tensor,
+                     params: PathTrackingParams) -> tuple[float, float]:
+    """The range of ``k_eq`` (1/m) on a track with the curvatures ``track_curvature``: the
+    configured one, widened to ``0.9 x`` the track's smallest curvature (at most to half of
+    ``k_eq_min``, so a straight does not ask for an unbounded drift speed) and ``1.25 x`` its
+    largest (on the default track, R = 20-45 m, exactly the configured 1/50 and 1/16)."""
+    lowest, highest = float(track_curvature.min()), float(track_curvature.max())
+    lower = min(params.k_eq_min, max(0.9 * lowest, 0.5 * params.k_eq_min))
+    return lower, max(params.k_eq_max, 1.25 * highest)
+
+
+def reference_curvature(k_p: torch.Tensor, dk: torch.Tensor, lower: torch.Tensor,
+                        upper: torch.Tensor) -> torch.Tensor:
+    """``k_eq = k_p + dk`` limited to ``[lower, upper]`` (1/m; e.g. per row ``[B, 1]``
+    from :func:`curvature_bounds`), ``[B, S]``."""
+    return torch.minimum(torch.maximum(k_p + dk, lower), upper)
 
 
 class LookAheadPID:

@@ -61,6 +61,7 @@ from torchdrift.path.tracking import (
     LookAheadPID,
     braking_curvature,
     curvature_ahead,
+    curvature_bounds,
     look_ahead_error,
     path_preview,
     reference_curvature,
@@ -251,6 +252,9 @@ class ClosedLoop:
                               "gp_trust_steps")
         self.mpc = MPC(self.nominal, self._residual(), cfg.ocp, cfg.admm)
         self.pid = LookAheadPID(cfg.path, (self.rows,))
+        bounds = torch.tensor([curvature_bounds(t.k, cfg.path) for t in self.track.tracks],
+                              dtype=torch.float64)[self.track.rows]         # [rows, 2]
+        self._k_bounds = bounds[:, :1], bounds[:, 1:]
         self.ipopt = self._ipopt() if self.compare_ipopt else None
 
     @property
@@ -385,10 +389,10 @@ class ClosedLoop:
             k_p = torch.maximum(k_p, braking_curvature(
                 self.track, fr, x[:, 0], s.x_refs[:, 0, 0] * s.x_refs[:, 0, 2],
                 cfg.path.braking_deceleration)[:, None])
-        k_eq = reference_curvature(k_p, self.pid(e_la, dt)[:, None], cfg.path)
+        k_eq = reference_curvature(k_p, self.pid(e_la, dt)[:, None], *self._k_bounds)
         # the curvature whose drift equilibrium is the reference (the PID's dk in it or not)
         k_equilibrium = k_eq if cfg.path.correct_equilibrium else reference_curvature(
-            k_p, 0.0, cfg.path)
+            k_p, 0.0, *self._k_bounds)
         s.x_refs, s.u_refs = self._equilibria(k_equilibrium, s.x_refs, s.u_refs)
         x_refs = s.x_refs
         if cfg.path.yaw_rate_from_speed:        # r_ref = V k_eq: the path's yaw rate at V
