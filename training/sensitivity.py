@@ -26,6 +26,7 @@ from statistics import median
 
 import tomllib
 
+from torchdrift.cli import SWEEP_FRICTIONS
 from torchdrift.config import read_toml
 from torchdrift.sim.metrics import arm_comparison
 
@@ -114,14 +115,17 @@ def main() -> int:
     parser.add_argument("--out", default="out/sensitivity")
     parser.add_argument("--base", help="TOML settings shared by every variant")
     parser.add_argument("--mu", type=lambda text: text.split(","),
-                        help="frictions, comma-separated, e.g. 1.0,0.9 (default: the sweep's)")
+                        help="frictions, comma-separated, e.g. 1.0,0.9 (default: the sweep's five, "
+                             "or the base config's mu)")
     parser.add_argument("--jobs", type=int, default=1, help="variants run at once")
     args = parser.parse_args()
     base = read_toml(args.base) if args.base else {}
     out = Path(args.out)
     variants = [variant_config(spec, base) for spec in args.variants]
+    # the sweep's frictions unless given (`sweep --config` alone would run the config's mu)
+    mu = args.mu or ([] if "mu" in base else [str(m) for m in SWEEP_FRICTIONS])
     with ThreadPoolExecutor(args.jobs) as pool:
-        results = list(pool.map(lambda v: run_variant(*v, out, args.mu or []), variants))
+        results = list(pool.map(lambda v: run_variant(*v, out, mu), variants))
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(results, indent=2))
     text = summary_markdown(results)
