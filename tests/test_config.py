@@ -80,3 +80,15 @@ def test_sensitivity_variants_round_trip_to_a_config():
     assert name == "heavy" and cfg.force_plant.vehicle.m == 1400.0
     assert cfg.faults.noise_state == (0.05, 0.3, 0.3) and cfg.path.yaw_rate_from_speed
     assert cfg.protocol.laps == 2
+
+
+def test_the_shipped_path_state_config_loads():
+    from pathlib import Path
+
+    from torchdrift.sim.scenarios import ExperimentConfig
+
+    path = Path(__file__).parents[1] / "configs" / "path_states.toml"
+    cfg = ExperimentConfig.from_toml(path)
+    assert cfg.ocp.path_states and cfg.ocp.smooth_from_applied
+    assert (cfg.path.kp, cfg.path.ki) == (0.001, 0.0001)
+    assert cfg.ocp.Q == ExperimentConfig().ocp.Q          # the rest stays the paper's
