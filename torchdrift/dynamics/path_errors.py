@@ -65,6 +65,15 @@ class PathPreview:
                              f"{list(self.spacing.shape)}, {list(self.origin.shape)}, "
                              f"{list(self.errors.shape)}")
 
+    def masked(self, keep: torch.Tensor) -> PathPreview:
+        """The preview where ``keep [B]``, finite placeholders elsewhere (e.g. rows that
+        stopped driving, whose pose may be NaN; a solver skips them anyway)."""
+        rows = keep[:, None]
+        return PathPreview(torch.where(rows, self.curvature, 0.0),
+                           torch.where(keep, self.spacing, 1.0),
+                           torch.where(keep, self.origin, 0.0),
+                           torch.where(rows, self.errors, 0.0))
+
     def select(self, index: torch.Tensor) -> PathPreview:
         """The preview of the scenarios ``index``."""
         return PathPreview(self.curvature[index], self.spacing[index], self.origin[index],

@@ -84,10 +84,16 @@ class PathTrackingParams:
                                  "yaw_rate_from_speed = True (else dk acts nowhere)")
 
 
+def course_error(frenet: FrenetState, psi: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    """``chi = psi + beta - phi_p`` (rad, wrapped), ``[B]``: the velocity's direction
+    against the path's tangent."""
+    return wrap_angle(psi + beta - frenet.phi_p)
+
+
 def look_ahead_error(frenet: FrenetState, psi: torch.Tensor, beta: torch.Tensor,
                      look_ahead: float) -> torch.Tensor:
     """``e_la = e + x_la sin(psi + beta - phi_p)`` in m, ``[B]``."""
-    return frenet.e + look_ahead * torch.sin(wrap_angle(psi + beta - frenet.phi_p))
+    return frenet.e + look_ahead * torch.sin(course_error(frenet, psi, beta))
 
 
 def curvature_ahead(track: Track, frenet: FrenetState, speed: torch.Tensor,
@@ -149,10 +155,9 @@ def path_preview(track: Track, frenet: FrenetState, distance: torch.Tensor,
     """
     spacing = 1.5 * speed.clamp(min=1.0) * horizon_time / (points - 1)
     ahead = frenet.s[:, None] + spacing[:, None] * torch.arange(points).to(spacing)
-    chi = wrap_angle(psi + beta - frenet.phi_p)
+    errors = torch.stack((frenet.e, course_error(frenet, psi, beta), distance.to(speed)), -1)
     return PathPreview(curvature=track.at(ahead)[2].to(speed), spacing=spacing,
-                       origin=distance.to(speed),
-                       errors=torch.stack((frenet.e, chi, distance.to(speed)), -1))
+                       origin=distance.to(speed), errors=errors)
 
 
 def curvature_bounds(track_curvature: torch.Tensor,

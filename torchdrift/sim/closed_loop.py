@@ -47,7 +47,6 @@ from torchdrift.control.mpc import MPC
 from torchdrift.control.result import SolverStatus
 from torchdrift.dynamics.belief import ZeroResidual
 from torchdrift.dynamics.nominal import NominalModel
-from torchdrift.dynamics.path_errors import PathPreview
 from torchdrift.dynamics.plant import Measurement, make_plant
 from torchdrift.equilibrium import solve_drift_equilibrium
 from torchdrift.errors import ConfigError, RunInterrupted
@@ -405,13 +404,7 @@ class ClosedLoop:
         preview = None
         if cfg.ocp.path_states:
             preview = path_preview(self.track, fr, s.tracker.distance, pose[:, 2], x[:, 1],
-                                   x[:, 0], cfg.ocp.horizon * dt)
-            # rows that stopped driving: finite placeholders (the solver skips them)
-            keep = driving[:, None]
-            preview = PathPreview(torch.where(keep, preview.curvature, 0.0),
-                                  torch.where(driving, preview.spacing, 1.0),
-                                  torch.where(driving, preview.origin, 0.0),
-                                  torch.where(keep, preview.errors, 0.0))
+                                   x[:, 0], cfg.ocp.horizon * dt).masked(driving)
         res = self.mpc.step(x_safe, *refs, active=driving, path=preview)
         u = res.u[:, 0]
         ipopt_time = float("nan")
