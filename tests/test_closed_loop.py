@@ -27,8 +27,10 @@ def test_short_batched_closed_loop_equals_per_scenario_runs():
                             progress=False).run()
         torch.testing.assert_close(batched.records["x"][:, b], single.records["x"][:, 0],
                                    rtol=0, atol=1e-8)
+        # Rounding of a batched solve differs from a single one (1e-12, with the memory
+        # layout); a short ADMM run amplifies it to ~1e-5 N. The two rows differ by 0.07 rad, 20 N.
         torch.testing.assert_close(batched.records["u"][:, b], single.records["u"][:, 0],
-                                   rtol=1e-9, atol=1e-9)
+                                   rtol=1e-6, atol=1e-6)
 
 
 def test_stage_references_on_a_circle_equal_one_reference():
@@ -51,7 +53,7 @@ def test_path_error_states_in_a_batch_equal_the_single_runs():
         single = ClosedLoop(small_config(mu=[mu], protocol={"max_steps": 10}, **path),
                             progress=False).run()
         torch.testing.assert_close(batched.records["u"][:, b], single.records["u"][:, 0],
-                                   rtol=1e-9, atol=1e-9)
+                                   rtol=1e-6, atol=1e-6)  # rounding, as above
     plain = ClosedLoop(small_config(mu=[1.0], protocol={"max_steps": 10}), progress=False).run()
     assert (plain.records["u"] - batched.records["u"][:, :1]).abs().max() > 1e-4
 
