@@ -307,3 +307,28 @@ def test_the_variance_guard_keeps_the_mean_at_the_data_and_shrinks_it_away():
     near = (1 - gp(x[:, :10], u[:, :10])[1] / prior[:, None]).min()
     far = (1 - gp(x[:, :10] + torch.tensor([4.0, 0.3, 0.3]), u[:, :10])[1] / prior[:, None]).max()
     assert near > 0.5 and far < near
+
+
+def test_a_lengthscale_bound_holds_in_the_fit_and_its_checkpoint(tmp_path):
+    free, _, (x, u, _) = trainer_on_known_residual(1, 60)
+    bounded, _, _ = trainer_on_known_residual(
+        1, 60, settings=TrainerSettings(iterations=60, restarts=1, max_lengthscale=1.0))
+    assert free.model.hyperparameters()["lengthscale"].min() > 2.0    # the bound binds
+    assert bounded.model.hyperparameters()["lengthscale"].max() <= 1.0
+    restored = load_checkpoint(save_checkpoint(bounded, tmp_path / "gp.pt"))
+    assert restored.settings.max_lengthscale == 1.0
+    torch.testing.assert_close(restored.posterior()(x, u), bounded.posterior()(x, u),
+                               rtol=0, atol=0)
+    # Two standard deviations of the steering away from the data, the bounded GP's
+    # variance is most of its prior (the nominal model's turn), the free GP's is not.
+    shares = []
+    for trainer in (free, bounded):
+        gp = trainer.posterior()
+        var = gp(x[:, :10], u[:, :10] + torch.tensor([0.08, 0.0]))[1]
+        shares.append((var / (gp.outputscale * gp.y_scale ** 2)[:, None]).min())
+    assert shares[0] < 0.1 and shares[1] > 0.5
+
+
+def test_a_lengthscale_bound_must_be_positive():
+    with pytest.raises(ParameterError, match="max_lengthscale"):
+        TrainerSettings(max_lengthscale=0.0)

@@ -45,6 +45,12 @@ class TrainerSettings:
         learning_rate: Adam step size (on GPyTorch's raw parameters).
         restarts: Random restarts besides the warm start from the previous fit.
         seed: Seed of the random restarts.
+        max_lengthscale: Upper bound of the kernel lengthscales in normalized input units
+            (the inputs' standard deviations in the data); None: unbounded (the paper).
+            A bound stops a fit on one closed-loop lap from reading a residual as
+            nearly linear in an input and extrapolating it, so the mean returns to the
+            nominal model, and the variance to its prior, within a few standard
+            deviations of the data.
     """
 
     capacity: int = 50
@@ -52,6 +58,7 @@ class TrainerSettings:
     learning_rate: float = 0.05
     restarts: int = 1
     seed: int = 0
+    max_lengthscale: float | None = None
 
     def __post_init__(self):
         if not (isinstance(self.capacity, int) and self.capacity >= 1):
@@ -62,6 +69,8 @@ class TrainerSettings:
             raise ParameterError("TrainerSettings.iterations must be an int >= 1")
         if not (isinstance(self.restarts, int) and self.restarts >= 0):
             raise ParameterError("TrainerSettings.restarts must be an int >= 0")
+        if self.max_lengthscale is not None:
+            require_positive("TrainerSettings.max_lengthscale", self.max_lengthscale)
 
 
 @dataclass
@@ -207,7 +216,8 @@ class GPTrainer:
 
     def _new_model(self) -> BatchResidualGP:
         z, y = self.dictionary.padded()
-        return BatchResidualGP(z, y / self.normalization.y_scale[:, None, :])
+        return BatchResidualGP(z, y / self.normalization.y_scale[:, None, :],
+                               max_lengthscale=self.settings.max_lengthscale)
 
     def _neg_mll(self, model: BatchResidualGP) -> torch.Tensor:
         """``[B]`` negative exact marginal log likelihood, summed over the 3 outputs."""
