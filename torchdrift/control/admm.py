@@ -360,8 +360,11 @@ class ADMMiLQR:
             if dyn is None:
                 return
             start = ocp.clamp(torch.where(lower, lo, torch.where(upper, hi, w[idx])))
+            # x_w is the rollout of w: where the start is w, it saves the iLQR's first one
+            x_init = x_w[idx] if torch.equal(start, w[idx]) and bool(
+                torch.isfinite(x_w[idx]).all()) else None
             res = self.ilqr.solve(xbar0[idx], start, cost.select(idx), mu=mu[idx],
-                                  max_iterations=iterations, dynamics=dyn,
+                                  max_iterations=iterations, dynamics=dyn, x_init=x_init,
                                   profile=prof, free=~(lower | upper))
             ilqr_iterations[idx] += res.iterations
             unsettled[idx] = res.status == int(SolverStatus.MAX_ITERATIONS)
