@@ -133,10 +133,7 @@ class ILQRSettings:
 
     Attributes:
         max_iterations: Iteration limit.
-        tol: Relative cost-decrease tolerance for convergence. Near the optimum DDP
-            converges quadratically, so a last decrease of 1e-6 J leaves ~1e-12 J: on the
-            benchmark sequences 1e-6 gave gaps to IPOPT of at most 2e-11 (nominal) with one
-            iteration fewer per warm step than 1e-9 (3 instead of 4).
+        tol: Relative cost-decrease tolerance for convergence.
         mu_init, mu_min, mu_max, mu_factor: Levenberg-Marquardt schedule on ``Q_uu``
             (Tassa et al. 2012: the factor itself grows by ``mu_factor`` while steps fail
             and shrinks while they succeed, so a run of failures escalates quickly).
@@ -155,7 +152,7 @@ class ILQRSettings:
     """
 
     max_iterations: int = 50
-    tol: float = 1e-6
+    tol: float = 1e-9
     mu_init: float = 1e-6
     mu_min: float = 1e-9
     mu_max: float = 1e10
