@@ -62,24 +62,56 @@ def test_the_readme_scenario_sets_expand(tmp_path):
     assert (second.mu, second.track.r_min, second.protocol.laps) == ((0.9,), 30, 3)
 
 
-def test_sensitivity_variants_round_trip_to_a_config():
+def _sensitivity():
+    """``training/sensitivity.py`` as a module."""
     import sys
     from pathlib import Path
 
+    sys.path.insert(0, str(Path(__file__).parents[1] / "training"))
+    import sensitivity
+
+    return sensitivity
+
+
+def test_sensitivity_variants_round_trip_to_a_config():
     import tomllib
 
     from torchdrift.sim.scenarios import ExperimentConfig
 
-    sys.path.insert(0, str(Path(__file__).parents[1] / "training"))
-    from sensitivity import to_toml, variant_config
-
-    name, data = variant_config(
+    sens = _sensitivity()
+    name, data = sens.variant_config(
         "heavy:force_plant.vehicle.m=1400.0,faults.noise_state=[0.05,0.3,0.3],"
         "path.yaw_rate_from_speed=true", {"protocol": {"laps": 2}})
-    cfg = ExperimentConfig.from_dict(tomllib.loads(to_toml(data)))
+    cfg = ExperimentConfig.from_dict(tomllib.loads(sens.to_toml(data)))
     assert name == "heavy" and cfg.force_plant.vehicle.m == 1400.0
     assert cfg.faults.noise_state == (0.05, 0.3, 0.3) and cfg.path.yaw_rate_from_speed
     assert cfg.protocol.laps == 2
+
+
+def test_sensitivity_replicas_reseed_and_pool():
+    import tomllib
+
+    from torchdrift.sim.scenarios import ExperimentConfig
+
+    sens = _sensitivity()
+    REPLICA_NOISE, pooled_markdown, replicas, to_toml = (
+        sens.REPLICA_NOISE, sens.pooled_markdown, sens.replicas, sens.to_toml)
+    quiet = replicas("a", {"ocp": {"variance_weight": 100.0}}, 3)
+    assert [n for n, _ in quiet] == ["a", "a_r2", "a_r3"] and "faults" not in quiet[0][1]
+    cfgs = [ExperimentConfig.from_dict(tomllib.loads(to_toml(d))) for _, d in quiet]
+    assert [c.faults.noise_seed for c in cfgs] == [0, 1, 2]
+    assert cfgs[2].faults.noise_state == tuple(REPLICA_NOISE) and cfgs[2].ocp.variance_weight == 100
+    noisy = replicas("n", {"faults": {"noise_state": [0.05, 0.3, 0.3], "noise_seed": 5}}, 2)
+    assert noisy[1][1]["faults"] == {"noise_state": [0.05, 0.3, 0.3], "noise_seed": 6}
+    run = lambda name, failed: {  # noqa: E731
+        "variant": name, "gp_failures": sum(failed), "nominal_failures": 0,
+        "gp_failed_first": sum(failed),
+        "scenarios": [{"mu": m, "gp_failure": "lap 2" if f else None}
+                      for m, f in zip((1.0, 0.9), failed)]}
+    table = pooled_markdown([run("a", [1, 0]), run("a_r2", [1, 1]),
+                             run("b", [0, 0]), run("b_r2", [0, 1])], 2)
+    assert "| a | 2 x 2 | 3 | 0 | 3 | 1.00: 0, 0.90: 1 |" in table
+    assert "| b | 2 x 2 | 1 | 0 | 1 | 1.00: 2, 0.90: 1 |" in table
 
 
 def test_the_shipped_path_state_config_loads():

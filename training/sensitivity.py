@@ -11,6 +11,11 @@ TOML syntax) runs ``torchdrift sweep`` (every friction with its nominal twin, on
 in ``OUT/NAME``; ``--base FILE.toml`` adds settings to all. The summary
 (``OUT/summary.md``, ``summary.json``) gives per variant and friction the failures of both
 arms and the GP arm's laps 2+ RMSE over the nominal arm's.
+
+One sweep is one sample of a chaotic loop (a change of 1e-12 in one solve changes which
+laps fail). ``--replicas N`` runs every variant N times, replica k >= 2 in ``OUT/NAME_rk``
+with sensor noise far below any fault (``REPLICA_NOISE``: 1 mm/s, 0.01 deg, 0.01 deg/s)
+from seed k - 1, and adds the pooled counts per variant (``OUT/pooled.md``).
 """
 
 from __future__ import annotations
@@ -30,6 +35,9 @@ from torchdrift.cli import SWEEP_FRICTIONS
 from torchdrift.config import read_toml
 from torchdrift.sim.metrics import arm_comparison
 
+# Sensor noise that only decorrelates a replica ([V, beta, r] in m/s, deg, deg/s).
+REPLICA_NOISE = [0.001, 0.01, 0.01]
+
 
 def variant_config(spec: str, base: dict) -> tuple[str, dict]:
     """``NAME[:a.b=1,c=true]`` -> (name, the base mapping with those keys set)."""
@@ -43,6 +51,40 @@ def variant_config(spec: str, base: dict) -> tuple[str, dict]:
             node = node.setdefault(section, {})
         node[leaf] = tomllib.loads(f"v = {text.strip()}")["v"]
     return name, data
+
+
+def replicas(name: str, data: dict, count: int) -> list[tuple[str, dict]]:
+    """``(name, data)`` and ``count - 1`` copies ``NAME_rk`` with noise seed k - 1: the
+    variant's own sensor noise where it has some, else ``REPLICA_NOISE``."""
+    runs = [(name, data)]
+    for k in range(2, count + 1):
+        copy = json.loads(json.dumps(data))
+        faults = copy.setdefault("faults", {})
+        if not any(faults.get("noise_state", [])):
+            faults["noise_state"] = REPLICA_NOISE
+        faults["noise_seed"] = faults.get("noise_seed", 0) + k - 1
+        runs.append((f"{name}_r{k}", copy))
+    return runs
+
+
+def pooled_markdown(results: list[dict], count: int) -> str:
+    """Failures per variant summed over its ``count`` replicas (``results`` in the order of
+    :func:`replicas`), and per friction how many replicas the GP arm survived."""
+    lines = ["| variant | runs | GP arms failed | nominal arms failed | GP arm failed first | "
+             f"per mu: GP arm survived (of {count}) |", "|---|---|---|---|---|---|"]
+    for start in range(0, len(results), count):
+        group = results[start:start + count]
+        survived: dict[float, int] = {}
+        for r in group:
+            for s in r["scenarios"]:
+                survived[s["mu"]] = survived.get(s["mu"], 0) + (not s["gp_failure"])
+        totals = [sum(r[key] for r in group)
+                  for key in ("gp_failures", "nominal_failures", "gp_failed_first")]
+        arms = sum(len(r["scenarios"]) for r in group)
+        lines.append(f"| {group[0]['variant']} | {len(group)} x {arms // len(group)} | "
+                     + " | ".join(map(str, totals)) + " | "
+                     + ", ".join(f"{mu:.2f}: {k}" for mu, k in survived.items()) + " |")
+    return "\n".join(lines)
 
 
 def to_toml(data: dict, prefix: str = "") -> str:
@@ -118,10 +160,15 @@ def main() -> int:
                         help="frictions, comma-separated, e.g. 1.0,0.9 (default: the sweep's five, "
                              "or the base config's mu)")
     parser.add_argument("--jobs", type=int, default=1, help="variants run at once")
+    parser.add_argument("--replicas", type=int, default=1,
+                        help="runs per variant, the extra ones with replica noise (default 1)")
     args = parser.parse_args()
+    if args.replicas < 1:
+        parser.error("--replicas must be >= 1")
     base = read_toml(args.base) if args.base else {}
     out = Path(args.out)
-    variants = [variant_config(spec, base) for spec in args.variants]
+    variants = [run for spec in args.variants
+                for run in replicas(*variant_config(spec, base), args.replicas)]
     # the sweep's frictions unless given (`sweep --config` alone would run the config's mu)
     mu = args.mu or ([] if "mu" in base else [str(m) for m in SWEEP_FRICTIONS])
     with ThreadPoolExecutor(args.jobs) as pool:
@@ -131,6 +178,10 @@ def main() -> int:
     text = summary_markdown(results)
     (out / "summary.md").write_text(text + "\n")
     print(text)
+    if args.replicas > 1:
+        pooled = pooled_markdown(results, args.replicas)
+        (out / "pooled.md").write_text(pooled + "\n")
+        print(pooled)
     return 0
 
 
