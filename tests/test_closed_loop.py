@@ -68,26 +68,6 @@ def test_braking_feed_forward_on_a_circle_changes_nothing():
         small_config(path={"braking_deceleration": -1.0})
 
 
-def test_the_acceleration_limit_holds_the_reference_to_a_speed_the_car_reaches():
-    # On the small circle (drift speed 11.9 m/s) from 12 m/s the limit does not bind; from
-    # 10 m/s the reference speed is the one reachable at 1 m/s^2 over the 0.8 s horizon
-    # (k_eq_max wide enough not to clamp it).
-    for speed, binds in ((12.0, False), (10.0, True)):
-        runs = [ClosedLoop(small_config(protocol={"max_steps": 3, "initial_speed": speed},
-                                        path={"acceleration_limit": a, "k_eq_max": 0.5}),
-                           progress=False).run()
-                for a in (0.0, 1.0)]
-        v_ref = [r.records["x_ref"][0, 0, 0] for r in runs]
-        if not binds:
-            torch.testing.assert_close(runs[1].records["u"], runs[0].records["u"],
-                                       rtol=0, atol=1e-6)
-            continue
-        reach = math.sqrt(speed**2 + 2 * 1.0 * speed * 0.8)
-        assert float(v_ref[1]) == pytest.approx(reach, rel=0.01) and v_ref[0] > reach + 1
-    with pytest.raises(ConfigError, match="acceleration_limit"):
-        small_config(path={"acceleration_limit": -1.0})
-
-
 def test_a_failing_scenario_does_not_stop_the_batch():
     cfg = small_config(mu=[1.0, 0.35], protocol={"max_steps": 40})
     res = ClosedLoop(cfg, progress=False).run()

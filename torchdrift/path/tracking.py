@@ -52,11 +52,6 @@ class PathTrackingParams:
             lets the car brake, at this many m/s^2, to the drift speed of every tighter
             point ahead (:func:`braking_curvature`), so it slows down before a tight arc
             instead of arriving too fast for it.
-        acceleration_limit: The counterpart for a track that opens up (not in the paper;
-            0: off), in m/s^2: the reference curvature is at least the one whose drift
-            speed the car reaches from its speed now at this acceleration within
-            ``horizon_time`` (:func:`acceleration_curvature`), so the reference does not
-            run away from the car where the arcs widen.
         correct_equilibrium: The PID correction ``dk`` enters the drift equilibrium
             (True, the paper); False: the equilibrium is taken at ``k_p`` and ``dk`` acts
             through the yaw-rate reference only (with ``yaw_rate_from_speed``), so a lateral
@@ -75,12 +70,11 @@ class PathTrackingParams:
     yaw_rate_from_speed: bool = False
     correct_equilibrium: bool = True
     braking_deceleration: float = 0.0
-    acceleration_limit: float = 0.0
 
     def __post_init__(self):
         require_positive("PathTrackingParams.dk_max", self.dk_max)
-        for name in ("braking_deceleration", "acceleration_limit"):
-            require_nonnegative(f"PathTrackingParams.{name}", getattr(self, name))
+        require_nonnegative("PathTrackingParams.braking_deceleration",
+                            self.braking_deceleration)
         if not 0 < self.k_eq_min < self.k_eq_max:
             raise ParameterError("PathTrackingParams needs 0 < k_eq_min < k_eq_max")
         for name in ("look_ahead", "kp", "ki", "kd", "curvature_preview"):
@@ -140,24 +134,6 @@ def braking_curvature(track: Track, frenet: FrenetState, speed: torch.Tensor,
     k = track.at(frenet.s[:, None] + d)[2].to(speed).clamp(min=0.0)
     a_y = lateral_acceleration.abs().clamp(min=1e-3)[:, None]
     return (k / (1 + 2 * deceleration * d * k / a_y)).amax(-1)
-
-
-def acceleration_curvature(speed: torch.Tensor, lateral_acceleration: torch.Tensor,
-                           acceleration: float, horizon_time: float) -> torch.Tensor:
-    """The curvature ``[B]`` (1/m) of the fastest drift the car reaches in time.
-
-    With ``V^2 = a_y / k`` along the family of equilibria (see :func:`braking_curvature`),
-    accelerating at ``a`` over the distance ``V T`` the car covers in ``T = horizon_time``
-    reaches ``V'^2 = V^2 + 2 a V T``: the drift speed of ``a_y / V'^2``.
-
-    Args:
-        speed: ``[B]`` speed now (m/s).
-        lateral_acceleration: ``[B]`` ``a_y`` of the drift reference (m/s^2).
-        acceleration: ``a`` in m/s^2 (> 0).
-        horizon_time: ``T`` in s (the MPC's horizon).
-    """
-    v = speed.clamp(min=1.0)
-    return lateral_acceleration.abs().clamp(min=1e-3) / (v**2 + 2 * acceleration * v * horizon_time)
 
 
 def path_preview(track: Track, frenet: FrenetState, distance: torch.Tensor,

@@ -58,7 +58,6 @@ from torchdrift.path.frenet import FrenetTracker
 from torchdrift.path.track import Track, TrackSet
 from torchdrift.path.tracking import (
     LookAheadPID,
-    acceleration_curvature,
     braking_curvature,
     curvature_ahead,
     curvature_bounds,
@@ -389,10 +388,6 @@ class ClosedLoop:
             k_p = torch.maximum(k_p, braking_curvature(
                 self.track, fr, x[:, 0], s.x_refs[:, 0, 0] * s.x_refs[:, 0, 2],
                 cfg.path.braking_deceleration)[:, None])
-        if cfg.path.acceleration_limit > 0:         # a reference the car can catch up with
-            k_p = torch.maximum(k_p, acceleration_curvature(
-                x[:, 0], s.x_refs[:, 0, 0] * s.x_refs[:, 0, 2], cfg.path.acceleration_limit,
-                cfg.ocp.horizon * dt)[:, None])
         k_eq = reference_curvature(k_p, self.pid(e_la, dt)[:, None], *self._k_bounds)
         # the curvature whose drift equilibrium is the reference (the PID's dk in it or not)
         k_equilibrium = k_eq if cfg.path.correct_equilibrium else reference_curvature(
