@@ -329,6 +329,7 @@ def test_a_lengthscale_bound_holds_in_the_fit_and_its_checkpoint(tmp_path):
     assert shares[0] < 0.1 and shares[1] > 0.5
 
 
-def test_a_lengthscale_bound_must_be_positive():
-    with pytest.raises(ParameterError, match="max_lengthscale"):
-        TrainerSettings(max_lengthscale=0.0)
+def test_a_lengthscale_bound_must_be_above_its_lower_end():
+    for bad in (0.0, 1e-4, "2"):
+        with pytest.raises(ParameterError, match="max_lengthscale"):
+            TrainerSettings(max_lengthscale=bad)

@@ -30,7 +30,7 @@ from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.errors import DataError, ParameterError, ShapeError
 from torchdrift.gp.dictionary import DistanceDictionary
 from torchdrift.gp.posterior import GPPosterior
-from torchdrift.gp.residual import BatchResidualGP, Normalization
+from torchdrift.gp.residual import MIN_LENGTHSCALE, BatchResidualGP, Normalization
 
 log = logging.getLogger(__name__)
 
@@ -69,8 +69,11 @@ class TrainerSettings:
             raise ParameterError("TrainerSettings.iterations must be an int >= 1")
         if not (isinstance(self.restarts, int) and self.restarts >= 0):
             raise ParameterError("TrainerSettings.restarts must be an int >= 0")
-        if self.max_lengthscale is not None:
-            require_positive("TrainerSettings.max_lengthscale", self.max_lengthscale)
+        if self.max_lengthscale is not None and not (
+                isinstance(self.max_lengthscale, int | float)
+                and self.max_lengthscale > MIN_LENGTHSCALE):
+            raise ParameterError(f"TrainerSettings.max_lengthscale must be a number > "
+                                 f"{MIN_LENGTHSCALE} (or None), got {self.max_lengthscale!r}")
 
 
 @dataclass
