@@ -16,6 +16,14 @@ from torchdrift.sim.metrics import lap_metrics
 from torchdrift.sim.report import table_markdown
 from torchdrift.sim.scenarios import ExperimentConfig
 
+# Two closed-loop runs that should be equal (a batch and its single runs, an option that
+# changes nothing, the nominal twin and the run that never learns) round differently from
+# process to process (1e-12 in a solve, presumably with memory alignment), and the short
+# ADMM runs amplify that to ~1e-5 N in a 3 kN drive force: compare to solver precision.
+# (Two different scenarios differ by 0.07 rad and 20 N.)
+SAME_U = {"rtol": 1e-6, "atol": 1e-6}
+SAME_X = {"rtol": 1e-7, "atol": 1e-8}
+
 
 def test_short_batched_closed_loop_equals_per_scenario_runs():
     cfg = small_config(mu=[1.0, 0.95], protocol={"max_steps": 12})
@@ -26,11 +34,9 @@ def test_short_batched_closed_loop_equals_per_scenario_runs():
         single = ClosedLoop(small_config(mu=[mu], protocol={"max_steps": 12}),
                             progress=False).run()
         torch.testing.assert_close(batched.records["x"][:, b], single.records["x"][:, 0],
-                                   rtol=0, atol=1e-8)
-        # Rounding of a batched solve differs from a single one (1e-12, with the memory
-        # layout); a short ADMM run amplifies it to ~1e-5 N. The two rows differ by 0.07 rad, 20 N.
+                                   **SAME_X)
         torch.testing.assert_close(batched.records["u"][:, b], single.records["u"][:, 0],
-                                   rtol=1e-6, atol=1e-6)
+                                   **SAME_U)
 
 
 def test_stage_references_on_a_circle_equal_one_reference():
@@ -39,7 +45,7 @@ def test_stage_references_on_a_circle_equal_one_reference():
     runs = [ClosedLoop(small_config(protocol={"max_steps": 6},
                                     path={"stage_references": flag}), progress=False).run()
             for flag in (False, True)]
-    torch.testing.assert_close(runs[1].records["u"], runs[0].records["u"], rtol=0, atol=1e-6)
+    torch.testing.assert_close(runs[1].records["u"], runs[0].records["u"], **SAME_U)
     torch.testing.assert_close(runs[1].records["x_ref"], runs[0].records["x_ref"])
 
 
@@ -53,7 +59,7 @@ def test_path_error_states_in_a_batch_equal_the_single_runs():
         single = ClosedLoop(small_config(mu=[mu], protocol={"max_steps": 10}, **path),
                             progress=False).run()
         torch.testing.assert_close(batched.records["u"][:, b], single.records["u"][:, 0],
-                                   rtol=1e-6, atol=1e-6)  # rounding, as above
+                                   **SAME_U)
     plain = ClosedLoop(small_config(mu=[1.0], protocol={"max_steps": 10}), progress=False).run()
     assert (plain.records["u"] - batched.records["u"][:, :1]).abs().max() > 1e-4
 
@@ -63,7 +69,7 @@ def test_braking_feed_forward_on_a_circle_changes_nothing():
     runs = [ClosedLoop(small_config(protocol={"max_steps": 6}, path={
         "braking_deceleration": a, "curvature_preview": 0.0}), progress=False).run()
         for a in (0.0, 1.5)]
-    torch.testing.assert_close(runs[1].records["u"], runs[0].records["u"], rtol=0, atol=1e-6)
+    torch.testing.assert_close(runs[1].records["u"], runs[0].records["u"], **SAME_U)
     with pytest.raises(ConfigError, match="braking_deceleration"):
         small_config(path={"braking_deceleration": -1.0})
 
@@ -225,8 +231,8 @@ def test_nominal_arm_equals_a_nominal_only_run(tmp_path):
     R = res.records
     assert R["x"].shape[1] == 2
     assert (R["gp_var"][:, 0] > 0).any() and (R["gp_var"][:, 1] == 0).all()
-    torch.testing.assert_close(R["x"][:, 1], alone.records["x"][:, 0], rtol=0, atol=1e-8)
-    torch.testing.assert_close(R["u"][:, 1], alone.records["u"][:, 0], rtol=0, atol=1e-6)
+    torch.testing.assert_close(R["x"][:, 1], alone.records["x"][:, 0], **SAME_X)
+    torch.testing.assert_close(R["u"][:, 1], alone.records["u"][:, 0], **SAME_U)
     assert (R["x"][:, 0] - R["x"][:, 1]).abs().max() > 1e-3     # the GP changed the GP arm
     assert res.nominal_laps[0][0]["rmse_lateral_m"] == pytest.approx(
         alone.laps[0][0]["rmse_lateral_m"], abs=1e-9)
