@@ -94,22 +94,21 @@ def test_sensitivity_replicas_reseed_and_pool():
     from torchdrift.sim.scenarios import ExperimentConfig
 
     sens = _sensitivity()
-    REPLICA_NOISE, pooled_markdown, replicas, to_toml = (
-        sens.REPLICA_NOISE, sens.pooled_markdown, sens.replicas, sens.to_toml)
-    quiet = replicas("a", {"ocp": {"variance_weight": 100.0}}, 3)
+    quiet = sens.replicas("a", {"ocp": {"variance_weight": 100.0}}, 3)
     assert [n for n, _ in quiet] == ["a", "a_r2", "a_r3"] and "faults" not in quiet[0][1]
-    cfgs = [ExperimentConfig.from_dict(tomllib.loads(to_toml(d))) for _, d in quiet]
+    cfgs = [ExperimentConfig.from_dict(tomllib.loads(sens.to_toml(d))) for _, d in quiet]
     assert [c.faults.noise_seed for c in cfgs] == [0, 1, 2]
-    assert cfgs[2].faults.noise_state == tuple(REPLICA_NOISE) and cfgs[2].ocp.variance_weight == 100
-    noisy = replicas("n", {"faults": {"noise_state": [0.05, 0.3, 0.3], "noise_seed": 5}}, 2)
+    assert cfgs[2].faults.noise_state == tuple(sens.REPLICA_NOISE)
+    assert cfgs[2].ocp.variance_weight == 100
+    noisy = sens.replicas("n", {"faults": {"noise_state": [0.05, 0.3, 0.3], "noise_seed": 5}}, 2)
     assert noisy[1][1]["faults"] == {"noise_state": [0.05, 0.3, 0.3], "noise_seed": 6}
     run = lambda name, failed: {  # noqa: E731
         "variant": name, "gp_failures": sum(failed), "nominal_failures": 0,
         "gp_failed_first": sum(failed),
         "scenarios": [{"mu": m, "gp_failure": "lap 2" if f else None}
                       for m, f in zip((1.0, 0.9), failed)]}
-    table = pooled_markdown([run("a", [1, 0]), run("a_r2", [1, 1]),
-                             run("b", [0, 0]), run("b_r2", [0, 1])], 2)
+    table = sens.pooled_markdown([run("a", [1, 0]), run("a_r2", [1, 1]),
+                                  run("b", [0, 0]), run("b_r2", [0, 1])], 2)
     assert "| a | 2 x 2 | 3 | 0 | 3 | 1.00: 0, 0.90: 1 |" in table
     assert "| b | 2 x 2 | 1 | 0 | 1 | 1.00: 2, 0.90: 1 |" in table
 
