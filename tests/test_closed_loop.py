@@ -278,6 +278,29 @@ def test_a_blended_gp_starts_at_zero_mean_and_full_variance(tmp_path):
         small_config(protocol={"gp_blend_laps": -1.0})
 
 
+def test_gp_input_support_keeps_the_gp_rows_inputs_in_the_data_range(tmp_path):
+    from torchdrift.gp.checkpoint import load_posterior, save_checkpoint
+    from torchdrift.sim.synthetic import lqr_lap
+
+    # data of a wider drift than the test track's (R = 40 m): the GP row meets the range
+    lap = lqr_lap(torch.tensor([40.0]), steps=60, wander=0.0, seed=1)
+    trainer = GPTrainer(1, TrainerSettings(capacity=20, iterations=30, restarts=0))
+    assert trainer.update(lap.x, lap.u, lap.x_next, lap.valid).accepted
+    save_checkpoint(trainer, tmp_path / "gp.pt")
+    margin = 0.5
+    lo, hi = load_posterior(tmp_path / "gp.pt").input_support(margin)
+    lo, hi = lo[0, 3:], hi[0, 3:]                                  # [delta, F_xr]
+    cfg = small_config(protocol={"max_steps": 20, "nominal_arm": True,
+                                 "gp_input_support": margin})
+    u = ClosedLoop(cfg, gp_checkpoint=tmp_path / "gp.pt", progress=False).run().records["u"]
+    gp_row, twin = u[:, 0], u[:, 1]
+    assert ((gp_row >= lo - 1e-9) & (gp_row <= hi + 1e-9)).all()
+    assert ((twin < lo) | (twin > hi)).any()          # unbounded, the twin leaves the range
+    assert (((gp_row - lo).abs() < 1e-6) | ((gp_row - hi).abs() < 1e-6)).any()  # and binds
+    with pytest.raises(ConfigError, match="gp_input_support"):
+        small_config(protocol={"gp_input_support": -1.0})
+
+
 def test_a_failed_arm_does_not_stop_its_twin(tmp_path):
     # A GP that claims a large yaw-rate residual the plant does not have: the GP arm
     # counter-acts it and fails; its nominal twin drives on.

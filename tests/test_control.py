@@ -313,6 +313,31 @@ def test_batch_equals_stacked_single_solves_and_converged_scenarios_leave(residu
         assert int(batched.iterations[b]) == int(single.iterations[0])
 
 
+def test_per_scenario_input_bounds_equal_single_solves_in_that_box():
+    # The 20 m scenario's drive force bound binds (as in the test above), the 30 m one's
+    # steering bound binds, the 45 m one keeps the settings' box.
+    x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0))
+    lo = torch.tensor([[-0.6, -6000.0], [-0.36, -6000.0], [-0.9, -9000.0]])
+    hi = torch.tensor([[0.6, 3100.0], [0.6, 8000.0], [0.9, 9000.0]])  # 45 m: cut to settings
+    batched = ADMMiLQR().solve(x0, x_ref, u_ref, u_bounds=(lo, hi))
+    assert ((batched.u[0, :, 1] - 3100.0).abs() < 1e-9).any()
+    assert ((batched.u[1, :, 0] + 0.36).abs() < 1e-9).any()
+    assert batched.statuses() == [SolverStatus.CONVERGED] * 3
+    for b in range(3):
+        box = OCPSettings(u_min=tuple(lo[b].clamp(min=torch.tensor([-0.6, -6000.0])).tolist()),
+                          u_max=tuple(hi[b].clamp(max=torch.tensor([0.6, 8000.0])).tolist()))
+        single = ADMMiLQR(DriftOCP(settings=box)).solve(x0[b:b + 1], x_ref[b:b + 1],
+                                                        u_ref[b:b + 1])
+        torch.testing.assert_close(batched.u[b], single.u[0], rtol=0, atol=1e-9)
+    with pytest.raises(StateError, match="lower < upper"):
+        ADMMiLQR().solve(x0, x_ref, u_ref, u_bounds=(hi, lo))
+    with pytest.raises(ShapeError, match=r"\[B, 2\]"):
+        ADMMiLQR().solve(x0, x_ref, u_ref, u_bounds=(lo[:2], hi[:2]))
+    with pytest.raises(ParameterError, match="u_bounds"):
+        ADMMiLQR(settings=ADMMSettings(split="paper")).solve(x0, x_ref, u_ref,
+                                                              u_bounds=(lo, hi))
+
+
 def test_bad_initial_states_raise_clear_errors():
     x0, x_ref, u_ref = scenarios((20.0,))
     solver = ADMMiLQR()

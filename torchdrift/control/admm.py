@@ -52,7 +52,7 @@ from torchdrift.control.ilqr import (
     ILQRSettings,
     SubBatch,
 )
-from torchdrift.control.ocp import DriftOCP, stage_references
+from torchdrift.control.ocp import DriftOCP, InputBox, stage_references
 from torchdrift.control.qp import SmoothingQP
 from torchdrift.control.result import Profile, SolverResult, SolverStatus, WarmStart
 from torchdrift.errors import ParameterError, StateError
@@ -148,13 +148,13 @@ class ADMMiLQR:
                                    w["u_max"] / s, solver=self.settings.qp_solver)
         return self._qp
 
-    def _cold_start(self, cost, x_ref, u_ref) -> WarmStart:
+    def _cold_start(self, cost, x_ref, u_ref, box: InputBox) -> WarmStart:
         """The references with the LQR gains of the OCP linearized along them.
 
         The drift equilibrium is a saddle: an open-loop rollout of ``u_ref`` from a new
         ``x0`` can leave the drift; the gains keep the initial guess near the references.
         """
-        xbar_ref, u0 = self.ocp.target_belief(x_ref), self.ocp.clamp(u_ref)
+        xbar_ref, u0 = self.ocp.target_belief(x_ref), box.clamp(u_ref)
         A, Bm = self.ocp.dynamics.linearize(xbar_ref[:, :-1], u0)
         mu = xbar_ref.new_full((xbar_ref.shape[0],), self.settings.ilqr.mu_init)
         K = self.ilqr.lq_backward(A, Bm, cost, xbar_ref, u0, mu)[1]
@@ -185,7 +185,8 @@ class ADMMiLQR:
               warm_start: WarmStart | None = None,
               sigma0: torch.Tensor | None = None,
               u_applied: torch.Tensor | None = None,
-              active: torch.Tensor | None = None) -> SolverResult:
+              active: torch.Tensor | None = None,
+              u_bounds: tuple[torch.Tensor, torch.Tensor] | None = None) -> SolverResult:
         """Solve the OCP for a batch.
 
         Args:
@@ -200,6 +201,8 @@ class ADMMiLQR:
                 then also weighs ``u_0 - u_applied`` (split ``"exact"`` only).
             active: Optional ``[B]`` bool mask; the other scenarios are not solved (status
                 ``SKIPPED``, their controls the warm start's guess), so they cost nothing.
+            u_bounds: Optional per-scenario input box ``(lo [B, 2], hi [B, 2])`` inside the
+                settings' box (see :meth:`DriftOCP.box`; split ``"exact"`` only).
 
         Returns:
             :class:`SolverResult`; a scenario whose iterates break down is ``FAILED`` and
@@ -209,7 +212,8 @@ class ADMMiLQR:
         Raises:
             ShapeError: Wrong shapes.
             StateError: Non-finite ``x0``/references or a non-positive speed.
-            ParameterError: ``u_applied`` with the paper split (its u-step QP has no such term).
+            ParameterError: ``u_applied`` or ``u_bounds`` with the paper split (its u-step QP
+                has neither).
         """
         t0 = time.perf_counter()
         self._validate(x0, x_ref, u_ref, sigma0)
@@ -218,19 +222,22 @@ class ADMMiLQR:
                 raise ParameterError("u_applied needs ADMMSettings.split = 'exact'")
             if u_applied.shape != (x0.shape[0], 2) or not torch.isfinite(u_applied).all():
                 raise StateError("u_applied must be a finite [B, 2] input like u_ref")
+        if u_bounds is not None and self.settings.split != "exact":
+            raise ParameterError("u_bounds needs ADMMSettings.split = 'exact'")
         ocp, st, prof = self.ocp, self.settings, Profile()
         N, B, dev = ocp.horizon, x0.shape[0], x0.device
         exact = st.split == "exact"
         x_ref, u_ref = stage_references(x_ref, u_ref, N)
         s = ocp.weights(x0)["scale"]
+        box = ocp.box(x0, u_bounds)
         xbar0 = ocp.initial_belief(x0, sigma0)
         cost = ocp.quadratic_cost(x_ref, u_ref, smoothing=exact, u_applied=u_applied)
         with prof("guess"):
-            warm = self._cold_start(cost, x_ref, u_ref) if warm_start is None else warm_start
+            warm = self._cold_start(cost, x_ref, u_ref, box) if warm_start is None else warm_start
             x_w, w = self.ilqr.closed_loop_rollout(ocp.dynamics.step, xbar0, warm.x, warm.u,
-                                                   warm.u, warm.K, clamp=ocp.clamp)
+                                                   warm.u, warm.K, clamp=box.clamp)
         # A model that breaks down along the guess: fall back to the open-loop warm start.
-        w = torch.where(torch.isfinite(w), w, ocp.clamp(warm.u))
+        w = torch.where(torch.isfinite(w), w, box.clamp(warm.u))
         u = w.clone()
         y = warm.y.clone()
         rho = x0.new_full((B,), st.rho) if warm.rho is None else warm.rho.clone()
@@ -252,7 +259,7 @@ class ADMMiLQR:
         unsettled = torch.zeros_like(done)
         if not bool(skipped.all()):
             self._polish((~skipped).nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u, y, mu,
-                         K, done, (tried, unsettled), ilqr_iterations, prof,
+                         K, done, (tried, unsettled), box, ilqr_iterations, prof,
                          st.first_iterations)
         qp = None if exact else self._smoothing_qp(ocp.weights(x0))
         for _ in range(st.max_iterations):
@@ -273,7 +280,7 @@ class ADMMiLQR:
             w_hat = st.relaxation * ws + (1.0 - st.relaxation) * us
             with prof("qp"):
                 if exact:
-                    u_new = ocp.clamp(w_hat + ys * s)
+                    u_new = box.select(idx).clamp(w_hat + ys * s)
                 else:
                     u_new = qp.solve(w_hat / s + ys, rhos, idx) * s
             ok = torch.isfinite(u_new).all(-1).all(-1) & ~broke
@@ -302,15 +309,15 @@ class ADMMiLQR:
             failed[idx] |= keep & ~ok
             done[idx] |= keep & conv & ok
             todo = ~(done | failed) & (iterations % st.polish_every == 0) & (
-                iterations > 0) & (unsettled | (self._active_set(u, y) != tried).any(-1).any(-1))
+                iterations > 0) & (unsettled | (self._active_set(u, y, box) != tried).any(-1).any(-1))
             if bool(todo.any()):
                 self._polish(todo.nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u, y, mu,
-                             K, done, (tried, unsettled), ilqr_iterations, prof,
+                             K, done, (tried, unsettled), box, ilqr_iterations, prof,
                              st.polish_iterations)
 
         with prof("rollout"):
             x, u, J = self._cheaper(xbar0, u, w, x_w, done & (u == w).all(-1).all(-1),
-                                    x_ref, u_ref, u_applied)
+                                    x_ref, u_ref, u_applied, box)
         status = torch.full((B,), int(SolverStatus.MAX_ITERATIONS), dtype=torch.long,
                             device=dev)
         status[done] = int(SolverStatus.CONVERGED)
@@ -323,21 +330,21 @@ class ADMMiLQR:
                             warm_start=WarmStart(x, u, y, K, rho, mu), profile=prof,
                             ilqr_iterations=ilqr_iterations)
 
-    def _active_set(self, u: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    def _active_set(self, u: torch.Tensor, y: torch.Tensor, box: InputBox) -> torch.Tensor:
         """``[B, N, 2]`` -1 / +1 where ``u`` is on its lower / upper bound with the dual
         pushing outward (``y < 0`` / ``y > 0``), 0 elsewhere.
 
         In the exact split only clipped inputs have non-zero duals; in the paper split the
         duals also carry the smoothing term, so being on the bound is checked too.
         """
-        w = self.ocp.weights(u)
-        tol = 1e-9 * w["scale"]
-        lower = (y < 0) & (u <= w["u_min"] + tol)
-        upper = (y > 0) & (u >= w["u_max"] - tol)
+        tol = 1e-9 * self.ocp.weights(u)["scale"]
+        lo, hi = box.bounds(u)
+        lower = (y < 0) & (u <= lo + tol)
+        upper = (y > 0) & (u >= hi - tol)
         return upper.to(torch.int8) - lower.to(torch.int8)
 
-    def _polish(self, idx, xbar0, cost, w, x_w, u, y, mu, K, done, memory, ilqr_iterations,
-                prof, iterations: int) -> None:
+    def _polish(self, idx, xbar0, cost, w, x_w, u, y, mu, K, done, memory, box: InputBox,
+                ilqr_iterations, prof, iterations: int) -> None:
         """Solve the scenarios ``idx`` with the active set of ``y`` held; updates in place.
 
         Accepted (``done``) where the iLQR converged inside the box with the cost gradient
@@ -349,9 +356,8 @@ class ADMMiLQR:
         whether that iLQR stopped at its iteration limit (updated in place).
         """
         ocp = self.ocp
-        wts = ocp.weights(w)
-        lo, hi = wts["u_min"], wts["u_max"]
-        active = self._active_set(u[idx], y[idx])
+        box = box.select(idx)
+        active = self._active_set(u[idx], y[idx], box)
         lower, upper = active < 0, active > 0
         tried, unsettled = memory
         tried[idx] = active
@@ -359,7 +365,8 @@ class ADMMiLQR:
             dyn = ocp.dynamics.select(idx) if len(idx) < len(w) else ocp.dynamics
             if dyn is None:
                 return
-            start = ocp.clamp(torch.where(lower, lo, torch.where(upper, hi, w[idx])))
+            lo, hi = box.bounds(w[idx])
+            start = box.clamp(torch.where(lower, lo, torch.where(upper, hi, w[idx])))
             # x_w is the rollout of w: where the start is w, it saves the iLQR's first one
             x_init = x_w[idx] if torch.equal(start, w[idx]) and bool(
                 torch.isfinite(x_w[idx]).all()) else None
@@ -384,11 +391,11 @@ class ADMMiLQR:
             retry = finite & ~kkt & (wrong | below | above).any(-1).any(-1)
             if not bool(retry.any()):
                 return
-            idx = idx[retry]
+            idx, box = idx[retry], box.select(retry)
             lower = ((lower & ~wrong) | below)[retry]
             upper = ((upper & ~wrong) | above)[retry]
 
-    def _cheaper(self, xbar0, u, w, x_w, exact_w, x_ref, u_ref, u_applied):
+    def _cheaper(self, xbar0, u, w, x_w, exact_w, x_ref, u_ref, u_applied, box: InputBox):
         """Per scenario the cheaper feasible candidate of ``u`` and ``clamp(w)``, rolled out.
 
         ``exact_w [B]``: scenarios whose ``w`` is feasible with its rollout ``x_w`` (solved by
@@ -397,7 +404,7 @@ class ADMMiLQR:
         ocp = self.ocp
         if bool(exact_w.all()):
             return x_w, w, ocp.cost(x_w, w, x_ref, u_ref, u_applied)
-        cand = torch.stack((ocp.clamp(u), ocp.clamp(w)), 1)                   # [B, 2, N, 2]
+        cand = torch.stack((box.clamp(u), box.clamp(w)), 1)                   # [B, 2, N, 2]
         xs = self.ilqr.rollout(ocp.dynamics.step, xbar0[:, None].expand(-1, 2, -1), cand)
         Js = ocp.quadratic_cost(x_ref, u_ref, u_applied=u_applied).total(xs, cand)  # [B, 2]
         pick = (Js[:, 1] < Js[:, 0]).long()

@@ -62,14 +62,16 @@ class MPC:
 
     def step(self, x: torch.Tensor, x_ref: torch.Tensor, u_ref: torch.Tensor,
              active: torch.Tensor | None = None,
-             path: PathPreview | None = None) -> SolverResult:
+             path: PathPreview | None = None,
+             u_bounds: tuple[torch.Tensor, torch.Tensor] | None = None) -> SolverResult:
         """Solve from the measured ``x [B, 3]`` toward ``(x_ref [B, 3], u_ref [B, 2])``.
 
         ``active [B]`` (optional): only these scenarios are solved (e.g. the ones still
         driving); the others come back ``SKIPPED`` at no cost. The references may also be
         per stage (``[B, N+1, 3]``, ``[B, N, 2]``). Inputs of different float dtypes are
         promoted to a common one. ``path``: the path ahead and the path errors now, needed
-        exactly when ``OCPSettings.path_states`` is on.
+        exactly when ``OCPSettings.path_states`` is on. ``u_bounds = (lo [B, 2], hi [B, 2])``
+        (optional): per-scenario input bounds inside the settings' box.
 
         Raises:
             ShapeError: ``x`` is not ``[B, 3]``, the references have another ``B``, or the
@@ -95,7 +97,8 @@ class MPC:
                 raise ShapeError(f"path has {path.errors.shape[0]} scenarios, x {x.shape[0]}")
             self.solver.ocp.dynamics.set_preview(path)
         result = self.solver.solve(x, x_ref, u_ref, warm_start=self._warm,
-                                   u_applied=self.applied_input, active=active)
+                                   u_applied=self.applied_input, active=active,
+                                   u_bounds=u_bounds)
         self._warm = result.warm_start.shifted()
         self._applied = result.u[:, 0]
         return result

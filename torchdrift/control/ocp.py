@@ -31,7 +31,7 @@ from torchdrift.control.ilqr import QuadraticCost
 from torchdrift.dynamics.belief import MEAN, VAR, BeliefDynamics, belief
 from torchdrift.dynamics.integrators import rollout
 from torchdrift.dynamics.path_errors import PathErrorDynamics
-from torchdrift.errors import ParameterError, ShapeError
+from torchdrift.errors import ParameterError, ShapeError, StateError
 
 
 @dataclass(frozen=True)
@@ -87,6 +87,29 @@ class OCPSettings:
         for lo, hi in zip(self.u_min, self.u_max):
             if not lo < hi:
                 raise ParameterError(f"OCPSettings needs u_min < u_max, got {lo} >= {hi}")
+
+
+@dataclass(frozen=True)
+class InputBox:
+    """Per-scenario input bounds ``lo, hi [B, 2]`` (``[delta, F_xr]``, rad and N)."""
+
+    lo: torch.Tensor
+    hi: torch.Tensor
+
+    def _view(self, bound: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return bound.view(bound.shape[0], *([1] * (u.ndim - 2)), 2)
+
+    def bounds(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``lo, hi`` broadcastable against ``u [B, ..., 2]``."""
+        return self._view(self.lo, u), self._view(self.hi, u)
+
+    def clamp(self, u: torch.Tensor) -> torch.Tensor:
+        """``u [B, ..., 2]`` projected onto each scenario's box."""
+        lo, hi = self.bounds(u)
+        return torch.maximum(torch.minimum(u, hi), lo)
+
+    def select(self, index: torch.Tensor) -> InputBox:
+        return InputBox(self.lo[index], self.hi[index])
 
 
 def stage_references(x_ref: torch.Tensor, u_ref: torch.Tensor,
@@ -149,6 +172,32 @@ class DriftOCP:
     def with_dynamics(self, dynamics: BeliefDynamics) -> DriftOCP:
         """The same OCP on other dynamics (e.g. a sub-batch of scenarios)."""
         return DriftOCP(dynamics, self.settings)
+
+    def box(self, like: torch.Tensor,
+            bounds: tuple[torch.Tensor, torch.Tensor] | None = None) -> InputBox:
+        """The input box of each of the ``B = like.shape[0]`` scenarios: the settings' box,
+        narrowed to ``bounds = (lo [B, 2], hi [B, 2])`` where given (a wider bound is cut
+        to the settings' box).
+
+        Raises:
+            ShapeError: ``bounds`` of another shape.
+            StateError: A bound that is not finite or ``lo >= hi`` after narrowing.
+        """
+        w = self.weights(like)
+        B = like.shape[0]
+        lo, hi = w["u_min"].expand(B, 2), w["u_max"].expand(B, 2)
+        if bounds is None:
+            return InputBox(lo, hi)
+        b_lo, b_hi = bounds
+        for name, b in (("lower", b_lo), ("upper", b_hi)):
+            if tuple(b.shape) != (B, 2):
+                raise ShapeError(f"the {name} input bounds must be [B, 2] = [{B}, 2], "
+                                 f"got {list(b.shape)}")
+        lo, hi = torch.maximum(lo, b_lo.to(lo)), torch.minimum(hi, b_hi.to(hi))
+        if not (torch.isfinite(lo).all() and torch.isfinite(hi).all() and (lo < hi).all()):
+            raise StateError("input bounds must be finite with lower < upper inside the "
+                             "settings' box (OCPSettings.u_min, u_max)")
+        return InputBox(lo, hi)
 
     def initial_belief(self, x0: torch.Tensor, sigma0: torch.Tensor | None = None):
         """The OCP's initial state ``[B, 6]`` (``[B, 9]`` with path states, their values from

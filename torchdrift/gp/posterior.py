@@ -86,6 +86,16 @@ class GPPosterior(torch.nn.Module):
         inv_prior = (1 / prior).reshape(prior.shape[0], *([1] * (var.ndim - 2)), 3)
         return (1 - var * inv_prior).clamp(0.0, 1.0), inv_prior
 
+    def input_support(self, margin: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per scenario the range ``lo, hi [B, 5]`` of the dictionary's inputs ``[x; u]``
+        (physical units), widened on each side by ``margin`` of the data's standard
+        deviations (the input normalization's scale)."""
+        z = self.Z.flatten(1, 2)                                          # [B, 3M, 5]
+        widen = margin * self.scale
+        lo = z.amin(1) * self.scale + self.offset - widen
+        hi = z.amax(1) * self.scale + self.offset + widen
+        return lo, hi
+
     def expand(self, num_scenarios: int) -> GPPosterior:
         """A one-scenario posterior repeated for ``num_scenarios`` scenarios."""
         if self.num_scenarios != 1:

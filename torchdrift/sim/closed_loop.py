@@ -246,10 +246,12 @@ class ClosedLoop:
             if proto.gp_blend_laps > 0 or proto.gp_trust_steps > 0 else None
         self._trust = torch.ones(self.rows, dtype=torch.float64)
         self._errors = torch.zeros(2, self.rows, dtype=torch.float64)   # [nominal; GP] averages
-        if self._blend is not None and self.compare_ipopt:
-            raise ConfigError("--compare-ipopt does not model protocol.gp_blend_laps or "
-                              "gp_trust_steps")
+        if self.compare_ipopt and (self._blend is not None
+                                   or proto.gp_input_support is not None):
+            raise ConfigError("--compare-ipopt does not model protocol.gp_blend_laps, "
+                              "gp_trust_steps or gp_input_support")
         self.mpc = MPC(self.nominal, self._residual(), cfg.ocp, cfg.admm)
+        self._u_bounds = self._input_support()
         self.pid = LookAheadPID(cfg.path, (self.rows,))
         bounds = torch.tensor([curvature_bounds(t.k, cfg.path) for t in self.track.tracks],
                               dtype=torch.float64)[self.track.rows]         # [rows, 2]
@@ -270,6 +272,19 @@ class ClosedLoop:
         if self.config.protocol.gp_variance_guard:
             gp = gp.guarded()
         return MaskedResidual(gp, enabled, torch.arange(self.rows) % B, self._blend)
+
+    def _input_support(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Per row ``(lo, hi) [rows, 2]``: the GP rows' input range
+        (``protocol.gp_input_support``), unbounded elsewhere; ``None`` when off."""
+        margin = self.config.protocol.gp_input_support
+        residual = self.mpc.residual
+        if margin is None or residual is None:
+            return None
+        lo, hi = residual.residual.input_support(margin)
+        rows = residual.source
+        on = residual.enabled[:, None]
+        inf = torch.full((self.rows, 2), math.inf, dtype=torch.float64)
+        return (torch.where(on, lo[rows, 3:], -inf), torch.where(on, hi[rows, 3:], inf))
 
     def scenario_track(self, b: int) -> Track:
         """The track of scenario ``b`` (after :meth:`run`)."""
@@ -405,7 +420,8 @@ class ClosedLoop:
         if cfg.ocp.path_states:
             preview = path_preview(self.track, fr, s.tracker.distance, pose[:, 2], x[:, 1],
                                    x[:, 0], cfg.ocp.horizon * dt).masked(driving)
-        res = self.mpc.step(x_safe, *refs, active=driving, path=preview)
+        res = self.mpc.step(x_safe, *refs, active=driving, path=preview,
+                            u_bounds=self._u_bounds)
         u = res.u[:, 0]
         ipopt_time = float("nan")
         if self.ipopt is not None:
@@ -561,6 +577,7 @@ class ClosedLoop:
                         self._gp_on_at = torch.where(on, number * self.track.length,
                                                      self._gp_on_at)
                     self.mpc.set_residual(self._residual())
+                    self._u_bounds = self._input_support()
                     if self.compare_ipopt:
                         self.ipopt = self._ipopt()
                     if self.out is not None:

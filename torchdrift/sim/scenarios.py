@@ -118,6 +118,10 @@ class ProtocolSettings:
             explain (:meth:`~torchdrift.gp.GPPosterior.guarded`), in the equilibrium and
             the MPC: the model falls back to the nominal one where the GP is unsure
             (``False``: the paper's plain GP mean).
+        gp_input_support: Bound the inputs ``[delta, F_xr]`` of the rows driving with the
+            GP to the range of the GP's data, widened on each side by this many of the
+            data's standard deviations (per input; not in the paper, ``None``: the OCP's
+            box only), so the MPC does not plan where the GP extrapolates.
     """
 
     laps: int = 6
@@ -139,6 +143,7 @@ class ProtocolSettings:
     gp_trust_steps: int = 0
     nominal_arm: bool = True
     gp_variance_guard: bool = False
+    gp_input_support: float | None = None
 
     def __post_init__(self):
         if not (isinstance(self.laps, int) and self.laps >= 1):
@@ -156,6 +161,11 @@ class ProtocolSettings:
         if not (isinstance(self.gp_trust_steps, int) and self.gp_trust_steps >= 0):
             raise ConfigError(f"protocol.gp_trust_steps must be an int >= 0, "
                               f"got {self.gp_trust_steps!r}")
+        if self.gp_input_support is not None and not (
+                isinstance(self.gp_input_support, int | float)
+                and math.isfinite(self.gp_input_support) and self.gp_input_support >= 0):
+            raise ConfigError(f"protocol.gp_input_support must be a finite number >= 0 (or "
+                              f"absent), got {self.gp_input_support!r}")
         if self.max_steps is not None and not (isinstance(self.max_steps, int)
                                                and self.max_steps >= 1):
             raise ConfigError(f"protocol.max_steps must be an int >= 1 (or absent), "
