@@ -308,8 +308,9 @@ class ADMMiLQR:
             r_dual[idx] = torch.where(keep, rd, r_dual[idx])
             failed[idx] |= keep & ~ok
             done[idx] |= keep & conv & ok
+            changed = (self._active_set(u, y, box) != tried).any(-1).any(-1)
             todo = ~(done | failed) & (iterations % st.polish_every == 0) & (
-                iterations > 0) & (unsettled | (self._active_set(u, y, box) != tried).any(-1).any(-1))
+                iterations > 0) & (unsettled | changed)
             if bool(todo.any()):
                 self._polish(todo.nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u, y, mu,
                              K, done, (tried, unsettled), box, ilqr_iterations, prof,
