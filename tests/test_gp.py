@@ -329,7 +329,25 @@ def test_a_lengthscale_bound_holds_in_the_fit_and_its_checkpoint(tmp_path):
     assert shares[0] < 0.1 and shares[1] > 0.5
 
 
+def test_a_lower_lengthscale_bound_holds_in_the_fit_and_its_checkpoint(tmp_path):
+    free, _, (x, u, _) = trainer_on_known_residual(1, 60)
+    floor = 1.5 * float(free.model.hyperparameters()["lengthscale"].min())
+    bounded, _, _ = trainer_on_known_residual(
+        1, 60, settings=TrainerSettings(iterations=60, restarts=1, min_lengthscale=floor))
+    assert bounded.model.hyperparameters()["lengthscale"].min() >= floor
+    restored = load_checkpoint(save_checkpoint(bounded, tmp_path / "gp.pt"))
+    assert restored.settings.min_lengthscale == floor
+    torch.testing.assert_close(restored.posterior()(x, u), bounded.posterior()(x, u),
+                               rtol=0, atol=0)
+    both = TrainerSettings(iterations=60, restarts=0, min_lengthscale=0.5, max_lengthscale=1.0)
+    ls = trainer_on_known_residual(1, 60, settings=both)[0].model.hyperparameters()["lengthscale"]
+    assert ls.min() >= 0.5 and ls.max() <= 1.0
+
+
 def test_a_lengthscale_bound_must_be_above_its_lower_end():
-    for bad in (0.0, 1e-4, "2"):
-        with pytest.raises(ParameterError, match="max_lengthscale"):
-            TrainerSettings(max_lengthscale=bad)
+    for name in ("max_lengthscale", "min_lengthscale"):
+        for bad in (0.0, 1e-4, "2", math.inf, True):
+            with pytest.raises(ParameterError, match=name):
+                TrainerSettings(**{name: bad})
+    with pytest.raises(ParameterError, match="min_lengthscale < max_lengthscale"):
+        TrainerSettings(min_lengthscale=2.0, max_lengthscale=1.0)

@@ -80,11 +80,12 @@ class BatchResidualGP(gpytorch.models.ExactGP):
     Args:
         train_z: ``[B, M, 5]`` normalized inputs (shared by the 3 outputs).
         train_y: ``[B, M, 3]`` normalized targets.
-        max_lengthscale: Upper bound of the lengthscales (normalized units); None: only
-            positive (GPyTorch's default parameterization).
+        min_lengthscale, max_lengthscale: Bounds of the lengthscales (normalized units);
+            None: only positive (GPyTorch's default parameterization).
     """
 
     def __init__(self, train_z: torch.Tensor, train_y: torch.Tensor,
+                 min_lengthscale: float | None = None,
                  max_lengthscale: float | None = None):
         if train_z.ndim != 3 or train_z.shape[-1] != INPUT_DIM:
             raise ShapeError(f"train_z must be [B, M, 5], got {list(train_z.shape)}")
@@ -96,8 +97,12 @@ class BatchResidualGP(gpytorch.models.ExactGP):
         inputs = train_z.unsqueeze(1).expand(B, OUTPUT_DIM, *train_z.shape[1:])
         super().__init__(inputs, train_y.transpose(1, 2), likelihood)
         self.mean_module = gpytorch.means.ZeroMean(batch_shape=batch)
-        bound = None if max_lengthscale is None else \
-            gpytorch.constraints.Interval(MIN_LENGTHSCALE, max_lengthscale)
+        lower = MIN_LENGTHSCALE if min_lengthscale is None else min_lengthscale
+        if max_lengthscale is not None:
+            bound = gpytorch.constraints.Interval(lower, max_lengthscale)
+        else:
+            bound = None if min_lengthscale is None else \
+                gpytorch.constraints.GreaterThan(min_lengthscale)
         self.covar_module = gpytorch.kernels.ScaleKernel(
             gpytorch.kernels.RBFKernel(ard_num_dims=INPUT_DIM, batch_shape=batch,
                                        lengthscale_constraint=bound),

@@ -19,6 +19,7 @@ What it did is logged and returned as a :class:`TrainReport`.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 import gpytorch
@@ -51,6 +52,12 @@ class TrainerSettings:
             nearly linear in an input and extrapolating it, so the mean returns to the
             nominal model, and the variance to its prior, within a few standard
             deviations of the data.
+        min_lengthscale: Lower bound of the kernel lengthscales (same units); None: only
+            positive (the paper). On noisy data a fit can explain the noise by
+            lengthscales far below the dictionary's spacing (measured: 0.04 standard
+            deviations of the yaw rate for the speed residual under 0.05 m/s sensor noise),
+            a mean that swings between neighbouring points and a Jacobian the MPC cannot
+            use; a bound of a fraction of the data's spread keeps the fit smooth.
     """
 
     capacity: int = 50
@@ -59,6 +66,7 @@ class TrainerSettings:
     restarts: int = 1
     seed: int = 0
     max_lengthscale: float | None = None
+    min_lengthscale: float | None = None
 
     def __post_init__(self):
         if not (isinstance(self.capacity, int) and self.capacity >= 1):
@@ -69,11 +77,16 @@ class TrainerSettings:
             raise ParameterError("TrainerSettings.iterations must be an int >= 1")
         if not (isinstance(self.restarts, int) and self.restarts >= 0):
             raise ParameterError("TrainerSettings.restarts must be an int >= 0")
-        if self.max_lengthscale is not None and not (
-                isinstance(self.max_lengthscale, int | float)
-                and self.max_lengthscale > MIN_LENGTHSCALE):
-            raise ParameterError(f"TrainerSettings.max_lengthscale must be a number > "
-                                 f"{MIN_LENGTHSCALE} (or None), got {self.max_lengthscale!r}")
+        for name in ("min_lengthscale", "max_lengthscale"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, int | float)
+                                          and not isinstance(value, bool)
+                                          and MIN_LENGTHSCALE < value < math.inf):
+                raise ParameterError(f"TrainerSettings.{name} must be a finite number > "
+                                     f"{MIN_LENGTHSCALE} (or None), got {value!r}")
+        if None not in (self.min_lengthscale, self.max_lengthscale) and not (
+                self.min_lengthscale < self.max_lengthscale):
+            raise ParameterError("TrainerSettings needs min_lengthscale < max_lengthscale")
 
 
 @dataclass
@@ -220,6 +233,7 @@ class GPTrainer:
     def _new_model(self) -> BatchResidualGP:
         z, y = self.dictionary.padded()
         return BatchResidualGP(z, y / self.normalization.y_scale[:, None, :],
+                               min_lengthscale=self.settings.min_lengthscale,
                                max_lengthscale=self.settings.max_lengthscale)
 
     def _neg_mll(self, model: BatchResidualGP) -> torch.Tensor:
