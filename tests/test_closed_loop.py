@@ -301,6 +301,28 @@ def test_gp_input_support_keeps_the_gp_rows_inputs_in_the_data_range(tmp_path):
         small_config(protocol={"gp_input_support": -1.0})
 
 
+def test_a_variance_floor_changes_the_plan_not_the_recorded_variance(tmp_path):
+    from torchdrift.gp.checkpoint import load_posterior, save_checkpoint
+    from torchdrift.sim.synthetic import lqr_lap
+
+    lap = lqr_lap(torch.tensor([15.0]), steps=60, seed=1)
+    trainer = GPTrainer(1, TrainerSettings(capacity=20, iterations=30, restarts=0))
+    assert trainer.update(lap.x, lap.u, lap.x_next, lap.valid).accepted
+    save_checkpoint(trainer, tmp_path / "gp.pt")
+    runs = [ClosedLoop(small_config(protocol={"max_steps": 1, "gp_variance_floor": floor},
+                                    ocp={"variance_weight": 100.0}),
+                       gp_checkpoint=tmp_path / "gp.pt", progress=False).run().records
+            for floor in (None, 0.5)]
+    assert (runs[1]["u"] - runs[0]["u"]).abs().max() > 1e-3     # the belief cost changed
+    gp = load_posterior(tmp_path / "gp.pt")
+    for rec in runs:                              # the records keep the posterior variance
+        var = gp(rec["x"][0][:, None], rec["u"][0][:, None])[1][:, 0]
+        torch.testing.assert_close(rec["gp_var"][0], var, rtol=1e-10, atol=0)
+        assert (var > 0).all()
+    with pytest.raises(ConfigError, match="gp_variance_floor"):
+        small_config(protocol={"gp_variance_floor": 1.0})
+
+
 def test_a_failed_arm_does_not_stop_its_twin(tmp_path):
     # A GP that claims a large yaw-rate residual the plant does not have: the GP arm
     # counter-acts it and fails; its nominal twin drives on.

@@ -386,9 +386,10 @@ def test_mpc_warm_starts_and_swaps_residual():
         mpc.step(x0[:1], x_ref[:1], u_ref[:1])
 
 
-@pytest.mark.parametrize("guard", [False, True], ids=["plain", "variance_guard"])
-def test_gp_jacobians_and_hessians_in_closed_form_match_autograd(guard):
-    gp = AnalyticGP(2).guarded() if guard else AnalyticGP(2)
+@pytest.mark.parametrize("variant", ["plain", "variance_guard", "guard_and_floor"])
+def test_gp_jacobians_and_hessians_in_closed_form_match_autograd(variant):
+    gp = {"plain": AnalyticGP(2), "variance_guard": AnalyticGP(2).guarded(),
+          "guard_and_floor": AnalyticGP(2).guarded().with_variance_floor(0.05)}[variant]
     x0, _, u_ref = scenarios((22.0, 38.0))
     g = torch.Generator().manual_seed(5)          # off the dictionary points
     x = x0[:, None] + 0.05 * torch.randn(2, 4, 3, generator=g)
@@ -396,6 +397,7 @@ def test_gp_jacobians_and_hessians_in_closed_form_match_autograd(guard):
     mean, var, d_mean, d_var = gp.jacobians(x, u)
     m2, v2 = gp(x, u)
     torch.testing.assert_close((mean, var), (m2, v2), rtol=1e-12, atol=1e-15)
+    assert (var > 0).sum() > var.numel() // 2       # the floor is passed where it is tested
     h_mean, h_var = gp.hessians(x, u)
     for b, p, o in ((0, 0, 0), (1, 3, 1), (0, 2, 2)):
         z0 = torch.cat((x, u), -1)[b, p]

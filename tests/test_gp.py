@@ -280,11 +280,12 @@ def test_shipped_checkpoint_loads_and_replicates():
     assert torch.isfinite(mean).all() and (var >= 0).all()
 
 
-@pytest.mark.parametrize("guard", [False, True], ids=["plain", "variance_guard"])
-def test_casadi_export_matches_the_torch_posterior(guard):
+@pytest.mark.parametrize("variant", ["plain", "variance_guard", "variance_floor"])
+def test_casadi_export_matches_the_torch_posterior(variant):
     pytest.importorskip("casadi")
     trainer, _, (x, u, _) = trainer_on_known_residual(2, 40)
-    gp = trainer.posterior().guarded() if guard else trainer.posterior()
+    gp = {"plain": trainer.posterior(), "variance_guard": trainer.posterior().guarded(),
+          "variance_floor": trainer.posterior().with_variance_floor(0.1)}[variant]
     fn, theta = gp.casadi_export()
     far = x[:, :3] + torch.tensor([3.0, 0.2, 0.2])                # off the data too
     for xs in (x[:, :3], far):
@@ -307,6 +308,23 @@ def test_the_variance_guard_keeps_the_mean_at_the_data_and_shrinks_it_away():
     near = (1 - gp(x[:, :10], u[:, :10])[1] / prior[:, None]).min()
     far = (1 - gp(x[:, :10] + torch.tensor([4.0, 0.3, 0.3]), u[:, :10])[1] / prior[:, None]).max()
     assert near > 0.5 and far < near
+
+
+def test_the_variance_floor_is_zero_at_the_data_and_the_prior_far_from_them():
+    trainer, _, (x, u, _) = trainer_on_known_residual(1, 60)
+    gp = trainer.posterior()
+    floored = gp.with_variance_floor(0.5)
+    prior = (gp.outputscale * gp.y_scale ** 2)[:, None]
+    at_data = floored(x[:, :10], u[:, :10])[1]
+    assert (gp(x[:, :10], u[:, :10])[1] > 0).all() and (at_data == 0).all()
+    far = (x[:, :10] + torch.tensor([10.0, 1.0, 1.0]), u[:, :10])
+    share = gp(*far)[1] / prior
+    assert (share > 0.9).all()                       # far from the data: nearly the prior
+    torch.testing.assert_close(floored(*far)[1], prior * ((share - 0.5) / 0.5) ** 2)
+    torch.testing.assert_close(floored(*far)[0], gp(*far)[0], rtol=0, atol=0)  # mean as is
+    assert floored.select(torch.tensor([0])).variance_floor == 0.5
+    with pytest.raises(ParameterError, match="variance_floor"):
+        gp.with_variance_floor(1.0)
 
 
 def test_a_lengthscale_bound_holds_in_the_fit_and_its_checkpoint(tmp_path):

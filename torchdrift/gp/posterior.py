@@ -10,7 +10,11 @@ From a fitted :class:`~torchdrift.gp.residual.BatchResidualGP` it caches, per sc
 both scaled back by the target scale. :meth:`GPPosterior.guarded` weighs the mean by
 the share of the prior variance the data explain, ``w = 1 - var / sigma_f^2`` (1 at the
 data, 0 far from it): where the posterior is unsure the model falls back towards the
-nominal one, with no tuning constant. It is plain torch (differentiable, so the
+nominal one, with no tuning constant. :meth:`GPPosterior.with_variance_floor` reports only
+the variance in excess of a share ``tau`` of the prior, ``prior ((s - tau)_+ / (1 - tau))^2``
+with ``s = var / prior`` (0 where the data explain the residual, the prior far from them):
+the belief cost ``tr(Q Sigma)`` then keeps the plan out of where the GP extrapolates
+without pulling it towards where the data happen to be. It is plain torch (differentiable, so the
 solver's autograd Jacobians and the equilibrium's Newton steps go through it), a
 :class:`~torchdrift.dynamics.belief.Residual`, and exports itself to CasADi for the
 IPOPT baseline.
@@ -20,7 +24,7 @@ from __future__ import annotations
 
 import torch
 
-from torchdrift.errors import ShapeError
+from torchdrift.errors import ParameterError, ShapeError
 from torchdrift.gp.residual import BatchResidualGP, Normalization
 
 
@@ -29,12 +33,16 @@ class GPPosterior(torch.nn.Module):
 
     Build it with :meth:`from_model`; the leading dimension of the inputs is the scenario.
     ``variance_guard``: the mean is weighed by ``1 - var / prior var`` (see :meth:`guarded`).
+    ``variance_floor``: the variance reported is the excess over this share of the prior
+    (see :meth:`with_variance_floor`; ``None``: the posterior variance).
     """
 
     def __init__(self, Z, alpha, K_inv, lengthscale, outputscale, normalization: Normalization,
-                 variance_guard: bool = False):
+                 variance_guard: bool = False, variance_floor: float | None = None):
         super().__init__()
-        self.variance_guard = variance_guard
+        if variance_floor is not None and not 0.0 <= variance_floor < 1.0:
+            raise ParameterError(f"variance_floor must be in [0, 1), got {variance_floor!r}")
+        self.variance_guard, self.variance_floor = variance_guard, variance_floor
         for name, value in (("Z", Z), ("alpha", alpha), ("K_inv", K_inv),
                             ("lengthscale", lengthscale), ("outputscale", outputscale),
                             ("offset", normalization.offset), ("scale", normalization.scale),
@@ -60,25 +68,48 @@ class GPPosterior(torch.nn.Module):
     def num_scenarios(self) -> int:
         return self.Z.shape[0]
 
+    def _with(self, index=slice(None), y_scale: torch.Tensor | None = None,
+              **flags) -> GPPosterior:
+        """The posterior of the scenarios ``index``, optionally another target scale and
+        other ``variance_guard`` / ``variance_floor``."""
+        b = lambda name: getattr(self, name)[index]  # noqa: E731
+        flags = {"variance_guard": self.variance_guard,
+                 "variance_floor": self.variance_floor, **flags}
+        return GPPosterior(b("Z"), b("alpha"), b("K_inv"), b("lengthscale"), b("outputscale"),
+                           Normalization(b("offset"), b("scale"),
+                                         b("y_scale") if y_scale is None else y_scale),
+                           **flags)
+
     def select(self, index: torch.Tensor) -> GPPosterior:
         """The posterior of the scenarios ``index`` (``[K]`` long or ``[B]`` bool)."""
-        b = lambda name: getattr(self, name)[index]  # noqa: E731
-        return GPPosterior(b("Z"), b("alpha"), b("K_inv"), b("lengthscale"), b("outputscale"),
-                           Normalization(b("offset"), b("scale"), b("y_scale")),
-                           self.variance_guard)
+        return self._with(index)
 
     def masked(self, enabled: torch.Tensor) -> GPPosterior:
         """This posterior switched off (mean and variance 0) where ``enabled [B]`` is False
         (its target scale is zeroed; for exports such as :meth:`casadi_export`)."""
-        y_scale = torch.where(enabled[:, None], self.y_scale, torch.zeros_like(self.y_scale))
-        return GPPosterior(self.Z, self.alpha, self.K_inv, self.lengthscale, self.outputscale,
-                           Normalization(self.offset, self.scale, y_scale), self.variance_guard)
+        return self._with(y_scale=torch.where(enabled[:, None], self.y_scale,
+                                              torch.zeros_like(self.y_scale)))
 
     def guarded(self) -> GPPosterior:
         """This posterior with the variance guard: mean ``w * mean``, ``w = 1 - var / prior``
         (``prior = sigma_f^2`` in physical units), the variance unchanged."""
-        return GPPosterior(self.Z, self.alpha, self.K_inv, self.lengthscale, self.outputscale,
-                           Normalization(self.offset, self.scale, self.y_scale), True)
+        return self._with(variance_guard=True)
+
+    def with_variance_floor(self, share: float | None) -> GPPosterior:
+        """This posterior reporting the variance in excess of ``share`` of the prior:
+        ``prior h(var / prior)``, ``h(s) = ((s - share)_+ / (1 - share))^2`` (``None``: the
+        posterior variance). The mean is unchanged (also under the guard)."""
+        return self._with(variance_floor=share)
+
+    def _floor(self, var: torch.Tensor):
+        """``h`` of the module docstring at ``var [*lead, 3]``: the reported variance and its
+        first and second derivatives with respect to ``var``."""
+        tau = self.variance_floor
+        w, inv_prior = self._weight(var)
+        excess = (1 - w - tau).clamp(min=0.0) / (1 - tau)                  # (s - tau)_+ / ..
+        d1 = 2 * excess / (1 - tau)
+        d2 = torch.where(excess > 0, 2 * inv_prior / (1 - tau) ** 2, torch.zeros_like(var))
+        return excess**2 / inv_prior, d1, d2
 
     def _weight(self, var: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Guard weight ``w [*lead, 3]`` and ``1 / prior`` for the physical variance."""
@@ -131,6 +162,8 @@ class GPPosterior(torch.nn.Module):
         mean, var = self._physical(mean, lead, 1), self._physical(var.clamp(min=0.0), lead, 2)
         if self.variance_guard:
             mean = mean * self._weight(var)[0]
+        if self.variance_floor is not None:
+            var = self._floor(var)[0]
         return mean, var
 
     def jacobians(self, x: torch.Tensor, u: torch.Tensor):
@@ -140,13 +173,17 @@ class GPPosterior(torch.nn.Module):
         ``v = k * (k K_inv)`` (``[.., M]``) ``d mean/dz = -(sum(c) z - c Z) / l^2`` and
         ``d var/dz = 2 (sum(v) z - v Z) / l^2``; then the chain rule through the
         normalization. Where the variance is clamped at 0 its Jacobian is 0. With the
-        variance guard, ``d(w mean) = w d mean - mean d var / prior``.
+        variance guard, ``d(w mean) = w d mean - mean d var / prior``; with the variance
+        floor, ``d h(var) = h' d var``.
         """
         mean, var, d_mean, d_var = self._jacobians(x, u)
         if self.variance_guard:
             w, inv_prior = self._weight(var)
             d_mean = w[..., None] * d_mean - (mean * inv_prior)[..., None] * d_var
             mean = w * mean
+        if self.variance_floor is not None:
+            var, d1, _ = self._floor(var)
+            d_var = d1[..., None] * d_var
         return mean, var, d_mean, d_var
 
     def _jacobians(self, x: torch.Tensor, u: torch.Tensor):
@@ -171,16 +208,23 @@ class GPPosterior(torch.nn.Module):
         ``d2 mean = sum_m alpha_m d2k_m`` and ``d2 var = -2 (G^T K_inv G + sum_m v_m d2k_m)``,
         ``G = [k_m r_m]``, ``v = K_inv k``; then the normalization's chain rule. Where the
         variance is clamped at 0 its Hessian is 0. With the variance guard,
-        ``H(w mean) = w H mean - (d mean d var^T + d var d mean^T + mean H var) / prior``.
+        ``H(w mean) = w H mean - (d mean d var^T + d var d mean^T + mean H var) / prior``;
+        with the variance floor, ``H h(var) = h' H var + h'' d var d var^T``.
         """
         H_mean, H_var = self._hessians(x, u)
+        if not self.variance_guard and self.variance_floor is None:
+            return H_mean, H_var
+        mean, var, d_mean, d_var = self._jacobians(x, u)
         if self.variance_guard:
-            mean, var, d_mean, d_var = self._jacobians(x, u)
             w, inv_prior = self._weight(var)
             outer = d_mean[..., :, None] * d_var[..., None, :]
             H_mean = (w[..., None, None] * H_mean
                       - inv_prior[..., None, None] * (outer + outer.transpose(-1, -2)
                                                       + mean[..., None, None] * H_var))
+        if self.variance_floor is not None:
+            _, d1, d2 = self._floor(var)
+            H_var = (d1[..., None, None] * H_var
+                     + d2[..., None, None] * d_var[..., :, None] * d_var[..., None, :])
         return H_mean, H_var
 
     def _hessians(self, x: torch.Tensor, u: torch.Tensor):
@@ -228,6 +272,9 @@ class GPPosterior(torch.nn.Module):
             latent_var = ca.fmax(sf2[d] - ca.mtimes(ca.mtimes(k, Kd), k.T), 0)
             weight = 1 - latent_var / sf2[d] if self.variance_guard else 1
             means.append(weight * ys[d] * ca.mtimes(k, alpha[d * M:(d + 1) * M]))
+            if self.variance_floor is not None:       # prior h(latent_var / sf2)
+                tau = self.variance_floor
+                latent_var = sf2[d] * (ca.fmax(latent_var / sf2[d] - tau, 0) / (1 - tau)) ** 2
             variances.append(ys[d] ** 2 * latent_var)
         fn = ca.Function("gp_residual", [x, u, theta],
                          [ca.vertcat(*means), ca.vertcat(*variances)])

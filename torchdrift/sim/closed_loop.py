@@ -264,14 +264,22 @@ class ClosedLoop:
         return torch.isfinite(self._gp_on_at[: len(self.batch)])
 
     def _residual(self):
+        """The controller's residual; also sets ``_recorded``, the same with the posterior
+        variance (the records' ``gp_var``, also under ``protocol.gp_variance_floor``)."""
         enabled = torch.isfinite(self._gp_on_at)
+        self._recorded = None
         if not enabled.any():
             return None
-        B = len(self.batch)
+        proto = self.config.protocol
         gp = self.trainer.posterior()
-        if self.config.protocol.gp_variance_guard:
+        if proto.gp_variance_guard:
             gp = gp.guarded()
-        return MaskedResidual(gp, enabled, torch.arange(self.rows) % B, self._blend)
+        source = torch.arange(self.rows) % len(self.batch)
+        masked = lambda g: MaskedResidual(g, enabled, source, self._blend)  # noqa: E731
+        self._recorded = masked(gp)
+        if proto.gp_variance_floor is None:
+            return self._recorded
+        return masked(gp.with_variance_floor(proto.gp_variance_floor))
 
     def _input_support(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """Per row ``(lo, hi) [rows, 2]``: the GP rows' input range
@@ -430,7 +438,7 @@ class ClosedLoop:
         truth = self.plant.measure(s.state).x
         s.meas = self._measure(s.state)
         x_next = s.meas.x
-        gm, gv = (self.mpc.residual or _zero)(x_safe, u)
+        gm, gv = (self._recorded or _zero)(x_safe, u)
         model_error = x_next - self.nominal.step(x_safe, u)
         if cfg.protocol.gp_trust_steps > 0:
             self._update_trust(x_safe, u, model_error, driving)

@@ -122,6 +122,12 @@ class ProtocolSettings:
             GP to the range of the GP's data, widened on each side by this many of the
             data's standard deviations (per input; not in the paper, ``None``: the OCP's
             box only), so the MPC does not plan where the GP extrapolates.
+        gp_variance_floor: The MPC's belief cost sees only the GP variance in excess of
+            this share of the prior variance
+            (:meth:`~torchdrift.gp.GPPosterior.with_variance_floor`; not in the paper,
+            ``None``: the posterior variance), so ``tr(Q Sigma)`` keeps the
+            plan out of where the GP extrapolates without pulling it towards the data
+            (the lap logs keep the posterior variance).
     """
 
     laps: int = 6
@@ -144,6 +150,7 @@ class ProtocolSettings:
     nominal_arm: bool = True
     gp_variance_guard: bool = False
     gp_input_support: float | None = None
+    gp_variance_floor: float | None = None
 
     def __post_init__(self):
         if not (isinstance(self.laps, int) and self.laps >= 1):
@@ -166,6 +173,11 @@ class ProtocolSettings:
                 and math.isfinite(self.gp_input_support) and self.gp_input_support >= 0):
             raise ConfigError(f"protocol.gp_input_support must be a finite number >= 0 (or "
                               f"absent), got {self.gp_input_support!r}")
+        if self.gp_variance_floor is not None and not (
+                isinstance(self.gp_variance_floor, int | float)
+                and 0 <= self.gp_variance_floor < 1):
+            raise ConfigError(f"protocol.gp_variance_floor must be in [0, 1) (or absent), "
+                              f"got {self.gp_variance_floor!r}")
         if self.max_steps is not None and not (isinstance(self.max_steps, int)
                                                and self.max_steps >= 1):
             raise ConfigError(f"protocol.max_steps must be an int >= 1 (or absent), "
