@@ -91,12 +91,15 @@ class OCPSettings:
 
 @dataclass(frozen=True)
 class InputBox:
-    """Per-scenario input bounds ``lo, hi [B, 2]`` (``[delta, F_xr]``, rad and N)."""
+    """Input bounds ``lo, hi`` (``[delta, F_xr]``, rad and N): ``[B, 2]`` per scenario, or
+    ``[2]`` shared by all (no per-scenario views or copies on the solver's hot path)."""
 
     lo: torch.Tensor
     hi: torch.Tensor
 
     def _view(self, bound: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        if bound.ndim == 1:
+            return bound
         return bound.view(bound.shape[0], *([1] * (u.ndim - 2)), 2)
 
     def bounds(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -109,6 +112,8 @@ class InputBox:
         return torch.maximum(torch.minimum(u, hi), lo)
 
     def select(self, index: torch.Tensor) -> InputBox:
+        if self.lo.ndim == 1:
+            return self
         return InputBox(self.lo[index], self.hi[index])
 
 
@@ -175,9 +180,9 @@ class DriftOCP:
 
     def box(self, like: torch.Tensor,
             bounds: tuple[torch.Tensor, torch.Tensor] | None = None) -> InputBox:
-        """The input box of each of the ``B = like.shape[0]`` scenarios: the settings' box,
-        narrowed to ``bounds = (lo [B, 2], hi [B, 2])`` where given (a wider bound is cut
-        to the settings' box).
+        """The input box of the ``B = like.shape[0]`` scenarios: the settings' box (``[2]``),
+        or per scenario narrowed to ``bounds = (lo [B, 2], hi [B, 2])`` (a wider bound is
+        cut to the settings' box).
 
         Raises:
             ShapeError: ``bounds`` of another shape.
@@ -185,9 +190,9 @@ class DriftOCP:
         """
         w = self.weights(like)
         B = like.shape[0]
-        lo, hi = w["u_min"].expand(B, 2), w["u_max"].expand(B, 2)
         if bounds is None:
-            return InputBox(lo, hi)
+            return InputBox(w["u_min"], w["u_max"])
+        lo, hi = w["u_min"].expand(B, 2), w["u_max"].expand(B, 2)
         b_lo, b_hi = bounds
         for name, b in (("lower", b_lo), ("upper", b_hi)):
             if tuple(b.shape) != (B, 2):
