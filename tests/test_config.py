@@ -123,4 +123,5 @@ def test_the_shipped_path_state_config_loads():
     assert cfg.ocp.path_states and cfg.ocp.smooth_from_applied
     assert (cfg.path.kp, cfg.path.ki) == (0.001, 0.0001)
     assert cfg.gp.max_lengthscale == 2.0 and cfg.ocp.variance_weight == 100.0
+    assert cfg.gp.min_lengthscale == 0.5
     assert cfg.ocp.Q == ExperimentConfig().ocp.Q          # the rest stays the paper's
