@@ -234,8 +234,10 @@ def test_nominal_arm_equals_a_nominal_only_run(tmp_path):
     torch.testing.assert_close(R["x"][:, 1], alone.records["x"][:, 0], **SAME_X)
     torch.testing.assert_close(R["u"][:, 1], alone.records["u"][:, 0], **SAME_U)
     assert (R["x"][:, 0] - R["x"][:, 1]).abs().max() > 1e-3     # the GP changed the GP arm
+    # The same states to SAME_X give the same lap metric to the same tolerance (the batch of
+    # two and the batch of one round differently in the last bits).
     assert res.nominal_laps[0][0]["rmse_lateral_m"] == pytest.approx(
-        alone.laps[0][0]["rmse_lateral_m"], abs=1e-9)
+        alone.laps[0][0]["rmse_lateral_m"], rel=SAME_X["rtol"], abs=SAME_X["atol"])
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     scenario = metrics["scenarios"][0]
     assert [m["lap"] for m in scenario["nominal_laps"]] == [1]
