@@ -80,8 +80,13 @@ def test_ilqr_on_linear_quadratic_problem_equals_the_exact_solution():
         H = 2 * (M.T * W) @ M + 2 * np.kron(np.eye(N), np.diag(R.numpy())) + 2 * (D.T * Wp) @ D
         grad = 2 * (M.T * W) @ (c - xt[b].numpy().ravel()) - 2 * (
             R.numpy() * ut[b].numpy()).ravel()
-        np.testing.assert_allclose(res.u[b].numpy().ravel(), np.linalg.solve(H, -grad),
-                                   atol=1e-10)
+        u_opt, u_ilqr = np.linalg.solve(H, -grad), res.u[b].numpy().ravel()
+        # A cost-based stopping rule resolves u to ~sqrt(roundoff of J / curvature): the
+        # iLQR stops where a step gains less than the cost's last digits (measured: 2e-8
+        # from the optimum in u on one CPU, 1e-14 on another, cost equal to 1e-16).
+        half_cost = lambda v: 0.5 * v @ H @ v + grad @ v  # noqa: E731
+        assert abs(half_cost(u_ilqr) - half_cost(u_opt)) <= 1e-13 * abs(half_cost(u_opt))
+        np.testing.assert_allclose(u_ilqr, u_opt, atol=1e-7)
 
 
 def test_belief_jacobians_match_finite_differences():
