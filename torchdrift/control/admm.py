@@ -358,22 +358,25 @@ class ADMMiLQR:
         """
         ocp = self.ocp
         box = box.select(idx)
-        active = self._active_set(u[idx], y[idx], box)
+        whole = len(idx) == len(w)          # the whole batch: no gathers, no scatters
+        take = (lambda t: t) if whole else (lambda t: t[idx])  # noqa: E731
+        active = self._active_set(take(u), take(y), box)
         lower, upper = active < 0, active > 0
         tried, unsettled = memory
         tried[idx] = active
         for _ in range(self.settings.polish_refinements):
-            dyn = ocp.dynamics.select(idx) if len(idx) < len(w) else ocp.dynamics
+            dyn = ocp.dynamics if whole else ocp.dynamics.select(idx)
             if dyn is None:
                 return
-            lo, hi = box.bounds(w[idx])
-            start = box.clamp(torch.where(lower, lo, torch.where(upper, hi, w[idx])))
+            w_i, x_w_i = take(w), take(x_w)
+            lo, hi = box.bounds(w_i)
+            start = box.clamp(torch.where(lower, lo, torch.where(upper, hi, w_i)))
             # x_w is the rollout of w: where the start is w, it saves the iLQR's first one
-            x_init = x_w[idx] if torch.equal(start, w[idx]) and bool(
-                torch.isfinite(x_w[idx]).all()) else None
-            res = self.ilqr.solve(xbar0[idx], start, cost.select(idx), mu=mu[idx],
-                                  max_iterations=iterations, dynamics=dyn, x_init=x_init,
-                                  profile=prof, free=~(lower | upper))
+            x_init = x_w_i if torch.equal(start, w_i) and bool(
+                torch.isfinite(x_w_i).all()) else None
+            res = self.ilqr.solve(take(xbar0), start, cost if whole else cost.select(idx),
+                                  mu=take(mu), max_iterations=iterations, dynamics=dyn,
+                                  x_init=x_init, profile=prof, free=~(lower | upper))
             ilqr_iterations[idx] += res.iterations
             unsettled[idx] = res.status == int(SolverStatus.MAX_ITERATIONS)
             g, up = res.gradient, res.u
@@ -383,16 +386,20 @@ class ADMMiLQR:
             kkt = finite & (res.status == int(SolverStatus.CONVERGED)) & ~(
                 wrong | below | above).any(-1).any(-1)
             f3 = finite[:, None, None]
-            w[idx] = torch.where(f3, up, w[idx])
-            x_w[idx] = torch.where(f3, res.x, x_w[idx])
-            u[idx] = torch.where(kkt[:, None, None], up, u[idx])
-            mu[idx] = torch.where(finite, res.warm_start.mu, mu[idx])
-            K[idx] = torch.where(f3[..., None], res.warm_start.K, K[idx])
+            for t, new in ((w, torch.where(f3, up, w_i)), (x_w, torch.where(f3, res.x, x_w_i)),
+                           (u, torch.where(kkt[:, None, None], up, take(u))),
+                           (mu, torch.where(finite, res.warm_start.mu, take(mu))),
+                           (K, torch.where(f3[..., None], res.warm_start.K, take(K)))):
+                if whole:
+                    t.copy_(new)
+                else:
+                    t[idx] = new
             done[idx] |= kkt
             retry = finite & ~kkt & (wrong | below | above).any(-1).any(-1)
             if not bool(retry.any()):
                 return
-            idx, box = idx[retry], box.select(retry)
+            idx, box, whole = idx[retry], box.select(retry), False
+            take = lambda t: t[idx]  # noqa: E731
             lower = ((lower & ~wrong) | below)[retry]
             upper = ((upper & ~wrong) | above)[retry]
 
@@ -403,11 +410,12 @@ class ADMMiLQR:
         the first w-step); when that is every scenario, no rollout is needed.
         """
         ocp = self.ocp
+        cost = ocp.quadratic_cost(x_ref, u_ref, u_applied=u_applied)
         if bool(exact_w.all()):
-            return x_w, w, ocp.cost(x_w, w, x_ref, u_ref, u_applied)
+            return x_w, w, self.ilqr.total(cost, x_w, w)
         cand = torch.stack((box.clamp(u), box.clamp(w)), 1)                   # [B, 2, N, 2]
         xs = self.ilqr.rollout(ocp.dynamics.step, xbar0[:, None].expand(-1, 2, -1), cand)
-        Js = ocp.quadratic_cost(x_ref, u_ref, u_applied=u_applied).total(xs, cand)  # [B, 2]
+        Js = self.ilqr.total(cost, xs, cand)                                  # [B, 2]
         pick = (Js[:, 1] < Js[:, 0]).long()
         rows = torch.arange(len(pick), device=pick.device)
         return xs[rows, pick], cand[rows, pick], Js[rows, pick]

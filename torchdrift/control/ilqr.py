@@ -317,6 +317,11 @@ def linearize(dynamics, x: torch.Tensor, u: torch.Tensor,
     return A, Bm, Czz * second_order.to(Czz).reshape(-1, 1, 1, 1)
 
 
+def total_cost(cost: QuadraticCost, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """:meth:`QuadraticCost.total` as a function (a kernel when compiled)."""
+    return cost.total(x, u)
+
+
 def line_search_candidates(step, cost: QuadraticCost, x: torch.Tensor, u: torch.Tensor,
                            k: torch.Tensor, K: torch.Tensor, alphas: torch.Tensor):
     """The iterates ``u + alpha k`` (tracked with ``K``) for every step size at once.
@@ -337,7 +342,7 @@ def line_search_candidates(step, cost: QuadraticCost, x: torch.Tensor, u: torch.
 
 
 def line_search(step, cost: QuadraticCost, settings: ILQRSettings, x, u, J, k, K, dV1, dV2,
-                bad, mu, delta):
+                bad, mu, delta, flags):
     """The line search of one iteration and its bookkeeping (one kernel when compiled).
 
     Rolls out every candidate of ``settings.step_sizes`` (:func:`line_search_candidates`),
@@ -348,10 +353,12 @@ def line_search(step, cost: QuadraticCost, settings: ILQRSettings, x, u, J, k, K
         k, K, dV1, dV2, bad: from :func:`riccati` (``bad [B]``: ``Q_uu`` not positive
             definite).
         mu, delta: ``[B]`` LM regularization and its factor.
+        flags: ``[B]`` bool ``(converged, failed, near)`` of the iterations so far.
 
     Returns:
-        ``x, u, J, mu, delta`` updated (unchanged where no step was accepted) and ``[B]``
-        flags ``converged``, ``failed`` and ``near`` (a step gained little: switch to DDP).
+        ``x, u, J, mu, delta`` updated (unchanged where no step was accepted), the ``flags``
+        with this iteration's or-ed in (``near``: a step gained little, switch to DDP) and
+        ``active [B]`` (neither converged nor failed).
     """
     st = settings
     alphas = torch.tensor(st.step_sizes, dtype=x.dtype, device=x.device)
@@ -378,7 +385,8 @@ def line_search(step, cost: QuadraticCost, settings: ILQRSettings, x, u, J, k, K
     # from it Gauss-Newton keeps to the basin of the warm start (measured: DDP from the
     # start fell into a far worse minimum on a drift OCP whose box binds).
     near = any_ok & (J_prev - J <= st.second_order_switch * J.abs())
-    return x, u, J, mu, delta, converged, failed, near
+    converged, failed, near = flags[0] | converged, flags[1] | failed, flags[2] | near
+    return x, u, J, mu, delta, (converged, failed, near), ~(converged | failed)
 
 
 class SubBatch:
@@ -424,6 +432,7 @@ class ILQR:
         self.rollout = kernel(rollout, compile)
         self.closed_loop_rollout = kernel(closed_loop_rollout, compile)
         self._line_search = kernel(line_search, compile)
+        self.total = kernel(total_cost, compile)
 
     def backward(self, dynamics, cost: QuadraticCost, x, u, mu, profile: Profile, free=None,
                  second_order=None, costates=None):
@@ -450,15 +459,17 @@ class ILQR:
                 Czz = A.new_zeros(*A.shape[:-2], nj, nj)
         return self._lq_backward(A, Bm, cost, x, u, mu, free, Czz)
 
-    def _iterate(self, dynamics, cost, x, u, J, mu, delta, profile, free, second_order,
-                 costates):
-        """One iteration for the scenarios in the batch; returns the new iterate and flags."""
+    def _iterate(self, dynamics, cost, x, u, J, mu, delta, profile, free, flags, costates):
+        """One iteration for the scenarios in the batch; returns the new iterate, the
+        ``flags = (converged, failed, near)`` updated and the ``active`` mask."""
         k, K, dV1, dV2, bad, grad, costates = self.backward(
-            dynamics, cost, x, u, mu, profile, free, second_order, costates)
+            dynamics, cost, x, u, mu, profile, free,
+            flags[2] if self.settings.second_order else None, costates)
         with profile("rollout"):
-            x, u, J, mu, delta, converged, failed, near = self._line_search(
-                dynamics.step, cost, self.settings, x, u, J, k, K, dV1, dV2, bad, mu, delta)
-        return x, u, J, mu, delta, K, grad, converged, failed, near, costates
+            x, u, J, mu, delta, flags, active = self._line_search(
+                dynamics.step, cost, self.settings, x, u, J, k, K, dV1, dV2, bad, mu, delta,
+                flags)
+        return x, u, J, mu, delta, K, grad, flags, active, costates
 
     def solve(self, x0: torch.Tensor, u_init: torch.Tensor, cost: QuadraticCost,
               max_iterations: int | None = None, mu: torch.Tensor | None = None,
@@ -496,34 +507,34 @@ class ILQR:
             with profile("rollout"):
                 x_init = self.rollout(dynamics.step, x0, u)
         x = x_init.clone()
-        J = cost.total(x, u)
+        J = self.total(cost, x, u)
         K = x0.new_zeros(B, N, m, n + m)
         grad = torch.zeros_like(u)
         free = None if free is None else free.to(u.dtype)
         failed = ~torch.isfinite(J)
         converged = torch.zeros_like(failed)
+        active = ~failed
         iterations = torch.zeros(B, dtype=torch.long, device=x0.device)
+        whole_batch_iterations = 0
         batch = SubBatch(dynamics, B)
-        second = st.second_order
         for _ in range(max_iterations):
-            active = ~(converged | failed)
-            index = active.nonzero().squeeze(1)
-            if len(index) == 0:
+            left = int(active.sum())
+            if left == 0:
                 break
-            if len(index) == B:           # nobody has left yet: no gather, no scatter
-                x, u, J, mu, delta, K, grad, conv, fail, nears, costates = self._iterate(
+            if left == B:                 # nobody has left yet: no gather, no scatter
+                x, u, J, mu, delta, K, grad, flags, active, costates = self._iterate(
                     dynamics, cost, x, u, J, mu, delta, profile, free,
-                    near if second else None, costates)
-                converged, failed, near = converged | conv, failed | fail, near | nears
-                iterations += 1
+                    (converged, failed, near), costates)
+                converged, failed, near = flags
+                whole_batch_iterations += 1
                 continue
-            sub_dyn = batch.dynamics(index)
+            sub_dyn = batch.dynamics(active.nonzero().squeeze(1))
             idx = batch.index                       # every scenario where none can leave
             sub_cost = cost if len(idx) == B else cost.select(idx)
-            xs, us, Js, mus, deltas, Ks, grads, conv, fail, nears, lams = self._iterate(
+            xs, us, Js, mus, deltas, Ks, grads, flags, _, lams = self._iterate(
                 sub_dyn, sub_cost, x[idx], u[idx], J[idx], mu[idx], delta[idx], profile,
-                None if free is None else free[idx], near[idx] if second else None,
-                costates[idx])
+                None if free is None else free[idx],
+                (converged[idx], failed[idx], near[idx]), costates[idx])
             keep = active[idx]                               # scenarios frozen in place
             w3 = keep[:, None, None]
             x[idx] = torch.where(w3, xs, x[idx])
@@ -531,13 +542,14 @@ class ILQR:
             J[idx] = torch.where(keep, Js, J[idx])
             mu[idx] = torch.where(keep, mus, mu[idx])
             delta[idx] = torch.where(keep, deltas, delta[idx])
-            near[idx] |= nears & keep
             costates[idx] = torch.where(w3, lams, costates[idx])
             K[idx] = torch.where(keep[:, None, None, None], Ks, K[idx])
             grad[idx] = torch.where(w3, grads, grad[idx])
-            converged[idx] |= conv & keep
-            failed[idx] |= fail & keep
+            for all_flags, sub_flags in zip((converged, failed, near), flags):
+                all_flags[idx] = torch.where(keep, sub_flags, all_flags[idx])
             iterations[idx] += keep.long()
+            active = ~(converged | failed)
+        iterations += whole_batch_iterations
         status = torch.full((B,), int(SolverStatus.MAX_ITERATIONS), dtype=torch.long,
                             device=x0.device)
         status[converged] = int(SolverStatus.CONVERGED)

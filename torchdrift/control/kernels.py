@@ -15,10 +15,19 @@ process skips the C++ compile; it still traces every kernel once per batch-size 
 (seconds each: ~10 s for a single closed-loop run, ~45 s for a 64-scenario grid).
 Where compiling fails (no C++ compiler, an unsupported construct) the kernel warns once
 and runs eagerly: same results, eager speed.
+
+A call through ``torch.compile``'s wrapper costs ~70-90 us of Python on top of the compiled
+code (measured on the nominal kernels, one thread), ~1 ms of a 7 ms nominal MPC step with
+its 13 kernel calls. A :class:`CompiledKernel` therefore checks dynamo's own guards for the
+graphs it has compiled (the same guard managers, ~10-15 us) and runs the matching graph's
+transformed bytecode directly; where none matches it calls through the wrapper (which
+compiles a new graph as usual). Without those dynamo internals (another torch version) it
+always calls through the wrapper.
 """
 
 from __future__ import annotations
 
+import types
 import warnings
 from collections.abc import Callable
 
@@ -45,10 +54,14 @@ class CompiledKernel:
         self.fn, self.backend = fn, backend
         self.failed: str | None = None
         self._compiled = None
+        self._graphs = _CompiledGraphs(fn)
 
     def __call__(self, *args, **kwargs):
         if self.failed is not None:
             return self.fn(*args, **kwargs)
+        graph = self._graphs.match(args, kwargs)
+        if graph is not None:
+            return graph(*args, **kwargs)
         if self._compiled is None:
             import torch._dynamo
 
@@ -64,12 +77,64 @@ class CompiledKernel:
             options = INDUCTOR_OPTIONS if self.backend == "inductor" else None
             self._compiled = torch.compile(self.fn, backend=self.backend, options=options)
         try:
-            return self._compiled(*args, **kwargs)
+            out = self._compiled(*args, **kwargs)
         except torch._dynamo.exc.TorchDynamoException as err:   # the backend, not the data
             self.failed = f"{type(err).__name__}: {' '.join(str(err).split())[:300]}"
             warnings.warn(f"torch.compile of {self.fn.__name__} failed, running it eagerly "
                           f"({self.failed})", RuntimeWarning, stacklevel=2)
             return self.fn(*args, **kwargs)
+        self._graphs.refresh()
+        return out
+
+
+class _CompiledGraphs:
+    """The graphs dynamo has compiled for ``fn``, each as its guard manager and its
+    transformed bytecode as a function, to be called without ``torch.compile``'s wrapper.
+
+    ``match(args, kwargs)`` returns the first graph whose guards pass (dynamo's order:
+    the most recently compiled first), ``None`` when none does or the internals it reads
+    (``torch._C._dynamo.eval_frame._debug_get_cache_entry_list``) are missing.
+    """
+
+    def __init__(self, fn: Callable):
+        code = fn.__code__
+        self.fn = fn
+        self.names = code.co_varnames[:code.co_argcount + code.co_kwonlyargcount]
+        defaults = fn.__defaults__ or ()
+        self.defaults = dict(zip(code.co_varnames[code.co_argcount - len(defaults):
+                                                  code.co_argcount], defaults))
+        self.defaults.update(fn.__kwdefaults__ or {})
+        self.graphs: list[tuple] = []
+        self._made: dict = {}          # id(transformed code) -> (its code, its function)
+
+    def refresh(self) -> None:
+        try:
+            from torch._C._dynamo.eval_frame import _debug_get_cache_entry_list
+
+            entries = _debug_get_cache_entry_list(self.fn.__code__)
+            graphs = [(e.guard_manager, self._function(e.code)) for e in entries]
+        except (ImportError, AttributeError, TypeError):
+            graphs = []
+        self.graphs = graphs
+
+    def _function(self, code: types.CodeType) -> Callable:
+        made = self._made.get(id(code))
+        if made is None or made[0] is not code:
+            fn = self.fn
+            made = (code, types.FunctionType(code, fn.__globals__, fn.__name__,
+                                             fn.__defaults__, fn.__closure__))
+            made[1].__kwdefaults__ = fn.__kwdefaults__
+            self._made[id(code)] = made
+        return made[1]
+
+    def match(self, args: tuple, kwargs: dict) -> Callable | None:
+        if not self.graphs:
+            return None
+        frame_locals = {**self.defaults, **dict(zip(self.names, args)), **kwargs}
+        for guards, function in self.graphs:
+            if guards.check(frame_locals):
+                return function
+        return None
 
 
 _KERNELS: dict[Callable, CompiledKernel] = {}

@@ -167,11 +167,20 @@ class DriftOCP:
             s = self.settings
             t = lambda v: torch.tensor(v, dtype=like.dtype, device=like.device)  # noqa: E731
             u_min, u_max = t(s.u_min), t(s.u_max)
-            self._weights[key] = {"Q": t(s.Q), "Qf": t(s.Qf), "R": t(s.R), "P": t(s.P),
-                                  "path": t((*s.path_weights, 0.0)),   # [e, chi, s]
-                                  "u_min": u_min, "u_max": u_max,
-                                  "scale": 0.5 * (u_max - u_min),
-                                  "variance": t(s.variance_weight)}
+            w = {"Q": t(s.Q), "Qf": t(s.Qf), "R": t(s.R), "P": t(s.P),
+                 "path": t((*s.path_weights, 0.0)),   # [e, chi, s]
+                 "u_min": u_min, "u_max": u_max, "scale": 0.5 * (u_max - u_min),
+                 "variance": t(s.variance_weight)}
+            # The weights on the belief [mean; var] (+ the path errors [e, chi, s]:
+            # quadratic weights, no linear term) of :meth:`quadratic_cost`.
+            zeros3 = torch.zeros_like(w["Q"])
+            path, no_path = ((w["path"],), (zeros3,)) if s.path_states else ((), ())
+            w["belief"] = {
+                "Q": torch.cat((w["Q"], zeros3, *path)),
+                "q": torch.cat((zeros3, w["variance"] * w["Q"], *no_path)),
+                "Qf": torch.cat((w["Qf"], zeros3, *path)),
+                "qf": torch.cat((zeros3, w["variance"] * w["Qf"], *no_path))}
+            self._weights[key] = w
         return self._weights[key]
 
     def with_dynamics(self, dynamics: BeliefDynamics) -> DriftOCP:
@@ -241,16 +250,9 @@ class DriftOCP:
         """
         x_ref, u_ref = stage_references(x_ref, u_ref, self.horizon)
         w = self.weights(x_ref)
-        zeros3 = torch.zeros_like(w["Q"])
-        # [mean; var] (+ the path errors [e, chi, s]: quadratic weights, no linear term)
-        path, no_path = ((w["path"],), (zeros3,)) if self.settings.path_states else ((), ())
-        return QuadraticCost(
-            Q=torch.cat((w["Q"], zeros3, *path)),
-            q=torch.cat((zeros3, w["variance"] * w["Q"], *no_path)),
-            Qf=torch.cat((w["Qf"], zeros3, *path)),
-            qf=torch.cat((zeros3, w["variance"] * w["Qf"], *no_path)),
-            x_target=self.target_belief(x_ref), R=w["R"], u_target=u_ref,
-            P=w["P"] if smoothing else None, u_prev=u_applied)
+        return QuadraticCost(**w["belief"], x_target=self.target_belief(x_ref), R=w["R"],
+                             u_target=u_ref, P=w["P"] if smoothing else None,
+                             u_prev=u_applied)
 
     def cost(self, x: torch.Tensor, u: torch.Tensor, x_ref: torch.Tensor,
              u_ref: torch.Tensor, u_applied: torch.Tensor | None = None) -> torch.Tensor:
