@@ -84,8 +84,8 @@ def test_ilqr_on_linear_quadratic_problem_equals_the_exact_solution():
         # A cost-based stopping rule resolves u to ~sqrt(roundoff of J / curvature): the
         # iLQR stops where a step gains less than the cost's last digits (measured: 2e-8
         # from the optimum in u on one CPU, 1e-14 on another, cost equal to 1e-16).
-        half_cost = lambda v: 0.5 * v @ H @ v + grad @ v  # noqa: E731
-        assert abs(half_cost(u_ilqr) - half_cost(u_opt)) <= 1e-13 * abs(half_cost(u_opt))
+        J_opt, J_ilqr = (0.5 * v @ H @ v + grad @ v for v in (u_opt, u_ilqr))
+        assert abs(J_ilqr - J_opt) <= 1e-13 * abs(J_opt)
         np.testing.assert_allclose(u_ilqr, u_opt, atol=1e-7)
 
 

@@ -52,6 +52,7 @@ from torchdrift.control.ilqr import (
     ILQRSettings,
     SubBatch,
 )
+from torchdrift.control.kernels import kernel
 from torchdrift.control.ocp import DriftOCP, InputBox, stage_references
 from torchdrift.control.qp import SmoothingQP
 from torchdrift.control.result import Profile, SolverResult, SolverStatus, WarmStart
@@ -139,6 +140,7 @@ class ADMMiLQR:
         self.ocp = ocp or DriftOCP()
         self.settings = settings or ADMMSettings()
         self.ilqr = ILQR(self.ocp.dynamics, self.settings.ilqr)
+        self._polish_verdict = kernel(polish_verdict, self.settings.ilqr.compile)
         self._qp: SmoothingQP | None = None
 
     def _smoothing_qp(self, w: dict[str, torch.Tensor]) -> SmoothingQP:
@@ -170,13 +172,17 @@ class ADMMiLQR:
         return new_rho, y * (rho / new_rho)[:, None, None]
 
     def _validate(self, x0, x_ref, u_ref, sigma0):
-        for name, t, n in (("x0", x0, 3), ("x_ref", x_ref, 3), ("u_ref", u_ref, 2)):
+        named = (("x0", x0, 3), ("x_ref", x_ref, 3), ("u_ref", u_ref, 2))
+        for name, t, n in named:
             require_last_dim(name, t, n)
-            if not torch.isfinite(t).all():
-                raise StateError(f"{name} contains NaN or infinite entries")
         if x0.ndim != 2:
             raise StateError(f"x0 must be [B, 3], got {list(x0.shape)}")
-        if (x0[:, 0] <= 0).any():
+        # one test on the hot path (a solve per control period), the culprit only on failure
+        values = torch.cat((x0.reshape(-1), x_ref.reshape(-1), u_ref.reshape(-1)))
+        if not bool(torch.isfinite(values).all() & (x0[:, 0] > 0).all()):
+            for name, t, _ in named:
+                if not torch.isfinite(t).all():
+                    raise StateError(f"{name} contains NaN or infinite entries")
             raise StateError("x0: speed V must be > 0 m/s")
         if sigma0 is not None and (sigma0.shape != x0.shape or (sigma0 < 0).any()):
             raise StateError("sigma0 must be a [B, 3] non-negative variance like x0")
@@ -359,49 +365,37 @@ class ADMMiLQR:
         ocp = self.ocp
         box = box.select(idx)
         whole = len(idx) == len(w)          # the whole batch: no gathers, no scatters
-        take = (lambda t: t) if whole else (lambda t: t[idx])  # noqa: E731
-        active = self._active_set(take(u), take(y), box)
+        active = self._active_set(_rows(u, idx, whole), _rows(y, idx, whole), box)
         lower, upper = active < 0, active > 0
         tried, unsettled = memory
-        tried[idx] = active
+        _put(tried, idx, whole, active)
         for _ in range(self.settings.polish_refinements):
             dyn = ocp.dynamics if whole else ocp.dynamics.select(idx)
             if dyn is None:
                 return
-            w_i, x_w_i = take(w), take(x_w)
+            w_i, x_w_i = _rows(w, idx, whole), _rows(x_w, idx, whole)
             lo, hi = box.bounds(w_i)
             start = box.clamp(torch.where(lower, lo, torch.where(upper, hi, w_i)))
             # x_w is the rollout of w: where the start is w, it saves the iLQR's first one
             x_init = x_w_i if torch.equal(start, w_i) and bool(
                 torch.isfinite(x_w_i).all()) else None
-            res = self.ilqr.solve(take(xbar0), start, cost if whole else cost.select(idx),
-                                  mu=take(mu), max_iterations=iterations, dynamics=dyn,
-                                  x_init=x_init, profile=prof, free=~(lower | upper))
+            res = self.ilqr.solve(_rows(xbar0, idx, whole), start,
+                                  cost if whole else cost.select(idx),
+                                  mu=_rows(mu, idx, whole), max_iterations=iterations,
+                                  dynamics=dyn, x_init=x_init, profile=prof,
+                                  free=~(lower | upper))
             ilqr_iterations[idx] += res.iterations
-            unsettled[idx] = res.status == int(SolverStatus.MAX_ITERATIONS)
-            g, up = res.gradient, res.u
-            wrong = (lower & (g < -1e-8)) | (upper & (g > 1e-8))
-            below, above = ~lower & (up < lo), ~upper & (up > hi)
-            finite = torch.isfinite(res.cost)
-            kkt = finite & (res.status == int(SolverStatus.CONVERGED)) & ~(
-                wrong | below | above).any(-1).any(-1)
-            f3 = finite[:, None, None]
-            for t, new in ((w, torch.where(f3, up, w_i)), (x_w, torch.where(f3, res.x, x_w_i)),
-                           (u, torch.where(kkt[:, None, None], up, take(u))),
-                           (mu, torch.where(finite, res.warm_start.mu, take(mu))),
-                           (K, torch.where(f3[..., None], res.warm_start.K, take(K)))):
-                if whole:
-                    t.copy_(new)
-                else:
-                    t[idx] = new
-            done[idx] |= kkt
-            retry = finite & ~kkt & (wrong | below | above).any(-1).any(-1)
+            olds = tuple(_rows(t, idx, whole) for t in (w, x_w, u, mu, K, done))
+            flags, news = self._polish_verdict(lower, upper, lo, hi, res.gradient, res.x,
+                                               res.u, res.cost, res.warm_start.mu,
+                                               res.warm_start.K, res.status, *olds)
+            retry, lower_next, upper_next, still_unsettled = flags
+            for t, new in zip((w, x_w, u, mu, K, done, unsettled), (*news, still_unsettled)):
+                _put(t, idx, whole, new)
             if not bool(retry.any()):
                 return
             idx, box, whole = idx[retry], box.select(retry), False
-            take = lambda t: t[idx]  # noqa: E731
-            lower = ((lower & ~wrong) | below)[retry]
-            upper = ((upper & ~wrong) | above)[retry]
+            lower, upper = lower_next[retry], upper_next[retry]
 
     def _cheaper(self, xbar0, u, w, x_w, exact_w, x_ref, u_ref, u_applied, box: InputBox):
         """Per scenario the cheaper feasible candidate of ``u`` and ``clamp(w)``, rolled out.
@@ -419,3 +413,49 @@ class ADMMiLQR:
         pick = (Js[:, 1] < Js[:, 0]).long()
         rows = torch.arange(len(pick), device=pick.device)
         return xs[rows, pick], cand[rows, pick], Js[rows, pick]
+
+
+def _rows(t: torch.Tensor, idx: torch.Tensor, whole: bool) -> torch.Tensor:
+    """The rows ``idx`` of ``t`` (``t`` itself where they are the whole batch)."""
+    return t if whole else t[idx]
+
+
+def _put(t: torch.Tensor, idx: torch.Tensor, whole: bool, value: torch.Tensor) -> None:
+    """``t[idx] = value`` in place (a copy where ``idx`` is the whole batch)."""
+    if whole:
+        t.copy_(value)
+    else:
+        t[idx] = value
+
+
+def polish_verdict(lower, upper, lo, hi, gradient, x_new, u_new, cost, mu_new, K_new, status,
+                   w, x_w, u, mu, K, done):
+    """The KKT test of a polish and its updates (one kernel when compiled).
+
+    Args:
+        lower, upper: ``[B, N, 2]`` bool, the inputs held at their lower / upper bound.
+        lo, hi: The box, broadcastable against ``u``.
+        gradient, x_new, u_new, cost, mu_new, K_new, status: the polish's iLQR result
+            (``gradient``: ``Q_u`` of its last backward pass).
+        w, x_w, u, mu, K, done: The ADMM iterates of these scenarios.
+
+    Returns:
+        ``(retry, lower, upper, unsettled)``: the scenarios whose active set is refined
+        (held inputs whose gradient points into the box freed, free inputs outside the box
+        held at the bound) and whether the iLQR stopped at its iteration limit; and the
+        updated ``(w, x_w, u, mu, K, done)``: a finite polish replaces ``w`` (a better ADMM
+        iterate), one that satisfies the KKT conditions is the solution ``u = w`` (``done``).
+    """
+    wrong = (lower & (gradient < -1e-8)) | (upper & (gradient > 1e-8))
+    below, above = ~lower & (u_new < lo), ~upper & (u_new > hi)
+    finite = torch.isfinite(cost)
+    off = (wrong | below | above).any(-1).any(-1)
+    kkt = finite & (status == int(SolverStatus.CONVERGED)) & ~off
+    retry = finite & ~kkt & off
+    f3 = finite[:, None, None]
+    news = (torch.where(f3, u_new, w), torch.where(f3, x_new, x_w),
+            torch.where(kkt[:, None, None], u_new, u), torch.where(finite, mu_new, mu),
+            torch.where(f3[..., None], K_new, K), done | kkt)
+    flags = (retry, (lower & ~wrong) | below, (upper & ~wrong) | above,
+             status == int(SolverStatus.MAX_ITERATIONS))
+    return flags, news
