@@ -520,6 +520,36 @@ def test_a_kernel_that_cannot_compile_runs_eagerly():
     assert torch.equal(k(b, a), fn(b, a))                     # stays eager, no new warning
 
 
+def test_a_compiled_kernel_runs_its_graphs_past_the_wrapper_and_recompiles_where_guards_fail():
+    # After the first call the kernel checks dynamo's guards itself and runs the compiled
+    # graph directly; an input no graph's guards accept goes through torch.compile's
+    # wrapper, which compiles a new graph.
+    from torchdrift.control.kernels import CompiledKernel
+
+    def scaled_sine(a, scale=2.0):
+        return torch.sin(a) * scale
+
+    k = CompiledKernel(scaled_sine, backend="eager")
+    a = torch.randn(3)
+    assert torch.equal(k(a), scaled_sine(a))                 # compiles graph 1
+    wrapper = k._compiled
+
+    def no_wrapper(*args, **kwargs):
+        raise AssertionError("called through the wrapper")
+
+    k._compiled = no_wrapper
+    b = torch.randn(3)
+    assert torch.equal(k(b), scaled_sine(b))                 # graph 1, past the wrapper
+    with pytest.raises(AssertionError, match="through the wrapper"):
+        k(b, scale=3.0)                                      # a constant its guards pin
+    with pytest.raises(AssertionError, match="through the wrapper"):
+        k(torch.randn(2, 3))                                 # another shape
+    k._compiled = wrapper
+    assert torch.equal(k(b, scale=3.0), scaled_sine(b, 3.0))  # compiles graph 2
+    assert len(k._graphs.graphs) == 2
+    assert torch.equal(k(b), scaled_sine(b)) and torch.equal(k(a, 3.0), scaled_sine(a, 3.0))
+
+
 def test_a_shrinking_batch_of_nn_modules_compiles_one_dynamic_graph():
     # Scenarios leave the batch as they converge, so a kernel sees many batch sizes, also
     # in the buffers of the GP posterior (an nn.Module, whose buffer shapes dynamo keeps

@@ -63,19 +63,7 @@ class CompiledKernel:
         if graph is not None:
             return graph(*args, **kwargs)
         if self._compiled is None:
-            import torch._dynamo
-
-            cfg = torch._dynamo.config
-            cfg.cache_size_limit = max(cfg.cache_size_limit, RECOMPILE_LIMIT)
-            cfg.accumulated_cache_size_limit = max(cfg.accumulated_cache_size_limit,
-                                                   4 * RECOMPILE_LIMIT)
-            # The GP posterior is an nn.Module: with dynamo's defaults the shapes of its
-            # buffers are static, so every sub-batch size (scenarios leaving the batch)
-            # would recompile.
-            cfg.force_nn_module_property_static_shapes = False
-            cfg.force_parameter_static_shapes = False
-            options = INDUCTOR_OPTIONS if self.backend == "inductor" else None
-            self._compiled = torch.compile(self.fn, backend=self.backend, options=options)
+            self._compiled = self._compile()
         try:
             out = self._compiled(*args, **kwargs)
         except torch._dynamo.exc.TorchDynamoException as err:   # the backend, not the data
@@ -85,6 +73,21 @@ class CompiledKernel:
             return self.fn(*args, **kwargs)
         self._graphs.refresh()
         return out
+
+    def _compile(self) -> Callable:
+        import torch._dynamo  # binds torch._dynamo, which the except clause above names
+
+        cfg = torch._dynamo.config
+        cfg.cache_size_limit = max(cfg.cache_size_limit, RECOMPILE_LIMIT)
+        cfg.accumulated_cache_size_limit = max(cfg.accumulated_cache_size_limit,
+                                               4 * RECOMPILE_LIMIT)
+        # The GP posterior is an nn.Module: with dynamo's defaults the shapes of its
+        # buffers are static, so every sub-batch size (scenarios leaving the batch) would
+        # recompile.
+        cfg.force_nn_module_property_static_shapes = False
+        cfg.force_parameter_static_shapes = False
+        options = INDUCTOR_OPTIONS if self.backend == "inductor" else None
+        return torch.compile(self.fn, backend=self.backend, options=options)
 
 
 class _CompiledGraphs:
@@ -111,21 +114,20 @@ class _CompiledGraphs:
         try:
             from torch._C._dynamo.eval_frame import _debug_get_cache_entry_list
 
-            entries = _debug_get_cache_entry_list(self.fn.__code__)
-            graphs = [(e.guard_manager, self._function(e.code)) for e in entries]
+            entries = [(e.guard_manager, e.code)
+                       for e in _debug_get_cache_entry_list(self.fn.__code__)]
         except (ImportError, AttributeError, TypeError):
-            graphs = []
-        self.graphs = graphs
-
-    def _function(self, code: types.CodeType) -> Callable:
-        made = self._made.get(id(code))
-        if made is None or made[0] is not code:
-            fn = self.fn
-            made = (code, types.FunctionType(code, fn.__globals__, fn.__name__,
-                                             fn.__defaults__, fn.__closure__))
-            made[1].__kwdefaults__ = fn.__kwdefaults__
-            self._made[id(code)] = made
-        return made[1]
+            entries = []
+        fn, made = self.fn, {}
+        for _, code in entries:                 # keep the functions of graphs already made
+            old = self._made.get(id(code))
+            if old is None or old[0] is not code:
+                old = (code, types.FunctionType(code, fn.__globals__, fn.__name__,
+                                                fn.__defaults__, fn.__closure__))
+                old[1].__kwdefaults__ = fn.__kwdefaults__
+            made[id(code)] = old
+        self._made = made
+        self.graphs = [(guards, made[id(code)][1]) for guards, code in entries]
 
     def match(self, args: tuple, kwargs: dict) -> Callable | None:
         if not self.graphs:
