@@ -317,6 +317,19 @@ def linearize(dynamics, x: torch.Tensor, u: torch.Tensor,
     return A, Bm, Czz * second_order.to(Czz).reshape(-1, 1, 1, 1)
 
 
+def backward_pass(dynamics, cost: QuadraticCost, x, u, mu, free, second_order, costates):
+    """:func:`linearize` and :func:`lq_backward` in one (one kernel when compiled: a call
+    less per iteration, and the Jacobians never leave the fused loops)."""
+    A, Bm, Czz = linearize(dynamics, x, u, second_order, costates)
+    return lq_backward(A, Bm, cost, x, u, mu, free, _zero_hessian(A, u) if Czz is None else Czz)
+
+
+def _zero_hessian(A: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """The DDP term ``Czz [B, N, n+2m, n+2m]`` of no second order (zeros)."""
+    nj = A.shape[-1] + 2 * u.shape[-1]
+    return A.new_zeros(*A.shape[:-2], nj, nj)
+
+
 def total_cost(cost: QuadraticCost, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """:meth:`QuadraticCost.total` as a function (a kernel when compiled)."""
     return cost.total(x, u)
@@ -429,6 +442,7 @@ class ILQR:
         compile = self.settings.compile
         self._lq_backward = kernel(lq_backward, compile)
         self.linearize = kernel(linearize, compile)
+        self._backward_pass = kernel(backward_pass, compile)
         self.rollout = kernel(rollout, compile)
         self.closed_loop_rollout = kernel(closed_loop_rollout, compile)
         self._line_search = kernel(line_search, compile)
@@ -439,10 +453,14 @@ class ILQR:
         """Linearize along ``(x, u)`` and run :func:`riccati`; for the scenarios flagged in
         ``second_order [B]`` with the dynamics' ``weighted_hessian`` (if it offers one) of
         the ``costates [B, N, n]`` of the previous pass."""
-        if self.settings.compile:       # one graph per kernel: always the DDP flags
+        if self.settings.compile:       # one graph per kernel: always the DDP flags, a mask
             if second_order is None:
                 second_order = torch.zeros(u.shape[0], dtype=torch.bool, device=u.device)
-        elif second_order is not None and not bool(second_order.any()):
+            free = torch.ones_like(u) if free is None else free
+            with profile("backward"):   # the linearization included
+                return self._backward_pass(dynamics, cost, x, u, mu, free, second_order,
+                                           costates)
+        if second_order is not None and not bool(second_order.any()):
             second_order = None
         with profile("linearize"):
             A, Bm, Czz = self.linearize(dynamics, x, u, second_order, costates)
@@ -454,9 +472,7 @@ class ILQR:
         (ones, zeros), so that one graph serves every call."""
         if self.settings.compile:
             free = torch.ones_like(u) if free is None else free
-            if Czz is None:
-                nj = A.shape[-1] + 2 * u.shape[-1]
-                Czz = A.new_zeros(*A.shape[:-2], nj, nj)
+            Czz = _zero_hessian(A, u) if Czz is None else Czz
         return self._lq_backward(A, Bm, cost, x, u, mu, free, Czz)
 
     def _iterate(self, dynamics, cost, x, u, J, mu, delta, profile, free, flags, costates):
