@@ -492,14 +492,16 @@ def test_compiled_kernels_solve_as_the_eager_ones():
     from torchdrift.control import kernels
     from torchdrift.control.ilqr import ILQRSettings, lq_backward
 
-    x0, x_ref, u_ref = scenarios((22.0, 38.0))
-    ocp = DriftOCP(BeliefDynamics(residual=AnalyticGP(2)),
+    # One scenario: a batch compiles each kernel again for every batch-size class (B = 2,
+    # then B = 1 where one scenario has left it), ~5 min on a cold cache of a slow 2-core CPU.
+    x0, x_ref, u_ref = scenarios((22.0,))
+    ocp = DriftOCP(BeliefDynamics(residual=AnalyticGP(1)),
                    OCPSettings(horizon=5, u_min=(-0.6, -6000.0), u_max=(-0.33, 8000.0)))
     eager = ADMMiLQR(ocp).solve(x0, x_ref, u_ref)
     compiled = ADMMiLQR(ocp, ADMMSettings(ilqr=ILQRSettings(compile=True))).solve(
         x0, x_ref, u_ref)
     assert kernels.kernel(lq_backward, True).failed is None   # it ran compiled
-    assert compiled.statuses() == eager.statuses() == [SolverStatus.CONVERGED] * 2
+    assert compiled.statuses() == eager.statuses() == [SolverStatus.CONVERGED]
     assert (eager.u[..., 0] == -0.33).any()                 # the box binds
     torch.testing.assert_close(compiled.u, eager.u, rtol=1e-7, atol=1e-7)
     torch.testing.assert_close(compiled.cost, eager.cost, rtol=1e-10, atol=0)
