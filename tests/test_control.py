@@ -550,6 +550,11 @@ def test_a_compiled_kernel_runs_its_graphs_past_the_wrapper_and_recompiles_where
     assert torch.equal(k(b, scale=3.0), scaled_sine(b, 3.0))  # compiles graph 2
     assert len(k._graphs.graphs) == 2
     assert torch.equal(k(b), scaled_sine(b)) and torch.equal(k(a, 3.0), scaled_sine(a, 3.0))
+    # Another backend's kernel of the same function: dynamo keeps one cache of graphs for
+    # the function, each kernel runs its own backend's only.
+    other = CompiledKernel(scaled_sine, backend="aot_eager")
+    assert torch.equal(other(b), scaled_sine(b))
+    assert len(other._graphs.entries()) == 3 and len(other._graphs.graphs) == 1
 
 
 def test_a_shrinking_batch_of_nn_modules_compiles_one_dynamic_graph():

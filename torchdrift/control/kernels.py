@@ -64,6 +64,7 @@ class CompiledKernel:
             return graph(*args, **kwargs)
         if self._compiled is None:
             self._compiled = self._compile()
+        before = self._graphs.entries()
         try:
             out = self._compiled(*args, **kwargs)
         except torch._dynamo.exc.TorchDynamoException as err:   # the backend, not the data
@@ -71,7 +72,7 @@ class CompiledKernel:
             warnings.warn(f"torch.compile of {self.fn.__name__} failed, running it eagerly "
                           f"({self.failed})", RuntimeWarning, stacklevel=2)
             return self.fn(*args, **kwargs)
-        self._graphs.refresh()
+        self._graphs.refresh(before)
         return out
 
     def _compile(self) -> Callable:
@@ -91,12 +92,15 @@ class CompiledKernel:
 
 
 class _CompiledGraphs:
-    """The graphs dynamo has compiled for ``fn``, each as its guard manager and its
-    transformed bytecode as a function, to be called without ``torch.compile``'s wrapper.
+    """The graphs dynamo has compiled for ``fn`` with this kernel's backend, each as its
+    guard manager and its transformed bytecode as a function, to be called without
+    ``torch.compile``'s wrapper.
 
     ``match(args, kwargs)`` returns the first graph whose guards pass (dynamo's order:
     the most recently compiled first), ``None`` when none does or the internals it reads
-    (``torch._C._dynamo.eval_frame._debug_get_cache_entry_list``) are missing.
+    (``torch._C._dynamo.eval_frame._debug_get_cache_entry_list``) are missing. Dynamo
+    keeps the graphs of every ``torch.compile`` of a function in one cache and also checks
+    the backend; the backend of this kernel is that of the first graph its own call added.
     """
 
     def __init__(self, fn: Callable):
@@ -108,18 +112,31 @@ class _CompiledGraphs:
                                                   code.co_argcount], defaults))
         self.defaults.update(fn.__kwdefaults__ or {})
         self.graphs: list[tuple] = []
+        self.backend = None
         self._made: dict = {}          # id(transformed code) -> (its code, its function)
 
-    def refresh(self) -> None:
+    def entries(self) -> list:
+        """Dynamo's cache entries of ``fn`` (empty without the internals)."""
         try:
             from torch._C._dynamo.eval_frame import _debug_get_cache_entry_list
 
-            entries = [(e.guard_manager, e.code)
-                       for e in _debug_get_cache_entry_list(self.fn.__code__)]
+            return [(e.backend, e.guard_manager, e.code)
+                    for e in _debug_get_cache_entry_list(self.fn.__code__)]
         except (ImportError, AttributeError, TypeError):
-            entries = []
+            return []
+
+    def refresh(self, before: list) -> None:
+        """Re-read the graphs after a call through the wrapper; ``before``: the
+        :meth:`entries` before that call."""
+        entries = self.entries()
+        if self.backend is None:
+            seen = {id(code) for *_, code in before}
+            added = [backend for backend, _, code in entries if id(code) not in seen]
+            self.backend = added[0] if added else None
         fn, made = self.fn, {}
-        for _, code in entries:                 # keep the functions of graphs already made
+        for backend, _, code in entries:        # keep the functions of graphs already made
+            if backend is not self.backend:
+                continue
             old = self._made.get(id(code))
             if old is None or old[0] is not code:
                 old = (code, types.FunctionType(code, fn.__globals__, fn.__name__,
@@ -127,7 +144,8 @@ class _CompiledGraphs:
                 old[1].__kwdefaults__ = fn.__kwdefaults__
             made[id(code)] = old
         self._made = made
-        self.graphs = [(guards, made[id(code)][1]) for guards, code in entries]
+        self.graphs = [(guards, made[id(code)][1]) for backend, guards, code in entries
+                       if backend is self.backend]
 
     def match(self, args: tuple, kwargs: dict) -> Callable | None:
         if not self.graphs:
