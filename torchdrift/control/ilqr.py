@@ -461,7 +461,8 @@ class ILQR:
             free = torch.ones_like(u) if free is None else free
             # One kernel for both where the dynamics carry no learned residual (measured,
             # alternating in one process: nominal step -11 %, with a 50-point GP +11 %).
-            if isinstance(getattr(dynamics, "residual", ZeroResidual()), ZeroResidual):
+            residual = getattr(dynamics, "residual", None)
+            if residual is None or isinstance(residual, ZeroResidual):
                 with profile("backward"):   # the linearization included
                     return self._backward_pass(dynamics, cost, x, u, mu, free,
                                                second_order, costates)
