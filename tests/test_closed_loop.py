@@ -248,14 +248,14 @@ def test_nominal_arm_equals_a_nominal_only_run(tmp_path):
 
 def test_the_gp_waits_for_gp_from_lap(tmp_path):
     # refit after lap 1 (a checkpoint is written) but not driven before lap 3: lap 2 of
-    # both arms is still nominal, so the arms stay equal (to roundoff: two rows of one
-    # batch may round differently, ~1e-15; a GP driven would move them by far more)
+    # both arms is still nominal, so the arms stay equal to the states' tolerance (two rows
+    # of one batch round differently; over 110 closed-loop steps the ~1e-15 grows to ~3e-9
+    # on some CPUs; a GP driven would move them by far more than SAME_X)
     proto = {"laps": 2, "max_steps": 110, "nominal_arm": True, "gp_from_lap": 3}
     res = ClosedLoop(small_config(protocol=proto), tmp_path, progress=False).run()
     assert (tmp_path / "gp_after_lap_01.pt").is_file()
     assert (res.records["gp_var"] == 0).all()
-    torch.testing.assert_close(res.records["x"][:, 0], res.records["x"][:, 1], rtol=0,
-                               atol=1e-9)
+    torch.testing.assert_close(res.records["x"][:, 0], res.records["x"][:, 1], **SAME_X)
     with pytest.raises(ConfigError, match="gp_from_lap"):
         small_config(protocol={"gp_from_lap": 1})
 
