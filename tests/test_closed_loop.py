@@ -410,6 +410,30 @@ def test_sensor_noise_reaches_the_controller_not_the_plant():
     torch.testing.assert_close(twins.records["x"][:, 0], twins.records["x"][:, 1])
 
 
+def test_input_excitation_is_applied_logged_shared_by_the_arms_and_kept_in_the_box():
+    proto = {"max_steps": 6, "nominal_arm": True}
+    excite = {"excitation_steering_deg": 1.0, "excitation_force": 1e5, "excitation_seed": 4}
+    plain = ClosedLoop(small_config(mu=[1.0, 0.9], protocol=proto), progress=False).run()
+    run = ClosedLoop(small_config(mu=[1.0, 0.9], protocol={**proto, **excite}),
+                     progress=False).run()
+    # the first step starts from the same state and plan: the logged input is the plan's
+    # plus the seeded draw (one per scenario, the same for its twin), the force clamped
+    draw = torch.randn(2, 2, generator=torch.Generator().manual_seed(4)).repeat(2, 1)
+    u_plan, u = plain.records["u"][0], run.records["u"][0]
+    torch.testing.assert_close(u[:, 0], u_plan[:, 0] + math.radians(1.0) * draw[:, 0])
+    box = small_config().ocp
+    torch.testing.assert_close(u[:, 1], torch.where(draw[:, 1] > 0, box.u_max[1], box.u_min[1]))
+    assert (run.records["u"][..., 1].abs() <= 8000.0).all()
+    torch.testing.assert_close(run.records["x"][:, :2], run.records["x"][:, 2:])  # twins
+    # excitation_laps = 0: no lap excited, the plain run
+    off = ClosedLoop(small_config(mu=[1.0, 0.9], protocol={**proto, **excite,
+                                                           "excitation_laps": 0}),
+                     progress=False).run()
+    torch.testing.assert_close(off.records["u"], plain.records["u"], **SAME_U)
+    with pytest.raises(ConfigError, match="excitation_force"):
+        small_config(protocol={"excitation_force": -1.0})
+
+
 def test_a_slower_servo_scales_the_plant_steering_rate():
     cfg = small_config(faults={"steering_rate_factor": 0.5})
     assert cfg.plant_params().steering_rate_limit == pytest.approx(

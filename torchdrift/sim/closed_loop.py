@@ -364,6 +364,7 @@ class ClosedLoop:
         stages = cfg.ocp.horizon + 1 if cfg.path.stage_references else 1
         self._laps: list[list[dict]] = [[] for _ in range(rows)]          # per row
         self._noise = torch.Generator().manual_seed(cfg.faults.noise_seed)
+        self._excitation = torch.Generator().manual_seed(proto.excitation_seed)
         s = _LoopState(
             state=state, meas=None,
             tracker=FrenetTracker(self.track, self.plant.measure(state).pose[:, :2]),
@@ -387,11 +388,7 @@ class ClosedLoop:
                            math.radians(f.noise_state[2])], dtype=meas.x.dtype)
         sp = torch.tensor([f.noise_position, f.noise_position, math.radians(f.noise_heading_deg)],
                           dtype=meas.x.dtype)
-        # one draw per scenario, shared by its arms (common random numbers: the twins
-        # see the same noise, so the comparison measures the GP, not the draw)
-        B = len(self.batch)
-        noise = torch.randn(2, B, 3, generator=self._noise, dtype=meas.x.dtype)
-        noise = noise.repeat(1, self.rows // B, 1)
+        noise = self._shared_draw(self._noise, 2, 3).to(meas.x.dtype)
         return Measurement(meas.x + sx * noise[0], meas.pose + sp * noise[1])
 
     def _step(self, s: _LoopState) -> None:
@@ -430,7 +427,7 @@ class ClosedLoop:
                                    x[:, 0], cfg.ocp.horizon * dt).masked(driving)
         res = self.mpc.step(x_safe, *refs, active=driving, path=preview,
                             u_bounds=self._u_bounds)
-        u = res.u[:, 0]
+        u = self._excite(res.u[:, 0], s.lap)
         ipopt_time = float("nan")
         if self.ipopt is not None:
             ipopt_time = self.ipopt.solve(x_safe, *refs, u_applied=applied).solve_time / self.rows
@@ -460,6 +457,27 @@ class ClosedLoop:
             s.lap_start = torch.where(done, torch.full_like(s.lap_start, s.step + 1), s.lap_start)
             s.lap = s.lap + done.long()
         self._write_finished_laps(s)
+
+    def _shared_draw(self, generator: torch.Generator, *shape: int) -> torch.Tensor:
+        """``[*shape[:-1], rows, shape[-1]]`` standard normal: one draw per scenario, shared
+        by its arms (common random numbers: the twins see the same draw, so the comparison
+        measures the GP, not the draw)."""
+        B = len(self.batch)
+        draw = torch.randn(*shape[:-1], B, shape[-1], generator=generator, dtype=torch.float64)
+        return draw.repeat(*[1] * (len(shape) - 1), self.rows // B, 1)
+
+    def _excite(self, u: torch.Tensor, lap: torch.Tensor) -> torch.Tensor:
+        """``u [rows, 2]`` plus ``protocol.excitation_*`` white noise in the excited laps,
+        clamped to the OCP's box."""
+        proto = self.config.protocol
+        scale = torch.tensor(proto.excitation, dtype=u.dtype)
+        if not bool(scale.any()):
+            return u
+        noise = self._shared_draw(self._excitation, 2).to(u.dtype)
+        on = (lap <= proto.excitation_laps)[:, None]
+        lo, hi = (torch.tensor(b, dtype=u.dtype) for b in (self.config.ocp.u_min,
+                                                            self.config.ocp.u_max))
+        return torch.where(on, torch.clamp(u + scale * noise, lo, hi), u)
 
     def _update_trust(self, x, u, model_error, driving) -> None:
         """Average the one-step prediction errors of the nominal model and of nominal + the

@@ -128,6 +128,15 @@ class ProtocolSettings:
             ``None``: the posterior variance), so ``tr(Q Sigma)`` keeps the
             plan out of where the GP extrapolates without pulling it towards the data
             (the lap logs keep the posterior variance).
+        excitation_steering_deg, excitation_force: Standard deviations (deg, N) of
+            Gaussian white noise added to the applied ``[delta, F_xr]`` in laps 1 to
+            ``excitation_laps`` (not in the paper; 0: none), kept within the OCP's box: a
+            persistently exciting input, so that the GP's data separate the inputs' effect
+            (e.g. the drive force's on the rear grip) from the state's. The MPC smooths
+            from its own input; the lap logs (the GP's data) keep the applied one. One draw
+            per scenario, shared by its arms.
+        excitation_laps: The last lap excited (1: the nominal lap the first GP learns from).
+        excitation_seed: Seed of the excitation (one generator for the whole batch).
     """
 
     laps: int = 6
@@ -151,6 +160,10 @@ class ProtocolSettings:
     gp_variance_guard: bool = False
     gp_input_support: float | None = None
     gp_variance_floor: float | None = None
+    excitation_steering_deg: float = 0.0
+    excitation_force: float = 0.0
+    excitation_laps: int = 1
+    excitation_seed: int = 0
 
     def __post_init__(self):
         if not (isinstance(self.laps, int) and self.laps >= 1):
@@ -178,6 +191,15 @@ class ProtocolSettings:
                 and 0 <= self.gp_variance_floor < 1):
             raise ConfigError(f"protocol.gp_variance_floor must be in [0, 1) (or absent), "
                               f"got {self.gp_variance_floor!r}")
+        for name in ("excitation_steering_deg", "excitation_force"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ConfigError(f"protocol.{name} must be a finite number >= 0, "
+                                  f"got {value!r}")
+        for name in ("excitation_laps", "excitation_seed"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 0):
+                raise ConfigError(f"protocol.{name} must be an int >= 0, "
+                                  f"got {getattr(self, name)!r}")
         if self.max_steps is not None and not (isinstance(self.max_steps, int)
                                                and self.max_steps >= 1):
             raise ConfigError(f"protocol.max_steps must be an int >= 1 (or absent), "
@@ -186,6 +208,11 @@ class ProtocolSettings:
     @property
     def steering(self) -> float:
         return math.radians(self.steering_deg)
+
+    @property
+    def excitation(self) -> tuple[float, float]:
+        """Standard deviations ``(rad, N)`` of the input excitation."""
+        return math.radians(self.excitation_steering_deg), float(self.excitation_force)
 
 
 @dataclass(frozen=True)
