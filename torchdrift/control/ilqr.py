@@ -454,7 +454,14 @@ class ILQR:
                  second_order=None, costates=None):
         """Linearize along ``(x, u)`` and run :func:`riccati`; for the scenarios flagged in
         ``second_order [B]`` with the dynamics' ``weighted_hessian`` (if it offers one) of
-        the ``costates [B, N, n]`` of the previous pass."""
+        the ``costates [B, N, n]`` of the previous pass.
+
+        Where that second-order ``Q_uu`` is indefinite (a curved residual far from its
+        minimum), the scenario's step is the Gauss-Newton one of the same iterate instead
+        (positive definite): an iteration that only raised ``mu`` wasted a line search,
+        and the raised ``mu`` then shortened the next steps (measured on a GP step that
+        crept over 170 iterations, alternating indefinite and tiny steps).
+        """
         if self.settings.compile:       # one graph per kernel: always the DDP flags, a mask
             if second_order is None:
                 second_order = torch.zeros(u.shape[0], dtype=torch.bool, device=u.device)
@@ -464,14 +471,25 @@ class ILQR:
             residual = getattr(dynamics, "residual", None)
             if residual is None or isinstance(residual, ZeroResidual):
                 with profile("backward"):   # the linearization included
-                    return self._backward_pass(dynamics, cost, x, u, mu, free,
-                                               second_order, costates)
+                    out = self._backward_pass(dynamics, cost, x, u, mu, free, second_order,
+                                              costates)
+                    indefinite = out[4] & second_order
+                    if bool(indefinite.any()):
+                        out = self._backward_pass(dynamics, cost, x, u, mu, free,
+                                                  second_order & ~indefinite, costates)
+                    return out
         elif second_order is not None and not bool(second_order.any()):
             second_order = None
         with profile("linearize"):
             A, Bm, Czz = self.linearize(dynamics, x, u, second_order, costates)
         with profile("backward"):
-            return self.lq_backward(A, Bm, cost, x, u, mu, free, Czz)
+            out = self.lq_backward(A, Bm, cost, x, u, mu, free, Czz)
+            if second_order is not None and Czz is not None:
+                indefinite = out[4] & second_order
+                if bool(indefinite.any()):
+                    keep = (~indefinite).to(Czz).reshape(-1, 1, 1, 1)
+                    out = self.lq_backward(A, Bm, cost, x, u, mu, free, Czz * keep)
+            return out
 
     def lq_backward(self, A, Bm, cost: QuadraticCost, x, u, mu, free=None, Czz=None):
         """:func:`lq_backward`; compiled, every call has a mask and a second-order term
