@@ -434,6 +434,43 @@ def test_weighted_second_derivatives_match_finite_differences():
             torch.testing.assert_close(H[..., j], fd, rtol=1e-4, atol=1e-7)
 
 
+class IndefiniteFirstScenario(BeliefDynamics):
+    """Belief dynamics whose second-order term makes scenario 0's ``Q_uu`` indefinite."""
+
+    def weighted_hessian(self, x, u, costates):
+        H = super().weighted_hessian(x, u, costates)
+        H[0, :, -2:, -2:] -= 1e12 * torch.eye(2)
+        return H
+
+
+def test_an_indefinite_ddp_pass_falls_back_to_the_gauss_newton_step():
+    from torchdrift.control.ilqr import linearize, lq_backward
+    from torchdrift.control.ocp import stage_references
+    from torchdrift.control.result import Profile
+
+    x0, x_ref, u_ref = scenarios((22.0, 38.0))
+    ocp, dyn = DriftOCP(), IndefiniteFirstScenario()
+    N = ocp.horizon
+    x_ref, u_ref = stage_references(x_ref, u_ref, N)
+    cost = ocp.quadratic_cost(x_ref, u_ref)
+    ilqr = ILQR(dyn)
+    u = u_ref + torch.tensor([0.01, 50.0])
+    x = ilqr.rollout(dyn.step, ocp.initial_belief(x0), u)
+    mu = torch.full((2,), 1e-6)
+    costates = torch.randn(2, N, 6, generator=torch.Generator().manual_seed(3))
+    ddp = torch.tensor([True, True])
+    A, Bm, Czz = linearize(dyn, x, u, ddp, costates)
+    k_gn, _, _, _, bad_gn, *_ = lq_backward(A, Bm, cost, x, u, mu)
+    k_ddp, _, _, _, bad_ddp, *_ = lq_backward(A, Bm, cost, x, u, mu, None, Czz)
+    assert bad_ddp.tolist() == [True, False] and not bad_gn.any()   # the case is real
+    k, _, _, _, bad, *_ = ilqr.backward(dyn, cost, x, u, mu, Profile(), second_order=ddp,
+                                        costates=costates)
+    assert not bad.any()
+    torch.testing.assert_close(k[0], k_gn[0], rtol=0, atol=0)       # Gauss-Newton there
+    torch.testing.assert_close(k[1], k_ddp[1], rtol=0, atol=0)      # DDP elsewhere
+    assert (k_ddp[1] - k_gn[1]).abs().max() > 0
+
+
 @needs_casadi
 def test_the_increment_from_the_applied_input_matches_ipopt():
     x0, x_ref, u_ref = scenarios((20.0, 35.0))
