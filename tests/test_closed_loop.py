@@ -260,6 +260,26 @@ def test_the_gp_waits_for_gp_from_lap(tmp_path):
         small_config(protocol={"gp_from_lap": 1})
 
 
+def test_online_gp_observations_update_the_dictionary_within_the_lap(tmp_path):
+    from torchdrift.gp.checkpoint import load_checkpoint
+
+    # lap 2 is the last: no refit after it, so the dictionary at the end is lap 1's
+    # checkpoint plus what the online observations added
+    proto = {"laps": 2, "max_steps": 110}
+    online = ClosedLoop(small_config(protocol={**proto, "gp_online_every": 5}), tmp_path,
+                        progress=False)
+    res = online.run()
+    after_lap_1 = load_checkpoint(tmp_path / "gp_after_lap_01.pt").dictionary.z
+    assert not torch.equal(online.trainer.dictionary.z, after_lap_1)
+    plain = ClosedLoop(small_config(protocol=proto), progress=False)
+    plain_records = plain.run().records
+    assert torch.equal(plain.trainer.dictionary.z, after_lap_1)
+    lap2 = res.records["lap"][:, 0] == 2
+    assert (res.records["gp_var"][lap2] != plain_records["gp_var"][lap2]).any()
+    with pytest.raises(ConfigError, match="gp_online_every"):
+        small_config(protocol={"gp_online_every": -1})
+
+
 def test_a_blended_gp_starts_at_zero_mean_and_full_variance(tmp_path):
     from torchdrift.gp.checkpoint import save_checkpoint
     from torchdrift.sim.synthetic import lqr_lap

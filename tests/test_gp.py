@@ -144,6 +144,26 @@ def test_dictionary_invariants():
         DistanceDictionary(1, capacity=1)
 
 
+def test_online_observations_move_the_posterior_to_new_data_with_the_fit_kept():
+    trainer, _, _ = trainer_on_known_residual(2, 60)
+    x, u = random_transitions(2, 30, seed=5)
+    x = x + torch.tensor([6.0, 0.0, 0.0])                 # 4 speed std away from the fit
+    x_next = trainer.nominal.step(x, u) + known_residual(x, u)
+    x_next[0, 3] = math.nan                                # never enters
+    before, hyper = trainer.posterior(), trainer.model.hyperparameters()
+    assert not GPTrainer(2, FAST).observe(x, u, x_next)   # nothing fitted yet
+    assert trainer.observe(x, u, x_next, scenarios=torch.tensor([True, False]))
+    after = trainer.posterior()
+    for k, v in trainer.model.hyperparameters().items():
+        assert torch.equal(v, hyper[k]), k
+    assert torch.isfinite(trainer.dictionary.z).all()
+    (m0, v0), (m1, v1) = before(x, u), after(x, u)
+    truth = known_residual(x, u)
+    assert v1[0].mean() < 0.5 * v0[0].mean()
+    assert (m1[0] - truth[0]).norm() < 0.5 * (m0[0] - truth[0]).norm()
+    assert torch.equal(m1[1], m0[1]) and torch.equal(v1[1], v0[1])   # not offered
+
+
 def _scenario_state(trainer, b):
     model = {k: v[b].clone() for k, v in trainer.model.state_dict().items() if v.ndim}
     return model, {k: v[b].clone() for k, v in trainer.dictionary.state().items()}

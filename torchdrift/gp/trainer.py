@@ -214,6 +214,56 @@ class GPTrainer:
                  [round(v, 2) for v in report.neg_mll.tolist()], int(report.kept_previous.sum()))
         return report
 
+    def observe(self, x: torch.Tensor, u: torch.Tensor, x_next: torch.Tensor,
+                valid: torch.Tensor | None = None,
+                scenarios: torch.Tensor | None = None) -> bool:
+        """Offer transitions ``[B, T, *]`` to the dictionary between refits (online).
+
+        The hyperparameters and the normalization stay those of the last :meth:`update`;
+        the GP conditions on the dictionary as the distance rule leaves it, so the
+        posterior follows the data to where the car drives now (the MPC otherwise plans
+        with a GP that has never seen the states it takes the car to). Only scenarios with
+        a fit (and, if given, in ``scenarios [B]``) take points; non-finite ones are skipped.
+
+        Returns:
+            Whether the dictionary, and so the posterior, changed; ``False`` also where
+            nothing was fitted yet or the new posterior is not positive definite (then the
+            trainer is exactly as before the call).
+
+        Raises:
+            ShapeError: As :meth:`update`.
+        """
+        self._check_shapes(x, u, x_next, valid, scenarios)
+        if self.model is None:
+            return False
+        x, u, x_next = (t.to(torch.float64) for t in (x, u, x_next))
+        y = self.targets(x, u, x_next)
+        z = torch.cat((x, u), -1)
+        take = torch.isfinite(z).all(-1) & torch.isfinite(y).all(-1)
+        take &= (self.dictionary.count > 0)[:, None]
+        if valid is not None:
+            take &= valid.bool()
+        if scenarios is not None:
+            take &= scenarios.bool()[:, None]
+        if not take.any():
+            return False
+        snap = self._snapshot()
+        before = self.dictionary.z.clone()
+        self.dictionary.offer(self.normalization.inputs(torch.where(take[..., None], z, 0.0)),
+                              torch.where(take[..., None], y, 0.0), take)
+        if torch.equal(before, self.dictionary.z):
+            return False
+        model = self._new_model()
+        model.load_state_dict(self.model.state_dict(), strict=False)
+        try:
+            GPPosterior.from_model(model, self.normalization)
+        except (RuntimeError, NotPSDError) as exc:
+            self._restore(snap)
+            log.warning("GP online update rolled back: %s", exc)
+            return False
+        self.model = model
+        return True
+
     def _check_shapes(self, x, u, x_next, valid, scenarios) -> None:
         B = self.num_scenarios
         for name, t, d in (("x", x, 3), ("u", u, 2), ("x_next", x_next, 3)):

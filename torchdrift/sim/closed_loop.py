@@ -451,6 +451,7 @@ class ClosedLoop:
                            ("lap", s.lap.clone()), ("alive", s.alive.clone())):
             s.rec[key].append(value.detach())
         self._check_failures(s, truth, fr.e, driving)
+        self._observe_online(s)
         done = s.alive & driving & (s.tracker.distance >= s.lap.double() * self.track.length)
         if done.any():
             self._end_laps(done, s.lap, s.rec)
@@ -585,6 +586,29 @@ class ClosedLoop:
         B = len(self.batch)
         return f"scenario {row % B}" + (" (nominal arm)" if row >= B else "")
 
+    def _new_gp(self) -> None:
+        """Put the trainer's current posterior into the MPC (and what depends on it)."""
+        self.mpc.set_residual(self._residual())
+        self._u_bounds = self._input_support()
+        if self.compare_ipopt:
+            self.ipopt = self._ipopt()
+
+    def _observe_online(self, s: _LoopState) -> None:
+        """``protocol.gp_online_every``: the last steps of the rows driving with their GP
+        offered to its dictionary, and the posterior updated where it changed."""
+        every, B = self.config.protocol.gp_online_every, len(self.batch)
+        if every == 0 or (s.step + 1) % every or not self.config.protocol.learn:
+            return
+        on = self.gp_enabled
+        if not on.any():
+            return
+        window = {k: torch.stack(s.rec[k][-every:]).transpose(0, 1)[:B]
+                  for k in ("x", "u", "x_next", "alive", "lap")}
+        drove = window["alive"] & (window["lap"] <= self.laps[:B, None])
+        if self.trainer.observe(window["x"], window["u"], window["x_next"], drove,
+                                scenarios=on):
+            self._new_gp()
+
     def _end_laps(self, done: torch.Tensor, lap: torch.Tensor, rec) -> None:
         """Refit the GP of the scenarios whose learning arm just finished a lap."""
         cfg = self.config
@@ -602,10 +626,7 @@ class ClosedLoop:
                         on = torch.cat((now, torch.zeros(self.rows - B, dtype=torch.bool)))
                         self._gp_on_at = torch.where(on, number * self.track.length,
                                                      self._gp_on_at)
-                    self.mpc.set_residual(self._residual())
-                    self._u_bounds = self._input_support()
-                    if self.compare_ipopt:
-                        self.ipopt = self._ipopt()
+                    self._new_gp()
                     if self.out is not None:
                         save_checkpoint(self.trainer, self.out / f"gp_after_lap_{number:02d}.pt",
                                         config={"mu": self.batch.mu, "lap": number})

@@ -128,6 +128,12 @@ class ProtocolSettings:
             ``None``: the posterior variance), so ``tr(Q Sigma)`` keeps the
             plan out of where the GP extrapolates without pulling it towards the data
             (the lap logs keep the posterior variance).
+        gp_online_every: Offer the last this many control steps of the GP rows to the GP's
+            dictionary every this many steps (:meth:`~torchdrift.gp.GPTrainer.observe`: the
+            last refit's hyperparameters, the posterior conditioned on the updated
+            dictionary), so that the GP has data where the GP-enhanced MPC takes the car
+            (not in the paper, which refits between laps only; 0: off). The refit after
+            each lap is unchanged.
         excitation_steering_deg, excitation_force: Standard deviations (deg, N) of
             Gaussian white noise added to the applied ``[delta, F_xr]`` in laps 1 to
             ``excitation_laps`` (not in the paper; 0: none), kept within the OCP's box: a
@@ -160,6 +166,7 @@ class ProtocolSettings:
     gp_variance_guard: bool = False
     gp_input_support: float | None = None
     gp_variance_floor: float | None = None
+    gp_online_every: int = 0
     excitation_steering_deg: float = 0.0
     excitation_force: float = 0.0
     excitation_laps: int = 1
@@ -196,7 +203,7 @@ class ProtocolSettings:
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ConfigError(f"protocol.{name} must be a finite number >= 0, "
                                   f"got {value!r}")
-        for name in ("excitation_laps", "excitation_seed"):
+        for name in ("gp_online_every", "excitation_laps", "excitation_seed"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 0):
                 raise ConfigError(f"protocol.{name} must be an int >= 0, "
                                   f"got {getattr(self, name)!r}")
