@@ -471,13 +471,12 @@ class ClosedLoop:
         """``u [rows, 2]`` plus ``protocol.excitation_*`` white noise in the excited laps,
         clamped to the OCP's box."""
         proto = self.config.protocol
-        scale = torch.tensor(proto.excitation, dtype=u.dtype)
-        if not bool(scale.any()):
+        if not any(proto.excitation):
             return u
-        noise = self._shared_draw(self._excitation, 2).to(u.dtype)
-        on = (lap <= proto.excitation_laps)[:, None]
-        lo, hi = (torch.tensor(b, dtype=u.dtype) for b in (self.config.ocp.u_min,
-                                                            self.config.ocp.u_max))
+        scale, lo, hi = (torch.tensor(v, dtype=u.dtype, device=u.device) for v in (
+            proto.excitation, self.config.ocp.u_min, self.config.ocp.u_max))
+        noise = self._shared_draw(self._excitation, 2).to(u)
+        on = (lap <= proto.excitation_laps).to(u.device)[:, None]
         return torch.where(on, torch.clamp(u + scale * noise, lo, hi), u)
 
     def _update_trust(self, x, u, model_error, driving) -> None:
