@@ -9,7 +9,7 @@ own lap, driven with the GP fit on lap 1), ``nominal_lap_02`` and ``nominal_lap_
 nominal twin's, near lap 1's states)). Each variant refits the GP of every scenario on the
 fit lap with the ``[gp]`` settings of ``--config`` (default: the defaults) changed by its
 ``gp.key=value`` pairs (TOML values, ``none`` for no bound); the first line is the
-unchanged settings. Printed per test lap: the RMS of what the GP mean leaves of the
+unchanged settings. Printed per test lap and scenario: the RMS of what the GP mean leaves of the
 residual ``x_next - f_n(x, u)`` over the RMS of the residual, per output ``[r, V, beta]``;
 ``z``, the RMS of that error in posterior standard deviations (1: a calibrated variance);
 and ``R2(du)``, the share of that error (per output) that a linear fit on the input
@@ -54,17 +54,27 @@ def parse_variant(text: str) -> tuple[str, dict]:
     return name, changes
 
 
-def judge(posterior, nominal: NominalModel, lap) -> str:
+def judge(posterior, nominal: NominalModel, lap) -> list[str]:
+    """Per scenario of ``lap``: shares left ``r / V / beta``, ``z`` and ``R2(du)``."""
     x, u, x_next, valid = lap
     residual = x_next - nominal.step(x, u)
     mean, var = posterior(x, u)
-    left, total = (residual - mean)[valid], residual[valid]
-    z = ((residual - mean) / var.clamp(min=1e-300).sqrt())[valid]
-    shares = [float(left[:, i].pow(2).mean().sqrt() / total[:, i].pow(2).mean().sqrt())
-              for i in OUTPUTS]
-    return (" / ".join(f"{v:.2f}" for v in shares) + f", z {float(z.pow(2).mean().sqrt()):.1f}"
-            + ", R2(du) " + " / ".join(f"{v:.2f}" for v in increment_r2(residual - mean, u,
-                                                                           valid)))
+    error = residual - mean
+    z_all = error / var.clamp(min=1e-300).sqrt()
+    out = []
+    for b in range(x.shape[0]):
+        v = valid[b]
+        if v.sum() < 3:
+            out.append("-")
+            continue
+        left, total, z = error[b][v], residual[b][v], z_all[b][v]
+        shares = [float(left[:, i].pow(2).mean().sqrt() / total[:, i].pow(2).mean().sqrt())
+                  for i in OUTPUTS]
+        r2 = increment_r2(error[b:b + 1], u[b:b + 1], valid[b:b + 1])
+        out.append(" / ".join(f"{v:.2f}" for v in shares)
+                   + f", z {float(z.pow(2).mean().sqrt()):.1f}, R2(du) "
+                   + " / ".join(f"{v:.2f}" for v in r2))
+    return out
 
 
 def increment_r2(error: torch.Tensor, u: torch.Tensor, valid: torch.Tensor) -> list[float]:
@@ -96,13 +106,16 @@ def main(argv=None) -> None:
     x, u, x_next, valid = load_lap(args.run / f"{args.fit}.npz")
     tests = {name: load_lap(args.run / f"{name}.npz") for name in args.test}
     nominal = NominalModel(cfg.nominal)
-    print(f"fit on {args.fit}; per test lap: r / V / beta left of the residual, z")
+    mu = np.load(args.run / f"{args.fit}.npz")["mu"]
+    print(f"fit on {args.fit}; per test lap and scenario: r / V / beta left of the residual")
     for name, changes in [("config", {})] + [parse_variant(v) for v in args.variants]:
         trainer = GPTrainer(x.shape[0], replace(cfg.gp, **changes), NominalModel(cfg.nominal))
         trainer.update(x, u, x_next, valid, scenarios=torch.ones(x.shape[0], dtype=torch.bool))
         posterior = trainer.posterior()
-        print(f"{name:16s} " + " | ".join(f"{t}: {judge(posterior, nominal, lap)}"
-                                          for t, lap in tests.items()), flush=True)
+        print(name)
+        for test, lap in tests.items():
+            for b, line in enumerate(judge(posterior, nominal, lap)):
+                print(f"  {test:16s} mu {mu[b]:.2f}: {line}", flush=True)
 
 
 if __name__ == "__main__":
