@@ -23,13 +23,13 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import tomllib
 import torch
 
 from torchdrift.config import read_toml
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.gp import GPTrainer
+from torchdrift.logs import LapLog
 from torchdrift.sim.scenarios import ExperimentConfig
 
 OUTPUTS = (2, 0, 1)                  # report order: r, V, beta
@@ -37,9 +37,8 @@ OUTPUTS = (2, 0, 1)                  # report order: r, V, beta
 
 def load_lap(path: Path):
     """``x, u, x_next [B, T, *]`` and ``valid [B, T]`` of a lap log."""
-    d = np.load(path)
-    x, u, x_next = (torch.as_tensor(d[k], dtype=torch.float64) for k in ("x", "u", "x_next"))
-    return x, u, x_next, torch.as_tensor(d["valid"], dtype=torch.bool)
+    log = LapLog.load(path)
+    return log.x, log.u, log.x_next, log.valid.bool()
 
 
 def parse_variant(text: str) -> tuple[str, dict]:
@@ -106,7 +105,7 @@ def main(argv=None) -> None:
     x, u, x_next, valid = load_lap(args.run / f"{args.fit}.npz")
     tests = {name: load_lap(args.run / f"{name}.npz") for name in args.test}
     nominal = NominalModel(cfg.nominal)
-    mu = np.load(args.run / f"{args.fit}.npz")["mu"]
+    mu = LapLog.load(args.run / f"{args.fit}.npz").mu
     print(f"fit on {args.fit}; per test lap and scenario: r / V / beta left of the residual")
     for name, changes in [("config", {})] + [parse_variant(v) for v in args.variants]:
         trainer = GPTrainer(x.shape[0], replace(cfg.gp, **changes), NominalModel(cfg.nominal))

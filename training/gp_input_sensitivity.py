@@ -18,13 +18,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from torchdrift.config import read_toml
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.dynamics.plant import make_plant
 from torchdrift.gp.checkpoint import load_posterior
+from torchdrift.logs import LapLog
 from torchdrift.sim.scenarios import ExperimentConfig
 
 STEPS = (1e-4, 1.0)                 # central-difference steps of delta (rad), F_xr (N)
@@ -41,9 +41,8 @@ def plant_residual(plant, nominal, x, u_actuators, u, dt):
 
 
 def compare(run: Path, cfg: ExperimentConfig, lap: int) -> list[str]:
-    d = np.load(run / f"lap_{lap:02d}.npz")
-    x, u, mu = (torch.as_tensor(d[k], dtype=torch.float64) for k in ("x", "u", "mu"))
-    valid = torch.as_tensor(d["valid"], dtype=torch.bool)
+    log = LapLog.load(run / f"lap_{lap:02d}.npz")
+    x, u, mu, valid = log.x, log.u, log.mu, log.valid.bool()
     _, _, d_mean, _ = load_posterior(run / f"gp_after_lap_{lap:02d}.pt").jacobians(x, u)
     T = x.shape[1]
     plant = make_plant(cfg.plant_kind, cfg.plant_params(), mu=mu.repeat_interleave(T))

@@ -332,6 +332,16 @@ def _zero_hessian(A: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     return A.new_zeros(*A.shape[:-2], nj, nj)
 
 
+def _gauss_newton_where_indefinite(backward, second_order: torch.Tensor):
+    """``backward(second_order [B])`` (a pass with the DDP term of the flagged scenarios),
+    run again without that term for the scenarios whose ``Q_uu`` it found indefinite."""
+    out = backward(second_order)
+    indefinite = out[4] & second_order
+    if bool(indefinite.any()):
+        out = backward(second_order & ~indefinite)
+    return out
+
+
 def total_cost(cost: QuadraticCost, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """:meth:`QuadraticCost.total` as a function (a kernel when compiled)."""
     return cost.total(x, u)
@@ -471,25 +481,20 @@ class ILQR:
             residual = getattr(dynamics, "residual", None)
             if residual is None or isinstance(residual, ZeroResidual):
                 with profile("backward"):   # the linearization included
-                    out = self._backward_pass(dynamics, cost, x, u, mu, free, second_order,
-                                              costates)
-                    indefinite = out[4] & second_order
-                    if bool(indefinite.any()):
-                        out = self._backward_pass(dynamics, cost, x, u, mu, free,
-                                                  second_order & ~indefinite, costates)
-                    return out
+                    return _gauss_newton_where_indefinite(
+                        lambda ddp: self._backward_pass(dynamics, cost, x, u, mu, free, ddp,
+                                                        costates), second_order)
         elif second_order is not None and not bool(second_order.any()):
             second_order = None
         with profile("linearize"):
             A, Bm, Czz = self.linearize(dynamics, x, u, second_order, costates)
         with profile("backward"):
-            out = self.lq_backward(A, Bm, cost, x, u, mu, free, Czz)
-            if second_order is not None and Czz is not None:
-                indefinite = out[4] & second_order
-                if bool(indefinite.any()):
-                    keep = (~indefinite).to(Czz).reshape(-1, 1, 1, 1)
-                    out = self.lq_backward(A, Bm, cost, x, u, mu, free, Czz * keep)
-            return out
+            if Czz is None:
+                return self.lq_backward(A, Bm, cost, x, u, mu, free)
+            return _gauss_newton_where_indefinite(
+                lambda ddp: self.lq_backward(A, Bm, cost, x, u, mu, free,
+                                             Czz * ddp.to(Czz).reshape(-1, 1, 1, 1)),
+                second_order)
 
     def lq_backward(self, A, Bm, cost: QuadraticCost, x, u, mu, free=None, Czz=None):
         """:func:`lq_backward`; compiled, every call has a mask and a second-order term

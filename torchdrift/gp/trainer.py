@@ -248,10 +248,9 @@ class GPTrainer:
         if not take.any():
             return False
         snap = self._snapshot()
-        before = self.dictionary.z.clone()
         self.dictionary.offer(self.normalization.inputs(torch.where(take[..., None], z, 0.0)),
                               torch.where(take[..., None], y, 0.0), take)
-        if torch.equal(before, self.dictionary.z):
+        if torch.equal(snap[0]["z"], self.dictionary.z):
             return False
         model = self._new_model()
         model.load_state_dict(self.model.state_dict(), strict=False)
