@@ -185,6 +185,26 @@ def test_a_binding_box_converges_along_a_warm_started_sequence():
     assert int(ours.iterations) <= 5     # the warm active set: few ADMM iterations
 
 
+def test_an_ilqr_budget_stops_the_slow_scenario_and_leaves_the_others():
+    # The force bound binds for 20 m only; the budget falls between the scenarios' needs.
+    x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0))
+    ocp = DriftOCP(settings=OCPSettings(u_min=(-0.6, -6000.0), u_max=(0.6, 3100.0)))
+    free = ADMMiLQR(ocp).solve(x0, x_ref, u_ref)
+    needs = free.ilqr_iterations
+    budget = int(needs.min()) + 2
+    assert int(needs.max()) > budget + 2           # a budget that binds somewhere
+    capped = ADMMiLQR(ocp, ADMMSettings(ilqr_budget=budget)).solve(x0, x_ref, u_ref)
+    slow = needs > budget
+    assert (capped.status[slow] == int(SolverStatus.MAX_ITERATIONS)).all()
+    assert (capped.ilqr_iterations[slow] <= budget).all()
+    assert (capped.status[~slow] == int(SolverStatus.CONVERGED)).all()
+    torch.testing.assert_close(capped.u[~slow], free.u[~slow], rtol=0, atol=1e-10)
+    assert (ocp.violation(capped.u) == 0).all() and torch.isfinite(capped.u).all()
+    assert (capped.cost[slow] >= free.cost[slow] - 1e-12).all()
+    with pytest.raises(ParameterError, match="ilqr_budget"):
+        ADMMSettings(ilqr_budget=0)
+
+
 def test_the_paper_split_takes_any_qpsolvers_solver_by_name():
     x0, x_ref, u_ref = scenarios((20.0, 30.0))
     ocp = DriftOCP(settings=OCPSettings(u_min=(-0.6, -6000.0), u_max=(0.6, 2600.0)))

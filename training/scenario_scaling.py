@@ -1,6 +1,7 @@
 """What a scenario costs: batched grids against single runs, Ray workers, memory.
 
     OMP_NUM_THREADS=1 python training/scenario_scaling.py --out out/scaling [--steps 100]
+        [--config settings.toml]
 
 Every measurement runs in a fresh process (wall time, CPU time, peak RSS of that
 process), on the first ``--steps`` control steps of the protocol (lap 1, both arms), so
@@ -31,6 +32,7 @@ import sys
 import time
 from pathlib import Path
 
+from torchdrift.config import read_toml
 from torchdrift.sim.report import rows_match
 
 GRID64 = {"mu": [1.1, 1.0, 0.9, 0.8], "track.r_min": [20.0, 25.0, 30.0, 35.0],
@@ -48,7 +50,8 @@ def child(spec: dict) -> dict:
 
     torch.set_num_threads(1)
     torch.set_default_dtype(torch.float64)
-    base = {"protocol": {"max_steps": spec["steps"]}}
+    base = spec.get("config", {})
+    base["protocol"] = {**base.get("protocol", {}), "max_steps": spec["steps"]}
     if spec.get("compile"):
         base["admm"] = {"ilqr": {"compile": True}}
     if "repeat" in spec:                        # the first scenario of GRID64, many times
@@ -99,6 +102,8 @@ def main() -> int:
                         help=f"comma-separated, of {', '.join(PARTS)}")
     parser.add_argument("--compile", action="store_true",
                         help="the solver's compiled kernels in every process")
+    parser.add_argument("--config", help="TOML settings shared by every scenario (e.g. the "
+                                         "solver's [admm] ilqr_budget)")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -108,8 +113,9 @@ def main() -> int:
     if not parts <= set(PARTS):
         parser.error(f"--parts: unknown {sorted(parts - set(PARTS))}, choose from {PARTS}")
     steps = args.steps
-    figures: dict = {"steps": steps, "compile": args.compile}
-    run = lambda spec: measure({**spec, "compile": args.compile})  # noqa: E731
+    config = read_toml(args.config) if args.config else {}
+    figures: dict = {"steps": steps, "compile": args.compile, "config": config}
+    run = lambda spec: measure({**spec, "compile": args.compile, "config": config})  # noqa: E731
     ratios: dict = {}
     if "single" in parts:
         picks = sorted({round(i * 63 / max(args.singles - 1, 1)) for i in range(args.singles)})

@@ -83,6 +83,14 @@ class ADMMSettings:
         polish_every: ADMM iterations between polishing attempts (see the module docstring).
         polish_iterations: iLQR iterations of a polishing solve (a slow one is not worth it).
         polish_refinements: Active-set refinements per polishing attempt.
+        ilqr_budget: Optional real-time budget of iLQR iterations per scenario and solve
+            (all w-steps and polishes together): a scenario that has spent it stops
+            (status ``MAX_ITERATIONS``, its best feasible iterate returned). A polish runs
+            at most the largest budget left among its scenarios and an ADMM w-step its
+            ``ilqr_iterations``, so one that shares them with a scenario of more budget
+            left may overshoot by that difference. ``None``: no budget
+            (``max_iterations`` alone bounds the solve). In a batch, the step costs what
+            its slowest scenario costs: the budget bounds that tail.
         qp_solver: u-step QP solver of the paper split: ``"proxsuite"`` or any solver
             name ``qpsolvers`` knows.
         ilqr: Settings of the inner iLQR.
@@ -104,6 +112,7 @@ class ADMMSettings:
     polish_every: int = 3
     polish_iterations: int = 15
     polish_refinements: int = 5
+    ilqr_budget: int | None = None
     qp_solver: str = "proxsuite"
     ilqr: ILQRSettings = field(default_factory=ILQRSettings)
 
@@ -119,6 +128,11 @@ class ADMMSettings:
             value = getattr(self, name)
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
                 raise ParameterError(f"ADMMSettings.{name} must be an int >= 1, got {value!r}")
+        if self.ilqr_budget is not None and not (
+                isinstance(self.ilqr_budget, int) and not isinstance(self.ilqr_budget, bool)
+                and self.ilqr_budget >= 1):
+            raise ParameterError(f"ADMMSettings.ilqr_budget must be None or an int >= 1, "
+                                 f"got {self.ilqr_budget!r}")
         if not self.rho_min <= self.rho_max:
             raise ParameterError("ADMMSettings needs rho_min <= rho_max")
         if not 1.0 <= self.relaxation < 2.0:
@@ -269,7 +283,7 @@ class ADMMiLQR:
                          st.first_iterations)
         qp = None if exact else self._smoothing_qp(ocp.weights(x0))
         for _ in range(st.max_iterations):
-            active = ~(done | failed)
+            active = ~(done | failed | self._spent(ilqr_iterations))
             if not bool(active.any()):
                 break
             idx = active.nonzero().squeeze(1)
@@ -315,7 +329,8 @@ class ADMMiLQR:
             failed[idx] |= keep & ~ok
             done[idx] |= keep & conv & ok
             changed = (self._active_set(u, y, box) != tried).any(-1).any(-1)
-            todo = ~(done | failed) & (iterations % st.polish_every == 0) & (
+            todo = ~(done | failed | self._spent(ilqr_iterations)) & (
+                iterations % st.polish_every == 0) & (
                 iterations > 0) & (unsettled | changed)
             if bool(todo.any()):
                 self._polish(todo.nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u, y, mu,
@@ -336,6 +351,13 @@ class ADMMiLQR:
                             solve_time=time.perf_counter() - t0,
                             warm_start=WarmStart(x, u, y, K, rho, mu), profile=prof,
                             ilqr_iterations=ilqr_iterations)
+
+    def _spent(self, ilqr_iterations: torch.Tensor) -> torch.Tensor:
+        """``[B]`` bool: the scenarios that have spent the iLQR budget (none without one)."""
+        budget = self.settings.ilqr_budget
+        if budget is None:
+            return torch.zeros_like(ilqr_iterations, dtype=torch.bool)
+        return ilqr_iterations >= budget
 
     def _active_set(self, u: torch.Tensor, y: torch.Tensor, box: InputBox) -> torch.Tensor:
         """``[B, N, 2]`` -1 / +1 where ``u`` is on its lower / upper bound with the dual
@@ -379,9 +401,11 @@ class ADMMiLQR:
             # x_w is the rollout of w: where the start is w, it saves the iLQR's first one
             x_init = x_w_i if torch.equal(start, w_i) and bool(
                 torch.isfinite(x_w_i).all()) else None
+            cap = iterations if self.settings.ilqr_budget is None else min(iterations, int(
+                (self.settings.ilqr_budget - _rows(ilqr_iterations, idx, whole)).max()))
             res = self.ilqr.solve(_rows(xbar0, idx, whole), start,
                                   cost if whole else cost.select(idx),
-                                  mu=_rows(mu, idx, whole), max_iterations=iterations,
+                                  mu=_rows(mu, idx, whole), max_iterations=cap,
                                   dynamics=dyn, x_init=x_init, profile=prof,
                                   free=~(lower | upper))
             ilqr_iterations[idx] += res.iterations
@@ -392,6 +416,7 @@ class ADMMiLQR:
             retry, lower_next, upper_next, still_unsettled = flags
             for t, new in zip((w, x_w, u, mu, K, done, unsettled), (*news, still_unsettled)):
                 _put(t, idx, whole, new)
+            retry = retry & ~self._spent(ilqr_iterations[idx])
             if not bool(retry.any()):
                 return
             idx, box, whole = idx[retry], box.select(retry), False
