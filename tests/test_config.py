@@ -125,3 +125,27 @@ def test_the_shipped_path_state_config_loads():
     assert cfg.gp.max_lengthscale == 2.0 and cfg.ocp.variance_weight == 100.0
     assert cfg.gp.min_lengthscale == 0.5
     assert cfg.ocp.Q == ExperimentConfig().ocp.Q          # the rest stays the paper's
+
+
+def test_the_lag_scripts_step_mean_is_a_first_order_lag_averaged_over_the_step():
+    import sys
+    from pathlib import Path
+
+    import torch
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "training"))
+    from actuator_lag_residual import step_mean_inputs
+
+    u = torch.tensor([[[0.0, 0.0], [0.2, 3000.0], [0.2, 3000.0], [-0.1, 0.0]]],
+                     dtype=torch.float64)
+    taus, dt, fine = (0.04, 0.05), 0.1, 20000
+    got = step_mean_inputs(u, taus, dt)
+    actuator, want = u[0, 0].clone(), torch.empty_like(u[0])
+    for k in range(u.shape[1]):                     # explicit Euler on a fine grid
+        total = torch.zeros(2, dtype=torch.float64)
+        for _ in range(fine):
+            total += actuator
+            actuator = actuator + dt / fine * (u[0, k] - actuator) / torch.tensor(taus)
+        want[k] = total / fine
+    torch.testing.assert_close(got[0], want, rtol=1e-3, atol=1e-3)
+    assert torch.equal(step_mean_inputs(u, (0.0, 0.0), dt), u)     # ideal actuators

@@ -201,6 +201,11 @@ def test_an_ilqr_budget_stops_the_slow_scenario_and_leaves_the_others():
     torch.testing.assert_close(capped.u[~slow], free.u[~slow], rtol=0, atol=1e-10)
     assert (ocp.violation(capped.u) == 0).all() and torch.isfinite(capped.u).all()
     assert (capped.cost[slow] >= free.cost[slow] - 1e-12).all()
+    for b in slow.nonzero().flatten().tolist():           # where it stops alone
+        alone = ADMMiLQR(ocp, ADMMSettings(ilqr_budget=budget)).solve(
+            x0[b:b + 1], x_ref[b:b + 1], u_ref[b:b + 1])
+        assert int(alone.ilqr_iterations[0]) == int(capped.ilqr_iterations[b])
+        torch.testing.assert_close(alone.u[0], capped.u[b], rtol=0, atol=1e-10)
     with pytest.raises(ParameterError, match="ilqr_budget"):
         ADMMSettings(ilqr_budget=0)
 

@@ -85,10 +85,8 @@ class ADMMSettings:
         polish_refinements: Active-set refinements per polishing attempt.
         ilqr_budget: Optional real-time budget of iLQR iterations per scenario and solve
             (all w-steps and polishes together): a scenario that has spent it stops
-            (status ``MAX_ITERATIONS``, its best feasible iterate returned). A polish runs
-            at most the largest budget left among its scenarios and an ADMM w-step its
-            ``ilqr_iterations``, so one that shares them with a scenario of more budget
-            left may overshoot by that difference. ``None``: no budget
+            (status ``MAX_ITERATIONS``, its best feasible iterate returned) where it would
+            stop alone, whatever the batch around it. ``None``: no budget
             (``max_iterations`` alone bounds the solve). In a batch, the step costs what
             its slowest scenario costs: the budget bounds that tail.
         qp_solver: u-step QP solver of the paper split: ``"proxsuite"`` or any solver
@@ -294,7 +292,8 @@ class ADMMiLQR:
             pen = replace(cost.select(idx), penalty=rhos[:, None, None] / (2 * s**2),
                           penalty_target=us - ys * s)
             inner = self.ilqr.solve(xbar0[idx], ws, pen, max_iterations=st.ilqr_iterations,
-                                    mu=mu[idx], x_init=x_w[idx], dynamics=dyn, profile=prof)
+                                    mu=mu[idx], x_init=x_w[idx], dynamics=dyn, profile=prof,
+                                    limits=self._left(ilqr_iterations[idx]))
             broke = ~torch.isfinite(inner.u).all(-1).all(-1) | ~torch.isfinite(inner.cost)
             ws = torch.where(broke[:, None, None], ws, inner.u)
             w_hat = st.relaxation * ws + (1.0 - st.relaxation) * us
@@ -352,6 +351,11 @@ class ADMMiLQR:
                             warm_start=WarmStart(x, u, y, K, rho, mu), profile=prof,
                             ilqr_iterations=ilqr_iterations)
 
+    def _left(self, ilqr_iterations: torch.Tensor) -> torch.Tensor | None:
+        """``[B]`` iLQR iterations left in each scenario's budget (``None``: no budget)."""
+        budget = self.settings.ilqr_budget
+        return None if budget is None else budget - ilqr_iterations
+
     def _spent(self, ilqr_iterations: torch.Tensor) -> torch.Tensor:
         """``[B]`` bool: the scenarios that have spent the iLQR budget (none without one)."""
         budget = self.settings.ilqr_budget
@@ -401,13 +405,12 @@ class ADMMiLQR:
             # x_w is the rollout of w: where the start is w, it saves the iLQR's first one
             x_init = x_w_i if torch.equal(start, w_i) and bool(
                 torch.isfinite(x_w_i).all()) else None
-            cap = iterations if self.settings.ilqr_budget is None else min(iterations, int(
-                (self.settings.ilqr_budget - _rows(ilqr_iterations, idx, whole)).max()))
             res = self.ilqr.solve(_rows(xbar0, idx, whole), start,
                                   cost if whole else cost.select(idx),
-                                  mu=_rows(mu, idx, whole), max_iterations=cap,
+                                  mu=_rows(mu, idx, whole), max_iterations=iterations,
                                   dynamics=dyn, x_init=x_init, profile=prof,
-                                  free=~(lower | upper))
+                                  free=~(lower | upper),
+                                  limits=self._left(_rows(ilqr_iterations, idx, whole)))
             ilqr_iterations[idx] += res.iterations
             olds = tuple(_rows(t, idx, whole) for t in (w, x_w, u, mu, K, done))
             flags, news = self._polish_verdict(lower, upper, lo, hi, res.gradient, res.x,

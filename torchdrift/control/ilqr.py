@@ -519,7 +519,8 @@ class ILQR:
     def solve(self, x0: torch.Tensor, u_init: torch.Tensor, cost: QuadraticCost,
               max_iterations: int | None = None, mu: torch.Tensor | None = None,
               x_init: torch.Tensor | None = None, dynamics=None,
-              profile: Profile | None = None, free: torch.Tensor | None = None) -> SolverResult:
+              profile: Profile | None = None, free: torch.Tensor | None = None,
+              limits: torch.Tensor | None = None) -> SolverResult:
         """Minimize ``cost`` from ``x0 [B, n]``, starting at ``u_init [B, N, m]``.
 
         Args:
@@ -530,6 +531,8 @@ class ILQR:
             profile: Accumulates the component times.
             free: Optional ``[B, N, m]`` bool mask of the inputs that may move (the others
                 keep their values in ``u_init``), see :func:`riccati`.
+            limits: Optional ``[B]`` per-scenario iteration limits (``max_iterations`` still
+                bounds them all): a scenario stops at its own, whatever the batch around it.
 
         Returns:
             :class:`SolverResult` whose ``warm_start`` holds the trajectory, the last
@@ -563,6 +566,8 @@ class ILQR:
         whole_batch_iterations = 0
         batch = SubBatch(dynamics, B)
         for _ in range(max_iterations):
+            if limits is not None:
+                active = active & (iterations + whole_batch_iterations < limits)
             left = int(active.sum())
             if left == 0:
                 break
