@@ -184,17 +184,21 @@ def locuslab_sequence(ocp: DriftOCP, seq):
 
 
 # The variants also run batched, and the suffix of their ratio keys.
-BATCHED_VARIANTS = (("admm_ilqr", "_admm"), ("admm_ilqr_compiled", "_compiled"))
+BATCHED_VARIANTS = (("admm_ilqr", "_admm"), ("admm_ilqr_compiled", "_compiled"),
+                    ("admm_ilqr_budget", "_budget"))
 
 
 def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
                   batch_steps: int = 8, capacity: int = 50, seed: int = 0,
-                  compile: bool = False) -> dict:
+                  compile: bool = False, budget: int | None = None) -> dict:
     """Run the benchmark and write ``out/bench.json``; returns the figures.
 
     ``compile``: also the solver with compiled kernels (``admm_ilqr_compiled`` rows, its
     compile time as ``compile_warm_up_s``); a cold inductor cache makes that an hour's run
     on a 2-core machine (the GP kernels at every batch size), a warm one minutes.
+    ``budget``: also the eager solver with that real-time iLQR budget
+    (``ADMMSettings.ilqr_budget``; ``admm_ilqr_budget`` rows, whose steps may stop
+    unconverged: their converged fraction says how often).
     """
     torch.set_default_dtype(torch.float64)
     out = Path(out)
@@ -212,12 +216,15 @@ def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
     if compile:
         variants["admm_ilqr_compiled"] = replace(settings,
                                                  ilqr=replace(settings.ilqr, compile=True))
+    if budget is not None:
+        variants["admm_ilqr_budget"] = replace(settings, ilqr_budget=budget)
     results: dict = {"machine": {"platform": platform.platform(), "torch": torch.__version__,
                                  "threads": torch.get_num_threads()},
                      "steps": steps, "gp_points_per_output": int(trainer.dictionary.count[0]),
                      "admm_settings": {"rho": settings.rho, "eps": settings.eps_primal,
                                        "ilqr_iterations": settings.ilqr_iterations,
-                                       "polish_every": settings.polish_every},
+                                       "polish_every": settings.polish_every,
+                                       "ilqr_budget": budget},
                      "models": {}}
     binding = OCPSettings(u_min=(-0.6, -6000.0), u_max=(0.6, 3100.0))
     cases = [("nominal", None, OCPSettings()), ("gp", gp, OCPSettings()),
@@ -316,7 +323,8 @@ def format_table(results: dict) -> str:
              f"{'ADMM it':>8s} {'conv':>5s} {'gap max':>10s}"]
     for name, e in results["models"].items():
         for key, label in (("admm_ilqr", "ADMM-iLQR"), ("admm_ilqr_paper_split", "ADMM paper"),
-                           ("admm_ilqr_compiled", "ADMM compiled")):
+                           ("admm_ilqr_compiled", "ADMM compiled"),
+                           ("admm_ilqr_budget", "ADMM budget")):
             if key not in e:
                 continue
             a = e[key]
@@ -330,10 +338,12 @@ def format_table(results: dict) -> str:
             lines.append(f"{name:20s} {'mpc.pytorch':16s} {m['median_ms']:10.2f} "
                          f"{m['p95_ms']:9.2f} {'':8s} {'':5s} {m['gap_vs_ipopt_max_abs']:10.2e}")
         for key, label in (("admm_ilqr_batched", "ADMM"),
-                           ("admm_ilqr_compiled_batched", "compiled")):
+                           ("admm_ilqr_compiled_batched", "compiled"),
+                           ("admm_ilqr_budget_batched", "budget")):
             for B, b in e.get(key, {}).items():
                 lines.append(f"{name:20s} {label + ' B=' + B:16s} {b['per_call_ms']:10.2f} "
-                             f"{'':9s} per scenario {b['per_scenario_ms']:.3f} ms")
+                             f"{'':9s} per scenario {b['per_scenario_ms']:.3f} ms, "
+                             f"converged {b['converged_fraction']:.2f}")
         for _, suffix in BATCHED_VARIANTS:
             if f"time_ratio{suffix}_over_ipopt" not in e:
                 continue
@@ -356,8 +366,10 @@ def format_table(results: dict) -> str:
     return "\n".join(lines)
 
 
-def main_bench(out, steps, batch_steps, compile: bool = False) -> dict:
-    results = run_benchmark(out, steps=steps, batch_steps=batch_steps, compile=compile)
+def main_bench(out, steps, batch_steps, compile: bool = False,
+               budget: int | None = None) -> dict:
+    results = run_benchmark(out, steps=steps, batch_steps=batch_steps, compile=compile,
+                            budget=budget)
     print(format_table(results))
     print(f"wrote {Path(out) / 'bench.json'}")
     return results

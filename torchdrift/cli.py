@@ -81,7 +81,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     """Solver benchmark: ADMM-iLQR vs IPOPT (and mpc.pytorch) -> bench.json."""
     from torchdrift.bench import main_bench
 
-    main_bench(args.out, args.steps, args.batch_steps, args.compile)
+    main_bench(args.out, args.steps, args.batch_steps, args.compile, args.budget)
     return 0
 
 
@@ -325,6 +325,9 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--compile", action="store_true",
                     help="also the solver with compiled kernels (9 min measured on 2 cores "
                          "with a mostly warm inductor cache, longer on a cold one)")
+    be.add_argument("--budget", type=int, metavar="N",
+                    help="also the solver with a real-time budget of N iLQR iterations per "
+                         "scenario and step ([admm] ilqr_budget)")
     be.set_defaults(func=cmd_bench)
 
     def experiment_options(p, default_out):
