@@ -122,15 +122,12 @@ class ADMMSettings:
             require_positive(f"ADMMSettings.{name}", getattr(self, name))
         for name in ("rho_update_every", "max_iterations", "ilqr_iterations",
                      "first_iterations", "polish_every", "polish_iterations",
-                     "polish_refinements"):
+                     "polish_refinements", "ilqr_budget"):
             value = getattr(self, name)
+            if name == "ilqr_budget" and value is None:
+                continue
             if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
                 raise ParameterError(f"ADMMSettings.{name} must be an int >= 1, got {value!r}")
-        if self.ilqr_budget is not None and not (
-                isinstance(self.ilqr_budget, int) and not isinstance(self.ilqr_budget, bool)
-                and self.ilqr_budget >= 1):
-            raise ParameterError(f"ADMMSettings.ilqr_budget must be None or an int >= 1, "
-                                 f"got {self.ilqr_budget!r}")
         if not self.rho_min <= self.rho_max:
             raise ParameterError("ADMMSettings needs rho_min <= rho_max")
         if not 1.0 <= self.relaxation < 2.0:
