@@ -271,11 +271,15 @@ def test_online_gp_observations_update_the_dictionary_within_the_lap(tmp_path):
     res = online.run()
     after_lap_1 = load_checkpoint(tmp_path / "gp_after_lap_01.pt").dictionary.z
     assert not torch.equal(online.trainer.dictionary.z, after_lap_1)
-    plain = ClosedLoop(small_config(protocol=proto), progress=False)
+    # the run without observations, against its own checkpoint (two runs may part at
+    # roundoff, and a dictionary's choice of points can follow that)
+    plain = ClosedLoop(small_config(protocol=proto), tmp_path / "plain", progress=False)
     plain_records = plain.run().records
-    assert torch.equal(plain.trainer.dictionary.z, after_lap_1)
+    assert torch.equal(plain.trainer.dictionary.z,
+                       load_checkpoint(tmp_path / "plain" / "gp_after_lap_01.pt").dictionary.z)
     lap2 = res.records["lap"][:, 0] == 2
-    assert (res.records["gp_var"][lap2] != plain_records["gp_var"][lap2]).any()
+    online_var, plain_var = res.records["gp_var"][lap2], plain_records["gp_var"][lap2]
+    assert (online_var - plain_var).abs().max() > 1e-6 * plain_var.abs().max()
     with pytest.raises(ConfigError, match="gp_online_every"):
         small_config(protocol={"gp_online_every": -1})
 
