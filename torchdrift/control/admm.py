@@ -355,10 +355,8 @@ class ADMMiLQR:
 
     def _spent(self, ilqr_iterations: torch.Tensor) -> torch.Tensor:
         """``[B]`` bool: the scenarios that have spent the iLQR budget (none without one)."""
-        budget = self.settings.ilqr_budget
-        if budget is None:
-            return torch.zeros_like(ilqr_iterations, dtype=torch.bool)
-        return ilqr_iterations >= budget
+        left = self._left(ilqr_iterations)
+        return torch.zeros_like(ilqr_iterations, dtype=torch.bool) if left is None else left <= 0
 
     def _active_set(self, u: torch.Tensor, y: torch.Tensor, box: InputBox) -> torch.Tensor:
         """``[B, N, 2]`` -1 / +1 where ``u`` is on its lower / upper bound with the dual
