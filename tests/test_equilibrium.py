@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from torchdrift.dynamics import NominalModel
-from torchdrift.equilibrium import solve_drift_equilibrium
+from torchdrift.equilibrium import solve_drift_equilibrium, solve_drift_equilibrium_at_speed
 from torchdrift.errors import ParameterError, ShapeError, StateError
 
 DELTA = math.radians(-20.0)
@@ -77,3 +77,53 @@ def test_float32():
     res = solve_drift_equilibrium(torch.tensor([1 / 20.0], dtype=torch.float32), DELTA)
     assert res.x.dtype == torch.float32 and bool(res.converged[0])
     assert float(res.x[0, 0]) == pytest.approx(13.715, abs=5e-3)
+
+
+def _unknowns_at_speed(res):
+    """``(delta, beta, F_xr) [B, 3]`` of a result: the at-speed solver's unknowns."""
+    return torch.stack((res.u[:, 0], res.x[:, 1], res.u[:, 1]), -1)
+
+
+def test_equilibrium_at_the_steering_fixed_speed_gives_back_its_steering():
+    k = 1 / torch.tensor([20.0, 30.0, 45.0])
+    fixed = solve_drift_equilibrium(k, DELTA)
+    at_speed = solve_drift_equilibrium_at_speed(k, fixed.x[:, 0])
+    assert at_speed.converged.all()
+    torch.testing.assert_close(at_speed.u[:, 0], torch.full((3,), DELTA), rtol=0, atol=1e-8)
+    torch.testing.assert_close(at_speed.x, fixed.x, rtol=0, atol=1e-8)
+
+
+def test_a_faster_drift_on_the_same_arc_counter_steers_more_and_slower_is_no_drift():
+    k = 1 / torch.tensor([20.0, 30.0])
+    fixed = solve_drift_equilibrium(k, DELTA)
+    residual = lambda x, u: (torch.stack((0.01 + 0 * x[..., 0], 0.004 * x[..., 1],  # noqa: E731
+                                          -0.0002 * x[..., 0]), -1), torch.zeros_like(x))
+    for g in (None, residual):
+        faster = solve_drift_equilibrium_at_speed(k, fixed.x[:, 0] + 0.5, residual=g,
+                                                  initial_guess=_unknowns_at_speed(fixed))
+        assert faster.converged.all()
+        step = NominalModel().step(faster.x, faster.u)
+        if g is not None:
+            step = step + g(faster.x, faster.u)[0]
+        torch.testing.assert_close(step, faster.x, rtol=0, atol=1e-9)
+        torch.testing.assert_close(faster.x[:, 2], faster.x[:, 0] * k)
+    plain = solve_drift_equilibrium_at_speed(k, fixed.x[:, 0] + 0.5,
+                                             initial_guess=_unknowns_at_speed(fixed))
+    assert (plain.u[:, 0] < DELTA - 0.02).all() and (plain.x[:, 1] < fixed.x[:, 1]).all()
+    # 2 m/s below the family's lowest speed there is only grip cornering: no drift
+    slower = solve_drift_equilibrium_at_speed(k, fixed.x[:, 0] - 2.0,
+                                              initial_guess=_unknowns_at_speed(fixed))
+    assert not slower.converged.any()
+    assert all("counter-steers" in r or "cannot hold" in r for r in slower.reason)
+
+
+def test_bad_speeds_raise_named_errors():
+    k = torch.tensor([0.05, 0.04])
+    with pytest.raises(ParameterError, match="speed"):
+        solve_drift_equilibrium_at_speed(k, torch.tensor([10.0, 0.0]))
+    with pytest.raises(ParameterError, match="finite"):
+        solve_drift_equilibrium_at_speed(k, float("inf"))
+    with pytest.raises(ShapeError, match="speed"):
+        solve_drift_equilibrium_at_speed(k, torch.ones(3))
+    with pytest.raises(ShapeError, match="delta, beta, F_xr"):
+        solve_drift_equilibrium_at_speed(k, 12.0, initial_guess=torch.zeros(3, 3))

@@ -10,6 +10,13 @@ the mean of an optional differentiable residual (a
 :class:`~torchdrift.dynamics.belief.Residual` such as the GP posterior: ``(mean, var)``). The system
 is solved by a batched damped Newton method with autograd Jacobians; each scenario
 has its own convergence flag.
+
+:func:`solve_drift_equilibrium_at_speed` solves the same fixed point at a given speed with
+the steering free, ``z = (delta, beta, F_xr)``. Along the family of drift equilibria of one
+arc the speed has a minimum (the nominal model: at ``delta`` -14 to -16 deg for R = 20-45 m,
+only ~0.1 m/s below the paper's ``delta_eq = -20 deg`` equilibrium); below it there is no
+drift on that arc, above it the body slip grows fast with the speed (R = 30 m: -26 deg at
+16.8 m/s, -41 deg at 17.8 m/s).
 """
 
 from __future__ import annotations
@@ -105,36 +112,14 @@ def solve_drift_equilibrium(
         StateError: A non-finite ``initial_guess``.
     """
     params = params or NominalParams()
-    dtype = torch.get_default_dtype() if not isinstance(curvature, torch.Tensor) else None
-    k = torch.as_tensor(curvature, dtype=dtype).reshape(-1)
-    tol = (1e-10 if k.dtype == torch.float64 else 1e-5) if tol is None else tol
-    require_positive("tol", tol)
-    delta = torch.as_tensor(steering, dtype=k.dtype)
-    if delta.numel() not in (1, k.numel()):
-        raise ShapeError(f"steering must be a scalar or [B] = [{k.numel()}], "
-                         f"got {list(delta.shape)}")
-    delta = delta.reshape(-1).expand_as(k).clone()
-    if not (torch.isfinite(k).all() and torch.isfinite(delta).all()):
-        raise ParameterError("curvature and steering must be finite")
-    if mu is not None and torch.as_tensor(mu).numel() not in (1, k.numel()):
-        raise ShapeError(f"mu must be a scalar or [B] = [{k.numel()}]")
-    if initial_guess is not None:
-        if tuple(initial_guess.shape) != (k.numel(), 3):
-            raise ShapeError(f"initial_guess must be [B, 3] = [{k.numel()}, 3] (V, beta, F_xr), "
-                             f"got {list(initial_guess.shape)}")
-        if not torch.isfinite(initial_guess).all():
-            raise StateError("initial_guess contains NaN or infinite entries")
-    model = NominalModel(params, mu=mu)
-    dt = params.dt
+    k, delta, tol = _batch(curvature, steering, "steering", mu, initial_guess,
+                           "(V, beta, F_xr)", tol)
+    residual_of = _one_step_residual(params, mu, residual)
 
     def equations(z):
         V, beta, F = z.unbind(-1)
-        x = torch.stack((V, beta, V * k), dim=-1)
-        u = torch.stack((delta, F * FORCE_SCALE), dim=-1)
-        out = dt * model.derivatives(x, u)
-        if residual is not None:
-            out = out + residual(x, u)[0]
-        return out
+        return residual_of(torch.stack((V, beta, V * k), dim=-1),
+                           torch.stack((delta, F * FORCE_SCALE), dim=-1))
 
     if initial_guess is None:
         # Geometric guess: a speed whose lateral acceleration V^2 k is ~0.9 g at R = 20 m
@@ -147,7 +132,121 @@ def solve_drift_equilibrium(
         z = initial_guess.to(k).clone()
         z[..., 2] = z[..., 2] / FORCE_SCALE
 
-    active = torch.ones_like(k, dtype=torch.bool)
+    z, norm, iterations = _newton(equations, z, tol, max_iterations)
+    V, beta, F = z.unbind(-1)
+    converged = ((norm < tol) & (V > 0) & torch.isfinite(z).all(-1)
+                 & (beta.abs() < math.pi / 2))
+    x = torch.stack((V, beta, V * k), dim=-1)
+    u = torch.stack((delta, F * FORCE_SCALE), dim=-1)
+    return EquilibriumResult(x=x, u=u, converged=converged, residual_norm=norm,
+                             iterations=iterations,
+                             reason=_reasons(k, delta, z, norm, tol, converged))
+
+
+def solve_drift_equilibrium_at_speed(
+    curvature,
+    speed,
+    params: NominalParams | None = None,
+    residual: Residual | None = None,
+    initial_guess: torch.Tensor | None = None,
+    mu: torch.Tensor | None = None,
+    tol: float | None = None,
+    max_iterations: int = 50,
+) -> EquilibriumResult:
+    """Batched drift equilibria for curvatures ``k`` at given speeds, the steering free.
+
+    The same fixed point as :func:`solve_drift_equilibrium` with the unknowns
+    ``(delta, beta, F_xr)`` at a fixed ``V`` (``r = V k``): the member of the family of
+    drift equilibria through ``k`` that runs at ``V`` (a faster drift on the same arc
+    counter-steers more). Used for a reference the car can reach from its speed now
+    (:attr:`~torchdrift.path.tracking.PathTrackingParams.reference_acceleration`).
+
+    Args:
+        curvature: ``[B]`` (or scalar) path curvature in 1/m.
+        speed: ``[B]`` (or scalar) ``V`` in m/s (> 0).
+        params, residual, mu, tol, max_iterations: As in :func:`solve_drift_equilibrium`.
+        initial_guess: Optional ``[B, 3]`` starting ``(delta, beta, F_xr)`` (rad, rad, N),
+            e.g. the steering-fixed equilibrium nearby; by default a counter-steered guess.
+
+    Returns:
+        :class:`EquilibriumResult`; ``converged`` also needs a counter-steer
+        (``delta k < 0``, ``|delta| < pi / 2``): below the family's lowest speed on an arc
+        the only fixed point is grip cornering, which is not a drift.
+
+    Raises:
+        ParameterError: Non-finite curvature or speed, or a speed <= 0.
+        ShapeError: ``speed``, ``mu`` or ``initial_guess`` do not fit ``[B]``/``[B, 3]``.
+        StateError: A non-finite ``initial_guess``.
+    """
+    params = params or NominalParams()
+    k, V, tol = _batch(curvature, speed, "speed", mu, initial_guess, "(delta, beta, F_xr)",
+                       tol)
+    if not (V > 0).all():
+        raise ParameterError("speed must be > 0")
+    residual_of = _one_step_residual(params, mu, residual)
+
+    def equations(z):
+        delta, beta, F = z.unbind(-1)
+        return residual_of(torch.stack((V, beta, V * k), dim=-1),
+                           torch.stack((delta, F * FORCE_SCALE), dim=-1))
+
+    if initial_guess is None:
+        sign = torch.sign(k)
+        z = torch.stack((-sign * 0.35, -sign * 0.45, torch.full_like(k, 3.0)), dim=-1)
+    else:
+        z = initial_guess.to(k).clone()
+        z[..., 2] = z[..., 2] / FORCE_SCALE
+    z, norm, iterations = _newton(equations, z, tol, max_iterations)
+    delta, beta, F = z.unbind(-1)
+    converged = ((norm < tol) & torch.isfinite(z).all(-1) & (beta.abs() < math.pi / 2)
+                 & (delta.abs() < math.pi / 2) & (delta * k < 0))
+    return EquilibriumResult(
+        x=torch.stack((V, beta, V * k), dim=-1), u=torch.stack((delta, F * FORCE_SCALE), -1),
+        converged=converged, residual_norm=norm, iterations=iterations,
+        reason=_reasons(k, delta, torch.stack((V, beta, F), -1), norm, tol, converged))
+
+
+def _batch(curvature, fixed, fixed_name: str, mu, initial_guess, unknowns: str, tol):
+    """Validated ``k [B]``, the fixed quantity ``[B]`` (``steering`` or ``speed``, a scalar
+    broadcast) and the tolerance."""
+    dtype = torch.get_default_dtype() if not isinstance(curvature, torch.Tensor) else None
+    k = torch.as_tensor(curvature, dtype=dtype).reshape(-1)
+    tol = (1e-10 if k.dtype == torch.float64 else 1e-5) if tol is None else tol
+    require_positive("tol", tol)
+    fixed = torch.as_tensor(fixed, dtype=k.dtype)
+    if fixed.numel() not in (1, k.numel()):
+        raise ShapeError(f"{fixed_name} must be a scalar or [B] = [{k.numel()}], "
+                         f"got {list(fixed.shape)}")
+    fixed = fixed.reshape(-1).expand_as(k).clone()
+    if not (torch.isfinite(k).all() and torch.isfinite(fixed).all()):
+        raise ParameterError(f"curvature and {fixed_name} must be finite")
+    if mu is not None and torch.as_tensor(mu).numel() not in (1, k.numel()):
+        raise ShapeError(f"mu must be a scalar or [B] = [{k.numel()}]")
+    if initial_guess is not None:
+        if tuple(initial_guess.shape) != (k.numel(), 3):
+            raise ShapeError(f"initial_guess must be [B, 3] = [{k.numel()}, 3] {unknowns}, "
+                             f"got {list(initial_guess.shape)}")
+        if not torch.isfinite(initial_guess).all():
+            raise StateError("initial_guess contains NaN or infinite entries")
+    return k, fixed, tol
+
+
+def _one_step_residual(params: NominalParams, mu, residual: Residual | None):
+    """``(x, u) -> T_s dx/dt + g(x, u)``: zero at a fixed point of the one-step model."""
+    model = NominalModel(params, mu=mu)
+
+    def one_step(x, u):
+        out = params.dt * model.derivatives(x, u)
+        return out if residual is None else out + residual(x, u)[0]
+    return one_step
+
+
+def _newton(equations, z: torch.Tensor, tol: float, max_iterations: int):
+    """Batched damped Newton on ``equations(z [B, 3]) -> [B, 3]`` from ``z``.
+
+    Returns ``(z, residual norm [B], iterations)``; each row stops once its norm is below
+    ``tol`` (the step is the least-squares one, so a singular row does not stop the rest).
+    """
     iterations = 0
     for _ in range(max_iterations):
         iterations += 1
@@ -163,7 +262,7 @@ def solve_drift_equilibrium(
         step = torch.linalg.lstsq(J, -F.unsqueeze(-1)).solution.squeeze(-1)
         step = torch.nan_to_num(step)
         # Damped step: halve until the residual norm falls (per scenario).
-        alpha = torch.ones_like(k)
+        alpha = torch.ones_like(norm)
         for _ in range(10):
             trial = z + alpha.unsqueeze(-1) * step
             with torch.no_grad():
@@ -174,11 +273,4 @@ def solve_drift_equilibrium(
         z = torch.where(active.unsqueeze(-1), z + alpha.unsqueeze(-1) * step, z)
     with torch.no_grad():
         norm = equations(z).norm(dim=-1)
-    V, beta, F = z.unbind(-1)
-    converged = ((norm < tol) & (V > 0) & torch.isfinite(z).all(-1)
-                 & (beta.abs() < math.pi / 2))
-    x = torch.stack((V, beta, V * k), dim=-1)
-    u = torch.stack((delta, F * FORCE_SCALE), dim=-1)
-    return EquilibriumResult(x=x, u=u, converged=converged, residual_norm=norm,
-                             iterations=iterations,
-                             reason=_reasons(k, delta, z, norm, tol, converged))
+    return z, norm, iterations
