@@ -7,6 +7,7 @@ from conftest import SMALL, small_config
 
 from torchdrift.cli import main
 from torchdrift.control import SolverStatus
+from torchdrift.dynamics import NominalModel
 from torchdrift.errors import ConfigError
 from torchdrift.gp import GPTrainer, TrainerSettings
 from torchdrift.logs import load_laps
@@ -72,6 +73,27 @@ def test_braking_feed_forward_on_a_circle_changes_nothing():
     torch.testing.assert_close(runs[1].records["u"], runs[0].records["u"], **SAME_U)
     with pytest.raises(ConfigError, match="braking_deceleration"):
         small_config(path={"braking_deceleration": -1.0})
+
+
+def test_the_reference_speed_stays_within_reach_of_the_car():
+    # window a N T_s = 0.05 * 8 * 0.1 = 0.04 m/s: the reference is either the at-speed
+    # drift equilibrium within the window (a fixed point of the model, steering moved) or,
+    # where there is none in the box, the steering-fixed one.
+    runs = {a: ClosedLoop(small_config(protocol={"max_steps": 20},
+                                       path={"reference_acceleration": a}),
+                          progress=False).run() for a in (0.0, 0.05, 1e3)}
+    torch.testing.assert_close(runs[1e3].records["u"], runs[0.0].records["u"], rtol=0, atol=0)
+    rec = runs[0.05].records
+    x, x_ref, u_ref = rec["x"][:, 0], rec["x_ref"][:, 0], rec["u_ref"][:, 0]
+    steering = math.radians(small_config().protocol.steering_deg)
+    moved = (u_ref[:, 0] - steering).abs() > 1e-9
+    assert moved.sum() >= 5
+    assert ((x_ref[moved, 0] - x[moved, 0]).abs() <= 0.04 + 1e-9).all()
+    torch.testing.assert_close(NominalModel(small_config().nominal).step(
+        x_ref[moved], u_ref[moved]), x_ref[moved], rtol=0, atol=1e-8)
+    assert (runs[0.05].records["u"] - runs[0.0].records["u"]).abs().max() > 1e-3
+    with pytest.raises(ConfigError, match="reference_acceleration"):
+        small_config(path={"reference_acceleration": -1.0})
 
 
 def test_a_failing_scenario_does_not_stop_the_batch():
@@ -258,6 +280,20 @@ def test_the_gp_waits_for_gp_from_lap(tmp_path):
     torch.testing.assert_close(res.records["x"][:, 0], res.records["x"][:, 1], **SAME_X)
     with pytest.raises(ConfigError, match="gp_from_lap"):
         small_config(protocol={"gp_from_lap": 1})
+
+
+def test_a_gp_in_the_references_only_leaves_the_mpc_nominal():
+    # lap 2 with the GP in the equilibrium only: the MPC plans with the nominal model, the
+    # references move away from the nominal twin's, the GP's variance is still recorded
+    proto = {"laps": 2, "max_steps": 110, "nominal_arm": True, "gp_in_mpc": False}
+    loop = ClosedLoop(small_config(protocol=proto), progress=False)
+    rec = loop.run().records
+    assert loop.gp_enabled.all() and loop.mpc.residual is None
+    lap2 = rec["lap"][:, 0] == 2
+    assert lap2.sum() > 10 and (rec["gp_var"][lap2, 0] > 0).all()
+    assert (rec["x_ref"][lap2, 0] - rec["x_ref"][lap2, 1]).abs().max() > 1e-3
+    with pytest.raises(ConfigError, match="gp_in_mpc"):
+        small_config(protocol={"gp_in_mpc": False, "gp_in_equilibrium": False})
 
 
 def test_online_gp_observations_update_the_dictionary_within_the_lap(tmp_path):

@@ -52,6 +52,15 @@ class PathTrackingParams:
             lets the car brake, at this many m/s^2, to the drift speed of every tighter
             point ahead (:func:`braking_curvature`), so it slows down before a tight arc
             instead of arriving too fast for it.
+        reference_acceleration: Keep the speed reference within ``a N T_s`` (m/s) of the
+            measured speed (``a`` in m/s^2, not in the paper; 0: off): where the steering-
+            fixed equilibrium runs faster or slower than that, the reference is the drift
+            equilibrium of the same curvature at the nearest reachable speed with the
+            steering free (:func:`~torchdrift.equilibrium.solve_drift_equilibrium_at_speed`),
+            so the MPC is not asked for a speed change the horizon cannot make (it would
+            trade body slip for it). Where that equilibrium is not a drift with its input in
+            the OCP's box (below the family's lowest speed there is none), the steering-fixed
+            one stays.
         correct_equilibrium: The PID correction ``dk`` enters the drift equilibrium
             (True, the paper); False: the equilibrium is taken at ``k_p`` and ``dk`` acts
             through the yaw-rate reference only (with ``yaw_rate_from_speed``), so a lateral
@@ -70,11 +79,12 @@ class PathTrackingParams:
     yaw_rate_from_speed: bool = False
     correct_equilibrium: bool = True
     braking_deceleration: float = 0.0
+    reference_acceleration: float = 0.0
 
     def __post_init__(self):
         require_positive("PathTrackingParams.dk_max", self.dk_max)
-        require_nonnegative("PathTrackingParams.braking_deceleration",
-                            self.braking_deceleration)
+        for name in ("braking_deceleration", "reference_acceleration"):
+            require_nonnegative(f"PathTrackingParams.{name}", getattr(self, name))
         if not 0 < self.k_eq_min < self.k_eq_max:
             raise ParameterError("PathTrackingParams needs 0 < k_eq_min < k_eq_max")
         for name in ("look_ahead", "kp", "ki", "kd", "curvature_preview"):

@@ -48,7 +48,7 @@ from torchdrift.control.result import SolverStatus
 from torchdrift.dynamics.belief import ZeroResidual
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.dynamics.plant import Measurement, make_plant
-from torchdrift.equilibrium import solve_drift_equilibrium
+from torchdrift.equilibrium import solve_drift_equilibrium, solve_drift_equilibrium_at_speed
 from torchdrift.errors import ConfigError, RunInterrupted
 from torchdrift.gp.checkpoint import load_checkpoint, save_checkpoint
 from torchdrift.gp.trainer import GPTrainer
@@ -250,7 +250,7 @@ class ClosedLoop:
                                    or proto.gp_input_support is not None):
             raise ConfigError("--compare-ipopt does not model protocol.gp_blend_laps, "
                               "gp_trust_steps or gp_input_support")
-        self.mpc = MPC(self.nominal, self._residual(), cfg.ocp, cfg.admm)
+        self.mpc = MPC(self.nominal, self._mpc_residual(), cfg.ocp, cfg.admm)
         self._u_bounds = self._input_support()
         self.pid = LookAheadPID(cfg.path, (self.rows,))
         bounds = torch.tensor([curvature_bounds(t.k, cfg.path) for t in self.track.tracks],
@@ -263,11 +263,18 @@ class ClosedLoop:
         """``[B]`` whether each scenario's learning arm drives with its GP."""
         return torch.isfinite(self._gp_on_at[: len(self.batch)])
 
+    def _mpc_residual(self):
+        """The MPC's residual: the controller's (``_residual``), or none where
+        ``protocol.gp_in_mpc`` is off."""
+        residual = self._residual()
+        return residual if self.config.protocol.gp_in_mpc else None
+
     def _residual(self):
-        """The controller's residual; also sets ``_recorded``, the same with the posterior
-        variance (the records' ``gp_var``, also under ``protocol.gp_variance_floor``)."""
+        """The controller's residual (also ``_gp``); also sets ``_recorded``, the same with
+        the posterior variance (the records' ``gp_var``, also under
+        ``protocol.gp_variance_floor``)."""
         enabled = torch.isfinite(self._gp_on_at)
-        self._recorded = None
+        self._recorded = self._gp = None
         if not enabled.any():
             return None
         proto = self.config.protocol
@@ -277,9 +284,9 @@ class ClosedLoop:
         source = torch.arange(self.rows) % len(self.batch)
         masked = lambda g: MaskedResidual(g, enabled, source, self._blend)  # noqa: E731
         self._recorded = masked(gp)
-        if proto.gp_variance_floor is None:
-            return self._recorded
-        return masked(gp.with_variance_floor(proto.gp_variance_floor))
+        self._gp = self._recorded if proto.gp_variance_floor is None else masked(
+            gp.with_variance_floor(proto.gp_variance_floor))
+        return self._gp
 
     def _input_support(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """Per row ``(lo, hi) [rows, 2]``: the GP rows' input range
@@ -413,13 +420,15 @@ class ClosedLoop:
         k_equilibrium = k_eq if cfg.path.correct_equilibrium else reference_curvature(
             k_p, 0.0, *self._k_bounds)
         s.x_refs, s.u_refs = self._equilibria(k_equilibrium, s.x_refs, s.u_refs)
-        x_refs = s.x_refs
+        x_refs, u_refs = s.x_refs, s.u_refs
+        if cfg.path.reference_acceleration > 0:     # a speed the horizon can reach
+            x_refs, u_refs = self._reachable_equilibria(k_equilibrium, x[:, 0], x_refs, u_refs)
         if cfg.path.yaw_rate_from_speed:        # r_ref = V k_eq: the path's yaw rate at V
             x_refs = torch.cat((x_refs[..., :2], (x[:, 0, None] * k_eq)[..., None]), -1)
-        x_ref, u_ref = x_refs[:, 0], s.u_refs[:, 0]
+        x_ref, u_ref = x_refs[:, 0], u_refs[:, 0]
         driving = s.driving(self.laps)
         x_safe = torch.where(driving[:, None], x, x_ref)
-        refs = (x_refs, s.u_refs[:, :-1]) if cfg.path.stage_references else (x_ref, u_ref)
+        refs = (x_refs, u_refs[:, :-1]) if cfg.path.stage_references else (x_ref, u_ref)
         applied = self.mpc.applied_input          # the OCP's u_{-1}, for IPOPT too
         preview = None
         if cfg.ocp.path_states:
@@ -483,7 +492,7 @@ class ClosedLoop:
         """Average the one-step prediction errors of the nominal model and of nominal + the
         full GP mean (rows with the GP on), and weigh the GP by how they compare."""
         on = driving & torch.isfinite(self._gp_on_at)
-        residual = self.mpc.residual
+        residual = self._gp
         if residual is None or not on.any():
             return
         full = MaskedResidual(residual.residual, residual.enabled, residual.source)
@@ -545,28 +554,59 @@ class ClosedLoop:
                          nominal_laps=self._laps[n:] if twin else None,
                          nominal_failure=s.failure[n:] if twin else None, learning=proto.learn)
 
+    def _equilibrium_model(self, shape):
+        """``(residual, row index)`` for equilibria of ``shape = (B, S)`` stages: the
+        controller's residual (if on and ``gp_in_equilibrium``) on ``[B*S, *]`` rows, and
+        each row's batch row (for the nominal parameters)."""
+        B, S = shape
+        residual = self._gp if self.config.protocol.gp_in_equilibrium else None
+        per_stage = None
+        if residual is not None:
+            def per_stage(x, u):             # [B*S, *] rows -> the residual's [B, S, *]
+                return tuple(t.reshape(-1, 3) for t in residual(x.reshape(B, S, 3),
+                                                                 u.reshape(B, S, 2)))
+        return per_stage, torch.arange(B).repeat_interleave(S)
+
     def _equilibria(self, k_eq, x_refs, u_refs):
         """Drift equilibria ``[B, S, 3]``, ``[B, S, 2]`` for the curvatures ``k_eq [B, S]``.
 
         Nominal model plus the GP mean (if on and ``gp_in_equilibrium``); the previous
         references are the Newton guess and stay where a solve does not converge.
         """
-        cfg = self.config
         B, S = k_eq.shape
-        residual = self.mpc.residual if cfg.protocol.gp_in_equilibrium else None
-        per_stage = None
-        if residual is not None:
-            def per_stage(x, u):             # [B*S, *] rows -> the residual's [B, S, *]
-                return tuple(t.reshape(-1, 3) for t in residual(x.reshape(B, S, 3),
-                                                                 u.reshape(B, S, 2)))
+        residual, per_row = self._equilibrium_model((B, S))
         guess = torch.cat((x_refs[..., :2], u_refs[..., 1:]), -1).reshape(-1, 3)
-        per_row = torch.arange(B).repeat_interleave(S)
         eq = solve_drift_equilibrium(k_eq.reshape(-1), self.steering[per_row],
                                      select_params(self.nominal.params, per_row),
-                                     residual=per_stage, initial_guess=guess)
+                                     residual=residual, initial_guess=guess)
         ok = eq.converged.reshape(B, S, 1)
         return (torch.where(ok, eq.x.reshape(B, S, 3), x_refs),
                 torch.where(ok, eq.u.reshape(B, S, 2), u_refs))
+
+    def _reachable_equilibria(self, k_eq, speed, x_refs, u_refs):
+        """The references ``[B, S, 3]``, ``[B, S, 2]`` with their speed moved into the
+        window ``speed [B] +- a N T_s`` (``path.reference_acceleration``): the drift
+        equilibrium of ``k_eq [B, S]`` at the window's nearest speed, steering free, where
+        there is one (a counter-steered drift) with its input in the OCP's box; elsewhere
+        (and inside the window) ``x_refs``, ``u_refs`` as they are."""
+        cfg = self.config
+        B, S = k_eq.shape
+        window = cfg.path.reference_acceleration * cfg.ocp.horizon * cfg.protocol.dt
+        target = torch.minimum(torch.maximum(x_refs[..., 0], (speed - window)[:, None]),
+                               (speed + window)[:, None])
+        moved = (target != x_refs[..., 0]) & (target > 0)
+        if not moved.any():
+            return x_refs, u_refs
+        residual, per_row = self._equilibrium_model((B, S))
+        guess = torch.stack((u_refs[..., 0], x_refs[..., 1], u_refs[..., 1]), -1)
+        eq = solve_drift_equilibrium_at_speed(
+            k_eq.reshape(-1), target.clamp(min=1e-3).reshape(-1),
+            select_params(self.nominal.params, per_row), residual=residual,
+            initial_guess=guess.reshape(-1, 3))
+        x, u = eq.x.reshape(B, S, 3), eq.u.reshape(B, S, 2)
+        lo, hi = (torch.tensor(b, dtype=u.dtype) for b in (cfg.ocp.u_min, cfg.ocp.u_max))
+        ok = (moved & eq.converged.reshape(B, S) & ((u >= lo) & (u <= hi)).all(-1))[..., None]
+        return torch.where(ok, x, x_refs), torch.where(ok, u, u_refs)
 
     # --- laps ---------------------------------------------------------------------------
     def _lap_arrays(self, number: int, rec) -> dict[str, torch.Tensor]:
@@ -587,7 +627,7 @@ class ClosedLoop:
 
     def _new_gp(self) -> None:
         """Put the trainer's current posterior into the MPC (and what depends on it)."""
-        self.mpc.set_residual(self._residual())
+        self.mpc.set_residual(self._mpc_residual())
         self._u_bounds = self._input_support()
         if self.compare_ipopt:
             self.ipopt = self._ipopt()

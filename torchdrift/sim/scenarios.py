@@ -93,6 +93,9 @@ class ProtocolSettings:
         steering_deg: ``delta_eq`` in deg.
         dt: Control period ``T_s`` in s.
         gp_in_equilibrium: Use the GP mean in the equilibrium calculation (paper: yes).
+        gp_in_mpc: Use the GP (mean and belief) in the MPC's prediction model (paper: yes);
+            ``False``: the GP corrects only the equilibrium references
+            (``gp_in_equilibrium``) and the MPC plans with the nominal model.
         max_lap_time: A lap longer than this (s) marks the scenario failed (stopped).
         max_lateral_error: Leaving the track by more (m) marks it failed.
         min_speed: Slower (m/s) marks it failed (stopped).
@@ -152,6 +155,7 @@ class ProtocolSettings:
     steering_deg: float = -20.0
     dt: float = 0.1
     gp_in_equilibrium: bool = True
+    gp_in_mpc: bool = True
     max_lap_time: float = 40.0
     max_lateral_error: float = 10.0
     min_speed: float = 3.0
@@ -180,6 +184,10 @@ class ProtocolSettings:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"protocol.{name} must be a finite number > 0, got {value!r}")
+        if not (self.gp_in_mpc or self.gp_in_equilibrium):
+            raise ConfigError("protocol.gp_in_mpc = false needs gp_in_equilibrium = true "
+                              "(else the GP is used nowhere; protocol.learn = false runs "
+                              "without it)")
         if not (isinstance(self.gp_from_lap, int) and self.gp_from_lap >= 2):
             raise ConfigError(f"protocol.gp_from_lap must be an int >= 2 (lap 1 is nominal), "
                               f"got {self.gp_from_lap!r}")
