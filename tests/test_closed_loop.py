@@ -282,18 +282,35 @@ def test_the_gp_waits_for_gp_from_lap(tmp_path):
         small_config(protocol={"gp_from_lap": 1})
 
 
-def test_a_gp_in_the_references_only_leaves_the_mpc_nominal():
-    # lap 2 with the GP in the equilibrium only: the MPC plans with the nominal model, the
-    # references move away from the nominal twin's, the GP's variance is still recorded
-    proto = {"laps": 2, "max_steps": 110, "nominal_arm": True, "gp_in_mpc": False}
-    loop = ClosedLoop(small_config(protocol=proto), progress=False)
-    rec = loop.run().records
-    assert loop.gp_enabled.all() and loop.mpc.residual is None
-    lap2 = rec["lap"][:, 0] == 2
-    assert lap2.sum() > 10 and (rec["gp_var"][lap2, 0] > 0).all()
-    assert (rec["x_ref"][lap2, 0] - rec["x_ref"][lap2, 1]).abs().max() > 1e-3
+def test_the_mpc_without_the_gp_or_with_its_mean_at_the_reference():
+    # lap 2 with the GP in the equilibrium, the MPC's model nominal ("off") or nominal plus
+    # the GP mean at this step's reference ("offset"): the references move away from the
+    # nominal twin's, the GP's variance is still recorded, and with the offset the
+    # reference is a fixed point of the MPC's model
+    proto = {"laps": 2, "max_steps": 110, "nominal_arm": True}
+    loops = {mode: ClosedLoop(small_config(protocol={**proto, "gp_in_mpc": mode}),
+                              progress=False) for mode in ("off", "offset")}
+    for mode, loop in loops.items():
+        rec = loop.run().records
+        assert loop.gp_enabled.all()
+        lap2 = rec["lap"][:, 0] == 2
+        assert lap2.sum() > 10 and (rec["gp_var"][lap2, 0] > 0).all()
+        assert (rec["x_ref"][lap2, 0] - rec["x_ref"][lap2, 1]).abs().max() > 1e-3
+    assert loops["off"].mpc.residual is None
+    offset = loops["offset"].mpc.residual
+    x_ref, u_ref = rec["x_ref"][-1], rec["u_ref"][-1]
+    gp_mean = loops["offset"]._gp(x_ref, u_ref)[0]
+    torch.testing.assert_close(offset.offset, gp_mean)
+    assert (gp_mean[0].abs() > 1e-4).any() and (gp_mean[1] == 0).all()   # the twin: none
+    torch.testing.assert_close(NominalModel(small_config().nominal).step(x_ref, u_ref)
+                               + offset.offset, x_ref, rtol=0, atol=1e-8)
+    torch.testing.assert_close(offset(x_ref[:, None].expand(2, 4, 3), u_ref[:, None].expand(
+        2, 4, 2))[0], gp_mean[:, None].expand(2, 4, 3))
+    assert all((d == 0).all() for d in offset.jacobians(x_ref, u_ref)[1:])
     with pytest.raises(ConfigError, match="gp_in_mpc"):
-        small_config(protocol={"gp_in_mpc": False, "gp_in_equilibrium": False})
+        small_config(protocol={"gp_in_mpc": "off", "gp_in_equilibrium": False})
+    with pytest.raises(ConfigError, match="gp_in_mpc"):
+        small_config(protocol={"gp_in_mpc": "maybe"})
 
 
 def test_online_gp_observations_update_the_dictionary_within_the_lap(tmp_path):

@@ -72,6 +72,36 @@ class ZeroResidual:
         return self
 
 
+class ConstantResidual:
+    """A residual that is one offset per scenario: mean ``offset [B, 3]`` at every ``(x,
+    u)``, zero variance and zero derivatives (a disturbance estimate, as in offset-free
+    MPC). The tensor is read at every call, so its owner may update it in place.
+
+    Args:
+        offset: ``[B, 3]`` one-step offset of ``[V, beta, r]`` (m/s, rad, rad/s).
+    """
+
+    def __init__(self, offset: torch.Tensor):
+        self.offset = offset
+
+    def _mean(self, x):
+        B = x.shape[0]
+        return self.offset.to(x).reshape(B, *([1] * (x.ndim - 2)), 3).expand_as(x)
+
+    def __call__(self, x, u):
+        return self._mean(x), torch.zeros_like(x)
+
+    def jacobians(self, x, u):
+        _, zero, dzero, _ = ZeroResidual().jacobians(x, u)
+        return self._mean(x), zero, dzero, dzero
+
+    def hessians(self, x, u):
+        return ZeroResidual().hessians(x, u)
+
+    def select(self, index: torch.Tensor) -> ConstantResidual:
+        return ConstantResidual(self.offset[index])
+
+
 def select_residual(residual, index: torch.Tensor):
     """``residual.select(index)``, or ``None`` when the residual cannot select scenarios."""
     select = getattr(residual, "select", None)

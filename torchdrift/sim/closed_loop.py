@@ -45,7 +45,7 @@ from tqdm import tqdm
 from torchdrift._io import atomic_write_text
 from torchdrift.control.mpc import MPC
 from torchdrift.control.result import SolverStatus
-from torchdrift.dynamics.belief import ZeroResidual
+from torchdrift.dynamics.belief import ConstantResidual, ZeroResidual
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.dynamics.plant import Measurement, make_plant
 from torchdrift.equilibrium import solve_drift_equilibrium, solve_drift_equilibrium_at_speed
@@ -247,9 +247,10 @@ class ClosedLoop:
         self._trust = torch.ones(self.rows, dtype=torch.float64)
         self._errors = torch.zeros(2, self.rows, dtype=torch.float64)   # [nominal; GP] averages
         if self.compare_ipopt and (self._blend is not None
-                                   or proto.gp_input_support is not None):
+                                   or proto.gp_input_support is not None
+                                   or proto.gp_in_mpc == "offset"):
             raise ConfigError("--compare-ipopt does not model protocol.gp_blend_laps, "
-                              "gp_trust_steps or gp_input_support")
+                              "gp_trust_steps, gp_input_support or gp_in_mpc = \"offset\"")
         self.mpc = MPC(self.nominal, self._mpc_residual(), cfg.ocp, cfg.admm)
         self._u_bounds = self._input_support()
         self.pid = LookAheadPID(cfg.path, (self.rows,))
@@ -264,10 +265,17 @@ class ClosedLoop:
         return torch.isfinite(self._gp_on_at[: len(self.batch)])
 
     def _mpc_residual(self):
-        """The MPC's residual: the controller's (``_residual``), or none where
-        ``protocol.gp_in_mpc`` is off."""
-        residual = self._residual()
-        return residual if self.config.protocol.gp_in_mpc else None
+        """The MPC's residual after ``protocol.gp_in_mpc``: the controller's GP
+        (``_residual``, "model"), its mean at the reference as a constant (``_offset``, set
+        every step, "offset"), or none ("off")."""
+        gp, mode = self._residual(), self.config.protocol.gp_in_mpc
+        self._offset = None
+        if gp is None or mode == "off":
+            return None
+        if mode == "offset":
+            self._offset = ConstantResidual(torch.zeros(self.rows, 3, dtype=torch.float64))
+            return self._offset
+        return gp
 
     def _residual(self):
         """The controller's residual (also ``_gp``); also sets ``_recorded``, the same with
@@ -292,7 +300,7 @@ class ClosedLoop:
         """Per row ``(lo, hi) [rows, 2]``: the GP rows' input range
         (``protocol.gp_input_support``), unbounded elsewhere; ``None`` when off."""
         margin = self.config.protocol.gp_input_support
-        residual = self.mpc.residual
+        residual = self._gp
         if margin is None or residual is None:
             return None
         lo, hi = residual.residual.input_support(margin)
@@ -426,6 +434,8 @@ class ClosedLoop:
         if cfg.path.yaw_rate_from_speed:        # r_ref = V k_eq: the path's yaw rate at V
             x_refs = torch.cat((x_refs[..., :2], (x[:, 0, None] * k_eq)[..., None]), -1)
         x_ref, u_ref = x_refs[:, 0], u_refs[:, 0]
+        if self._offset is not None:            # the GP mean at the reference (gp_in_mpc)
+            self._offset.offset = self._gp(x_ref, u_ref)[0]
         driving = s.driving(self.laps)
         x_safe = torch.where(driving[:, None], x, x_ref)
         refs = (x_refs, u_refs[:, :-1]) if cfg.path.stage_references else (x_ref, u_ref)

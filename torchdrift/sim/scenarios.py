@@ -76,6 +76,9 @@ class TrackSettings:
         return track
 
 
+GP_IN_MPC = ("model", "offset", "off")   # protocol.gp_in_mpc
+
+
 @dataclass(frozen=True)
 class ProtocolSettings:
     """The paper's protocol (Sec. V-A) and the failure rules.
@@ -93,9 +96,12 @@ class ProtocolSettings:
         steering_deg: ``delta_eq`` in deg.
         dt: Control period ``T_s`` in s.
         gp_in_equilibrium: Use the GP mean in the equilibrium calculation (paper: yes).
-        gp_in_mpc: Use the GP (mean and belief) in the MPC's prediction model (paper: yes);
-            ``False``: the GP corrects only the equilibrium references
-            (``gp_in_equilibrium``) and the MPC plans with the nominal model.
+        gp_in_mpc: How the MPC's prediction model uses the GP (not in the paper except
+            ``"model"``): ``"model"`` the GP's mean and variance along the plan (the
+            paper's belief-space MPC); ``"offset"`` the GP mean at the reference, one
+            constant offset over the horizon (the reference is a fixed point of the MPC's
+            model, whose derivatives and belief stay nominal); ``"off"`` the nominal model
+            (the GP corrects only the references, with ``gp_in_equilibrium``).
         max_lap_time: A lap longer than this (s) marks the scenario failed (stopped).
         max_lateral_error: Leaving the track by more (m) marks it failed.
         min_speed: Slower (m/s) marks it failed (stopped).
@@ -155,7 +161,7 @@ class ProtocolSettings:
     steering_deg: float = -20.0
     dt: float = 0.1
     gp_in_equilibrium: bool = True
-    gp_in_mpc: bool = True
+    gp_in_mpc: str = "model"
     max_lap_time: float = 40.0
     max_lateral_error: float = 10.0
     min_speed: float = 3.0
@@ -184,8 +190,11 @@ class ProtocolSettings:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"protocol.{name} must be a finite number > 0, got {value!r}")
-        if not (self.gp_in_mpc or self.gp_in_equilibrium):
-            raise ConfigError("protocol.gp_in_mpc = false needs gp_in_equilibrium = true "
+        if self.gp_in_mpc not in GP_IN_MPC:
+            raise ConfigError(f"protocol.gp_in_mpc must be one of {', '.join(GP_IN_MPC)}, "
+                              f"got {self.gp_in_mpc!r}")
+        if self.gp_in_mpc == "off" and not self.gp_in_equilibrium:
+            raise ConfigError('protocol.gp_in_mpc = "off" needs gp_in_equilibrium = true '
                               "(else the GP is used nowhere; protocol.learn = false runs "
                               "without it)")
         if not (isinstance(self.gp_from_lap, int) and self.gp_from_lap >= 2):
