@@ -290,7 +290,7 @@ def test_the_mpc_without_the_gp_or_with_its_mean_at_the_reference():
     proto = {"laps": 2, "max_steps": 110, "nominal_arm": True}
     loops = {mode: ClosedLoop(small_config(protocol={**proto, "gp_in_mpc": mode}),
                               progress=False) for mode in ("off", "offset")}
-    for mode, loop in loops.items():
+    for loop in loops.values():
         rec = loop.run().records
         assert loop.gp_enabled.all()
         lap2 = rec["lap"][:, 0] == 2
