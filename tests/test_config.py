@@ -124,6 +124,7 @@ def test_the_shipped_path_state_config_loads():
     assert (cfg.path.kp, cfg.path.ki) == (0.001, 0.0001)
     assert cfg.gp.max_lengthscale == 2.0 and cfg.ocp.variance_weight == 100.0
     assert cfg.gp.min_lengthscale == 0.5
+    assert cfg.protocol.gp_in_mpc == "off" and cfg.protocol.gp_variance_guard
     assert cfg.admm.ilqr_budget == 60                     # ... with the closed loop's
     assert cfg.admm.max_iterations == ExperimentConfig().admm.max_iterations    # ADMM limit
     assert cfg.ocp.Q == ExperimentConfig().ocp.Q          # the rest stays the paper's
