@@ -8,6 +8,7 @@ from conftest import SMALL, small_config
 from torchdrift.cli import main
 from torchdrift.control import SolverStatus
 from torchdrift.dynamics import NominalModel
+from torchdrift.dynamics.belief import ConstantResidual
 from torchdrift.errors import ConfigError
 from torchdrift.gp import GPTrainer, TrainerSettings
 from torchdrift.logs import load_laps
@@ -82,7 +83,7 @@ def test_the_reference_speed_stays_within_reach_of_the_car():
     runs = {a: ClosedLoop(small_config(protocol={"max_steps": 20},
                                        path={"reference_acceleration": a}),
                           progress=False).run() for a in (0.0, 0.05, 1e3)}
-    torch.testing.assert_close(runs[1e3].records["u"], runs[0.0].records["u"], rtol=0, atol=0)
+    torch.testing.assert_close(runs[1e3].records["u"], runs[0.0].records["u"], **SAME_U)
     rec = runs[0.05].records
     x, x_ref, u_ref = rec["x"][:, 0], rec["x_ref"][:, 0], rec["u_ref"][:, 0]
     steering = math.radians(small_config().protocol.steering_deg)
@@ -538,20 +539,6 @@ def test_a_row_that_finished_its_laps_waits_frozen_for_the_others():
     assert (res.records["solver_status"][finished:, b] == SolverStatus.SKIPPED).all()
 
 
-class ConstantResidual:
-    """A residual whose mean is one constant ``[3]`` per scenario (``mean [S, 3]``)."""
-
-    def __init__(self, mean):
-        self.mean = mean
-
-    def __call__(self, x, u):
-        mean = self.mean.to(x).reshape(x.shape[0], *[1] * (x.ndim - 2), 3).expand(x.shape)
-        return mean, torch.zeros_like(x)
-
-    def select(self, index):
-        return ConstantResidual(self.mean[index])
-
-
 def test_gp_trust_fades_a_gp_that_predicts_worse_than_the_nominal_model_and_back():
     loop = ClosedLoop(small_config(mu=[1.0, 1.0], protocol={"gp_trust_steps": 2}),
                       progress=False)
@@ -561,14 +548,14 @@ def test_gp_trust_fades_a_gp_that_predicts_worse_than_the_nominal_model_and_back
     model_error = torch.tensor([[0.2, 0.0, 0.0]] * 2)       # the plant minus the nominal step
     driving = torch.ones(2, dtype=torch.bool)
     # row 0's GP predicts that error exactly, row 1's misses it by three times its size
-    loop.mpc.set_residual(MaskedResidual(ConstantResidual(torch.tensor(
-        [[0.2, 0.0, 0.0], [-0.4, 0.0, 0.0]])), driving))
+    loop._gp = MaskedResidual(ConstantResidual(torch.tensor(
+        [[0.2, 0.0, 0.0], [-0.4, 0.0, 0.0]])), driving)
     for _ in range(3):
         loop._update_trust(x, u, model_error, driving)
     assert loop._trust.tolist() == [1.0, 0.0]
     # row 1's GP refit to the truth: its average error falls below the nominal's, trust returns
-    loop.mpc.set_residual(MaskedResidual(ConstantResidual(torch.tensor(
-        [[0.2, 0.0, 0.0], [0.2, 0.0, 0.0]])), driving))
+    loop._gp = MaskedResidual(ConstantResidual(torch.tensor(
+        [[0.2, 0.0, 0.0], [0.2, 0.0, 0.0]])), driving)
     trust = []
     for _ in range(4):
         loop._update_trust(x, u, model_error, driving)
