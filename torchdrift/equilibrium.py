@@ -112,8 +112,8 @@ def solve_drift_equilibrium(
         StateError: A non-finite ``initial_guess``.
     """
     params = params or NominalParams()
-    k, delta, tol = _batch(curvature, steering, "steering", mu, initial_guess,
-                           "(V, beta, F_xr)", tol)
+    k, delta, tol, guess = _batch(curvature, steering, "steering", mu, initial_guess,
+                                  "(V, beta, F_xr)", tol)
     residual_of = _one_step_residual(params, mu, residual)
 
     def equations(z):
@@ -121,18 +121,15 @@ def solve_drift_equilibrium(
         return residual_of(torch.stack((V, beta, V * k), dim=-1),
                            torch.stack((delta, F * FORCE_SCALE), dim=-1))
 
-    if initial_guess is None:
+    if guess is None:
         # Geometric guess: a speed whose lateral acceleration V^2 k is ~0.9 g at R = 20 m
         # and falls slowly with R; body slip ~ counter-steer; drive force ~ 3 kN.
         k_abs = k.abs().clamp(min=1e-3)
         V0 = torch.sqrt(0.9 * 9.81 / k_abs) * (20.0 * k_abs) ** 0.1
-        z = torch.stack((V0.clamp(3.0, 40.0), -torch.sign(k) * 0.45,
-                         torch.full_like(k, 3.0)), dim=-1)
-    else:
-        z = initial_guess.to(k).clone()
-        z[..., 2] = z[..., 2] / FORCE_SCALE
+        guess = torch.stack((V0.clamp(3.0, 40.0), -torch.sign(k) * 0.45,
+                             torch.full_like(k, 3.0)), dim=-1)
 
-    z, norm, iterations = _newton(equations, z, tol, max_iterations)
+    z, norm, iterations = _newton(equations, guess, tol, max_iterations)
     V, beta, F = z.unbind(-1)
     converged = ((norm < tol) & (V > 0) & torch.isfinite(z).all(-1)
                  & (beta.abs() < math.pi / 2))
@@ -179,8 +176,8 @@ def solve_drift_equilibrium_at_speed(
         StateError: A non-finite ``initial_guess``.
     """
     params = params or NominalParams()
-    k, V, tol = _batch(curvature, speed, "speed", mu, initial_guess, "(delta, beta, F_xr)",
-                       tol)
+    k, V, tol, guess = _batch(curvature, speed, "speed", mu, initial_guess,
+                              "(delta, beta, F_xr)", tol)
     if not (V > 0).all():
         raise ParameterError("speed must be > 0")
     residual_of = _one_step_residual(params, mu, residual)
@@ -190,13 +187,10 @@ def solve_drift_equilibrium_at_speed(
         return residual_of(torch.stack((V, beta, V * k), dim=-1),
                            torch.stack((delta, F * FORCE_SCALE), dim=-1))
 
-    if initial_guess is None:
+    if guess is None:
         sign = torch.sign(k)
-        z = torch.stack((-sign * 0.35, -sign * 0.45, torch.full_like(k, 3.0)), dim=-1)
-    else:
-        z = initial_guess.to(k).clone()
-        z[..., 2] = z[..., 2] / FORCE_SCALE
-    z, norm, iterations = _newton(equations, z, tol, max_iterations)
+        guess = torch.stack((-sign * 0.35, -sign * 0.45, torch.full_like(k, 3.0)), dim=-1)
+    z, norm, iterations = _newton(equations, guess, tol, max_iterations)
     delta, beta, F = z.unbind(-1)
     converged = ((norm < tol) & torch.isfinite(z).all(-1) & (beta.abs() < math.pi / 2)
                  & (delta.abs() < math.pi / 2) & (delta * k < 0))
@@ -208,7 +202,8 @@ def solve_drift_equilibrium_at_speed(
 
 def _batch(curvature, fixed, fixed_name: str, mu, initial_guess, unknowns: str, tol):
     """Validated ``k [B]``, the fixed quantity ``[B]`` (``steering`` or ``speed``, a scalar
-    broadcast) and the tolerance."""
+    broadcast), the tolerance and the Newton start from ``initial_guess`` (its drive force
+    in kN, as Newton works; ``None`` without one)."""
     dtype = torch.get_default_dtype() if not isinstance(curvature, torch.Tensor) else None
     k = torch.as_tensor(curvature, dtype=dtype).reshape(-1)
     tol = (1e-10 if k.dtype == torch.float64 else 1e-5) if tol is None else tol
@@ -228,7 +223,9 @@ def _batch(curvature, fixed, fixed_name: str, mu, initial_guess, unknowns: str, 
                              f"got {list(initial_guess.shape)}")
         if not torch.isfinite(initial_guess).all():
             raise StateError("initial_guess contains NaN or infinite entries")
-    return k, fixed, tol
+        initial_guess = initial_guess.to(k).clone()
+        initial_guess[..., 2] = initial_guess[..., 2] / FORCE_SCALE
+    return k, fixed, tol, initial_guess
 
 
 def _one_step_residual(params: NominalParams, mu, residual: Residual | None):
