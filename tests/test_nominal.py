@@ -6,7 +6,10 @@ import torch
 from conftest import random_drift_states
 
 from torchdrift.dynamics import NominalModel, NominalParams, VehicleParams, euler, rk4
+from torchdrift.dynamics.belief import BeliefDynamics, ConstantResidual, belief
+from torchdrift.dynamics.path_errors import PathErrorDynamics, PathPreview
 from torchdrift.errors import ParameterError, ShapeError, StateError
+from torchdrift.params import stack_params
 
 
 def paper_equations_numpy(x, u, mu=1.0, m=1140.0, a=1.165, b=1.165, Iz=1020.0,
@@ -67,6 +70,36 @@ def test_per_scenario_friction():
         torch.testing.assert_close(per[i], single, rtol=1e-13, atol=1e-13)
     ref = paper_equations_numpy(x[2].numpy(), u[2].numpy(), mu=1.1)
     np.testing.assert_allclose(per[2].numpy(), ref, rtol=1e-12)
+
+
+def test_the_forward_steps_run_through_numpy_on_the_cpu_as_in_torch():
+    # The solver's rollouts take the NumPy path (CPU tensors, no gradient wanted); the
+    # same steps with a gradient wanted take torch's: both agree to roundoff, per-scenario
+    # cars and frictions, a constant residual and the path-error states included.
+    x, u = random_drift_states(8)
+    x, u = x.reshape(2, 4, 3), u.reshape(2, 4, 2)
+    params = stack_params([NominalParams(), NominalParams(vehicle=VehicleParams(m=1400.0))])
+    model = NominalModel(params, mu=torch.tensor([[0.9], [1.1]]))
+    offset = ConstantResidual(torch.tensor([[0.1, -0.01, 0.02], [0.0, 0.03, -0.01]]))
+    preview = PathPreview(torch.tensor([[0.02, 0.05, 0.04], [0.03, 0.01, 0.0]]),
+                          torch.tensor([2.0, 3.0]), torch.tensor([0.0, 1.0]),
+                          torch.zeros(2, 3))
+    path_state = torch.tensor([0.5, 0.1, 2.0]).expand(2, 4, 3)
+    cases = [(model, x), (BeliefDynamics(model, offset), belief(x, 0.01 * x.abs())),
+             (PathErrorDynamics(BeliefDynamics(model), preview),
+              torch.cat((belief(x), path_state), -1))]
+    for dynamics, state in cases:
+        assert dynamics.numpy_ready(state, u)
+        fast = dynamics.step(state, u)
+        wanted = state.clone().requires_grad_(True)
+        slow = dynamics.step(wanted, u)
+        assert slow.requires_grad and not fast.requires_grad    # torch's path kept the graph
+        torch.testing.assert_close(fast, slow.detach(), rtol=1e-14, atol=1e-14)
+    gp_like = BeliefDynamics(model, lambda x, u: (0.1 * x, 0.01 * x.abs()))
+    assert not gp_like.numpy_ready(belief(x), u)              # no NumPy mean: torch
+    one_car = NominalModel()                                  # torch.func's tensors: torch
+    torch.testing.assert_close(torch.func.vmap(one_car.step)(x[0], u[0]),
+                               one_car.step(x[0], u[0]), rtol=1e-14, atol=1e-14)
 
 
 def test_float32_follows_the_inputs():

@@ -22,6 +22,7 @@ import dataclasses
 from collections.abc import Sequence
 from typing import TypeVar
 
+import numpy as np
 import torch
 
 from torchdrift.errors import ConfigError
@@ -120,6 +121,21 @@ def params_like(params: P, like: torch.Tensor) -> P:
     """
     trailing = (1,) * max(like.ndim - 2, 0)
     return _map_tensors(params, lambda t: t.to(like).reshape(t.shape[0], *trailing))
+
+
+def params_numpy(params: P, like: np.ndarray) -> P:
+    """:func:`params_like` for NumPy: tensor fields ``[B]`` as arrays ``[B, 1, ...]`` against
+    ``like [B, *T, n]``, in its dtype."""
+    trailing = (1,) * max(like.ndim - 2, 0)
+    return _map_tensors(params, lambda t: t.detach().cpu().numpy().astype(like.dtype).reshape(
+        t.shape[0], *trailing))
+
+
+def tensors_of(params) -> list[torch.Tensor]:
+    """The tensor fields of a stacked dataclass (nested ones too)."""
+    found = []
+    _map_tensors(params, lambda t: found.append(t) or t)
+    return found
 
 
 def scenario_params(params: P, b: int) -> P:

@@ -28,11 +28,13 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field, replace
 
+import numpy as np
 import torch
 
 from torchdrift._checks import require_positive
 from torchdrift.control.kernels import kernel, matmul, solve_spd
 from torchdrift.control.result import Profile, SolverResult, SolverStatus, WarmStart
+from torchdrift.dynamics.backends import numpy_ready, unbind
 from torchdrift.dynamics.belief import ZeroResidual
 from torchdrift.dynamics.integrators import rollout
 from torchdrift.errors import ParameterError
@@ -209,18 +211,30 @@ def riccati(F: torch.Tensor, lj, ljj, vx, vxx, mu: torch.Tensor,
         (the cost-to-go gradient with respect to each input) and the costates
         ``[B, N, n]`` (``V_x`` of the state after each stage).
     """
+    args = (F, lj, ljj, vx, vxx, mu, free, Czz)
+    if F.shape[-1] - F.shape[-2] == 2 and numpy_ready(*args):       # m = 2: closed form
+        out = _riccati(*(None if a is None else a.numpy() for a in args), np, _solve_spd_2x2,
+                       np.eye(2, dtype=F.numpy().dtype))
+        return tuple(torch.from_numpy(np.ascontiguousarray(o)) for o in out)
+    m = F.shape[-1] - F.shape[-2]
+    return _riccati(*args, torch, solve_spd, torch.eye(m, dtype=F.dtype, device=F.device))
+
+
+def _riccati(F, lj, ljj, vx, vxx, mu, free, Czz, xp, solve, eye):
+    """:func:`riccati` in the array namespace ``xp`` (``torch`` or NumPy): ``solve`` its
+    ``(M, H) -> (M^-1 H, not-positive-definite flag)``, ``eye`` its ``[m, m]`` identity."""
     N, nz, nj = F.shape[1:]
     m = nj - nz
-    eye = torch.eye(m, dtype=F.dtype, device=F.device)
     reg = mu[:, None, None] * eye
-    Vx, Vxx = vx.unsqueeze(-1), vxx
-    Fs, Fts = F.unbind(1), F.transpose(-1, -2).unbind(1)
-    ljs, ljjs = lj.unsqueeze(-1).unbind(1), ljj.unbind(1)
+    T = lambda a: a.swapaxes(-1, -2)  # noqa: E731
+    Vx, Vxx = vx[..., None], vxx
+    Fs, ljs, ljjs = unbind(F, 1), unbind(lj[..., None], 1), unbind(ljj, 1)
+    Fts = [T(f) for f in Fs]
     if free is not None:                # F (Q_uu + mu I) F + (I - F) and F [Q_u Q_uz] per stage
-        frees = free.unsqueeze(-1).unbind(1)
-        pairs = (free.unsqueeze(-1) * free.unsqueeze(-2)).unbind(1)
-        holds = torch.diag_embed(1 - free).unbind(1)
-    Czzs = None if Czz is None else Czz.unbind(1)
+        frees = unbind(free[..., None], 1)
+        pairs = unbind(free[..., None] * free[..., None, :], 1)
+        holds = unbind((1 - free)[..., None] * eye, 1)
+    Czzs = None if Czz is None else unbind(Czz, 1)
     n = nz - m
     gains, Qus, Quus, infos, costates = ([None] * N for _ in range(5))
     for i in reversed(range(N)):
@@ -230,26 +244,34 @@ def riccati(F: torch.Tensor, lj, ljj, vx, vxx, mu: torch.Tensor,
             Qjj = Qjj + Czzs[i]
         costates[i] = Vx[:, :n, 0]
         Qu, Quz, Quu = Qj[:, nz:], Qjj[:, nz:, :nz], Qjj[:, nz:, nz:]
-        H = torch.cat((Qu, Quz), -1)                               # [B, m, 1+nz]
+        H = xp.concat((Qu, Quz), -1)                               # [B, m, 1+nz]
         if free is None:
-            G, infos[i] = solve_spd(Quu + reg, H)                  # -[k K]
+            G, infos[i] = solve(Quu + reg, H)                      # -[k K]
         else:
-            G, infos[i] = solve_spd((Quu + reg) * pairs[i] + holds[i], frees[i] * H)
+            G, infos[i] = solve((Quu + reg) * pairs[i] + holds[i], frees[i] * H)
         G = -G
         # V = Q_z + K^T (Q_uu [k K] + [Q_u Q_uz]) + Q_uz^T [k K]  (full updates)
-        W = (matmul(G[..., 1:].transpose(-1, -2), matmul(Quu, G) + H)
-             + matmul(Quz.transpose(-1, -2), G))
+        W = matmul(T(G[..., 1:]), matmul(Quu, G) + H) + matmul(T(Quz), G)
         Vx = Qj[:, :nz] + W[..., :1]
         Vxx = Qjj[:, :nz, :nz] + W[..., 1:]
-        Vxx = 0.5 * (Vxx + Vxx.transpose(-1, -2))
+        Vxx = 0.5 * (Vxx + T(Vxx))
         gains[i], Qus[i], Quus[i] = G, Qu, Quu
-    G = torch.nan_to_num(torch.stack(gains, 1))                    # [B, N, m, 1+nz]
+    G = xp.nan_to_num(xp.stack(gains, 1))                          # [B, N, m, 1+nz]
     k, K = G[..., 0], G[..., 1:]
-    Qu, Quu = torch.stack(Qus, 1)[..., 0], torch.stack(Quus, 1)
+    Qu, Quu = xp.stack(Qus, 1)[..., 0], xp.stack(Quus, 1)
     dV1 = (k * Qu).sum((-1, -2))
-    dV2 = 0.5 * (k * (Quu @ k.unsqueeze(-1)).squeeze(-1)).sum((-1, -2))
-    bad = (torch.stack(infos, 1) > 0).any(1)
-    return k, K, dV1, dV2, bad, Qu, torch.stack(costates, 1)
+    dV2 = 0.5 * (k * (Quu @ k[..., None])[..., 0]).sum((-1, -2))
+    bad = (xp.stack(infos, 1) > 0).any(1)
+    return k, K, dV1, dV2, bad, Qu, xp.stack(costates, 1)
+
+
+def _solve_spd_2x2(M: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`~torchdrift.control.kernels.solve_spd` of ``M [B, 2, 2]`` in NumPy: the closed
+    form ``[[d, -b], [-b, a]] / (a d - b^2)`` (as the compiled kernels solve it)."""
+    a, b, d = M[:, 0, 0], M[:, 0, 1], M[:, 1, 1]
+    det = a * d - b * b
+    inv = np.stack((np.stack((d, -b), -1), np.stack((-b, a), -1)), -2) / det[:, None, None]
+    return inv @ H, ((a <= 0) | (det <= 0)).astype(np.int32)
 
 
 def lq_backward(A: torch.Tensor, Bm: torch.Tensor, cost: QuadraticCost, x: torch.Tensor,

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from typing import Protocol
 
+import numpy as np
 import torch
 
 from torchdrift.dynamics.nominal import NominalModel
@@ -44,7 +45,9 @@ class Residual(Protocol):
     (``d_* [B, *T, 3, 5]`` with respect to ``[x; u]``; used instead of autograd),
     ``hessians(x, u) -> (h_mean, h_var)`` (``[B, *T, 3, 5, 5]``, likewise) and
     ``select(index) -> Residual`` (the residual of some scenarios; lets a solver drop
-    converged scenarios from its batch).
+    converged scenarios from its batch) and, for a residual of no variance,
+    ``numpy_mean(x: ndarray) -> ndarray`` (its mean in NumPy: the forward steps then run
+    there, see :mod:`torchdrift.dynamics.backends`; ``tensors``: the tensors it reads).
     """
 
     def __call__(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -70,6 +73,9 @@ class ZeroResidual:
 
     def select(self, index: torch.Tensor) -> ZeroResidual:
         return self
+
+    def numpy_mean(self, x: np.ndarray) -> float:
+        return 0.0
 
 
 class ConstantResidual:
@@ -101,6 +107,14 @@ class ConstantResidual:
     def select(self, index: torch.Tensor) -> ConstantResidual:
         return ConstantResidual(self.offset[index])
 
+    @property
+    def tensors(self) -> tuple[torch.Tensor, ...]:
+        return (self.offset,)
+
+    def numpy_mean(self, x: np.ndarray) -> np.ndarray:
+        return self.offset.detach().cpu().numpy().astype(x.dtype).reshape(
+            x.shape[0], *([1] * (x.ndim - 2)), 3)
+
 
 def select_residual(residual, index: torch.Tensor):
     """``residual.select(index)``, or ``None`` when the residual cannot select scenarios."""
@@ -125,10 +139,26 @@ class BeliefDynamics:
         self.dt = self.nominal.dt
 
     def step(self, xbar: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """``xbar+ [B, *T, 6]`` from ``xbar [B, *T, 6]`` and ``u [B, *T, 2]`` (eq. 22)."""
+        """``xbar+ [B, *T, 6]`` from ``xbar [B, *T, 6]`` and ``u [B, *T, 2]`` (eq. 22); through
+        NumPy where the residual has a NumPy mean and the tensors allow it
+        (:meth:`step_numpy`)."""
+        if self.numpy_ready(xbar, u):
+            return torch.from_numpy(self.step_numpy(xbar.numpy(), u.numpy()))
         mean, var = self.residual(xbar[..., MEAN], u)
         return torch.cat((self.nominal.step(xbar[..., MEAN], u) + mean, xbar[..., VAR] + var),
                          dim=-1)
+
+    def numpy_ready(self, *tensors: torch.Tensor) -> bool:
+        """Whether :meth:`step` may run in NumPy: a residual of no variance with a NumPy mean
+        (``numpy_mean``; the nominal model's and a constant offset have one, a GP not)."""
+        return (getattr(self.residual, "numpy_mean", None) is not None
+                and self.nominal.numpy_ready(*tensors, *getattr(self.residual, "tensors", ())))
+
+    def step_numpy(self, xbar: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """:meth:`step` on NumPy arrays (where :meth:`numpy_ready`; the variance is kept)."""
+        x = xbar[..., MEAN]
+        mean = self.nominal.step_numpy(x, u) + self.residual.numpy_mean(x)
+        return np.concatenate((mean, xbar[..., VAR]), -1)
 
     def select(self, index: torch.Tensor) -> BeliefDynamics | None:
         """The dynamics of the scenarios ``index`` (``None`` if the residual cannot select)."""

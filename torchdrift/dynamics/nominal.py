@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import ClassVar
 
+import numpy as np
 import torch
 
 from torchdrift._checks import (
@@ -28,9 +29,16 @@ from torchdrift._checks import (
     require_positive,
     require_positive_tensor,
 )
+from torchdrift.dynamics.backends import numpy_math, numpy_ready
 from torchdrift.dynamics.jets import Jet, jet_math
 from torchdrift.dynamics.tires import simplified_pacejka, slip_angles
-from torchdrift.params import batch_size, params_like, select_params
+from torchdrift.params import (
+    batch_size,
+    params_like,
+    params_numpy,
+    select_params,
+    tensors_of,
+)
 
 
 @dataclass(frozen=True)
@@ -163,6 +171,7 @@ class NominalModel:
         self.mu = mu
         self.dt = self.params.dt
         self.batch_size = batch_size(self.params)
+        self._param_tensors = tensors_of(self.params)
         self._views: dict = {}
 
     def _params(self, like: torch.Tensor) -> NominalParams:
@@ -191,8 +200,27 @@ class NominalModel:
                                          self._mu(x, params)), dim=-1)
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Discrete nominal model ``f_n`` (Euler, eq. 18): ``x + T_s dx/dt``, shape ``[*B, 3]``."""
+        """Discrete nominal model ``f_n`` (Euler, eq. 18): ``x + T_s dx/dt``, shape ``[*B, 3]``
+        (through NumPy where :func:`~torchdrift.dynamics.backends.numpy_ready`)."""
+        if self.numpy_ready(x, u):
+            return torch.from_numpy(self.step_numpy(x.numpy(), u.numpy()))
         return x + self.dt * self.derivatives(x, u)
+
+    def numpy_ready(self, *tensors: torch.Tensor) -> bool:
+        """Whether :meth:`step` of ``tensors`` may run in NumPy (its parameters too)."""
+        return numpy_ready(*tensors, self.mu, *self._param_tensors)
+
+    def step_numpy(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """:meth:`step` on NumPy arrays ``x [*B, 3]``, ``u [*B, 2]`` (no checks)."""
+        key = ("numpy", x.ndim, x.dtype)
+        if key not in self._views:
+            mu = None if self.mu is None else self.mu.detach().cpu().numpy().astype(x.dtype)
+            self._views[key] = params_numpy(self.params, x), mu
+        params, mu = self._views[key]
+        mu = params.mu if mu is None else mu
+        rates = nominal_rates(x[..., 0], x[..., 1], x[..., 2], u[..., 0], u[..., 1], params,
+                              mu, xp=numpy_math)
+        return x + self.dt * np.stack(rates, -1)
 
     def step_derivatives(self, x: torch.Tensor, u: torch.Tensor, second_order: bool = False):
         """:meth:`step` with its derivatives with respect to ``[x; u]``, in closed form.

@@ -25,8 +25,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
+from torchdrift.dynamics.backends import numpy_math
 from torchdrift.dynamics.belief import BeliefDynamics
 from torchdrift.dynamics.jets import Jet, jet_math
 from torchdrift.errors import ShapeError
@@ -103,6 +105,19 @@ class PathPreview:
         slope = torch.where(inside, (k1 - k0) / spacing, torch.zeros_like(k))
         return s._chain(k, slope, torch.zeros_like(k))
 
+    def curvature_numpy(self, s: np.ndarray) -> np.ndarray:
+        """:meth:`curvature_at` of a NumPy array ``s [B, *T]`` (values only)."""
+        table = self.curvature.numpy()
+        B, G = table.shape
+        view = (B,) + (1,) * (s.ndim - 1)
+        pos = np.clip((s - self.origin.numpy().reshape(view)) / self.spacing.numpy().reshape(
+            view), 0, G - 1)
+        i = np.minimum(np.floor(pos), G - 2)
+        rows, flat = np.arange(B)[:, None], i.astype(np.int64).reshape(B, -1)
+        k0 = table[rows, flat].reshape(s.shape)
+        k1 = table[rows, flat + 1].reshape(s.shape)
+        return k0 + (pos - i) * (k1 - k0)
+
 
 def path_error_step(x, x_next, errors, curvature, dt: float, xp=torch):
     """One step of the path errors ``[e, chi, s]`` (see the module docstring).
@@ -125,6 +140,11 @@ def path_error_step(x, x_next, errors, curvature, dt: float, xp=torch):
     chi_mid = chi + 0.5 * (turn - k * dt * speed * xp.cos(chi) * stretch)
     ds = dt * speed * xp.cos(chi_mid) * stretch
     return e + dt * speed * xp.sin(chi_mid), chi + turn - k * ds, s + ds
+
+
+def _components(a: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The last dimension's entries of ``a`` (NumPy's ``unbind(-1)``)."""
+    return tuple(a[..., i] for i in range(a.shape[-1]))
 
 
 class PathErrorDynamics:
@@ -158,12 +178,26 @@ class PathErrorDynamics:
         return self._require_preview().errors.to(like)
 
     def step(self, xbar: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """``xbar+ [B, *T, 9]`` from ``xbar [B, *T, 9]`` and ``u [B, *T, 2]``."""
+        """``xbar+ [B, *T, 9]`` from ``xbar [B, *T, 9]`` and ``u [B, *T, 2]`` (through NumPy
+        where the belief dynamics' step may, see :mod:`torchdrift.dynamics.backends`)."""
         preview = self._require_preview()
+        if self.numpy_ready(xbar, u):
+            xbar_np = xbar.numpy()
+            head = self.base.step_numpy(xbar_np[..., :6], u.numpy())
+            path = path_error_step(_components(xbar_np[..., :3]), _components(head[..., :3]),
+                                   _components(xbar_np[..., PATH]), preview.curvature_numpy,
+                                   self.dt, numpy_math)
+            return torch.from_numpy(np.concatenate((head, np.stack(path, -1)), -1))
         head = self.base.step(xbar[..., :6], u)
         path = path_error_step(xbar[..., :3].unbind(-1), head[..., :3].unbind(-1),
                                xbar[..., PATH].unbind(-1), preview.curvature_at, self.dt)
         return torch.cat((head, torch.stack(path, -1)), -1)
+
+    def numpy_ready(self, *tensors: torch.Tensor) -> bool:
+        """Whether :meth:`step` may run in NumPy (the belief dynamics' may, the preview's
+        tensors allow it)."""
+        p = self._require_preview()
+        return self.base.numpy_ready(*tensors, p.curvature, p.spacing, p.origin)
 
     def _path_jets(self, xbar: torch.Tensor, mean_next: torch.Tensor, second_order: bool):
         """Jets of ``[e+, chi+, s+]`` over ``q = [mu; mu+; e, chi, s]`` (9 seeds: ``mu+``

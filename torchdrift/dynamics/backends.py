@@ -1,0 +1,53 @@
+"""A NumPy path for the forward steps of the solver's models on the CPU.
+
+The iLQR's rollouts (every line-search candidate, every iteration) call the model's step
+thousands of times per closed-loop second on tensors of a few dozen numbers, where eager
+torch pays ~4-6 us of dispatch per op and NumPy ~1 us: the path-error belief step
+(``~130`` ops) runs ~4 x faster through NumPy. The models are written once against a math
+namespace ``xp`` (as for CasADi and the jets); :data:`numpy_math` is NumPy's, and
+:func:`numpy_ready` says when the NumPy path applies: CPU tensors, none that wants a
+gradient, not inside ``torch.compile``. Results equal the torch path's to roundoff.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+class _NumpyMath:
+    """The ``xp`` namespace of NumPy arrays (torch's names)."""
+
+    sin = staticmethod(np.sin)
+    cos = staticmethod(np.cos)
+    atan = staticmethod(np.arctan)
+    sqrt = staticmethod(np.sqrt)
+    exp = staticmethod(np.exp)
+    log = staticmethod(np.log)
+    stack = staticmethod(np.stack)
+
+
+numpy_math = _NumpyMath()
+
+
+def numpy_ready(*tensors: torch.Tensor | None) -> bool:
+    """Whether a forward step of these tensors (``None`` entries ignored) may run in NumPy:
+    plain CPU tensors (not ``torch.func``'s wrapped ones), none requiring a gradient, not
+    while ``torch.compile`` traces."""
+    if torch.compiler.is_compiling():
+        return False
+    return all(t is None or (t.device.type == "cpu" and not t.requires_grad
+                             and not _wrapped(t)) for t in tensors)
+
+
+def _wrapped(t: torch.Tensor) -> bool:
+    """A ``torch.func`` (vmap / grad) tensor, which has no storage NumPy could read."""
+    check = getattr(torch._C._functorch, "is_functorch_wrapped_tensor", None)
+    return check is not None and check(t)
+
+
+def unbind(a, dim: int) -> list:
+    """``a.unbind(dim)`` for a tensor or a NumPy array (views)."""
+    if isinstance(a, torch.Tensor):
+        return list(a.unbind(dim))
+    return list(np.moveaxis(a, dim, 0))
