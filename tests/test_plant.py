@@ -10,12 +10,14 @@ from torchdrift.dynamics import (
     ForceActuatedPlant,
     ForceActuatedPlantParams,
     NominalModel,
+    VehicleParams,
     WheelDynamicsPlant,
     WheelDynamicsPlantParams,
     make_plant,
 )
 from torchdrift.dynamics.plant import std_derivatives
 from torchdrift.errors import ConfigError, ParameterError, StateError
+from torchdrift.params import stack_params
 
 
 def test_ideal_force_plant_reduces_to_the_nominal_model():
@@ -86,6 +88,23 @@ def commonroad_params():
     p.longitudinal.a_max, p.longitudinal.v_switch = ours.accel_max, ours.v_switch
     p.longitudinal.v_min, p.longitudinal.v_max = ours.v_min, ours.v_max
     return ours, p
+
+
+def test_the_default_plant_substeps_run_through_numpy_as_in_torch():
+    # Per-scenario cars (mass, servo rate) and frictions, combined slip on and off: the
+    # NumPy substeps (CPU, no gradient wanted) equal torch's (a gradient wanted).
+    x, u = random_drift_states(2)
+    for combined in (True, False):
+        params = stack_params([ForceActuatedPlantParams(combined_slip=combined),
+                               ForceActuatedPlantParams(vehicle=VehicleParams(m=1400.0),
+                                                        steering_rate_limit=0.75,
+                                                        combined_slip=combined)])
+        plant = ForceActuatedPlant(params, mu=torch.tensor([1.0, 0.85]))
+        state = plant.initial_state(x, u0=0.9 * u)
+        fast = plant.step(state, u, 0.1)
+        slow = plant.step(state.clone().requires_grad_(True), u, 0.1)
+        assert slow.requires_grad and not fast.requires_grad
+        torch.testing.assert_close(fast, slow.detach(), rtol=1e-13, atol=1e-13)
 
 
 def test_std_model_matches_commonroad_vehicle_models():

@@ -21,6 +21,11 @@ scenario, and a backtracking line search whose candidate step sizes are rolled o
 parallel (an extra batch dimension). Jacobians of ``f`` come from the dynamics'
 ``linearize`` for the whole horizon in one call. Scenarios that converged leave the batch
 when the dynamics can ``select`` scenarios (else they are frozen in place).
+
+On CPU tensors that want no gradient the Riccati recursion (two inputs) and the models'
+forward steps run through NumPy (:mod:`torchdrift.dynamics.backends`: ~1 us per op
+against eager torch's ~4-6 us on these tiny arrays); on a GPU, under autograd or
+``torch.compile`` the same code runs in torch.
 """
 
 from __future__ import annotations

@@ -25,6 +25,8 @@ class _NumpyMath:
     exp = staticmethod(np.exp)
     log = staticmethod(np.log)
     stack = staticmethod(np.stack)
+    minimum = staticmethod(np.minimum)
+    maximum = staticmethod(np.maximum)
 
 
 numpy_math = _NumpyMath()

@@ -122,12 +122,6 @@ def single_track_rates(V, beta, r, delta, F_xr, F_yf, F_yr, vehicle: VehiclePara
     return dV, dbeta, dr
 
 
-def single_track_derivatives(x, delta, F_xr, F_yf, F_yr, vehicle: VehicleParams):
-    """:func:`single_track_rates` on a state tensor ``x [*B, 3]``; returns ``[*B, 3]``."""
-    return torch.stack(single_track_rates(*x.unbind(-1), delta, F_xr, F_yf, F_yr, vehicle),
-                       dim=-1)
-
-
 def nominal_rates(V, beta, r, delta, F_xr, params: NominalParams, mu, xp=torch):
     """Nominal continuous dynamics component-wise (eqs. 13-17), for any math namespace."""
     veh = params.vehicle

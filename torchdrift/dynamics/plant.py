@@ -33,6 +33,7 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import ClassVar, NamedTuple
 
+import numpy as np
 import torch
 
 from torchdrift._checks import (
@@ -42,8 +43,13 @@ from torchdrift._checks import (
     require_positive,
     require_positive_tensor,
 )
+from torchdrift.dynamics.backends import numpy_math, numpy_ready
 from torchdrift.dynamics.integrators import rk4
-from torchdrift.dynamics.nominal import NominalParams, VehicleParams, single_track_derivatives
+from torchdrift.dynamics.nominal import (
+    NominalParams,
+    VehicleParams,
+    single_track_rates,
+)
 from torchdrift.dynamics.tires import (
     CommonRoadTireParams,
     commonroad_lateral,
@@ -54,7 +60,7 @@ from torchdrift.dynamics.tires import (
     slip_angles,
 )
 from torchdrift.errors import ConfigError, ParameterError
-from torchdrift.params import params_like
+from torchdrift.params import params_like, params_numpy, tensors_of
 
 
 class Measurement(NamedTuple):
@@ -196,6 +202,7 @@ class Plant:
             mu = torch.as_tensor(mu)
             require_positive_tensor("mu", mu)
         self.mu = mu
+        self._param_tensors = tensors_of(params)
         self._views: dict = {}
 
     def _params(self, like: torch.Tensor):
@@ -215,11 +222,21 @@ class Plant:
         return state
 
     def step(self, state: torch.Tensor, u_cmd: torch.Tensor, dt: float) -> torch.Tensor:
-        """Advance ``state [B, n]`` by ``dt`` seconds under the held command ``u_cmd [B, 2]``."""
+        """Advance ``state [B, n]`` by ``dt`` seconds under the held command ``u_cmd [B, 2]``
+        (the substeps in NumPy where the plant has :meth:`derivatives_numpy` and the
+        tensors allow it, :func:`~torchdrift.dynamics.backends.numpy_ready`)."""
         require_last_dim("u_cmd", u_cmd, 2)
         substeps = max(1, math.ceil(dt / self.params.max_substep - 1e-9))
-        state = rk4(self.derivatives, dt, substeps)(state, u_cmd)
+        if self.derivatives_numpy is not None and numpy_ready(state, u_cmd, self.mu,
+                                                              *self._param_tensors):
+            state = torch.from_numpy(rk4(self.derivatives_numpy, dt, substeps)(
+                state.numpy(), u_cmd.numpy()))
+        else:
+            state = rk4(self.derivatives, dt, substeps)(state, u_cmd)
         return self._after_step(state, u_cmd)
+
+    derivatives_numpy = None
+    """``derivatives`` on NumPy arrays, where a plant offers it (the default plant does)."""
 
     def initial_state(self, x0: torch.Tensor, pose0: torch.Tensor | None = None,
                       u0: torch.Tensor | None = None) -> torch.Tensor:
@@ -236,10 +253,6 @@ def _initial_inputs(x0, pose0, u0):
     require_last_dim("pose0", pose0, 3)
     require_last_dim("u0", u0, 2)
     return pose0, u0
-
-
-def _pose_rates(V, beta, psi, r):
-    return torch.stack((V * torch.cos(psi + beta), V * torch.sin(psi + beta), r), dim=-1)
 
 
 class ForceActuatedPlant(Plant):
@@ -259,25 +272,35 @@ class ForceActuatedPlant(Plant):
     def measure(self, state):
         return Measurement(x=state[..., 3:6], pose=state[..., 0:3])
 
-    def _actuator(self, actual, command, time_constant, rate_limit=math.inf):
+    @staticmethod
+    def _actuator(actual, command, time_constant, rate_limit=math.inf):
         """Effective actuator output and its rate for a (rate-limited) first-order lag."""
         if time_constant == 0.0:
-            return command, torch.zeros_like(actual)
-        rate = (command - actual) / time_constant
-        limit = torch.as_tensor(rate_limit, dtype=rate.dtype, device=rate.device)
-        return actual, torch.minimum(torch.maximum(rate, -limit), limit)
+            return command, 0.0 * actual
+        return actual, ((command - actual) / time_constant).clip(-rate_limit, rate_limit)
 
     def derivatives(self, state, u_cmd):
         """``d state / dt [B, 8]`` for ``state [B, 8]`` and ``u_cmd [B, 2]``."""
-        p = self._params(state)
+        return self._rates(state, u_cmd, self._params(state), self._mu(state), torch)
+
+    def derivatives_numpy(self, state: np.ndarray, u_cmd: np.ndarray) -> np.ndarray:
+        """:meth:`derivatives` on NumPy arrays."""
+        key = ("numpy", state.ndim, state.dtype)
+        if key not in self._views:
+            mu = None if self.mu is None else self.mu.numpy().astype(state.dtype).reshape(
+                -1, *(1,) * (state.ndim - 2))
+            self._views[key] = params_numpy(self.params, state), mu
+        p, mu = self._views[key]
+        return self._rates(state, u_cmd, p, p.mu if mu is None else mu, numpy_math)
+
+    def _rates(self, state, u_cmd, p, mu, xp):
+        """:meth:`derivatives` with the parameters ``p`` and friction ``mu`` viewed against
+        ``state``, in the namespace ``xp`` (``torch`` or :data:`numpy_math`)."""
         veh = p.vehicle
-        psi = state[..., 2]
-        x = state[..., 3:6]
-        V, beta, r = x.unbind(-1)
+        psi, V, beta, r = state[..., 2], state[..., 3], state[..., 4], state[..., 5]
         delta, d_delta = self._actuator(state[..., 6], u_cmd[..., 0],
                                         p.steering_time_constant, p.steering_rate_limit)
         F_drive, d_F = self._actuator(state[..., 7], u_cmd[..., 1], p.drive_time_constant)
-        mu = self._mu(state)
 
         F_res = p.drag_coefficient * V**2 + p.rolling_resistance * veh.m * veh.g
         a_x = (F_drive - F_res) / veh.m
@@ -285,19 +308,18 @@ class ForceActuatedPlant(Plant):
         F_zf = veh.m * (veh.g * veh.b - p.cg_height * a_x) / L
         F_zr = veh.m * (veh.g * veh.a + p.cg_height * a_x) / L
 
-        alpha_f, alpha_r = slip_angles(V, beta, r, delta, veh.a, veh.b)
-        F_yf = magic_formula_lateral(alpha_f, F_zf, mu, p.B, p.C, E=p.E)
-        F_yr = magic_formula_lateral(alpha_r, F_zr, mu, p.B, p.C, E=p.E)
+        alpha_f, alpha_r = slip_angles(V, beta, r, delta, veh.a, veh.b, xp)
+        F_yf = magic_formula_lateral(alpha_f, F_zf, mu, p.B, p.C, E=p.E, xp=xp)
+        F_yr = magic_formula_lateral(alpha_r, F_zr, mu, p.B, p.C, E=p.E, xp=xp)
         F_x = F_drive
         if p.combined_slip:
             F_x_max = p.longitudinal_friction_ratio * mu * F_zr
-            F_x = torch.minimum(torch.maximum(F_drive, -0.99 * F_x_max), 0.99 * F_x_max)
-            F_yr = F_yr * torch.sqrt(1.0 - (F_x / F_x_max) ** 2)
+            F_x = xp.minimum(xp.maximum(F_drive, -0.99 * F_x_max), 0.99 * F_x_max)
+            F_yr = F_yr * xp.sqrt(1.0 - (F_x / F_x_max) ** 2)
 
-        dx = single_track_derivatives(x, delta, F_x, F_yf, F_yr, veh)
-        dV = dx[..., 0] - F_res / veh.m
-        return torch.cat((_pose_rates(V, beta, psi, r),
-                          torch.stack((dV, dx[..., 1], dx[..., 2], d_delta, d_F), dim=-1)), dim=-1)
+        dV, dbeta, dr = single_track_rates(V, beta, r, delta, F_x, F_yf, F_yr, veh, xp)
+        return xp.stack((V * xp.cos(psi + beta), V * xp.sin(psi + beta), r,
+                         dV - F_res / veh.m, dbeta, dr, d_delta, d_F), -1)
 
     def _after_step(self, state, u_cmd):
         """Ideal actuators (zero time constant) follow the command at once."""

@@ -41,10 +41,11 @@ def simplified_pacejka(alpha, F_z, mu, B: float, C: float, xp=torch):
     return -mu * F_z * xp.sin(C * xp.atan(B * alpha))
 
 
-def magic_formula_lateral(alpha, F_z, mu, B: float, C: float, D: float = 1.0, E: float = 0.0):
+def magic_formula_lateral(alpha, F_z, mu, B: float, C: float, D: float = 1.0, E: float = 0.0,
+                          xp=torch):
     """Magic Formula lateral force in N: ``-mu D F_z sin(C atan(B a - E (B a - atan(B a))))``."""
     Ba = B * alpha
-    return -mu * D * F_z * torch.sin(C * torch.atan(Ba - E * (Ba - torch.atan(Ba))))
+    return -mu * D * F_z * xp.sin(C * xp.atan(Ba - E * (Ba - xp.atan(Ba))))
 
 
 @dataclass(frozen=True)
