@@ -450,6 +450,9 @@ def test_weighted_second_derivatives_match_finite_differences():
     w = torch.randn(2, 1, 6, generator=g)
     for dyn in (BeliefDynamics(), BeliefDynamics(residual=AnalyticGP(2))):
         H = dyn.weighted_hessian(xbar, u, w)                      # [B, 1, 8, 8]
+        for ours, alone in zip(dyn.linearize_with_hessian(xbar, u, w),   # the iLQR's call
+                               (*dyn.linearize(xbar, u), H)):
+            torch.testing.assert_close(ours, alone, rtol=0, atol=0)
         for j, h in ((0, 1e-5), (1, 1e-6), (2, 1e-6), (6, 1e-6), (7, 1e-2)):
             d = torch.zeros(8)
             d[j] = h
@@ -462,8 +465,8 @@ def test_weighted_second_derivatives_match_finite_differences():
 class IndefiniteFirstScenario(BeliefDynamics):
     """Belief dynamics whose second-order term makes scenario 0's ``Q_uu`` indefinite."""
 
-    def weighted_hessian(self, x, u, costates):
-        H = super().weighted_hessian(x, u, costates)
+    def weighted_hessian(self, x, u, costates, nominal=None):
+        H = super().weighted_hessian(x, u, costates, nominal)
         H[0, :, -2:, -2:] -= 1e12 * torch.eye(2)
         return H
 

@@ -217,6 +217,9 @@ def test_path_error_weighted_hessian_matches_autograd():
     u = u.reshape(B, T, 2)
     w = torch.randn(B, T, 9, generator=g)
     H = dyn.weighted_hessian(xbar, u, w)
+    A, Bm, H_too = dyn.linearize_with_hessian(xbar, u, w)     # the iLQR's one call
+    for ours, alone in zip((A, Bm, H_too), (*dyn.linearize(xbar, u), H)):
+        torch.testing.assert_close(ours, alone, rtol=0, atol=0)
     z = torch.cat((xbar, u), -1)
     for b in range(B):
         one = dyn.select(torch.tensor([b]))

@@ -333,15 +333,21 @@ def linearize(dynamics, x: torch.Tensor, u: torch.Tensor,
 
     Returns:
         ``A [B, N, n, n]``, ``B [B, N, n, m]`` and, for the scenarios flagged in
-        ``second_order [B]`` (where the dynamics offer ``weighted_hessian``), ``Czz``
+        ``second_order [B]`` (where the dynamics offer ``weighted_hessian``; both from one
+        set of jets where they offer ``linearize_with_hessian``), ``Czz``
         (:func:`embed_hessian` of the Hessians weighted by ``costates [B, N, n]``; zero for
         the other scenarios), else ``None``.
     """
-    A, Bm = dynamics.linearize(x[:, :-1], u)
     weighted = getattr(dynamics, "weighted_hessian", None)
     if second_order is None or weighted is None:
-        return A, Bm, None
-    Czz = embed_hessian(weighted(x[:, :-1], u, costates), u.shape[-1])
+        return (*dynamics.linearize(x[:, :-1], u), None)
+    both = getattr(dynamics, "linearize_with_hessian", None)    # one set of jets for both
+    if both is not None:
+        A, Bm, H = both(x[:, :-1], u, costates)
+    else:
+        A, Bm = dynamics.linearize(x[:, :-1], u)
+        H = weighted(x[:, :-1], u, costates)
+    Czz = embed_hessian(H, u.shape[-1])
     return A, Bm, Czz * second_order.to(Czz).reshape(-1, 1, 1, 1)
 
 

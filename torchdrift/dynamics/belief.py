@@ -168,17 +168,18 @@ class BeliefDynamics:
         return BeliefDynamics(self.nominal.select(index), residual)
 
     def weighted_hessian(self, xbar: torch.Tensor, u: torch.Tensor,
-                         weights: torch.Tensor) -> torch.Tensor:
+                         weights: torch.Tensor, nominal: tuple | None = None) -> torch.Tensor:
         """``sum_k w_k d2F_k`` ``[B, T, 8, 8]`` w.r.t. ``[xbar; u]`` for weights ``[B, T, 6]``.
 
         The second-order term of DDP (``w``: the costate of the next belief). The variance
         entries of ``xbar`` enter ``F`` linearly (their rows and columns are zero). The
-        nominal model's part in closed form (its jets); the residual's in its closed form
+        nominal model's part in closed form (its jets; ``nominal``: its second-order
+        ``step_derivatives`` here, if computed already); the residual's in its closed form
         where it offers ``hessians``, else by one double backward of the weighted sum.
         """
         x = xbar[..., MEAN]
-        H = (weights[..., :3, None, None] * self.nominal.step_derivatives(x, u, True)[2]
-             ).sum(-3)                                                    # [B, T, 5, 5]
+        nominal = self.nominal.step_derivatives(x, u, True) if nominal is None else nominal
+        H = (weights[..., :3, None, None] * nominal[2]).sum(-3)          # [B, T, 5, 5]
         closed = getattr(self.residual, "hessians", None)
         if closed is not None:
             H_mean, H_var = closed(x, u)
@@ -209,12 +210,23 @@ class BeliefDynamics:
         """
         return self.linearize_with_mean(xbar, u)[1:]
 
-    def linearize_with_mean(self, xbar: torch.Tensor, u: torch.Tensor):
+    def linearize_with_hessian(self, xbar: torch.Tensor, u: torch.Tensor,
+                               weights: torch.Tensor):
+        """:meth:`linearize` and :meth:`weighted_hessian` from one pass of the nominal
+        model's second-order jets (which carry the first-order ones): ``(A, B, H)``."""
+        nominal = self.nominal.step_derivatives(xbar[..., MEAN], u, True)
+        return (*self.linearize_with_mean(xbar, u, nominal)[1:],
+                self.weighted_hessian(xbar, u, weights, nominal))
+
+    def linearize_with_mean(self, xbar: torch.Tensor, u: torch.Tensor,
+                            nominal: tuple | None = None):
         """:meth:`linearize` with the next mean ``mu+ [B, T, 3]`` it evaluates on the way:
         ``(mu+, A, B)`` (a path-error layer on top needs both, see
-        :mod:`torchdrift.dynamics.path_errors`)."""
+        :mod:`torchdrift.dynamics.path_errors`); ``nominal``: the nominal model's
+        ``step_derivatives`` here, if computed already."""
         x = xbar[..., MEAN]
-        x_n, J_n = self.nominal.step_derivatives(x, u)[:2]                  # [B, T, 3, 5]
+        x_n, J_n = (self.nominal.step_derivatives(x, u) if nominal is None
+                    else nominal)[:2]                                       # [B, T, 3, 5]
         jacobians = getattr(self.residual, "jacobians", None)
         if jacobians is not None:
             mean, _, d_mean, d_var = jacobians(x, u)

@@ -207,9 +207,10 @@ class PathErrorDynamics:
         return path_error_step(seeds[:3], seeds[3:6], seeds[6:], self._require_preview(
             ).curvature_at, self.dt, jet_math)
 
-    def _chain(self, xbar, u):
-        """``mu+ [B, T, 3]`` and ``M = dq/dz [B, T, 9, 8]``, ``z = [mu; e, chi, s; u]``."""
-        mean_next, A6, B6 = self.base.linearize_with_mean(xbar[..., :6], u)
+    def _chain(self, xbar, u, nominal=None):
+        """``mu+ [B, T, 3]`` and ``M = dq/dz [B, T, 9, 8]``, ``z = [mu; e, chi, s; u]``
+        (``nominal``: the nominal model's ``step_derivatives``, if computed already)."""
+        mean_next, A6, B6 = self.base.linearize_with_mean(xbar[..., :6], u, nominal)
         M = A6.new_zeros(*A6.shape[:-2], 9, 8)
         M[..., :3, :3] = torch.eye(3, dtype=A6.dtype, device=A6.device)
         M[..., 3:6, :3], M[..., 3:6, 6:] = A6[..., :3, :3], B6[..., :3, :]
@@ -220,7 +221,10 @@ class PathErrorDynamics:
         """Jacobians ``A [B, T, 9, 9]`` and ``B [B, T, 9, 2]`` along ``xbar [B, T, 9]``,
         ``u [B, T, 2]``: the belief's, and the path errors' by jets chained with it."""
         mean_next, A6, B6, M = self._chain(xbar, u)
-        path = self._path_jets(xbar, mean_next, second_order=False)
+        return self._jacobians(A6, B6, M, self._path_jets(xbar, mean_next, second_order=False))
+
+    def _jacobians(self, A6, B6, M, path):
+        """``A``, ``B`` of :meth:`linearize` from the belief's Jacobians and the path jets."""
         G = torch.stack([p.g for p in path], -2) @ M                       # [B, T, 3, 8]
         A = A6.new_zeros(*A6.shape[:-2], 9, 9)
         A[..., :6, :6] = A6
@@ -233,19 +237,26 @@ class PathErrorDynamics:
         ``[B, T, 9]`` (DDP's term). With ``h`` the path step over ``q`` and ``M = dq/dz``:
         ``sum_p w_p d2h_p = M^T (sum_p w_p H_p) M + sum_k (sum_p w_p dh_p/dmu+_k) d2mu+_k``,
         the last sum the belief dynamics' own weighted Hessian with added weights."""
-        mean_next, _, _, M = self._chain(xbar, u)
+        return self.linearize_with_hessian(xbar, u, weights)[2]
+
+    def linearize_with_hessian(self, xbar: torch.Tensor, u: torch.Tensor,
+                               weights: torch.Tensor):
+        """:meth:`linearize` and :meth:`weighted_hessian` from one set of jets (the
+        second-order ones carry the first-order ones): ``(A, B, H)``."""
+        nominal = self.base.nominal.step_derivatives(xbar[..., :3], u, True)
+        mean_next, A6, B6, M = self._chain(xbar, u, nominal)
         path = self._path_jets(xbar, mean_next, second_order=True)
         w = weights[..., PATH]
         Hq = sum(w[..., p, None, None] * path[p].h for p in range(3))       # [B, T, 9, 9]
         through = sum(w[..., p, None] * path[p].g[..., 3:6] for p in range(3))
         head = weights[..., :6] + torch.cat((through, torch.zeros_like(through)), -1)
-        H = self.base.weighted_hessian(xbar[..., :6], u, head)             # [B, T, 8, 8]
+        H = self.base.weighted_hessian(xbar[..., :6], u, head, nominal)    # [B, T, 8, 8]
         full = H.new_zeros(*H.shape[:-2], 11, 11)
         full[..., :6, :6], full[..., :6, 9:] = H[..., :6, :6], H[..., :6, 6:]
         full[..., 9:, :6], full[..., 9:, 9:] = H[..., 6:, :6], H[..., 6:, 6:]
         Hz = M.transpose(-1, -2) @ Hq @ M                          # [B, T, 8, 8] over z
         E = _EMBED.to(Hz)                                          # z -> [xbar; u]
-        return full + E @ Hz @ E.T
+        return (*self._jacobians(A6, B6, M, path), full + E @ Hz @ E.T)
 
     def select(self, index: torch.Tensor) -> PathErrorDynamics | None:
         """The dynamics of the scenarios ``index`` (``None`` if the base cannot select)."""
