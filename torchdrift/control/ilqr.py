@@ -275,8 +275,9 @@ def _solve_spd_2x2(M: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray
     form ``[[d, -b], [-b, a]] / (a d - b^2)`` (as the compiled kernels solve it)."""
     a, b, d = M[:, 0, 0], M[:, 0, 1], M[:, 1, 1]
     det = a * d - b * b
-    inv = np.stack((np.stack((d, -b), -1), np.stack((-b, a), -1)), -2) / det[:, None, None]
-    return inv @ H, ((a <= 0) | (det <= 0)).astype(np.int32)
+    inv = np.empty_like(M)                        # assigned: np.stack costs ~8 us a call
+    inv[:, 0, 0], inv[:, 1, 1], inv[:, 0, 1], inv[:, 1, 0] = d, a, -b, -b
+    return (inv / det[:, None, None]) @ H, ((a <= 0) | (det <= 0)).astype(np.int32)
 
 
 def lq_backward(A: torch.Tensor, Bm: torch.Tensor, cost: QuadraticCost, x: torch.Tensor,

@@ -24,7 +24,14 @@ class _NumpyMath:
     sqrt = staticmethod(np.sqrt)
     exp = staticmethod(np.exp)
     log = staticmethod(np.log)
-    stack = staticmethod(np.stack)
+
+    @staticmethod
+    def stack(arrays, axis: int = 0):
+        """``np.stack``; along the last axis of equally shaped arrays by ``concatenate``
+        (~3 us against ~8)."""
+        if axis != -1:
+            return np.stack(arrays, axis)
+        return np.concatenate([a[..., None] for a in arrays], -1)
     minimum = staticmethod(np.minimum)
     maximum = staticmethod(np.maximum)
 

@@ -214,7 +214,7 @@ class NominalModel:
         mu = params.mu if mu is None else mu
         rates = nominal_rates(x[..., 0], x[..., 1], x[..., 2], u[..., 0], u[..., 1], params,
                               mu, xp=numpy_math)
-        return x + self.dt * np.stack(rates, -1)
+        return x + self.dt * numpy_math.stack(rates, -1)
 
     def step_derivatives(self, x: torch.Tensor, u: torch.Tensor, second_order: bool = False):
         """:meth:`step` with its derivatives with respect to ``[x; u]``, in closed form.

@@ -187,7 +187,7 @@ class PathErrorDynamics:
             path = path_error_step(_components(xbar_np[..., :3]), _components(head[..., :3]),
                                    _components(xbar_np[..., PATH]), preview.curvature_numpy,
                                    self.dt, numpy_math)
-            return torch.from_numpy(np.concatenate((head, np.stack(path, -1)), -1))
+            return torch.from_numpy(np.concatenate((head, numpy_math.stack(path, -1)), -1))
         head = self.base.step(xbar[..., :6], u)
         path = path_error_step(xbar[..., :3].unbind(-1), head[..., :3].unbind(-1),
                                xbar[..., PATH].unbind(-1), preview.curvature_at, self.dt)
