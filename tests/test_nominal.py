@@ -98,6 +98,7 @@ def test_the_forward_steps_run_through_numpy_on_the_cpu_as_in_torch():
     gp_like = BeliefDynamics(model, lambda x, u: (0.1 * x, 0.01 * x.abs()))
     assert not gp_like.numpy_ready(belief(x), u)              # no NumPy mean: torch
     one_car = NominalModel()                                  # torch.func's tensors: torch
+    assert not one_car.numpy_ready(x.bfloat16(), u.bfloat16())    # a dtype NumPy lacks
     torch.testing.assert_close(torch.func.vmap(one_car.step)(x[0], u[0]),
                                one_car.step(x[0], u[0]), rtol=1e-14, atol=1e-14)
 

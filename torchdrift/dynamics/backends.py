@@ -41,12 +41,18 @@ numpy_math = _NumpyMath()
 
 def numpy_ready(*tensors: torch.Tensor | None) -> bool:
     """Whether a forward step of these tensors (``None`` entries ignored) may run in NumPy:
-    plain CPU tensors (not ``torch.func``'s wrapped ones), none requiring a gradient, not
-    while ``torch.compile`` traces."""
+    plain CPU tensors of a dtype NumPy has (not ``torch.func``'s wrapped ones), none
+    requiring a gradient, not while ``torch.compile`` traces."""
     if torch.compiler.is_compiling():
         return False
     return all(t is None or (t.device.type == "cpu" and not t.requires_grad
-                             and not _wrapped(t)) for t in tensors)
+                             and t.dtype in _NUMPY_DTYPES and not _wrapped(t))
+               for t in tensors)
+
+
+# dtypes NumPy reads (bfloat16 it does not)
+_NUMPY_DTYPES = frozenset((torch.float64, torch.float32, torch.float16, torch.int64,
+                           torch.int32, torch.bool))
 
 
 def _wrapped(t: torch.Tensor) -> bool:
