@@ -95,6 +95,9 @@ def test_the_forward_steps_run_through_numpy_on_the_cpu_as_in_torch():
         slow = dynamics.step(wanted, u)
         assert slow.requires_grad and not fast.requires_grad    # torch's path kept the graph
         torch.testing.assert_close(fast, slow.detach(), rtol=1e-14, atol=1e-14)
+    model.mu = 0.9 * model.mu                       # replaced after the first NumPy step
+    torch.testing.assert_close(model.step(x, u), model.step(x.clone().requires_grad_(True),
+                                                            u).detach(), rtol=1e-14, atol=1e-14)
     gp_like = BeliefDynamics(model, lambda x, u: (0.1 * x, 0.01 * x.abs()))
     assert not gp_like.numpy_ready(belief(x), u)              # no NumPy mean: torch
     one_car = NominalModel()                                  # torch.func's tensors: torch

@@ -105,6 +105,11 @@ def test_the_default_plant_substeps_run_through_numpy_as_in_torch():
         slow = plant.step(state.clone().requires_grad_(True), u, 0.1)
         assert slow.requires_grad and not fast.requires_grad
         torch.testing.assert_close(fast, slow.detach(), rtol=1e-13, atol=1e-13)
+        plant.mu = 0.9 * plant.mu                  # replaced mid-run, as a friction step does
+        stepped = plant.step(state, u, 0.1)
+        torch.testing.assert_close(stepped, plant.step(state.clone().requires_grad_(True), u,
+                                                       0.1).detach(), rtol=1e-13, atol=1e-13)
+        assert (stepped - fast).abs().max() > 1e-4
 
 
 def test_std_model_matches_commonroad_vehicle_models():

@@ -208,10 +208,9 @@ class NominalModel:
         """:meth:`step` on NumPy arrays ``x [*B, 3]``, ``u [*B, 2]`` (no checks)."""
         key = ("numpy", x.ndim, x.dtype)
         if key not in self._views:
-            mu = None if self.mu is None else self.mu.detach().cpu().numpy().astype(x.dtype)
-            self._views[key] = params_numpy(self.params, x), mu
-        params, mu = self._views[key]
-        mu = params.mu if mu is None else mu
+            self._views[key] = params_numpy(self.params, x)
+        params = self._views[key]
+        mu = params.mu if self.mu is None else self.mu.numpy().astype(x.dtype)  # read live
         rates = nominal_rates(x[..., 0], x[..., 1], x[..., 2], u[..., 0], u[..., 1], params,
                               mu, xp=numpy_math)
         return x + self.dt * numpy_math.stack(rates, -1)

@@ -287,11 +287,12 @@ class ForceActuatedPlant(Plant):
         """:meth:`derivatives` on NumPy arrays."""
         key = ("numpy", state.ndim, state.dtype)
         if key not in self._views:
-            mu = None if self.mu is None else self.mu.numpy().astype(state.dtype).reshape(
-                -1, *(1,) * (state.ndim - 2))
-            self._views[key] = params_numpy(self.params, state), mu
-        p, mu = self._views[key]
-        return self._rates(state, u_cmd, p, p.mu if mu is None else mu, numpy_math)
+            self._views[key] = params_numpy(self.params, state)
+        p = self._views[key]
+        # self.mu is read at every call: a friction step replaces it mid-run
+        mu = p.mu if self.mu is None else self.mu.numpy().astype(state.dtype).reshape(
+            -1, *(1,) * (state.ndim - 2))
+        return self._rates(state, u_cmd, p, mu, numpy_math)
 
     def _rates(self, state, u_cmd, p, mu, xp):
         """:meth:`derivatives` with the parameters ``p`` and friction ``mu`` viewed against
