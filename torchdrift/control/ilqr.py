@@ -216,12 +216,11 @@ def riccati(F: torch.Tensor, lj, ljj, vx, vxx, mu: torch.Tensor,
         (the cost-to-go gradient with respect to each input) and the costates
         ``[B, N, n]`` (``V_x`` of the state after each stage).
     """
-    args = (F, lj, ljj, vx, vxx, mu, free, Czz)
-    if F.shape[-1] - F.shape[-2] == 2 and numpy_ready(*args):       # m = 2: closed form
-        out = _riccati(*(None if a is None else a.numpy() for a in args), np, _solve_spd_2x2,
-                       np.eye(2, dtype=F.numpy().dtype))
+    args, m = (F, lj, ljj, vx, vxx, mu, free, Czz), F.shape[-1] - F.shape[-2]
+    if m == 2 and numpy_ready(*args):                               # the closed-form solve
+        arrays = [None if a is None else a.numpy() for a in args]
+        out = _riccati(*arrays, np, _solve_spd_2x2, np.eye(2, dtype=arrays[0].dtype))
         return tuple(torch.from_numpy(np.ascontiguousarray(o)) for o in out)
-    m = F.shape[-1] - F.shape[-2]
     return _riccati(*args, torch, solve_spd, torch.eye(m, dtype=F.dtype, device=F.device))
 
 

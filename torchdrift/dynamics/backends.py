@@ -24,6 +24,8 @@ class _NumpyMath:
     sqrt = staticmethod(np.sqrt)
     exp = staticmethod(np.exp)
     log = staticmethod(np.log)
+    minimum = staticmethod(np.minimum)
+    maximum = staticmethod(np.maximum)
 
     @staticmethod
     def stack(arrays, axis: int = 0):
@@ -32,8 +34,6 @@ class _NumpyMath:
         if axis != -1:
             return np.stack(arrays, axis)
         return np.concatenate([a[..., None] for a in arrays], -1)
-    minimum = staticmethod(np.minimum)
-    maximum = staticmethod(np.maximum)
 
 
 numpy_math = _NumpyMath()

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from torchdrift.dynamics.backends import numpy_math
+from torchdrift.dynamics.backends import numpy_math, unbind
 from torchdrift.dynamics.belief import BeliefDynamics
 from torchdrift.dynamics.jets import Jet, jet_math
 from torchdrift.errors import ShapeError
@@ -142,11 +142,6 @@ def path_error_step(x, x_next, errors, curvature, dt: float, xp=torch):
     return e + dt * speed * xp.sin(chi_mid), chi + turn - k * ds, s + ds
 
 
-def _components(a: np.ndarray) -> tuple[np.ndarray, ...]:
-    """The last dimension's entries of ``a`` (NumPy's ``unbind(-1)``)."""
-    return tuple(a[..., i] for i in range(a.shape[-1]))
-
-
 class PathErrorDynamics:
     """Belief dynamics with the path-error states ``[e, chi, s]`` appended (``[*B, 9]``).
 
@@ -184,8 +179,8 @@ class PathErrorDynamics:
         if self.numpy_ready(xbar, u):
             xbar_np = xbar.numpy()
             head = self.base.step_numpy(xbar_np[..., :6], u.numpy())
-            path = path_error_step(_components(xbar_np[..., :3]), _components(head[..., :3]),
-                                   _components(xbar_np[..., PATH]), preview.curvature_numpy,
+            path = path_error_step(unbind(xbar_np[..., :3], -1), unbind(head[..., :3], -1),
+                                   unbind(xbar_np[..., PATH], -1), preview.curvature_numpy,
                                    self.dt, numpy_math)
             return torch.from_numpy(np.concatenate((head, numpy_math.stack(path, -1)), -1))
         head = self.base.step(xbar[..., :6], u)
