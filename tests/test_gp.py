@@ -4,6 +4,9 @@ import pytest
 import torch
 
 from torchdrift.control import MPC, SolverStatus
+from torchdrift.control.ilqr import closed_loop_rollout
+from torchdrift.dynamics.belief import BeliefDynamics, belief
+from torchdrift.dynamics.integrators import rollout
 from torchdrift.equilibrium import solve_drift_equilibrium
 from torchdrift.errors import CheckpointError, ParameterError, ShapeError
 from torchdrift.gp import (
@@ -315,6 +318,36 @@ def test_casadi_export_matches_the_torch_posterior(variant):
                 m, v = fn(xs[b, p].numpy(), u[:, :3][b, p].numpy(), theta[b])
                 torch.testing.assert_close(torch.tensor(m.full()).flatten(), mean[b, p])
                 torch.testing.assert_close(torch.tensor(v.full()).flatten(), var[b, p])
+
+
+@pytest.mark.parametrize("variant", ["plain", "variance_guard", "variance_floor"])
+def test_the_belief_step_with_a_gp_runs_through_numpy_as_in_torch(variant):
+    # The solver's rollouts (open and closed loop, candidates as an extra batch dimension)
+    # take the GP's NumPy call on the CPU; with a gradient wanted, torch's: both agree.
+    trainer, _, (x, u, _) = trainer_on_known_residual(2, 40)
+    gp = {"plain": trainer.posterior(), "variance_guard": trainer.posterior().guarded(),
+          "variance_floor": trainer.posterior().with_variance_floor(0.1)}[variant]
+    dynamics = BeliefDynamics(residual=gp)
+    far = x[:, :4] + torch.tensor([3.0, 0.2, 0.2])                    # off the data too
+    xbar = belief(torch.stack((x[:, :4], far), 1), torch.full((2, 2, 4, 3), 0.01))
+    us = u[:, :4].unsqueeze(1).expand(2, 2, 4, 2)
+    assert dynamics.numpy_ready(xbar, us)
+    slow = dynamics.step(xbar.clone().requires_grad_(True), us)
+    assert slow.requires_grad
+    torch.testing.assert_close(dynamics.step(xbar, us), slow.detach(), rtol=1e-12, atol=1e-14)
+    plan = u[:, :6].unsqueeze(1).expand(2, 3, 6, 2)                   # [B, S, N, m]
+    start = xbar[:, 0, 0].unsqueeze(1).expand(2, 3, 6)
+    states = rollout(dynamics.step, start, plan)
+    torch.testing.assert_close(states, rollout(dynamics.step, start.clone().requires_grad_(True),
+                                               plan).detach(), rtol=1e-12, atol=1e-14)
+    gains = 1e-4 * torch.randn(2, 6, 2, 8, generator=torch.Generator().manual_seed(0))
+    around = (states[:, 0], plan[:, 0])
+    fast = closed_loop_rollout(dynamics.step, start, *around, plan + 0.01, gains)
+    with torch.enable_grad():
+        slow = closed_loop_rollout(dynamics.step, start.clone().requires_grad_(True), *around,
+                                   plan + 0.01, gains)
+    for a, b in zip(fast, slow, strict=True):
+        torch.testing.assert_close(a, b.detach(), rtol=1e-12, atol=1e-14)
 
 
 def test_the_variance_guard_keeps_the_mean_at_the_data_and_shrinks_it_away():

@@ -39,7 +39,7 @@ import torch
 from torchdrift._checks import require_positive
 from torchdrift.control.kernels import kernel, matmul, solve_spd
 from torchdrift.control.result import Profile, SolverResult, SolverStatus, WarmStart
-from torchdrift.dynamics.backends import numpy_ready, unbind
+from torchdrift.dynamics.backends import numpy_ready, numpy_step, unbind
 from torchdrift.dynamics.belief import ZeroResidual
 from torchdrift.dynamics.integrators import rollout
 from torchdrift.errors import ParameterError
@@ -306,25 +306,36 @@ def closed_loop_rollout(step, x0: torch.Tensor, x: torch.Tensor, u: torch.Tensor
         x, u: ``[B, N+1, n]``, ``[B, N, m]`` nominal trajectory the gains act around.
         u_base: ``[B, *S, N, m]`` feed-forward controls.
         K: ``[B, N, m, n+m]`` gains.
-        clamp: Optional projection of each control (e.g. onto the box).
+        clamp: Optional projection of each control (e.g. onto the box); it takes NumPy
+            arrays where the rollout runs in NumPy (the dynamics' ``numpy_step``).
 
     Returns:
         ``x' [B, *S, N+1, n]``, ``u' [B, *S, N, m]``.
     """
+    step_numpy = numpy_step(step, x0, x, u, u_base, K)
+    if step_numpy is not None:
+        arrays = (a.numpy() for a in (x0, x, u, u_base, K))
+        return tuple(torch.from_numpy(a) for a in _closed_loop_rollout(step_numpy, *arrays,
+                                                                       clamp, np))
+    return _closed_loop_rollout(step, x0, x, u, u_base, K, clamp, torch)
+
+
+def _closed_loop_rollout(step, x0, x, u, u_base, K, clamp, xp):
+    """:func:`closed_loop_rollout` in the array namespace ``xp`` (``torch`` or NumPy)."""
     extra = (slice(None),) + (None,) * (x0.ndim - 2)
     xs, us = [x0], []
-    x_ref, u_ref = x[extra].unbind(-2), u[extra].unbind(-2)
-    bases, Ks = u_base.unbind(-2), K[extra].unbind(-3)
-    du = torch.zeros_like(bases[0])
+    x_ref, u_ref = unbind(x[extra], -2), unbind(u[extra], -2)
+    bases, Ks = unbind(u_base, -2), unbind(K[extra], -3)
+    du = xp.zeros_like(bases[0])
     for i, base in enumerate(bases):
-        dz = torch.cat((xs[-1] - x_ref[i], du), -1).unsqueeze(-1)
-        ui = base + matmul(Ks[i], dz).squeeze(-1)
+        dz = xp.concat((xs[-1] - x_ref[i], du), -1)[..., None]
+        ui = base + matmul(Ks[i], dz)[..., 0]
         if clamp is not None:
             ui = clamp(ui)
         du = ui - u_ref[i]
         us.append(ui)
         xs.append(step(xs[-1], ui))
-    return torch.stack(xs, -2), torch.stack(us, -2)
+    return xp.stack(xs, -2), xp.stack(us, -2)
 
 
 def linearize(dynamics, x: torch.Tensor, u: torch.Tensor,

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from torchdrift._checks import require_nonnegative
@@ -106,9 +107,12 @@ class InputBox:
         """``lo, hi`` broadcastable against ``u [B, ..., 2]``."""
         return self._view(self.lo, u), self._view(self.hi, u)
 
-    def clamp(self, u: torch.Tensor) -> torch.Tensor:
-        """``u [B, ..., 2]`` projected onto each scenario's box."""
+    def clamp(self, u: torch.Tensor | np.ndarray) -> torch.Tensor | np.ndarray:
+        """``u [B, ..., 2]`` projected onto each scenario's box (a NumPy array as well, for
+        the solver's NumPy rollouts)."""
         lo, hi = self.bounds(u)
+        if isinstance(u, np.ndarray):
+            return np.maximum(np.minimum(u, hi.numpy()), lo.numpy())
         return torch.maximum(torch.minimum(u, hi), lo)
 
     def select(self, index: torch.Tensor) -> InputBox:

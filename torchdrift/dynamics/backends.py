@@ -24,8 +24,17 @@ class _NumpyMath:
     sqrt = staticmethod(np.sqrt)
     exp = staticmethod(np.exp)
     log = staticmethod(np.log)
+    sign = staticmethod(np.sign)
     minimum = staticmethod(np.minimum)
     maximum = staticmethod(np.maximum)
+    where = staticmethod(np.where)
+    zeros_like = staticmethod(np.zeros_like)
+    concat = staticmethod(np.concatenate)
+
+    @staticmethod
+    def clamp(a, min=None, max=None):  # noqa: A002 (torch's names)
+        """``torch.clamp``."""
+        return np.clip(a, min, max)
 
     @staticmethod
     def stack(arrays, axis: int = 0):
@@ -59,6 +68,17 @@ def _wrapped(t: torch.Tensor) -> bool:
     """A ``torch.func`` (vmap / grad) tensor, which has no storage NumPy could read."""
     check = getattr(torch._C._functorch, "is_functorch_wrapped_tensor", None)
     return check is not None and check(t)
+
+
+def numpy_step(step, *tensors: torch.Tensor | None):
+    """The NumPy twin ``step_numpy(x, u)`` of a dynamics' bound ``step`` where the
+    dynamics' ``numpy_ready(*tensors)`` holds (so that a whole rollout stays in NumPy);
+    ``None`` otherwise (a plain function, a GP residual, a GPU, autograd, compiling)."""
+    owner = getattr(step, "__self__", None)
+    ready = getattr(owner, "numpy_ready", None)
+    if ready is None or getattr(owner, "step_numpy", None) is None or not ready(*tensors):
+        return None
+    return owner.step_numpy
 
 
 def unbind(a, dim: int) -> list:

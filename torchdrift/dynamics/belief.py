@@ -45,9 +45,9 @@ class Residual(Protocol):
     (``d_* [B, *T, 3, 5]`` with respect to ``[x; u]``; used instead of autograd),
     ``hessians(x, u) -> (h_mean, h_var)`` (``[B, *T, 3, 5, 5]``, likewise) and
     ``select(index) -> Residual`` (the residual of some scenarios; lets a solver drop
-    converged scenarios from its batch) and, for a residual of no variance,
-    ``numpy_mean(x: ndarray) -> ndarray`` (its mean in NumPy: the forward steps then run
-    there, see :mod:`torchdrift.dynamics.backends`; ``tensors``: the tensors it reads).
+    converged scenarios from its batch) and ``forward_numpy(x: ndarray, u: ndarray) ->
+    (mean, variance)`` (its call in NumPy: the forward steps then run there, see
+    :mod:`torchdrift.dynamics.backends`; ``tensors``: the tensors it reads).
     """
 
     def __call__(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -74,8 +74,8 @@ class ZeroResidual:
     def select(self, index: torch.Tensor) -> ZeroResidual:
         return self
 
-    def numpy_mean(self, x: np.ndarray) -> float:
-        return 0.0
+    def forward_numpy(self, x: np.ndarray, u: np.ndarray) -> tuple[float, float]:
+        return 0.0, 0.0
 
 
 class ConstantResidual:
@@ -111,9 +111,9 @@ class ConstantResidual:
     def tensors(self) -> tuple[torch.Tensor, ...]:
         return (self.offset,)
 
-    def numpy_mean(self, x: np.ndarray) -> np.ndarray:
-        return self.offset.detach().cpu().numpy().astype(x.dtype).reshape(
-            x.shape[0], *([1] * (x.ndim - 2)), 3)
+    def forward_numpy(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, float]:
+        return self.offset.numpy().astype(x.dtype).reshape(
+            x.shape[0], *([1] * (x.ndim - 2)), 3), 0.0
 
 
 def select_residual(residual, index: torch.Tensor):
@@ -140,7 +140,7 @@ class BeliefDynamics:
 
     def step(self, xbar: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """``xbar+ [B, *T, 6]`` from ``xbar [B, *T, 6]`` and ``u [B, *T, 2]`` (eq. 22); through
-        NumPy where the residual has a NumPy mean and the tensors allow it
+        NumPy where the residual has a NumPy call and the tensors allow it
         (:meth:`step_numpy`)."""
         if self.numpy_ready(xbar, u):
             return torch.from_numpy(self.step_numpy(xbar.numpy(), u.numpy()))
@@ -149,16 +149,17 @@ class BeliefDynamics:
                          dim=-1)
 
     def numpy_ready(self, *tensors: torch.Tensor) -> bool:
-        """Whether :meth:`step` may run in NumPy: a residual of no variance with a NumPy mean
-        (``numpy_mean``; the nominal model's and a constant offset have one, a GP not)."""
-        return (getattr(self.residual, "numpy_mean", None) is not None
+        """Whether :meth:`step` may run in NumPy: a residual with ``forward_numpy`` (the
+        nominal model's, a constant offset and the GP posterior have one) and the tensors
+        (with the residual's) allow it."""
+        return (getattr(self.residual, "forward_numpy", None) is not None
                 and self.nominal.numpy_ready(*tensors, *getattr(self.residual, "tensors", ())))
 
     def step_numpy(self, xbar: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """:meth:`step` on NumPy arrays (where :meth:`numpy_ready`; the variance is kept)."""
+        """:meth:`step` on NumPy arrays (where :meth:`numpy_ready`)."""
         x = xbar[..., MEAN]
-        mean = self.nominal.step_numpy(x, u) + self.residual.numpy_mean(x)
-        return np.concatenate((mean, xbar[..., VAR]), -1)
+        mean, var = self.residual.forward_numpy(x, u)
+        return np.concatenate((self.nominal.step_numpy(x, u) + mean, xbar[..., VAR] + var), -1)
 
     def select(self, index: torch.Tensor) -> BeliefDynamics | None:
         """The dynamics of the scenarios ``index`` (``None`` if the residual cannot select)."""

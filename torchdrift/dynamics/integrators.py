@@ -8,7 +8,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
 import torch
+
+from torchdrift.dynamics.backends import numpy_step
 
 Dynamics = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -50,8 +53,17 @@ def rk4(f: Dynamics, dt: float, substeps: int = 1) -> Dynamics:
 
 
 def rollout(step: Dynamics, x0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """Trajectory ``[*B, N+1, n]`` of ``step`` from ``x0 [*B, n]`` under ``u [*B, N, m]``."""
+    """Trajectory ``[*B, N+1, n]`` of ``step`` from ``x0 [*B, n]`` under ``u [*B, N, m]``
+    (in NumPy throughout where the dynamics' NumPy step applies, see
+    :func:`~torchdrift.dynamics.backends.numpy_step`)."""
+    step_numpy = numpy_step(step, x0, u)
+    if step_numpy is not None:
+        return torch.from_numpy(_rollout(step_numpy, x0.numpy(), u.numpy(), np))
+    return _rollout(step, x0, u, torch)
+
+
+def _rollout(step, x0, u, xp):
     xs = [x0]
     for i in range(u.shape[-2]):
         xs.append(step(xs[-1], u[..., i, :]))
-    return torch.stack(xs, dim=-2)
+    return xp.stack(xs, -2)

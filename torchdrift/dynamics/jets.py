@@ -8,18 +8,27 @@ graph, so it runs inside ``torch.compile`` (where it fuses into a few loops) as 
 eagerly.
 
 Shapes: a jet of ``n`` seeds has value ``v [*P]``, gradient ``g [*P, n]`` and Hessian
-``h [*P, n, n]`` (``None`` for first order only). Constants (Python numbers or tensors
-broadcasting against ``v``) mix freely with jets.
+``h [*P, n, n]`` (``None`` for first order only), tensors or (for the solver's NumPy
+path on the CPU, :mod:`torchdrift.dynamics.backends`) NumPy arrays. Constants (Python
+numbers or arrays broadcasting against ``v``) mix freely with jets.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
+
+from torchdrift.dynamics.backends import numpy_math
 
 
 def _lift(c, k: int):
     """A constant viewed against a jet's ``g`` (``k = 1``) or ``h`` (``k = 2``)."""
-    return c.reshape(*c.shape, *(1,) * k) if isinstance(c, torch.Tensor) else c
+    return c.reshape(*c.shape, *(1,) * k) if isinstance(c, (torch.Tensor, np.ndarray)) else c
+
+
+def _namespace(a):
+    """The math namespace of an array: NumPy's (:data:`numpy_math`) or torch."""
+    return numpy_math if isinstance(a, (np.ndarray, np.generic)) else torch
 
 
 def _outer(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -36,17 +45,24 @@ class Jet:
     """
 
     __slots__ = ("g", "h", "v")
+    __array_ufunc__ = None       # NumPy's operators defer to the jet's (``array * jet``)
 
     def __init__(self, v: torch.Tensor, g: torch.Tensor, h: torch.Tensor | None = None):
         self.v, self.g, self.h = v, g, h
 
     @staticmethod
     def seeds(z: torch.Tensor, second_order: bool = False) -> list[Jet]:
-        """One jet per component of ``z [*P, n]``, seeded with the unit vectors."""
-        n = z.shape[-1]
+        """One jet per component of ``z [*P, n]`` (a tensor or a NumPy array), seeded with
+        the unit vectors."""
+        n, lead = z.shape[-1], z.shape[:-1]
+        if isinstance(z, np.ndarray):
+            eye = np.eye(n, dtype=z.dtype)
+            zero_h = np.zeros((*lead, n, n), z.dtype) if second_order else None
+            return [Jet(z[..., i], np.broadcast_to(eye[i], (*lead, n)), zero_h)
+                    for i in range(n)]
         eye = torch.eye(n, dtype=z.dtype, device=z.device)
-        zero_h = z.new_zeros(*z.shape[:-1], n, n) if second_order else None
-        return [Jet(z[..., i], eye[i].expand(*z.shape[:-1], n), zero_h) for i in range(n)]
+        zero_h = z.new_zeros(*lead, n, n) if second_order else None
+        return [Jet(z[..., i], eye[i].expand(*lead, n), zero_h) for i in range(n)]
 
     def _chain(self, v, d1, d2) -> Jet:
         """``f(self)`` from ``f``'s value and first and second derivatives at ``self.v``."""
@@ -77,7 +93,7 @@ class Jet:
             if self.h is not None:
                 cross = _outer(self.g, o.g)
                 h = (self.v[..., None, None] * o.h + o.v[..., None, None] * self.h
-                     + cross + cross.transpose(-1, -2))
+                     + cross + cross.swapaxes(-1, -2))
             return Jet(self.v * o.v, self.v[..., None] * o.g + o.v[..., None] * self.g, h)
         return Jet(self.v * o, self.g * _lift(o, 1),
                    None if self.h is None else self.h * _lift(o, 2))
@@ -100,54 +116,58 @@ class Jet:
         return self * self
 
     def __abs__(self) -> Jet:
-        s = torch.sign(self.v)
-        return self._chain(self.v.abs(), s, torch.zeros_like(s))
+        xp = _namespace(self.v)
+        s = xp.sign(self.v)
+        return self._chain(abs(self.v), s, xp.zeros_like(s))
 
 
 class JetMath:
-    """The math namespace of jets: ``sin, cos, atan, sqrt, exp, log`` (torch's for tensors)."""
+    """The math namespace of jets: ``sin, cos, atan, sqrt, exp, log`` (torch's or NumPy's
+    for plain arrays); a jet's value may be a tensor or a NumPy array."""
 
     @staticmethod
     def sin(a):
         if not isinstance(a, Jet):
-            return torch.sin(a)
-        s, c = torch.sin(a.v), torch.cos(a.v)
+            return _namespace(a).sin(a)
+        xp = _namespace(a.v)
+        s, c = xp.sin(a.v), xp.cos(a.v)
         return a._chain(s, c, -s)
 
     @staticmethod
     def cos(a):
         if not isinstance(a, Jet):
-            return torch.cos(a)
-        s, c = torch.sin(a.v), torch.cos(a.v)
+            return _namespace(a).cos(a)
+        xp = _namespace(a.v)
+        s, c = xp.sin(a.v), xp.cos(a.v)
         return a._chain(c, -s, -c)
 
     @staticmethod
     def atan(a):
         if not isinstance(a, Jet):
-            return torch.atan(a)
+            return _namespace(a).atan(a)
         d = 1 / (1 + a.v * a.v)
-        return a._chain(torch.atan(a.v), d, -2 * a.v * d * d)
+        return a._chain(_namespace(a.v).atan(a.v), d, -2 * a.v * d * d)
 
     @staticmethod
     def sqrt(a):
         if not isinstance(a, Jet):
-            return torch.sqrt(a)
-        s = torch.sqrt(a.v)
+            return _namespace(a).sqrt(a)
+        s = _namespace(a.v).sqrt(a.v)
         return a._chain(s, 0.5 / s, -0.25 / (s * a.v))
 
     @staticmethod
     def exp(a):
         if not isinstance(a, Jet):
-            return torch.exp(a)
-        e = torch.exp(a.v)
+            return _namespace(a).exp(a)
+        e = _namespace(a.v).exp(a.v)
         return a._chain(e, e, e)
 
     @staticmethod
     def log(a):
         if not isinstance(a, Jet):
-            return torch.log(a)
+            return _namespace(a).log(a)
         inv = 1 / a.v
-        return a._chain(torch.log(a.v), inv, -inv * inv)
+        return a._chain(_namespace(a.v).log(a.v), inv, -inv * inv)
 
 
 jet_math = JetMath()

@@ -141,6 +141,17 @@ def _soft_floor(value, xp, floor: float = 0.01, sharpness: float = 100.0):
     return floor + ((z + abs(z)) / 2 + xp.log(1 + xp.exp(-abs(z)))) / sharpness
 
 
+def _step_jets(x, u, params, mu, dt: float, second_order: bool, xp, select):
+    """:meth:`NominalModel.step_derivatives` in the namespace ``xp`` (torch's or NumPy's);
+    ``select``: ``d x / d [x; u]`` ``[3, 5]``."""
+    seeds = Jet.seeds(xp.concat((x, u), -1), second_order)
+    rates = nominal_rates(*seeds, params, mu, xp=jet_math)
+    value = x + dt * xp.stack([r.v for r in rates], -1)
+    jacobian = select + dt * xp.stack([r.g for r in rates], -2)
+    hessians = dt * xp.stack([r.h for r in rates], -3) if second_order else None
+    return value, jacobian, hessians
+
+
 class NominalModel:
     """The nominal drift model, batched over any leading dimensions.
 
@@ -206,33 +217,40 @@ class NominalModel:
 
     def step_numpy(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """:meth:`step` on NumPy arrays ``x [*B, 3]``, ``u [*B, 2]`` (no checks)."""
+        params, mu = self._numpy_arguments(x)
+        rates = nominal_rates(x[..., 0], x[..., 1], x[..., 2], u[..., 0], u[..., 1], params,
+                              mu, xp=numpy_math)
+        return x + self.dt * numpy_math.stack(rates, -1)
+
+    def _numpy_arguments(self, x: np.ndarray):
+        """The parameters and the friction as NumPy arrays against ``x`` (the friction read
+        at every call: its owner may replace it)."""
         key = ("numpy", x.ndim, x.dtype)
         if key not in self._views:
             self._views[key] = params_numpy(self.params, x)
         params = self._views[key]
-        mu = params.mu if self.mu is None else self.mu.numpy().astype(x.dtype)  # read live
-        rates = nominal_rates(x[..., 0], x[..., 1], x[..., 2], u[..., 0], u[..., 1], params,
-                              mu, xp=numpy_math)
-        return x + self.dt * numpy_math.stack(rates, -1)
+        return params, params.mu if self.mu is None else self.mu.numpy().astype(x.dtype)
 
     def step_derivatives(self, x: torch.Tensor, u: torch.Tensor, second_order: bool = False):
         """:meth:`step` with its derivatives with respect to ``[x; u]``, in closed form.
 
         Forward-mode jets (:mod:`torchdrift.dynamics.jets`) through the same model code: no
-        autograd graph, so it also runs inside ``torch.compile``.
+        autograd graph, so it also runs inside ``torch.compile`` (and in NumPy where
+        :meth:`numpy_ready`).
 
         Returns:
             ``x+ [*B, 3]``, the Jacobian ``[*B, 3, 5]`` and, with ``second_order``, the
             Hessians ``[*B, 3, 5, 5]`` of the three outputs (else ``None``).
         """
+        if self.numpy_ready(x, u):
+            x_np = x.numpy()
+            params, mu = self._numpy_arguments(x_np)
+            out = _step_jets(x_np, u.numpy(), params, mu, self.dt, second_order, numpy_math,
+                             np.eye(3, 5, dtype=x_np.dtype))
+            return tuple(None if o is None else torch.from_numpy(o) for o in out)
         params = self._params(x)
-        seeds = Jet.seeds(torch.cat((x, u), -1), second_order)
-        rates = nominal_rates(*seeds, params, self._mu(x, params), xp=jet_math)
-        select = torch.eye(3, 5, dtype=x.dtype, device=x.device)            # d x / d [x; u]
-        value = x + self.dt * torch.stack([r.v for r in rates], -1)
-        jacobian = select + self.dt * torch.stack([r.g for r in rates], -2)
-        hessians = self.dt * torch.stack([r.h for r in rates], -3) if second_order else None
-        return value, jacobian, hessians
+        return _step_jets(x, u, params, self._mu(x, params), self.dt, second_order, torch,
+                          torch.eye(3, 5, dtype=x.dtype, device=x.device))
 
     def checked_step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """:meth:`step` after validating shapes and the state's domain (``V > 0``, finite).

@@ -175,18 +175,21 @@ class PathErrorDynamics:
     def step(self, xbar: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """``xbar+ [B, *T, 9]`` from ``xbar [B, *T, 9]`` and ``u [B, *T, 2]`` (through NumPy
         where the belief dynamics' step may, see :mod:`torchdrift.dynamics.backends`)."""
-        preview = self._require_preview()
         if self.numpy_ready(xbar, u):
-            xbar_np = xbar.numpy()
-            head = self.base.step_numpy(xbar_np[..., :6], u.numpy())
-            path = path_error_step(unbind(xbar_np[..., :3], -1), unbind(head[..., :3], -1),
-                                   unbind(xbar_np[..., PATH], -1), preview.curvature_numpy,
-                                   self.dt, numpy_math)
-            return torch.from_numpy(np.concatenate((head, numpy_math.stack(path, -1)), -1))
+            return torch.from_numpy(self.step_numpy(xbar.numpy(), u.numpy()))
+        preview = self._require_preview()
         head = self.base.step(xbar[..., :6], u)
         path = path_error_step(xbar[..., :3].unbind(-1), head[..., :3].unbind(-1),
                                xbar[..., PATH].unbind(-1), preview.curvature_at, self.dt)
         return torch.cat((head, torch.stack(path, -1)), -1)
+
+    def step_numpy(self, xbar: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """:meth:`step` on NumPy arrays (where :meth:`numpy_ready`)."""
+        head = self.base.step_numpy(xbar[..., :6], u)
+        path = path_error_step(unbind(xbar[..., :3], -1), unbind(head[..., :3], -1),
+                               unbind(xbar[..., PATH], -1),
+                               self._require_preview().curvature_numpy, self.dt, numpy_math)
+        return np.concatenate((head, numpy_math.stack(path, -1)), -1)
 
     def numpy_ready(self, *tensors: torch.Tensor) -> bool:
         """Whether :meth:`step` may run in NumPy (the belief dynamics' may, the preview's

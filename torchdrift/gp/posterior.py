@@ -22,10 +22,15 @@ IPOPT baseline.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
+from torchdrift.dynamics.backends import numpy_math
 from torchdrift.errors import ParameterError, ShapeError
 from torchdrift.gp.residual import BatchResidualGP, Normalization
+
+
+_BUFFERS = ("Z", "alpha", "K_inv", "lengthscale", "outputscale", "offset", "scale", "y_scale")
 
 
 class GPPosterior(torch.nn.Module):
@@ -43,11 +48,11 @@ class GPPosterior(torch.nn.Module):
         if variance_floor is not None and not 0.0 <= variance_floor < 1.0:
             raise ParameterError(f"variance_floor must be in [0, 1), got {variance_floor!r}")
         self.variance_guard, self.variance_floor = variance_guard, variance_floor
-        for name, value in (("Z", Z), ("alpha", alpha), ("K_inv", K_inv),
-                            ("lengthscale", lengthscale), ("outputscale", outputscale),
-                            ("offset", normalization.offset), ("scale", normalization.scale),
-                            ("y_scale", normalization.y_scale)):
+        values = (Z, alpha, K_inv, lengthscale, outputscale, normalization.offset,
+                  normalization.scale, normalization.y_scale)
+        for name, value in zip(_BUFFERS, values, strict=True):
             self.register_buffer(name, value.detach().clone())
+        self._numpy_views = None                     # (key, arrays) of :meth:`_arrays`
 
     @classmethod
     def from_model(cls, model: BatchResidualGP, normalization: Normalization) -> GPPosterior:
@@ -101,21 +106,43 @@ class GPPosterior(torch.nn.Module):
         posterior variance). The mean is unchanged (also under the guard)."""
         return self._with(variance_floor=share)
 
-    def _floor(self, var: torch.Tensor):
+    def _floor(self, var, b: dict, xp=torch):
         """``h`` of the module docstring at ``var [*lead, 3]``: the reported variance and its
-        first and second derivatives with respect to ``var``."""
+        first and second derivatives with respect to ``var`` (``b``: :meth:`_arrays`; ``xp``:
+        their namespace, torch or :data:`~torchdrift.dynamics.backends.numpy_math`)."""
         tau = self.variance_floor
-        w, inv_prior = self._weight(var)
-        excess = (1 - w - tau).clamp(min=0.0) / (1 - tau)                  # (s - tau)_+ / ..
+        w, inv_prior = self._weight(var, b, xp)
+        excess = xp.clamp(1 - w - tau, min=0.0) / (1 - tau)                # (s - tau)_+ / ..
         d1 = 2 * excess / (1 - tau)
-        d2 = torch.where(excess > 0, 2 * inv_prior / (1 - tau) ** 2, torch.zeros_like(var))
+        d2 = xp.where(excess > 0, 2 * inv_prior / (1 - tau) ** 2, xp.zeros_like(var))
         return excess**2 / inv_prior, d1, d2
 
-    def _weight(self, var: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _weight(self, var, b: dict, xp=torch):
         """Guard weight ``w [*lead, 3]`` and ``1 / prior`` for the physical variance."""
-        prior = self.outputscale.to(var) * self.y_scale.to(var) ** 2             # [B, 3]
+        prior = b["outputscale"] * b["y_scale"] ** 2                             # [B, 3]
         inv_prior = (1 / prior).reshape(prior.shape[0], *([1] * (var.ndim - 2)), 3)
-        return (1 - var * inv_prior).clamp(0.0, 1.0), inv_prior
+        return xp.clamp(1 - var * inv_prior, 0.0, 1.0), inv_prior
+
+    def _arrays(self, like) -> dict:
+        """The cached tensors in ``like``'s dtype and device, or as NumPy arrays of its dtype
+        where ``like`` is one (views of the buffers, kept while the buffers are the same
+        objects: an in-place update shows through them)."""
+        buffers = self._buffers
+        if not isinstance(like, np.ndarray):
+            return {n: buffers[n].to(like) for n in _BUFFERS}
+        key = (like.dtype, *(id(buffers[n]) for n in _BUFFERS))
+        if self._numpy_views is not None and self._numpy_views[0] == key:
+            return self._numpy_views[1]
+        views = {n: buffers[n].numpy() for n in _BUFFERS}
+        if any(v.dtype != like.dtype for v in views.values()):
+            return {n: v.astype(like.dtype) for n, v in views.items()}    # copies: not kept
+        self._numpy_views = (key, views)
+        return views
+
+    @property
+    def tensors(self) -> tuple[torch.Tensor, ...]:
+        """The tensors a call reads (see :class:`~torchdrift.dynamics.belief.Residual`)."""
+        return tuple(self._buffers[n] for n in _BUFFERS)
 
     def input_support(self, margin: float) -> tuple[torch.Tensor, torch.Tensor]:
         """Per scenario the range ``lo, hi [B, 5]`` of the dictionary's inputs ``[x; u]``
@@ -134,36 +161,48 @@ class GPPosterior(torch.nn.Module):
                              f"{self.num_scenarios}")
         return self.select(torch.zeros(num_scenarios, dtype=torch.long, device=self.Z.device))
 
-    def _kernel(self, x: torch.Tensor, u: torch.Tensor):
-        """Normalized inputs ``z [B,1,P,5]``, ``k_* [B,3,P,M]``, and the leading shape."""
+    def _kernel(self, x, u, b: dict, xp=torch):
+        """Normalized inputs ``z [B,1,P,5]``, ``k_* [B,3,P,M]``, and the leading shape (``b``:
+        :meth:`_arrays` of ``x``; ``xp``: their namespace, torch or NumPy's)."""
         lead = x.shape[:-1]
         B = lead[0]
-        z = Normalization(self.offset, self.scale, self.y_scale).inputs(torch.cat((x, u), -1))
+        z = Normalization(b["offset"], b["scale"], b["y_scale"]).inputs(xp.concat((x, u), -1))
         z = z.reshape(B, 1, -1, 5)                                 # [B, 1, P, 5]
-        ls = self.lengthscale.to(z)[:, :, None, :]                 # [B, 3, 1, 5]
-        zs, Zs = z / ls, self.Z.to(z) / ls                         # [B, 3, P, 5], [B, 3, M, 5]
+        ls = b["lengthscale"][:, :, None, :]                       # [B, 3, 1, 5]
+        zs, Zs = z / ls, b["Z"] / ls                               # [B, 3, P, 5], [B, 3, M, 5]
         # ||a - b||^2 = |a|^2 + |b|^2 - 2 a.b: no [B, 3, P, M, 5] intermediate
-        d2 = ((zs * zs).sum(-1, keepdim=True) + (Zs * Zs).sum(-1).unsqueeze(-2)
-              - 2 * zs @ Zs.transpose(-1, -2)).clamp(min=0.0)      # [B, 3, P, M]
-        sf2 = self.outputscale.to(z)[:, :, None, None]
-        return z, sf2 * torch.exp(-0.5 * d2), lead
+        d2 = xp.clamp((zs * zs).sum(-1)[..., None] + (Zs * Zs).sum(-1)[..., None, :]
+                      - 2 * zs @ Zs.swapaxes(-1, -2), min=0.0)     # [B, 3, P, M]
+        sf2 = b["outputscale"][:, :, None, None]
+        return z, sf2 * xp.exp(-0.5 * d2), lead
 
-    def _physical(self, t: torch.Tensor, lead, power: int) -> torch.Tensor:
+    @staticmethod
+    def _physical(t, lead, power: int, b: dict):
         """``[B, 3, P, *E]`` normalized outputs -> ``[*lead, 3, *E]`` physical units."""
-        ys = self.y_scale.to(t)[:, :, None] ** power                # [B, 3, 1]
+        ys = b["y_scale"][:, :, None] ** power                       # [B, 3, 1]
         t = t * ys.reshape(*ys.shape, *([1] * (t.ndim - 3)))
-        return t.transpose(1, 2).reshape(*lead, 3, *t.shape[3:])
+        return t.swapaxes(1, 2).reshape(*lead, 3, *t.shape[3:])
 
     def forward(self, x: torch.Tensor, u: torch.Tensor):
         """Mean and variance ``[B, *T, 3]`` of the residual at ``x [B,*T,3]``, ``u [B,*T,2]``."""
-        _, k, lead = self._kernel(x, u)
-        mean = (k @ self.alpha.to(k).unsqueeze(-1)).squeeze(-1)    # [B, 3, P]
-        var = self.outputscale.to(k)[..., None] - ((k @ self.K_inv.to(k)) * k).sum(-1)
-        mean, var = self._physical(mean, lead, 1), self._physical(var.clamp(min=0.0), lead, 2)
+        return self._forward(x, u, torch)
+
+    def forward_numpy(self, x: np.ndarray, u: np.ndarray):
+        """:meth:`forward` on NumPy arrays (the solver's NumPy rollouts, see
+        :mod:`torchdrift.dynamics.backends`)."""
+        return self._forward(x, u, numpy_math)
+
+    def _forward(self, x, u, xp):
+        b = self._arrays(x)
+        _, k, lead = self._kernel(x, u, b, xp)
+        mean = (k @ b["alpha"][..., None])[..., 0]                 # [B, 3, P]
+        var = b["outputscale"][..., None] - ((k @ b["K_inv"]) * k).sum(-1)
+        mean = self._physical(mean, lead, 1, b)
+        var = self._physical(xp.clamp(var, min=0.0), lead, 2, b)
         if self.variance_guard:
-            mean = mean * self._weight(var)[0]
+            mean = mean * self._weight(var, b, xp)[0]
         if self.variance_floor is not None:
-            var = self._floor(var)[0]
+            var = self._floor(var, b, xp)[0]
         return mean, var
 
     def jacobians(self, x: torch.Tensor, u: torch.Tensor):
@@ -176,30 +215,32 @@ class GPPosterior(torch.nn.Module):
         variance guard, ``d(w mean) = w d mean - mean d var / prior``; with the variance
         floor, ``d h(var) = h' d var``.
         """
-        mean, var, d_mean, d_var = self._jacobians(x, u)
+        b = self._arrays(x)
+        mean, var, d_mean, d_var = self._jacobians(x, u, b)
         if self.variance_guard:
-            w, inv_prior = self._weight(var)
+            w, inv_prior = self._weight(var, b)
             d_mean = w[..., None] * d_mean - (mean * inv_prior)[..., None] * d_var
             mean = w * mean
         if self.variance_floor is not None:
-            var, d1, _ = self._floor(var)
+            var, d1, _ = self._floor(var, b)
             d_var = d1[..., None] * d_var
         return mean, var, d_mean, d_var
 
-    def _jacobians(self, x: torch.Tensor, u: torch.Tensor):
-        z, k, lead = self._kernel(x, u)
-        Z, inv_l2 = self.Z.to(k), self.lengthscale.to(k)[:, :, None, :] ** -2
-        c = k * self.alpha.to(k)[:, :, None, :]                     # [B, 3, P, M]
-        v = (k @ self.K_inv.to(k)) * k
+    def _jacobians(self, x: torch.Tensor, u: torch.Tensor, b: dict):
+        z, k, lead = self._kernel(x, u, b)
+        Z, inv_l2 = b["Z"], b["lengthscale"][:, :, None, :] ** -2
+        c = k * b["alpha"][:, :, None, :]                           # [B, 3, P, M]
+        v = (k @ b["K_inv"]) * k
         mean = c.sum(-1)
-        var = self.outputscale.to(k)[..., None] - v.sum(-1)
+        var = b["outputscale"][..., None] - v.sum(-1)
         d_mean = -(mean[..., None] * z - c @ Z) * inv_l2            # [B, 3, P, 5]
         d_var = 2 * (v.sum(-1, keepdim=True) * z - v @ Z) * inv_l2
         d_var = torch.where((var > 0)[..., None], d_var, torch.zeros_like(d_var))
-        in_scale = self.scale.to(k)[:, None, None, :]               # dz/d[x;u] = 1/scale
-        return (self._physical(mean, lead, 1), self._physical(var.clamp(min=0.0), lead, 2),
-                self._physical(d_mean / in_scale, lead, 1),
-                self._physical(d_var / in_scale, lead, 2))
+        in_scale = b["scale"][:, None, None, :]                     # dz/d[x;u] = 1/scale
+        return (self._physical(mean, lead, 1, b),
+                self._physical(var.clamp(min=0.0), lead, 2, b),
+                self._physical(d_mean / in_scale, lead, 1, b),
+                self._physical(d_var / in_scale, lead, 2, b))
 
     def hessians(self, x: torch.Tensor, u: torch.Tensor):
         """Second derivatives ``[B, *T, 3, 5, 5]`` of the mean and the variance w.r.t. ``[x; u]``.
@@ -211,40 +252,41 @@ class GPPosterior(torch.nn.Module):
         ``H(w mean) = w H mean - (d mean d var^T + d var d mean^T + mean H var) / prior``;
         with the variance floor, ``H h(var) = h' H var + h'' d var d var^T``.
         """
-        H_mean, H_var = self._hessians(x, u)
+        b = self._arrays(x)
+        H_mean, H_var = self._hessians(x, u, b)
         if not self.variance_guard and self.variance_floor is None:
             return H_mean, H_var
-        mean, var, d_mean, d_var = self._jacobians(x, u)
+        mean, var, d_mean, d_var = self._jacobians(x, u, b)
         if self.variance_guard:
-            w, inv_prior = self._weight(var)
+            w, inv_prior = self._weight(var, b)
             outer = d_mean[..., :, None] * d_var[..., None, :]
             H_mean = (w[..., None, None] * H_mean
                       - inv_prior[..., None, None] * (outer + outer.transpose(-1, -2)
                                                       + mean[..., None, None] * H_var))
         if self.variance_floor is not None:
-            _, d1, d2 = self._floor(var)
+            _, d1, d2 = self._floor(var, b)
             H_var = (d1[..., None, None] * H_var
                      + d2[..., None, None] * d_var[..., :, None] * d_var[..., None, :])
         return H_mean, H_var
 
-    def _hessians(self, x: torch.Tensor, u: torch.Tensor):
-        z, k, lead = self._kernel(x, u)
-        inv_l2 = self.lengthscale.to(k)[:, :, None, :] ** -2                 # [B, 3, 1, 5]
-        R = (z[..., None, :] - self.Z.to(k)[:, :, None]) * inv_l2[..., None, :]  # [B,3,P,M,5]
+    def _hessians(self, x: torch.Tensor, u: torch.Tensor, b: dict):
+        z, k, lead = self._kernel(x, u, b)
+        inv_l2 = b["lengthscale"][:, :, None, :] ** -2                       # [B, 3, 1, 5]
+        R = (z[..., None, :] - b["Z"][:, :, None]) * inv_l2[..., None, :]    # [B,3,P,M,5]
         diag = torch.diag_embed(inv_l2)                                       # [B, 3, 1, 5, 5]
 
         def weighted(c):                 # sum_m c_m (r_m r_m^T - diag(1/l^2))
             return (c[..., None] * R).transpose(-1, -2) @ R - c.sum(-1)[..., None, None] * diag
 
-        v = k @ self.K_inv.to(k)
-        var = self.outputscale.to(k)[..., None] - (v * k).sum(-1)
+        v = k @ b["K_inv"]
+        var = b["outputscale"][..., None] - (v * k).sum(-1)
         G = k[..., None] * R
-        H_mean = weighted(k * self.alpha.to(k)[:, :, None, :])
-        H_var = -2 * (G.transpose(-1, -2) @ (self.K_inv.to(k)[:, :, None] @ G) + weighted(v * k))
+        H_mean = weighted(k * b["alpha"][:, :, None, :])
+        H_var = -2 * (G.transpose(-1, -2) @ (b["K_inv"][:, :, None] @ G) + weighted(v * k))
         H_var = torch.where((var > 0)[..., None, None], H_var, torch.zeros_like(H_var))
-        s = self.scale.to(k)[:, None, None, :]
+        s = b["scale"][:, None, None, :]
         s2 = s[..., :, None] * s[..., None, :]                               # [B, 1, 1, 5, 5]
-        return self._physical(H_mean / s2, lead, 1), self._physical(H_var / s2, lead, 2)
+        return self._physical(H_mean / s2, lead, 1, b), self._physical(H_var / s2, lead, 2, b)
 
     def casadi_export(self):
         """CasADi function ``g(x, u, theta) -> (mean, var)`` and per-scenario ``theta [B, n]``.
