@@ -32,7 +32,7 @@ class _NumpyMath:
     concat = staticmethod(np.concatenate)
 
     @staticmethod
-    def clamp(a, min=None, max=None):  # noqa: A002 (torch's names)
+    def clamp(a, min=None, max=None):
         """``torch.clamp``."""
         return np.clip(a, min, max)
 

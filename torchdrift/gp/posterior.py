@@ -29,7 +29,6 @@ from torchdrift.dynamics.backends import numpy_math
 from torchdrift.errors import ParameterError, ShapeError
 from torchdrift.gp.residual import BatchResidualGP, Normalization
 
-
 _BUFFERS = ("Z", "alpha", "K_inv", "lengthscale", "outputscale", "offset", "scale", "y_scale")
 
 
