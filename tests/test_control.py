@@ -87,6 +87,12 @@ def test_ilqr_on_linear_quadratic_problem_equals_the_exact_solution():
         J_opt, J_ilqr = (0.5 * v @ H @ v + grad @ v for v in (u_opt, u_ilqr))
         assert abs(J_ilqr - J_opt) <= 1e-13 * abs(J_opt)
         np.testing.assert_allclose(u_ilqr, u_opt, atol=1e-7)
+    # Restarted at its optimum, one backward pass predicts no decrease: converged, the
+    # iterate kept, no line search rolled out.
+    again = ILQR(LinearDynamics(A, Bm)).solve(x0, res.u, cost, x_init=res.x)
+    assert again.statuses() == [SolverStatus.CONVERGED] * B
+    assert again.iterations.tolist() == [1] * B and torch.equal(again.u, res.u)
+    assert "rollout" not in again.profile.seconds and "backward" in again.profile.seconds
 
 
 def test_belief_jacobians_match_finite_differences():

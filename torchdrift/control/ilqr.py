@@ -410,6 +410,14 @@ def line_search_candidates(step, cost: QuadraticCost, x: torch.Tensor, u: torch.
     return xn, un, cost.total(xn, un)
 
 
+def predicts_no_decrease(dV1: torch.Tensor, dV2: torch.Tensor, bad: torch.Tensor,
+                         J: torch.Tensor, tol: float) -> torch.Tensor:
+    """``[B]`` scenarios converged by the backward pass alone: ``Q_uu`` positive definite and
+    the full step's predicted decrease ``|dV1 + dV2|`` within ``tol`` of the cost ``J``
+    (the iterate is kept: no step is taken, the LM schedule is left as it is)."""
+    return ~bad & ((dV1 + dV2).abs() <= tol * J.abs().clamp(min=1e-12))
+
+
 def line_search(step, cost: QuadraticCost, settings: ILQRSettings, x, u, J, k, K, dV1, dV2,
                 bad, mu, delta, flags):
     """The line search of one iteration and its bookkeeping (one kernel when compiled).
@@ -434,21 +442,24 @@ def line_search(step, cost: QuadraticCost, settings: ILQRSettings, x, u, J, k, K
     xn, un, Jn = line_search_candidates(step, cost, x, u, k, K, alphas)
     expected = -(alphas * dV1[:, None] + alphas**2 * dV2[:, None])
     ratio = (J[:, None] - Jn) / expected.clamp(min=1e-300)
-    ok = torch.isfinite(Jn) & (Jn < J[:, None]) & (ratio > st.accept_ratio) & ~bad[:, None]
+    # Converged without a step where the model predicts no decrease (see
+    # predicts_no_decrease); else where the accepted step gained nothing.
+    flat = predicts_no_decrease(dV1, dV2, bad, J, st.tol)
+    ok = (torch.isfinite(Jn) & (Jn < J[:, None]) & (ratio > st.accept_ratio)
+          & ~(bad | flat)[:, None])
     any_ok = ok.any(1)
     # the cheapest accepted step (all candidates are rolled out anyway)
     sel = torch.where(ok, Jn, torch.full_like(Jn, float("inf"))).argmin(1)
     rows = torch.arange(x.shape[0], device=x.device)
     x_new, u_new, J_new = xn[rows, sel], un[rows, sel], Jn[rows, sel]
-    scale = st.tol * J.abs().clamp(min=1e-12)
-    # Converged: the model predicts no decrease, or the accepted step gained nothing.
-    converged = ~bad & (((-expected[:, 0]).abs() <= scale) | (any_ok & (J - J_new <= scale)))
+    converged = flat | (any_ok & (J - J_new <= st.tol * J.abs().clamp(min=1e-12)))
     x = torch.where(any_ok[:, None, None], x_new, x)
     u = torch.where(any_ok[:, None, None], u_new, u)
     J_prev, J = J, torch.where(any_ok, J_new, J)
     f = st.mu_factor
-    delta = torch.where(any_ok, torch.clamp(delta / f, max=1 / f), torch.clamp(delta * f, min=f))
-    mu = (mu * delta).clamp(st.mu_min, st.mu_max)
+    delta = torch.where(flat, delta, torch.where(any_ok, torch.clamp(delta / f, max=1 / f),
+                                                 torch.clamp(delta * f, min=f)))
+    mu = torch.where(flat, mu, (mu * delta).clamp(st.mu_min, st.mu_max))
     failed = ~any_ok & ~converged & (mu >= st.mu_max)
     # Near a minimum (a step gained little) the Newton model of DDP converges fast; far
     # from it Gauss-Newton keeps to the basin of the warm start (measured: DDP from the
@@ -554,6 +565,10 @@ class ILQR:
         k, K, dV1, dV2, bad, grad, costates = self.backward(
             dynamics, cost, x, u, mu, profile, free,
             flags[2] if self.settings.second_order else None, costates)
+        if bool(predicts_no_decrease(dV1, dV2, bad, J, self.settings.tol).all()):
+            converged = torch.ones_like(flags[0])        # all converged: nothing to roll out
+            return (x, u, J, mu, delta, K, grad, (converged, flags[1], flags[2]),
+                    torch.zeros_like(converged), costates)
         with profile("rollout"):
             x, u, J, mu, delta, flags, active = self._line_search(
                 dynamics.step, cost, self.settings, x, u, J, k, K, dV1, dV2, bad, mu, delta,
