@@ -127,3 +127,26 @@ def test_bad_speeds_raise_named_errors():
         solve_drift_equilibrium_at_speed(k, torch.ones(3))
     with pytest.raises(ShapeError, match="delta, beta, F_xr"):
         solve_drift_equilibrium_at_speed(k, 12.0, initial_guess=torch.zeros(3, 3))
+
+
+def test_closed_form_newton_finds_the_equilibria_autograd_finds_with_a_gp():
+    # The GP posterior's own Jacobians with the nominal model's jets (the default) and
+    # autograd through the same GP (a residual that offers no Jacobians): the same Newton
+    # iterates, for the steering-fixed and the speed-fixed fixed points.
+    from torchdrift.gp import GPTrainer, TrainerSettings
+    from torchdrift.sim.synthetic import lqr_lap
+
+    k = 1 / torch.tensor([22.0, 30.0, 40.0])
+    lap = lqr_lap(1 / k, steps=60, seed=3)
+    trainer = GPTrainer(3, TrainerSettings(capacity=15, iterations=20, restarts=0))
+    trainer.update(lap.x, lap.u, lap.x_next, lap.valid)
+    gp = trainer.posterior()
+    opaque = lambda x, u: gp(x, u)  # noqa: E731  (no jacobians: autograd)
+    speed = solve_drift_equilibrium(k, DELTA, residual=gp).x[:, 0] + 0.5     # a faster drift
+    for solve, fixed in ((solve_drift_equilibrium, DELTA),
+                         (solve_drift_equilibrium_at_speed, speed)):
+        closed, reference = (solve(k, fixed, residual=g) for g in (gp, opaque))
+        assert closed.converged.all() and closed.iterations == reference.iterations
+        torch.testing.assert_close(closed.x, reference.x, rtol=0, atol=1e-10)
+        torch.testing.assert_close(closed.u, reference.u, rtol=0, atol=1e-7)
+        assert (closed.x - solve(k, fixed).x).abs().max() > 1e-4         # the GP moved it

@@ -8,8 +8,9 @@ equilibrium solves, for the unknowns ``z = (V, beta, F_xr)`` with ``r = V k``,
 i.e. ``T_s dx/dt(x_eq, u_eq) + g(x_eq, u_eq) = 0`` for the Euler model ``f_n``. ``g`` is
 the mean of an optional differentiable residual (a
 :class:`~torchdrift.dynamics.belief.Residual` such as the GP posterior: ``(mean, var)``). The system
-is solved by a batched damped Newton method with autograd Jacobians; each scenario
-has its own convergence flag.
+is solved by a batched damped Newton method with closed-form Jacobians (the nominal model's
+jets and the residual's own, the GP posterior's; autograd for a residual without them);
+each scenario has its own convergence flag.
 
 :func:`solve_drift_equilibrium_at_speed` solves the same fixed point at a given speed with
 the steering free, ``z = (delta, beta, F_xr)``. Along the family of drift equilibria of one
@@ -114,12 +115,15 @@ def solve_drift_equilibrium(
     params = params or NominalParams()
     k, delta, tol, guess = _batch(curvature, steering, "steering", mu, initial_guess,
                                   "(V, beta, F_xr)", tol)
-    residual_of = _one_step_residual(params, mu, residual)
-
-    def equations(z):
-        V, beta, F = z.unbind(-1)
-        return residual_of(torch.stack((V, beta, V * k), dim=-1),
-                           torch.stack((delta, F * FORCE_SCALE), dim=-1))
+    zero, one = torch.zeros_like(k), torch.ones_like(k)
+    # [x; u] = [V, beta, V k, delta, F_xr] of z = (V, beta, F_xr / FORCE_SCALE)
+    embedding = torch.stack((torch.stack((one, zero, zero), -1),
+                             torch.stack((zero, one, zero), -1),
+                             torch.stack((k, zero, zero), -1),
+                             torch.zeros_like(k)[:, None].expand(-1, 3),
+                             torch.stack((zero, zero, FORCE_SCALE * one), -1)), -2)
+    equations = _FixedPoint(params, mu, residual, embedding,
+                            torch.stack((zero, zero, zero, delta, zero), -1))
 
     if guess is None:
         # Geometric guess: a speed whose lateral acceleration V^2 k is ~0.9 g at R = 20 m
@@ -180,12 +184,15 @@ def solve_drift_equilibrium_at_speed(
                               "(delta, beta, F_xr)", tol)
     if not (V > 0).all():
         raise ParameterError("speed must be > 0")
-    residual_of = _one_step_residual(params, mu, residual)
-
-    def equations(z):
-        delta, beta, F = z.unbind(-1)
-        return residual_of(torch.stack((V, beta, V * k), dim=-1),
-                           torch.stack((delta, F * FORCE_SCALE), dim=-1))
+    zero, one = torch.zeros_like(k), torch.ones_like(k)
+    # [x; u] = [V, beta, V k, delta, F_xr] of z = (delta, beta, F_xr / FORCE_SCALE)
+    embedding = torch.stack((torch.zeros_like(k)[:, None].expand(-1, 3),
+                             torch.stack((zero, one, zero), -1),
+                             torch.zeros_like(k)[:, None].expand(-1, 3),
+                             torch.stack((one, zero, zero), -1),
+                             torch.stack((zero, zero, FORCE_SCALE * one), -1)), -2)
+    equations = _FixedPoint(params, mu, residual, embedding,
+                            torch.stack((V, zero, V * k, zero, zero), -1))
 
     if guess is None:
         sign = torch.sign(k)
@@ -228,17 +235,46 @@ def _batch(curvature, fixed, fixed_name: str, mu, initial_guess, unknowns: str, 
     return k, fixed, tol, initial_guess
 
 
-def _one_step_residual(params: NominalParams, mu, residual: Residual | None):
-    """``(x, u) -> T_s dx/dt + g(x, u)``: zero at a fixed point of the one-step model."""
-    model = NominalModel(params, mu=mu)
+class _FixedPoint:
+    """The drift fixed point ``T_s dx/dt(x, u) + g_mean(x, u) = 0`` on the unknowns
+    ``z [B, 3]``, ``[x; u] = c + D z`` (``D [B, 5, 3]``, ``c [B, 5]``: which of ``V, beta,
+    delta, F_xr`` are unknown, ``r = V k``), and its Jacobian ``[B, 3, 3]`` in ``z``: in
+    closed form (the nominal model's jets, the residual's ``jacobians`` where it offers
+    them; through NumPy on the CPU), else by autograd."""
 
-    def one_step(x, u):
-        out = params.dt * model.derivatives(x, u)
-        return out if residual is None else out + residual(x, u)[0]
-    return one_step
+    def __init__(self, params: NominalParams, mu, residual: Residual | None,
+                 embedding: torch.Tensor, offset: torch.Tensor):
+        self.model = NominalModel(params, mu=mu)
+        self.residual, self.D, self.c = residual, embedding, offset
+        self.dt = params.dt
+
+    def _inputs(self, z: torch.Tensor):
+        xu = self.c + (self.D @ z[..., None])[..., 0]
+        return xu[..., :3], xu[..., 3:]
+
+    def __call__(self, z: torch.Tensor) -> torch.Tensor:
+        x, u = self._inputs(z)
+        out = self.dt * self.model.derivatives(x, u)
+        return out if self.residual is None else out + self.residual(x, u)[0]
+
+    def with_jacobian(self, z: torch.Tensor):
+        """``(F [B, 3], dF/dz [B, 3, 3])`` at ``z``."""
+        closed = None if self.residual is None else getattr(self.residual, "jacobians", None)
+        if self.residual is not None and closed is None:
+            zr = z.detach().requires_grad_(True)
+            F = self(zr)
+            rows = [torch.autograd.grad(F[..., i].sum(), zr, retain_graph=i < 2)[0]
+                    for i in range(3)]
+            return F.detach(), torch.stack(rows, dim=-2)
+        x, u = self._inputs(z)
+        J = self.model.step_derivatives(x, u)[1] - torch.eye(3, 5, dtype=z.dtype,
+                                                              device=z.device)
+        if closed is not None:
+            J = J + closed(x, u)[2]
+        return self(z), J @ self.D
 
 
-def _newton(equations, z: torch.Tensor, tol: float, max_iterations: int):
+def _newton(equations: _FixedPoint, z: torch.Tensor, tol: float, max_iterations: int):
     """Batched damped Newton on ``equations(z [B, 3]) -> [B, 3]`` from ``z``.
 
     Returns ``(z, residual norm [B], iterations)``; each row stops once its norm is below
@@ -247,11 +283,7 @@ def _newton(equations, z: torch.Tensor, tol: float, max_iterations: int):
     iterations = 0
     for _ in range(max_iterations):
         iterations += 1
-        zr = z.detach().requires_grad_(True)
-        F = equations(zr)
-        rows = [torch.autograd.grad(F[..., i].sum(), zr, retain_graph=i < 2)[0] for i in range(3)]
-        J = torch.stack(rows, dim=-2)
-        F = F.detach()
+        F, J = equations.with_jacobian(z)
         norm = F.norm(dim=-1)
         active = ~(norm < tol)
         if not active.any():

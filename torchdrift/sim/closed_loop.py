@@ -155,6 +155,25 @@ class MaskedResidual:
         return self.residual.select(self.source).masked(self.enabled).casadi_export()
 
 
+class _PerStage:
+    """A residual of ``B`` scenarios on ``[B*S, *]`` rows (``S`` stages per scenario), as
+    the equilibria solve them: its call and, where it has them, its ``jacobians``."""
+
+    def __init__(self, residual, B: int, S: int):
+        self.residual, self.shape = residual, (B, S)
+        if getattr(residual, "jacobians", None) is None:
+            self.jacobians = None
+
+    def _rows(self, fn, x, u):
+        out = fn(x.reshape(*self.shape, 3), u.reshape(*self.shape, 2))
+        return tuple(t.reshape(x.shape[0], *t.shape[2:]) for t in out)
+
+    def __call__(self, x, u):
+        return self._rows(self.residual, x, u)
+
+    def jacobians(self, x, u):
+        return self._rows(self.residual.jacobians, x, u)
+
 @dataclass
 class RunResult:
     """Outcome of a closed-loop run.
@@ -570,11 +589,7 @@ class ClosedLoop:
         each row's batch row (for the nominal parameters)."""
         B, S = shape
         residual = self._gp if self.config.protocol.gp_in_equilibrium else None
-        per_stage = None
-        if residual is not None:
-            def per_stage(x, u):             # [B*S, *] rows -> the residual's [B, S, *]
-                return tuple(t.reshape(-1, 3) for t in residual(x.reshape(B, S, 3),
-                                                                 u.reshape(B, S, 2)))
+        per_stage = None if residual is None else _PerStage(residual, B, S)
         return per_stage, torch.arange(B).repeat_interleave(S)
 
     def _equilibria(self, k_eq, x_refs, u_refs):
@@ -739,3 +754,4 @@ class ClosedLoop:
 def _zero(x, u):
     z = torch.zeros_like(x)
     return z, z
+
