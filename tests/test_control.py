@@ -95,6 +95,36 @@ def test_ilqr_on_linear_quadratic_problem_equals_the_exact_solution():
     assert "rollout" not in again.profile.seconds and "backward" in again.profile.seconds
 
 
+@pytest.mark.parametrize("shape", [(1, 20, 6), (3, 7, 9)])
+def test_the_compiled_riccati_recursion_equals_the_numpy_one(shape):
+    # The numba recursion (float64, two inputs) against the array-op recursion it replaces
+    # on the CPU, with and without the free-input mask and the DDP term, on random SPD
+    # problems; and an indefinite Q_uu flagged in both.
+    from torchdrift.control import native
+    from torchdrift.control.ilqr import _riccati, _solve_spd_2x2
+
+    assert native.AVAILABLE
+    g = np.random.default_rng(1)
+    B, N, n = shape
+    nz, nj = n + 2, n + 4
+    F = 0.3 * g.standard_normal((B, N, nz, nj))
+    L = g.standard_normal((B, N, nj, nj))
+    lj, ljj = g.standard_normal((B, N, nj)), L @ L.swapaxes(-1, -2) + np.eye(nj)
+    vx, vxx = g.standard_normal((B, nz)), np.tile(np.eye(nz), (B, 1, 1))
+    mu = np.full(B, 1e-6)
+    free = (g.random((B, N, 2)) > 0.3).astype(float)
+    C = 0.01 * g.standard_normal((B, N, nj, nj))
+    singular = ljj.copy()
+    singular[0, N // 2, nz:, nz:] = -1e3 * np.eye(2)             # Q_uu negative definite
+    for free_, Czz, l2 in ((None, None, ljj), (free, C + C.swapaxes(-1, -2), ljj),
+                           (None, None, singular)):
+        ref = _riccati(F, lj, l2, vx, vxx, 0 * mu, free_, Czz, np, _solve_spd_2x2, np.eye(2))
+        out = native.riccati_two_inputs(F, lj, l2, vx, vxx, 0 * mu, free_, Czz)
+        for a, b in zip(ref, out, strict=True):
+            np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12)
+    assert bool(out[4][0]) and not out[4][1:].any()          # the indefinite stage flagged
+
+
 def test_belief_jacobians_match_finite_differences():
     x0, _, u_ref = scenarios()
     dyn = BeliefDynamics()

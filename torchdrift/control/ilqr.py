@@ -22,10 +22,11 @@ parallel (an extra batch dimension). Jacobians of ``f`` come from the dynamics'
 ``linearize`` for the whole horizon in one call. Scenarios that converged leave the batch
 when the dynamics can ``select`` scenarios (else they are frozen in place).
 
-On CPU tensors that want no gradient the Riccati recursion (two inputs) and the models'
-forward steps run through NumPy (:mod:`torchdrift.dynamics.backends`: ~1 us per op
-against eager torch's ~4-6 us on these tiny arrays); on a GPU, under autograd or
-``torch.compile`` the same code runs in torch.
+On CPU tensors that want no gradient the rollouts run through NumPy
+(:mod:`torchdrift.dynamics.backends`: ~1-2 us per op against eager torch's ~4-6 us on
+these tiny arrays) and the Riccati recursion (two inputs, ``float64``) as machine code
+(:mod:`torchdrift.control.native`, numba); on a GPU, under autograd or ``torch.compile``
+the same code runs in torch.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ import numpy as np
 import torch
 
 from torchdrift._checks import require_positive
+from torchdrift.control import native
 from torchdrift.control.kernels import kernel, matmul, solve_spd
 from torchdrift.control.result import Profile, SolverResult, SolverStatus, WarmStart
 from torchdrift.dynamics.backends import numpy_ready, numpy_step, unbind
@@ -219,7 +221,10 @@ def riccati(F: torch.Tensor, lj, ljj, vx, vxx, mu: torch.Tensor,
     args, m = (F, lj, ljj, vx, vxx, mu, free, Czz), F.shape[-1] - F.shape[-2]
     if m == 2 and numpy_ready(*args):                               # the closed-form solve
         arrays = [None if a is None else a.numpy() for a in args]
-        out = _riccati(*arrays, np, _solve_spd_2x2, np.eye(2, dtype=arrays[0].dtype))
+        if native.AVAILABLE and all(a is None or a.dtype == np.float64 for a in arrays):
+            out = native.riccati_two_inputs(*arrays)                # compiled (numba)
+        else:
+            out = _riccati(*arrays, np, _solve_spd_2x2, np.eye(2, dtype=arrays[0].dtype))
         return tuple(torch.from_numpy(np.ascontiguousarray(o)) for o in out)
     return _riccati(*args, torch, solve_spd, torch.eye(m, dtype=F.dtype, device=F.device))
 
