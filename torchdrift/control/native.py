@@ -27,7 +27,7 @@ _MAX = np.finfo(np.float64).max
 def riccati_two_inputs(F, lj, ljj, vx, vxx, mu, free, Czz):
     """:func:`~torchdrift.control.ilqr._riccati` of ``float64`` NumPy arrays with ``m = 2``
     (``free``, ``Czz``: ``None`` for none); returns ``k, K, dV1, dV2, bad, Q_u, costates``."""
-    B, N, nz, nj = F.shape
+    B, N, nj = F.shape[0], F.shape[1], F.shape[3]
     if free is None:
         free = np.ones((B, N, 2))
     if Czz is None:
