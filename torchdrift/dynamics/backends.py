@@ -85,4 +85,5 @@ def unbind(a, dim: int) -> list:
     """``a.unbind(dim)`` for a tensor or a NumPy array (views)."""
     if isinstance(a, torch.Tensor):
         return list(a.unbind(dim))
-    return list(np.moveaxis(a, dim, 0))
+    lead = (slice(None),) * (dim % a.ndim)          # basic indexing: ~10 x np.moveaxis
+    return [a[(*lead, i)] for i in range(a.shape[dim])]

@@ -113,9 +113,9 @@ class PathPreview:
         pos = np.clip((s - self.origin.numpy().reshape(view)) / self.spacing.numpy().reshape(
             view), 0, G - 1)
         i = np.minimum(np.floor(pos), G - 2)
-        rows, flat = np.arange(B)[:, None], i.astype(np.int64).reshape(B, -1)
-        k0 = table[rows, flat].reshape(s.shape)
-        k1 = table[rows, flat + 1].reshape(s.shape)
+        # indices into the flat table: row b's segment i is b G + i
+        flat = i.astype(np.intp) + (G * np.arange(B, dtype=np.intp)).reshape(view)
+        k0, k1 = table.ravel().take(flat), table.ravel().take(flat + 1)
         return k0 + (pos - i) * (k1 - k0)
 
 
