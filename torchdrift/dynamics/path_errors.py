@@ -82,12 +82,18 @@ class PathPreview:
                            self.errors[index])
 
     def curvature_at(self, s):
-        """Curvature at distances ``s [B, *T]`` (a tensor, or a :class:`Jet` of one).
+        """Curvature at distances ``s [B, *T]`` (a tensor, or a :class:`Jet` of one; NumPy
+        arrays too).
 
         Linear between table points, so its derivative is the segment's slope (zero where
         ``s`` lies outside the table).
         """
         value = s.v if isinstance(s, Jet) else s
+        if isinstance(value, np.ndarray):
+            if not isinstance(s, Jet):
+                return self.curvature_numpy(s)
+            k, slope = self._lookup_numpy(value, slope=True)
+            return s._chain(k, slope, np.zeros_like(k))
         B, G = self.curvature.shape
         view = (B,) + (1,) * (value.ndim - 1)
         spacing = self.spacing.view(view)
@@ -107,16 +113,26 @@ class PathPreview:
 
     def curvature_numpy(self, s: np.ndarray) -> np.ndarray:
         """:meth:`curvature_at` of a NumPy array ``s [B, *T]`` (values only)."""
+        return self._lookup_numpy(s)[0]
+
+    def _lookup_numpy(self, s: np.ndarray, slope: bool = False):
+        """The curvature at ``s [B, *T]`` and (``slope``) its slope in s (zero outside the
+        table; else ``None``), in NumPy."""
         table = self.curvature.numpy()
         B, G = table.shape
         view = (B,) + (1,) * (s.ndim - 1)
-        pos = np.clip((s - self.origin.numpy().reshape(view)) / self.spacing.numpy().reshape(
-            view), 0, G - 1)
+        spacing = self.spacing.numpy().reshape(view)
+        raw = (s - self.origin.numpy().reshape(view)) / spacing
+        pos = np.clip(raw, 0, G - 1)
         i = np.minimum(np.floor(pos), G - 2)
         # indices into the flat table: row b's segment i is b G + i
         flat = i.astype(np.intp) + (G * np.arange(B, dtype=np.intp)).reshape(view)
         k0, k1 = table.ravel().take(flat), table.ravel().take(flat + 1)
-        return k0 + (pos - i) * (k1 - k0)
+        k = k0 + (pos - i) * (k1 - k0)
+        if not slope:
+            return k, None
+        inside = (raw >= 0) & (raw <= G - 1)
+        return k, np.where(inside, (k1 - k0) / spacing, 0.0)
 
 
 def path_error_step(x, x_next, errors, curvature, dt: float, xp=torch):
@@ -199,11 +215,19 @@ class PathErrorDynamics:
 
     def _path_jets(self, xbar: torch.Tensor, mean_next: torch.Tensor, second_order: bool):
         """Jets of ``[e+, chi+, s+]`` over ``q = [mu; mu+; e, chi, s]`` (9 seeds: ``mu+``
-        taken as a variable of its own, chained below)."""
+        taken as a variable of its own, chained below); through NumPy where
+        :meth:`numpy_ready`, the jets' parts returned as tensors."""
         q = torch.cat((xbar[..., :3], mean_next, xbar[..., PATH]), -1)
-        seeds = Jet.seeds(q, second_order)
-        return path_error_step(seeds[:3], seeds[3:6], seeds[6:], self._require_preview(
-            ).curvature_at, self.dt, jet_math)
+        preview = self._require_preview()
+        if not self.numpy_ready(q):
+            seeds = Jet.seeds(q, second_order)
+            return path_error_step(seeds[:3], seeds[3:6], seeds[6:], preview.curvature_at,
+                                   self.dt, jet_math)
+        seeds = Jet.seeds(q.numpy(), second_order)
+        path = path_error_step(seeds[:3], seeds[3:6], seeds[6:], preview.curvature_at,
+                               self.dt, jet_math)
+        tensor = lambda a: None if a is None else torch.from_numpy(np.ascontiguousarray(a))  # noqa: E731
+        return [Jet(tensor(p.v), tensor(p.g), tensor(p.h)) for p in path]
 
     def _chain(self, xbar, u, nominal=None):
         """``mu+ [B, T, 3]`` and ``M = dq/dz [B, T, 9, 8]``, ``z = [mu; e, chi, s; u]``
