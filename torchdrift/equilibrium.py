@@ -115,15 +115,11 @@ def solve_drift_equilibrium(
     params = params or NominalParams()
     k, delta, tol, guess = _batch(curvature, steering, "steering", mu, initial_guess,
                                   "(V, beta, F_xr)", tol)
-    zero, one = torch.zeros_like(k), torch.ones_like(k)
-    # [x; u] = [V, beta, V k, delta, F_xr] of z = (V, beta, F_xr / FORCE_SCALE)
-    embedding = torch.stack((torch.stack((one, zero, zero), -1),
-                             torch.stack((zero, one, zero), -1),
-                             torch.stack((k, zero, zero), -1),
-                             torch.zeros_like(k)[:, None].expand(-1, 3),
-                             torch.stack((zero, zero, FORCE_SCALE * one), -1)), -2)
-    equations = _FixedPoint(params, mu, residual, embedding,
-                            torch.stack((zero, zero, zero, delta, zero), -1))
+    # [x; u] = [V, beta, V k, delta, F_xr] = c + D z of z = (V, beta, F_xr / FORCE_SCALE)
+    D, c = k.new_zeros(len(k), 5, 3), k.new_zeros(len(k), 5)
+    D[:, 0, 0], D[:, 1, 1], D[:, 2, 0], D[:, 4, 2] = 1.0, 1.0, k, FORCE_SCALE
+    c[:, 3] = delta
+    equations = _FixedPoint(params, mu, residual, D, c)
 
     if guess is None:
         # Geometric guess: a speed whose lateral acceleration V^2 k is ~0.9 g at R = 20 m
@@ -184,15 +180,11 @@ def solve_drift_equilibrium_at_speed(
                               "(delta, beta, F_xr)", tol)
     if not (V > 0).all():
         raise ParameterError("speed must be > 0")
-    zero, one = torch.zeros_like(k), torch.ones_like(k)
-    # [x; u] = [V, beta, V k, delta, F_xr] of z = (delta, beta, F_xr / FORCE_SCALE)
-    embedding = torch.stack((torch.zeros_like(k)[:, None].expand(-1, 3),
-                             torch.stack((zero, one, zero), -1),
-                             torch.zeros_like(k)[:, None].expand(-1, 3),
-                             torch.stack((one, zero, zero), -1),
-                             torch.stack((zero, zero, FORCE_SCALE * one), -1)), -2)
-    equations = _FixedPoint(params, mu, residual, embedding,
-                            torch.stack((V, zero, V * k, zero, zero), -1))
+    # [x; u] = [V, beta, V k, delta, F_xr] = c + D z of z = (delta, beta, F_xr / FORCE_SCALE)
+    D, c = k.new_zeros(len(k), 5, 3), k.new_zeros(len(k), 5)
+    D[:, 1, 1], D[:, 3, 0], D[:, 4, 2] = 1.0, 1.0, FORCE_SCALE
+    c[:, 0], c[:, 2] = V, V * k
+    equations = _FixedPoint(params, mu, residual, D, c)
 
     if guess is None:
         sign = torch.sign(k)
