@@ -136,6 +136,32 @@ def test_bad_input_is_one_line_and_a_nonzero_exit(tmp_path, capsys):
         _one_line_error(capsys, main(argv), 2, message)
 
 
+def test_an_impossible_track_in_a_grid_is_named_before_the_folder_is_touched(tmp_path,
+                                                                               capsys):
+    # Transitions too long for the radii turn by more than pi: the scenario and the reason,
+    # and no config.json left to make the next run refuse the folder.
+    small = _small_toml(tmp_path)
+    grid = tmp_path / "grid.toml"
+    grid.write_text('"track.transition" = [1.0, 40.0]\n')
+    out = tmp_path / "run"
+    status = main(["sweep", "--config", str(small), "--grid", str(grid), "--out", str(out)])
+    _one_line_error(capsys, status, 2, "'track.transition': 40.0", "more than pi")
+    assert not (out / "config.json").exists()
+
+
+def test_an_arm_lost_after_a_finished_lap_is_a_result_not_an_error(tmp_path, capsys):
+    # The exit status says whether the run produced its results (README): a car that spins
+    # in lap 2 (here: the plant's friction cut to a fifth early in lap 2) is reported, and
+    # the run exits 0 with its laps written, as the sweep does.
+    small = _small_toml(tmp_path, "[faults]\nfriction_step_factor = 0.2\n"
+                                  "friction_step_lap = 2\nfriction_step_fraction = 0.05\n")
+    out = tmp_path / "run"
+    assert main(["laps", "--laps", "2", "--config", str(small), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "FAILED: lap 2" in printed
+    assert (out / "lap_01.npz").exists() and (out / "metrics.json").exists()
+
+
 def test_a_run_folder_is_never_mixed_with_an_earlier_run(tmp_path, capsys):
     small = _small_toml(tmp_path, "max_steps = 3\n")          # in [protocol]
     out = tmp_path / "run"

@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from torchdrift._io import atomic_write_csv, atomic_write_text
-from torchdrift.errors import TorchDriftError
+from torchdrift.errors import ConfigError, TorchDriftError
 
 
 def set_threads(threads: int | None) -> int:
@@ -136,6 +136,21 @@ def _run_folder(path, overwrite: bool) -> Path:
     return out
 
 
+def _check_tracks(scenarios, configs) -> None:
+    """Build every distinct track once, so that an impossible one (e.g. a grid's tight
+    radius with the default transitions) is a named error before ``--out`` is touched."""
+    built = set()
+    for i, c in enumerate(configs):
+        key = repr(c.track)
+        if key in built:
+            continue
+        try:
+            c.track.build()
+        except TorchDriftError as error:
+            raise ConfigError(f"scenario {i} {scenarios.parameters(i)}: track: {error}") from error
+        built.add(key)
+
+
 def _run_set(args: argparse.Namespace, scenarios) -> tuple:
     """Run the scenario set and write its outputs; ``interrupted`` when Ctrl-C stopped it.
 
@@ -148,6 +163,7 @@ def _run_set(args: argparse.Namespace, scenarios) -> tuple:
     from torchdrift.sim.sweep import run_scenario_set
 
     configs = scenarios.configs()                       # named errors before any work
+    _check_tracks(scenarios, configs)
     out = _run_folder(args.out, args.overwrite)
     atomic_write_text(out / "config.json", json.dumps(
         {"shared": dataclasses.asdict(configs[0]), "scenarios": list(scenarios.overrides)},
@@ -247,8 +263,7 @@ def cmd_laps(args: argparse.Namespace) -> int:
     _print_laps(run)
     print(f"wall time {run.wall_time:.0f} s; wrote {args.out}/metrics.json, laps.csv, "
           f"lap logs, GP checkpoints and {len(figures)} figures")
-    status = _finish(result, args.out, interrupted)
-    return status or (0 if all(f is None for f in run.failure) else 1)
+    return _finish(result, args.out, interrupted)
 
 
 SWEEP_FRICTIONS = [1.10, 1.05, 1.00, 0.95, 0.90]
