@@ -176,9 +176,14 @@ def test_the_optional_rear_friction_ellipse_costs_lateral_grip_for_drive_force()
 
 
 @pytest.mark.parametrize("ellipse", [None, 1.2], ids=["paper", "friction_ellipse"])
-def test_closed_form_derivatives_match_autograd(ellipse):
-    # The jets (forward mode through the model's own code) against reverse-mode autograd,
-    # for two cars stacked in one batch.
+@pytest.mark.parametrize("path", ["compiled", "numpy", "torch"])
+def test_closed_form_derivatives_match_autograd(ellipse, path):
+    # The jets (forward mode through the model's own code: compiled scalar jets, NumPy's
+    # and torch's array jets) against reverse-mode autograd, for two cars stacked in one
+    # batch; the rear tire's friction ellipse near its floor in one point.
+    from torchdrift.dynamics import compiled
+    from torchdrift.dynamics.backends import numpy_math
+    from torchdrift.dynamics.nominal import _step_jets
     from torchdrift.params import stack_params
 
     cars = [NominalParams(friction_ellipse_ratio=ellipse),
@@ -186,8 +191,23 @@ def test_closed_form_derivatives_match_autograd(ellipse):
                           vehicle=VehicleParams(m=1400.0, I_z=1300.0))]
     model = NominalModel(stack_params(cars))
     x, u = random_drift_states(6)
-    x, u = x.reshape(2, 3, 3), u.reshape(2, 3, 2)
-    value, jac, hess = model.step_derivatives(x, u, second_order=True)
+    x, u = x.double().reshape(2, 3, 3), u.double().reshape(2, 3, 2)
+    u[1, 2, 1] = 0.99 * 1.2 * 0.8 * 9.81 * 1400.0 / 2           # F_xr at the ellipse's edge
+    fast = compiled.step_derivatives(model, x, u, True)
+    assert fast is not None
+    assert compiled.step_derivatives(model, x.float(), u.float(), True) is None
+    if path == "compiled":
+        value, jac, hess = fast
+        torch.testing.assert_close(compiled.step_derivatives(model, x, u, False)[1], jac,
+                                   rtol=0, atol=0)
+    elif path == "numpy":
+        params, mu = model._numpy_arguments(x.numpy())
+        value, jac, hess = (torch.from_numpy(a) for a in _step_jets(
+            x.numpy(), u.numpy(), params, mu, model.dt, True, numpy_math, np.eye(3, 5)))
+    else:
+        with torch.enable_grad():
+            value, jac, hess = (t.detach() for t in model.step_derivatives(
+                x.clone().requires_grad_(True), u, second_order=True))
     torch.testing.assert_close(value, model.step(x, u), rtol=0, atol=1e-12)
     for b, car in enumerate(cars):
         f = lambda z, car=car: NominalModel(car).step(z[:3], z[3:])  # noqa: E731

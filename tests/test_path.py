@@ -167,7 +167,19 @@ def test_path_error_step_follows_the_plant_along_a_clothoid_track():
     assert float(true_s - s_start) > 10.0                          # it did drive the bend
 
 
-def test_path_error_jacobians_match_autograd():
+def _path_jets_through(path: str, monkeypatch):
+    """Make the path-error jets run ``path``: compiled, NumPy's array jets or torch's."""
+    from torchdrift.dynamics import compiled
+
+    if path != "compiled":
+        monkeypatch.setattr(compiled, "path_jets", lambda *args: None)
+    if path == "torch":
+        monkeypatch.setattr(PathErrorDynamics, "numpy_ready", lambda self, *tensors: False)
+
+
+@pytest.mark.parametrize("path", ["compiled", "numpy", "torch"])
+def test_path_error_jacobians_match_autograd(path, monkeypatch):
+    _path_jets_through(path, monkeypatch)
     g = torch.Generator().manual_seed(3)
     B, T, G = 3, 4, 12
     preview = PathPreview(curvature=0.02 + 0.03 * torch.rand(B, G, generator=g),
@@ -181,6 +193,10 @@ def test_path_error_jacobians_match_autograd():
                       3.3 + 20 * torch.rand(B * T, 1, generator=g)), -1).reshape(B, T, 9)
     xbar[..., 8] += preview.origin[:, None]
     u = u.reshape(B, T, 2)
+    from torchdrift.dynamics import compiled
+
+    q = torch.cat((xbar[..., :3], xbar[..., :3], xbar[..., 6:]), -1)
+    assert (compiled.path_jets(preview, dyn.dt, q, False) is not None) == (path == "compiled")
     A, Bm = dyn.linearize(xbar, u)
     z = torch.cat((xbar, u), -1)
     J = torch.autograd.functional.jacobian(
@@ -203,7 +219,9 @@ def test_path_preview_curvature_interpolates_and_holds_past_the_table():
                     errors=torch.zeros(2, 3))
 
 
-def test_path_error_weighted_hessian_matches_autograd():
+@pytest.mark.parametrize("path", ["compiled", "numpy", "torch"])
+def test_path_error_weighted_hessian_matches_autograd(path, monkeypatch):
+    _path_jets_through(path, monkeypatch)
     g = torch.Generator().manual_seed(4)
     B, T, G = 2, 3, 12
     preview = PathPreview(curvature=0.02 + 0.03 * torch.rand(B, G, generator=g),

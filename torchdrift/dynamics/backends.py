@@ -11,8 +11,19 @@ gradient, not inside ``torch.compile``. Results equal the torch path's to roundo
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import warnings
+from pathlib import Path
+
 import numpy as np
 import torch
+
+try:
+    from numba.core import caching
+    from numba.extending import register_jitable
+except ImportError:                                   # pragma: no cover - numba is a dependency
+    caching = register_jitable = None
 
 
 class _NumpyMath:
@@ -46,6 +57,96 @@ class _NumpyMath:
 
 
 numpy_math = _NumpyMath()
+
+
+def jitable(fn):
+    """``fn`` unchanged for Python callers and also callable from numba-compiled code (with
+    Python's ``math`` module as its ``xp`` and named tuples for its parameters), so that a
+    model written once against ``xp`` compiles into the solver's kernels
+    (:mod:`torchdrift.dynamics.compiled`)."""
+    if register_jitable is None:
+        return fn
+    return register_jitable(error_model="numpy")(fn)     # IEEE division, as NumPy
+
+
+_PACKAGE = Path(__file__).resolve().parents[1]
+_KERNEL_SOURCES = ("dynamics/*.py", "control/native.py")
+
+
+@functools.lru_cache(maxsize=8)
+def _sources_digest(stamps: tuple) -> bytes:
+    """SHA-256 of the files of ``stamps`` (``(path, mtime, size)``: re-read when they change)."""
+    return hashlib.sha256(b"".join(Path(path).read_bytes() for path, _, _ in stamps)).digest()
+
+
+def kernel_sources_digest() -> bytes:
+    """One digest of every source a compiled kernel of torchdrift may inline (the models'
+    :func:`jitable` functions, the scalar jets, the kernels)."""
+    files = sorted(f for pattern in _KERNEL_SOURCES for f in _PACKAGE.glob(pattern))
+    return _sources_digest(tuple((str(f), f.stat().st_mtime, f.stat().st_size) for f in files))
+
+
+def _install_kernel_cache_locator() -> None:
+    """Key numba's disk cache of torchdrift's kernels on :func:`kernel_sources_digest`.
+
+    numba keys a cached kernel on its own file only, so an edited model function it inlines
+    (say the tire model) would keep serving the old machine code; with these locators (first
+    in numba's list, for files of this package only; the cache where numba would put it:
+    ``NUMBA_CACHE_DIR``, beside the sources, or the user's cache where those are read-only)
+    any change recompiles. Without the locator API (another
+    numba), numba's own keying stays.
+    """
+    impl = getattr(caching, "CacheImpl", None) or getattr(caching, "_CacheImpl", None)
+    bases = [getattr(caching, name, None) for name in (
+        "UserProvidedCacheLocator", "InTreeCacheLocator", "UserWideCacheLocator")]
+    if None in bases or not isinstance(getattr(impl, "_locator_classes", None), list):
+        return
+
+    def keyed(base):
+        class Locator(base):
+            @classmethod
+            def from_function(cls, py_func, py_file):
+                if not Path(py_file).resolve().is_relative_to(_PACKAGE):
+                    return None
+                return super().from_function(py_func, py_file)
+
+            def get_source_stamp(self):
+                return kernel_sources_digest()
+
+        Locator.__name__ = Locator.__qualname__ = f"KernelSources{base.__name__}"
+        return Locator
+
+    names = {c.__name__ for c in impl._locator_classes}
+    impl._locator_classes[:0] = [keyed(b) for b in bases
+                                 if f"KernelSources{b.__name__}" not in names]
+
+
+if caching is not None:
+    _install_kernel_cache_locator()
+
+
+_FAILED_KERNELS: set[str] = set()
+
+
+def run_kernel(kernel, *args):
+    """``kernel(*args)`` of a numba kernel, or ``None`` where numba cannot compile it (a
+    numba release whose typing differs from the one tested): a warning, once per kernel,
+    and the callers' NumPy or torch path runs instead, so a run is never lost to it."""
+    name = getattr(kernel, "__name__", repr(kernel))
+    if name in _FAILED_KERNELS:
+        return None
+    try:
+        return kernel(*args)
+    except Exception as error:                         # numba's errors, not the math's
+        from numba.core.errors import NumbaError
+
+        if not isinstance(error, NumbaError):
+            raise
+        _FAILED_KERNELS.add(name)
+        warnings.warn(f"the compiled kernel {name} did not compile with this numba "
+                      f"({type(error).__name__}); its NumPy/torch path runs instead",
+                      RuntimeWarning, stacklevel=2)
+        return None
 
 
 def numpy_ready(*tensors: torch.Tensor | None) -> bool:

@@ -11,6 +11,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from torchdrift.dynamics import compiled
 from torchdrift.dynamics.backends import numpy_step
 
 Dynamics = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -54,8 +55,12 @@ def rk4(f: Dynamics, dt: float, substeps: int = 1) -> Dynamics:
 
 def rollout(step: Dynamics, x0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """Trajectory ``[*B, N+1, n]`` of ``step`` from ``x0 [*B, n]`` under ``u [*B, N, m]``
-    (in NumPy throughout where the dynamics' NumPy step applies, see
-    :func:`~torchdrift.dynamics.backends.numpy_step`)."""
+    (compiled where the dynamics have a compiled twin, see
+    :mod:`~torchdrift.dynamics.compiled`, else in NumPy throughout where the dynamics' NumPy
+    step applies, see :func:`~torchdrift.dynamics.backends.numpy_step`)."""
+    fast = compiled.rollout(step, x0, u)
+    if fast is not None:
+        return fast
     step_numpy = numpy_step(step, x0, u)
     if step_numpy is not None:
         return torch.from_numpy(_rollout(step_numpy, x0.numpy(), u.numpy(), np))

@@ -29,7 +29,7 @@ from torchdrift._checks import (
     require_positive,
     require_positive_tensor,
 )
-from torchdrift.dynamics.backends import numpy_math, numpy_ready
+from torchdrift.dynamics.backends import jitable, numpy_math, numpy_ready
 from torchdrift.dynamics.jets import Jet, jet_math
 from torchdrift.dynamics.tires import simplified_pacejka, slip_angles
 from torchdrift.params import (
@@ -69,8 +69,15 @@ class VehicleParams:
 
     def static_axle_loads(self) -> tuple[float, float]:
         """Static vertical loads ``(F_zf, F_zr)`` in N."""
-        L = self.wheelbase
-        return self.m * self.g * self.b / L, self.m * self.g * self.a / L
+        return static_axle_loads(self)
+
+
+@jitable
+def static_axle_loads(vehicle):
+    """Static vertical loads ``(F_zf, F_zr)`` in N of a :class:`VehicleParams` (or a named
+    tuple of its fields)."""
+    L = vehicle.a + vehicle.b
+    return vehicle.m * vehicle.g * vehicle.b / L, vehicle.m * vehicle.g * vehicle.a / L
 
 
 @dataclass(frozen=True)
@@ -103,13 +110,14 @@ class NominalParams:
             require_positive("NominalParams.friction_ellipse_ratio", self.friction_ellipse_ratio)
 
 
+@jitable
 def single_track_rates(V, beta, r, delta, F_xr, F_yf, F_yr, vehicle: VehicleParams, xp=torch):
     """Rigid-body equations (eqs. 13-15) given the tire forces, component-wise.
 
     Args:
         V, beta, r: ``[*B]`` state components (m/s, rad, rad/s).
         delta, F_xr, F_yf, F_yr: ``[*B]`` steering (rad) and forces (N).
-        xp: Math namespace (``torch`` or ``casadi``).
+        xp: Math namespace (``torch``, ``casadi``, jets, NumPy's or, compiled, ``math``).
 
     Returns:
         ``(dV/dt, dbeta/dt, dr/dt)``.
@@ -122,19 +130,29 @@ def single_track_rates(V, beta, r, delta, F_xr, F_yf, F_yr, vehicle: VehiclePara
     return dV, dbeta, dr
 
 
+@jitable
 def nominal_rates(V, beta, r, delta, F_xr, params: NominalParams, mu, xp=torch):
     """Nominal continuous dynamics component-wise (eqs. 13-17), for any math namespace."""
     veh = params.vehicle
-    F_zf, F_zr = veh.static_axle_loads()
+    F_zf, F_zr = static_axle_loads(veh)
     alpha_f, alpha_r = slip_angles(V, beta, r, delta, veh.a, veh.b, xp)
     F_yf = simplified_pacejka(alpha_f, F_zf, mu, params.B, params.C, xp)
     F_yr = simplified_pacejka(alpha_r, F_zr, mu, params.B, params.C, xp)
-    if params.friction_ellipse_ratio is not None:
-        used = (F_xr / (params.friction_ellipse_ratio * mu * F_zr)) ** 2
-        F_yr = F_yr * xp.sqrt(_soft_floor(1 - used, xp))
+    F_yr = _friction_ellipse(F_yr, F_xr, params.friction_ellipse_ratio, mu, F_zr, xp)
     return single_track_rates(V, beta, r, delta, F_xr, F_yf, F_yr, veh, xp)
 
 
+@jitable
+def _friction_ellipse(F_yr, F_xr, ratio, mu, F_zr, xp):
+    """``F_yr`` within the rear friction ellipse of semi-axis ratio ``ratio`` (``None``: the
+    paper's uncoupled tire, ``F_yr`` unchanged)."""
+    if ratio is None:
+        return F_yr
+    used = (F_xr / (ratio * mu * F_zr)) ** 2
+    return F_yr * xp.sqrt(_soft_floor(1 - used, xp))
+
+
+@jitable
 def _soft_floor(value, xp, floor: float = 0.01, sharpness: float = 100.0):
     """``max(value, floor)``, smooth (a softplus that cannot overflow), in any namespace."""
     z = sharpness * (value - floor)
@@ -235,13 +253,19 @@ class NominalModel:
         """:meth:`step` with its derivatives with respect to ``[x; u]``, in closed form.
 
         Forward-mode jets (:mod:`torchdrift.dynamics.jets`) through the same model code: no
-        autograd graph, so it also runs inside ``torch.compile`` (and in NumPy where
-        :meth:`numpy_ready`).
+        autograd graph, so it also runs inside ``torch.compile`` (compiled by numba, as
+        scalar jets, for ``float64`` CPU tensors where :meth:`numpy_ready`; see
+        :func:`torchdrift.dynamics.compiled.step_derivatives`; else in NumPy there).
 
         Returns:
             ``x+ [*B, 3]``, the Jacobian ``[*B, 3, 5]`` and, with ``second_order``, the
             Hessians ``[*B, 3, 5, 5]`` of the three outputs (else ``None``).
         """
+        from torchdrift.dynamics import compiled  # (it imports this module)
+
+        fast = compiled.step_derivatives(self, x, u, second_order)
+        if fast is not None:
+            return fast
         if self.numpy_ready(x, u):
             x_np = x.numpy()
             params, mu = self._numpy_arguments(x_np)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from torchdrift.dynamics.backends import numpy_math, unbind
+from torchdrift.dynamics.backends import jitable, numpy_math, unbind
 from torchdrift.dynamics.belief import BeliefDynamics
 from torchdrift.dynamics.jets import Jet, jet_math
 from torchdrift.errors import ShapeError
@@ -99,7 +99,7 @@ class PathPreview:
         spacing = self.spacing.view(view)
         pos = (value - self.origin.view(view)) / spacing
         inside = (pos >= 0) & (pos <= G - 1)
-        pos = pos.clamp(0, G - 1)
+        pos = pos.nan_to_num(0.0).clamp(0, G - 1)   # a NaN state (a failed candidate) stays its own
         i = pos.floor().clamp(max=G - 2)
         frac = pos - i
         flat = i.long().reshape(B, -1)
@@ -123,7 +123,7 @@ class PathPreview:
         view = (B,) + (1,) * (s.ndim - 1)
         spacing = self.spacing.numpy().reshape(view)
         raw = (s - self.origin.numpy().reshape(view)) / spacing
-        pos = np.clip(raw, 0, G - 1)
+        pos = np.clip(np.nan_to_num(raw), 0, G - 1)
         i = np.minimum(np.floor(pos), G - 2)
         # indices into the flat table: row b's segment i is b G + i
         flat = i.astype(np.intp) + (G * np.arange(B, dtype=np.intp)).reshape(view)
@@ -148,9 +148,22 @@ def path_error_step(x, x_next, errors, curvature, dt: float, xp=torch):
     Returns:
         ``(e+, chi+, s+)``.
     """
+    k = curvature(path_midpoint(x, x_next, errors, dt))
+    return path_error_update(x, x_next, errors, k, dt, xp)
+
+
+@jitable
+def path_midpoint(x, x_next, errors, dt: float):
+    """The distance ``s`` at the step's middle, where :func:`path_error_step` reads the
+    curvature."""
+    return errors[2] + 0.5 * dt * (0.5 * (x[0] + x_next[0]))
+
+
+@jitable
+def path_error_update(x, x_next, errors, k, dt: float, xp=torch):
+    """:func:`path_error_step` given the curvature ``k`` at :func:`path_midpoint`."""
     (V, beta, r), (V1, beta1, r1), (e, chi, s) = x, x_next, errors
     speed, yaw = 0.5 * (V + V1), 0.5 * (r + r1)
-    k = curvature(s + 0.5 * dt * speed)
     stretch = 1 / (1 - k * e)                      # path distance per distance at offset e
     turn = dt * yaw + (beta1 - beta)               # change of the course angle psi + beta
     chi_mid = chi + 0.5 * (turn - k * dt * speed * xp.cos(chi) * stretch)
@@ -215,10 +228,16 @@ class PathErrorDynamics:
 
     def _path_jets(self, xbar: torch.Tensor, mean_next: torch.Tensor, second_order: bool):
         """Jets of ``[e+, chi+, s+]`` over ``q = [mu; mu+; e, chi, s]`` (9 seeds: ``mu+``
-        taken as a variable of its own, chained below); through NumPy where
+        taken as a variable of its own, chained below); compiled (scalar jets,
+        :func:`torchdrift.dynamics.compiled.path_jets`) or through NumPy where
         :meth:`numpy_ready`, the jets' parts returned as tensors."""
+        from torchdrift.dynamics import compiled  # (it imports this module)
+
         q = torch.cat((xbar[..., :3], mean_next, xbar[..., PATH]), -1)
         preview = self._require_preview()
+        fast = compiled.path_jets(preview, self.dt, q, second_order)
+        if fast is not None:
+            return [Jet(*parts) for parts in fast]
         if not self.numpy_ready(q):
             seeds = Jet.seeds(q, second_order)
             return path_error_step(seeds[:3], seeds[3:6], seeds[6:], preview.curvature_at,

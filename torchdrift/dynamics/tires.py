@@ -16,7 +16,10 @@ from dataclasses import dataclass
 
 import torch
 
+from torchdrift.dynamics.backends import jitable
 
+
+@jitable
 def slip_angles(V, beta, r, delta, a: float, b: float, xp=torch):
     """Front and rear slip angles of the single-track model (paper eq. 17).
 
@@ -36,6 +39,7 @@ def slip_angles(V, beta, r, delta, a: float, b: float, xp=torch):
     return xp.atan((vy + a * r) / vx) - delta, xp.atan((vy - b * r) / vx)
 
 
+@jitable
 def simplified_pacejka(alpha, F_z, mu, B: float, C: float, xp=torch):
     """Nominal lateral tire force ``-mu F_z sin(C atan(B alpha))`` in N (paper eq. 16)."""
     return -mu * F_z * xp.sin(C * xp.atan(B * alpha))

@@ -25,7 +25,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from torchdrift.dynamics.backends import numpy_math
+from torchdrift.dynamics.backends import numpy_math, numpy_ready
+from torchdrift.dynamics.compiled import GPTable, gp_derivatives
 from torchdrift.errors import ParameterError, ShapeError
 from torchdrift.gp.residual import BatchResidualGP, Normalization
 
@@ -143,6 +144,19 @@ class GPPosterior(torch.nn.Module):
         """The tensors a call reads (see :class:`~torchdrift.dynamics.belief.Residual`)."""
         return tuple(self._buffers[n] for n in _BUFFERS)
 
+    def compiled_gp(self) -> GPTable | None:
+        """This posterior as compiled rollouts read it (row ``b``: scenario ``b``), or
+        ``None`` unless its buffers are ``float64`` CPU tensors (see
+        :mod:`torchdrift.dynamics.compiled`)."""
+        if self.Z.dtype != torch.float64 or not numpy_ready(*self.tensors):
+            return None
+        B = self.num_scenarios
+        floor = np.nan if self.variance_floor is None else float(self.variance_floor)
+        views = self._arrays(np.empty(0))
+        return GPTable(*(np.ascontiguousarray(views[n]) for n in _BUFFERS),
+                       source=np.arange(B, dtype=np.int64), weight=np.ones(B),
+                       guard=bool(self.variance_guard), floor=floor)
+
     def input_support(self, margin: float) -> tuple[torch.Tensor, torch.Tensor]:
         """Per scenario the range ``lo, hi [B, 5]`` of the dictionary's inputs ``[x; u]``
         (physical units), widened on each side by ``margin`` of the data's standard
@@ -212,8 +226,13 @@ class GPPosterior(torch.nn.Module):
         ``d var/dz = 2 (sum(v) z - v Z) / l^2``; then the chain rule through the
         normalization. Where the variance is clamped at 0 its Jacobian is 0. With the
         variance guard, ``d(w mean) = w d mean - mean d var / prior``; with the variance
-        floor, ``d h(var) = h' d var``.
+        floor, ``d h(var) = h' d var``. Compiled (numba, the same closed forms point by
+        point) for ``float64`` CPU tensors that want no gradient
+        (:func:`torchdrift.dynamics.compiled.gp_derivatives`).
         """
+        fast = gp_derivatives(self, x, u, second_order=False)
+        if fast is not None:
+            return fast[:4]
         b = self._arrays(x)
         mean, var, d_mean, d_var = self._jacobians(x, u, b)
         if self.variance_guard:
@@ -249,8 +268,12 @@ class GPPosterior(torch.nn.Module):
         ``G = [k_m r_m]``, ``v = K_inv k``; then the normalization's chain rule. Where the
         variance is clamped at 0 its Hessian is 0. With the variance guard,
         ``H(w mean) = w H mean - (d mean d var^T + d var d mean^T + mean H var) / prior``;
-        with the variance floor, ``H h(var) = h' H var + h'' d var d var^T``.
+        with the variance floor, ``H h(var) = h' H var + h'' d var d var^T``. Compiled
+        where :meth:`jacobians` is.
         """
+        fast = gp_derivatives(self, x, u, second_order=True)
+        if fast is not None:
+            return fast[4:]
         b = self._arrays(x)
         H_mean, H_var = self._hessians(x, u, b)
         if not self.variance_guard and self.variance_floor is None:

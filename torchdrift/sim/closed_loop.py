@@ -148,6 +148,16 @@ class MaskedResidual:
         return MaskedResidual(self.residual, self.enabled[index], self.source[index],
                               None if self.weight is None else self.weight[index])
 
+    def compiled_gp(self):
+        """The residual's :class:`~torchdrift.dynamics.compiled.GPTable` on these rows (see
+        :mod:`torchdrift.dynamics.compiled`), or ``None`` where it has none."""
+        compiled_gp = getattr(self.residual, "compiled_gp", None)
+        table = None if compiled_gp is None else compiled_gp()
+        if table is None:
+            return None
+        source = torch.where(self.enabled, self.source, -1).numpy()
+        return table.rows(source, None if self.weight is None else self.weight.double().numpy())
+
     def casadi_export(self):
         if self.weight is not None:
             raise ConfigError("the CasADi export has no GP blend weights "

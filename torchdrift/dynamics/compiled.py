@@ -1,0 +1,555 @@
+"""The solver's models as machine code (numba): one belief step of one row, for compiled
+rollouts (:func:`torchdrift.control.native.closed_loop_rollout`).
+
+The models are written once against a math namespace ``xp``; their functions are
+:func:`~torchdrift.dynamics.backends.jitable`, so numba compiles the same code with
+Python's ``math`` module as ``xp`` and the parameters as named tuples of the dataclasses'
+field names (:class:`VehicleRow`, :class:`NominalRow`), built per row from a table
+``theta [B, 9]`` (:data:`THETA_COLUMNS`). Covered: :class:`BeliefDynamics` of the nominal
+model with no learned residual (:class:`ZeroResidual`) or a GP posterior (a residual whose
+``compiled_gp()`` returns its :class:`GPTable`: the plain, guarded and floored
+:class:`~torchdrift.gp.GPPosterior`, and the closed loop's per-row switch of one), with or
+without the path-error states (:class:`PathErrorDynamics`), in ``float64`` on the CPU;
+:func:`compiled_model` says ``None`` for anything else, and the caller keeps its NumPy or
+torch path. Results equal those paths' to roundoff.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import namedtuple
+from dataclasses import fields
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from torchdrift.dynamics.backends import numpy_ready, run_kernel
+from torchdrift.dynamics.belief import BeliefDynamics, ZeroResidual
+from torchdrift.dynamics.nominal import NominalParams, VehicleParams, nominal_rates
+from torchdrift.dynamics.path_errors import PathErrorDynamics, path_error_update, path_midpoint
+from torchdrift.dynamics.scalar_jets import NOMINAL, PATH, chain
+
+try:
+    import numba
+except ImportError:                                   # pragma: no cover - numba is a dependency
+    numba = None
+
+VehicleRow = namedtuple("VehicleRow", "m a b I_z g")
+"""One scenario's :class:`~torchdrift.dynamics.nominal.VehicleParams` in compiled code."""
+
+NominalRow = namedtuple("NominalRow", "vehicle mu B C dt friction_ellipse_ratio")
+"""One scenario's :class:`~torchdrift.dynamics.nominal.NominalParams` in compiled code."""
+
+THETA_COLUMNS = ("m", "a", "b", "I_z", "g", "mu", "B", "C", "friction_ellipse_ratio")
+"""Columns of the parameter table ``theta``: the vehicle's, the friction the model uses (its
+per-scenario override included), the tire's, and the ellipse ratio (NaN: none)."""
+
+ROWS_MATCH_PARAMS = (
+    VehicleRow._fields == tuple(f.name for f in fields(VehicleParams))
+    and NominalRow._fields == tuple(f.name for f in fields(NominalParams)))
+"""Whether the rows above carry every field of the parameter dataclasses; a field added
+there and not here leaves the compiled paths off (the NumPy and torch ones stay right)."""
+
+# the jet families' helpers and Hessian layouts as globals the kernels read
+SEEDS = 5
+_nominal_seeds, _path_seeds = NOMINAL.seeds, PATH.seeds
+_NOMINAL_I, _NOMINAL_J, _PATH_I, _PATH_J = (NOMINAL.upper_i, NOMINAL.upper_j, PATH.upper_i,
+                                            PATH.upper_j)
+
+
+class GPTable(NamedTuple):
+    """A GP residual's posterior as a compiled step reads it (arrays ``float64``; see
+    :class:`~torchdrift.gp.GPPosterior` for the math): ``P`` cached posteriors, and per row
+    the one it uses.
+
+    Attributes:
+        Z, alpha, K_inv: ``[P, 3, M, 5]``, ``[P, 3, M]``, ``[P, 3, M, M]`` dictionaries
+            (normalized inputs), weights and inverse Gram matrices.
+        lengthscale, outputscale: ``[P, 3, 5]``, ``[P, 3]``.
+        offset, scale, y_scale: ``[P, 5]``, ``[P, 5]``, ``[P, 3]`` normalization.
+        source: ``[B]`` int64 posterior of each row, ``-1``: no residual on that row.
+        weight: ``[B]`` factor on each row's mean (a GP blended in; 1: the GP's mean).
+        guard: Whether the mean is weighed by the share of the prior the data explain.
+        floor: The variance floor's share of the prior (NaN: none).
+    """
+
+    Z: np.ndarray
+    alpha: np.ndarray
+    K_inv: np.ndarray
+    lengthscale: np.ndarray
+    outputscale: np.ndarray
+    offset: np.ndarray
+    scale: np.ndarray
+    y_scale: np.ndarray
+    source: np.ndarray
+    weight: np.ndarray
+    guard: bool
+    floor: float
+
+    @classmethod
+    def none(cls, batch: int) -> GPTable:
+        """No residual on any of ``batch`` rows."""
+        z = np.zeros
+        return cls(z((0, 3, 1, 5)), z((0, 3, 1)), z((0, 3, 1, 1)), z((0, 3, 5)), z((0, 3)),
+                   z((0, 5)), z((0, 5)), z((0, 3)), np.full(batch, -1, dtype=np.int64),
+                   np.ones(batch), False, math.nan)
+
+    def rows(self, source: np.ndarray, weight: np.ndarray | None = None) -> GPTable:
+        """The table whose row ``i`` is this table's row ``source[i]`` (``-1``: none),
+        its mean further weighed by ``weight[i]``."""
+        picked = np.where(source >= 0, self.source[np.maximum(source, 0)], -1)
+        w = self.weight[np.maximum(source, 0)] * (1.0 if weight is None else weight)
+        return self._replace(source=np.ascontiguousarray(picked, dtype=np.int64),
+                             weight=np.ascontiguousarray(w, dtype=np.float64))
+
+
+class CompiledModel(NamedTuple):
+    """The arrays a compiled belief step reads (all ``float64``).
+
+    Attributes:
+        theta: ``[B, 9]`` nominal parameters per scenario (:data:`THETA_COLUMNS`).
+        dt: Step length in s.
+        curvature, spacing, origin: The path preview (``[B, G]``, ``[B]``, ``[B]``; see
+            :class:`~torchdrift.dynamics.path_errors.PathPreview`), placeholders without
+            path-error states.
+        gp: The residual (:class:`GPTable`; :meth:`GPTable.none` for the nominal model).
+    """
+
+    theta: np.ndarray
+    dt: float
+    curvature: np.ndarray
+    spacing: np.ndarray
+    origin: np.ndarray
+    gp: GPTable
+
+
+def compiled_model(dynamics, batch: int, *tensors: torch.Tensor) -> CompiledModel | None:
+    """The compiled twin of ``dynamics`` for ``batch`` scenarios, or ``None`` where there is
+    none (another model or residual, numba missing) or ``tensors`` (and the model's) do not
+    allow it (not ``float64``, not :func:`~torchdrift.dynamics.backends.numpy_ready`)."""
+    if numba is None or any(t.dtype != torch.float64 for t in tensors):
+        return None
+    preview = None
+    if isinstance(dynamics, PathErrorDynamics):
+        dynamics, preview = dynamics.base, dynamics.preview
+        if preview is None:
+            return None
+    if type(dynamics) is not BeliefDynamics:
+        return None
+    nominal = dynamics.nominal
+    if not nominal.numpy_ready(*tensors):
+        return None
+    theta, gp = _theta(nominal, batch), gp_table(dynamics.residual, batch)
+    if theta is None or gp is None:
+        return None
+    if preview is None:
+        curvature, spacing, origin = np.zeros((batch, 2)), np.ones(batch), np.zeros(batch)
+    else:
+        tables = (preview.curvature, preview.spacing, preview.origin)
+        if preview.curvature.shape[0] != batch or not numpy_ready(*tables):
+            return None
+        curvature, spacing, origin = (_float64(t) for t in tables)
+    return CompiledModel(theta, float(nominal.dt), curvature, spacing, origin, gp)
+
+
+def gp_table(residual, batch: int) -> GPTable | None:
+    """The :class:`GPTable` of ``residual`` on ``batch`` rows: none for
+    :class:`ZeroResidual`, else the residual's ``compiled_gp()`` (``None`` where it has
+    none, cannot, or has another number of rows: the caller keeps its NumPy or torch
+    path)."""
+    if type(residual) is ZeroResidual:
+        return GPTable.none(batch)
+    compiled_gp = getattr(residual, "compiled_gp", None)
+    table = None if compiled_gp is None else compiled_gp()
+    return table if table is None or len(table.source) == batch else None
+
+
+def _float64(t: torch.Tensor) -> np.ndarray:
+    """``t`` as a contiguous ``float64`` NumPy array (a view where it already is one)."""
+    return np.ascontiguousarray(t.detach().numpy(), dtype=np.float64)
+
+
+def _theta(nominal, batch: int) -> np.ndarray | None:
+    """``theta [B, 9]`` of a :class:`~torchdrift.dynamics.nominal.NominalModel` (``None``
+    where its friction or parameters are neither shared nor one per scenario)."""
+    if not ROWS_MATCH_PARAMS:
+        return None
+    p, v = nominal.params, nominal.params.vehicle
+    mu = p.mu if nominal.mu is None else nominal.mu
+    ratio = math.nan if p.friction_ellipse_ratio is None else p.friction_ellipse_ratio
+    theta = np.empty((batch, len(THETA_COLUMNS)))
+    for i, value in enumerate((v.m, v.a, v.b, v.I_z, v.g, mu, p.B, p.C, ratio)):
+        if not isinstance(value, torch.Tensor) or value.ndim == 0:
+            theta[:, i] = float(value)
+            continue
+        column = value.detach().numpy()
+        if column.size == batch and column.shape[0] == batch:
+            theta[:, i] = column.reshape(batch)             # one per scenario ([B], [B, 1])
+        elif column.size == 1:
+            theta[:, i] = column.item()
+        else:
+            return None
+    return theta
+
+
+def _rates(V, beta, r, delta, F_xr, th, dt):
+    """:func:`~torchdrift.dynamics.nominal.nominal_rates` of one row, ``th``: its ``theta``."""
+    vehicle = VehicleRow(th[0], th[1], th[2], th[3], th[4])
+    if math.isnan(th[8]):
+        params = NominalRow(vehicle, th[5], th[6], th[7], dt, None)
+        return nominal_rates(V, beta, r, delta, F_xr, params, th[5], math)
+    params = NominalRow(vehicle, th[5], th[6], th[7], dt, th[8])
+    return nominal_rates(V, beta, r, delta, F_xr, params, th[5], math)
+
+
+def _curvature(table, spacing, origin, s):
+    """:meth:`~torchdrift.dynamics.path_errors.PathPreview.curvature_numpy` of one row at
+    one distance ``s``: linear between table points, the end values beyond (NaN at NaN)."""
+    G = table.shape[0]
+    pos = (s - origin) / spacing
+    if math.isnan(pos):
+        return math.nan
+    pos = min(max(pos, 0.0), G - 1.0)
+    i = min(math.floor(pos), G - 2.0)
+    j = int(i)
+    return table[j] + (pos - i) * (table[j + 1] - table[j])
+
+
+def _gp_residual(V, beta, r, delta, F_xr, gp, p, work, out):
+    """Mean ``out[:3]`` and variance ``out[3:]`` of posterior ``p`` of ``gp`` (a
+    :class:`GPTable`) at one point: :meth:`~torchdrift.gp.GPPosterior.forward`
+    (``work``: ``[6 M + 5]`` scratch)."""
+    M = gp.Z.shape[2]
+    k, zn, R = work[:M], work[M:M + 5], work[M + 5:6 * M + 5].reshape(M, 5)
+    point = (V, beta, r, delta, F_xr)
+    for j in range(5):
+        zn[j] = (point[j] - gp.offset[p, j]) / gp.scale[p, j]
+    for d in range(3):
+        sf2, ys = gp.outputscale[p, d], gp.y_scale[p, d]
+        mean = _kernel_row(zn, gp, p, d, k, R)
+        var = max(sf2 - np.dot(k, np.dot(gp.K_inv[p, d], k)), 0.0) * ys * ys     # BLAS
+        prior = sf2 * ys * ys
+        share = min(var / prior, 1.0)                  # of the prior: 1 - the guard's weight
+        out[d] = mean * ys * (1.0 - share if gp.guard else 1.0)
+        if not math.isnan(gp.floor):
+            var = prior * (max(share - gp.floor, 0.0) / (1.0 - gp.floor)) ** 2
+        out[3 + d] = var
+
+
+def _kernel_row(zn, gp, p, d, k, R):
+    """Output ``d`` of posterior ``p`` at the normalized point ``zn [5]``: ``k [M]``
+    (``k_m = sigma_f^2 exp(-|zn - Z_m|^2_(1/l^2) / 2)``) and ``R [M, 5]``
+    (``r_m = (zn - Z_m) / l^2``) filled; returns the normalized mean ``k . alpha``."""
+    sf2, mean = gp.outputscale[p, d], 0.0
+    for m in range(k.shape[0]):
+        q = 0.0
+        for j in range(5):
+            e = zn[j] - gp.Z[p, d, m, j]
+            il2 = 1.0 / gp.lengthscale[p, d, j] ** 2
+            q += e * e * il2
+            R[m, j] = e * il2
+        k[m] = sf2 * math.exp(-0.5 * q)
+        mean += k[m] * gp.alpha[p, d, m]
+    return mean
+
+
+def _belief_step(xbar, u, model_row, out):
+    """``out [n] = F(xbar [n], u [2])`` of one row (``n = 6``: ``[mean; var]``, ``9``: with
+    the path errors); ``model_row``: :func:`model_row`'s."""
+    th, dt, table, spacing, origin, gp, p, weight, work = model_row
+    V, beta, r = xbar[0], xbar[1], xbar[2]
+    dV, dbeta, dr = _rates(V, beta, r, u[0], u[1], th, dt)
+    V1, beta1, r1 = V + dt * dV, beta + dt * dbeta, r + dt * dr
+    for j in range(3, 6):
+        out[j] = xbar[j]
+    if p >= 0:
+        residual = work[-6:]
+        _gp_residual(V, beta, r, u[0], u[1], gp, p, work, residual)
+        V1, beta1, r1 = (V1 + weight * residual[0], beta1 + weight * residual[1],
+                         r1 + weight * residual[2])
+        for j in range(3, 6):
+            out[j] += residual[j]
+    out[0], out[1], out[2] = V1, beta1, r1
+    if xbar.shape[0] == 9:
+        now, after, errors = (V, beta, r), (V1, beta1, r1), (xbar[6], xbar[7], xbar[8])
+        k = _curvature(table, spacing, origin, path_midpoint(now, after, errors, dt))
+        out[6], out[7], out[8] = path_error_update(now, after, errors, k, dt, math)
+
+
+def rollout(step, x0: torch.Tensor, u: torch.Tensor) -> torch.Tensor | None:
+    """:func:`~torchdrift.dynamics.integrators.rollout` compiled where the dynamics of the
+    bound ``step`` have a compiled twin (:func:`compiled_model`): ``x0 [B, *S, n]``,
+    ``u [B, *S, N, 2]`` -> ``[B, *S, N+1, n]``; ``None`` otherwise (the caller's NumPy or
+    torch rollout runs)."""
+    if belief_step is None or x0.ndim < 2 or u.shape[-1] != 2 or torch.compiler.is_compiling():
+        return None
+    model = compiled_model(getattr(step, "__self__", None), x0.shape[0], x0, u)
+    if model is None:
+        return None
+    B, n, N = x0.shape[0], x0.shape[-1], u.shape[-2]
+    xs = run_kernel(_open_loop_kernel, np.ascontiguousarray(x0.numpy().reshape(B, -1, n)),
+                    np.ascontiguousarray(u.numpy().reshape(B, -1, N, 2)), model)
+    return None if xs is None else torch.from_numpy(xs.reshape(*x0.shape[:-1], N + 1, n))
+
+
+def _model_row(model, b):
+    """Row ``b`` of a :class:`CompiledModel`, as :func:`belief_step` reads it (with its
+    scratch space)."""
+    gp = model.gp
+    work = np.empty(6 * gp.Z.shape[2] + 11)
+    return (model.theta[b], model.dt, model.curvature[b], model.spacing[b], model.origin[b],
+            gp, gp.source[b], gp.weight[b], work)
+
+
+def _open_loop(x0, u, model):
+    """``x0 [B, S, n]``, ``u [B, S, N, 2]`` and a :class:`CompiledModel` ->
+    ``xs [B, S, N+1, n]``."""
+    B, S, n = x0.shape
+    N = u.shape[2]
+    xs = np.empty((B, S, N + 1, n))
+    for b in range(B):
+        row = model_row(model, b)
+        for s in range(S):
+            xs[b, s, 0] = x0[b, s]
+            for i in range(N):
+                belief_step(xs[b, s, i], u[b, s, i], row, xs[b, s, i + 1])
+    return xs
+
+
+def step_derivatives(nominal, x: torch.Tensor, u: torch.Tensor, second_order: bool):
+    """:meth:`~torchdrift.dynamics.nominal.NominalModel.step_derivatives` compiled (scalar
+    jets, :mod:`torchdrift.dynamics.scalar_jets`): ``x [B, *T, 3]``, ``u [B, *T, 2]`` ->
+    ``x+``, the Jacobian ``[B, *T, 3, 5]`` and the Hessians ``[B, *T, 3, 5, 5]`` (or
+    ``None``); ``None`` where it does not apply (see :func:`compiled_model`)."""
+    if (_derivatives_kernel is None or x.ndim < 2 or x.dtype != torch.float64
+            or u.dtype != torch.float64 or torch.compiler.is_compiling()
+            or not nominal.numpy_ready(x, u)):
+        return None
+    B, lead = x.shape[0], x.shape[:-1]
+    theta = _theta(nominal, B)
+    if theta is None:
+        return None
+    out = run_kernel(_derivatives_kernel, np.ascontiguousarray(x.numpy().reshape(B, -1, 3)),
+                     np.ascontiguousarray(u.numpy().reshape(B, -1, 2)), theta,
+                     float(nominal.dt), second_order)
+    if out is None:
+        return None
+    value, jacobian, hessians = out
+    return (torch.from_numpy(value.reshape(*lead, 3)),
+            torch.from_numpy(jacobian.reshape(*lead, 3, SEEDS)),
+            torch.from_numpy(hessians.reshape(*lead, 3, SEEDS, SEEDS)) if second_order else None)
+
+
+def _derivatives(x, u, theta, dt, second_order):
+    """``x [B, P, 3]``, ``u [B, P, 2]``, ``theta [B, 9]`` -> ``x+ [B, P, 3]``, the Jacobians
+    ``[B, P, 3, 5]`` and (``second_order``, else empty) the Hessians ``[B, P, 3, 5, 5]``."""
+    B, P = x.shape[0], x.shape[1]
+    value = np.empty((B, P, 3))
+    jacobian = np.empty((B, P, 3, SEEDS))
+    hessians = np.empty((B, P, 3, SEEDS, SEEDS) if second_order else (0, 0, 0, SEEDS, SEEDS))
+    for b in range(B):
+        for p in range(P):
+            z = _nominal_seeds(x[b, p, 0], x[b, p, 1], x[b, p, 2], u[b, p, 0], u[b, p, 1])
+            rates = _rates(z[0], z[1], z[2], z[3], z[4], theta[b], dt)
+            for o in range(3):
+                jet = rates[o]
+                value[b, p, o] = x[b, p, o] + dt * jet.v
+                for i in range(SEEDS):
+                    jacobian[b, p, o, i] = (1.0 if i == o else 0.0) + dt * jet.g[i]
+                if second_order:
+                    for k in range(len(_NOMINAL_I)):
+                        hessians[b, p, o, _NOMINAL_I[k], _NOMINAL_J[k]] = dt * jet.h[k]
+                        hessians[b, p, o, _NOMINAL_J[k], _NOMINAL_I[k]] = dt * jet.h[k]
+    return value, jacobian, hessians
+
+
+def gp_derivatives(posterior, x: torch.Tensor, u: torch.Tensor, second_order: bool):
+    """:meth:`~torchdrift.gp.GPPosterior.jacobians` (and, with ``second_order``, its
+    :meth:`~torchdrift.gp.GPPosterior.hessians`) compiled, the same closed forms point by
+    point: ``x [B, *T, 3]``, ``u [B, *T, 2]`` -> ``mean, var [B, *T, 3]``,
+    ``d_mean, d_var [B, *T, 3, 5]`` and ``H_mean, H_var [B, *T, 3, 5, 5]`` (``None``
+    without ``second_order``); ``None`` where it does not apply (``float64`` CPU tensors
+    wanting no gradient, one scenario per posterior)."""
+    if (_gp_derivatives_kernel is None or x.ndim < 2 or x.dtype != torch.float64
+            or u.dtype != torch.float64 or torch.compiler.is_compiling()
+            or not numpy_ready(x, u) or x.shape[0] != posterior.num_scenarios):
+        return None
+    table = posterior.compiled_gp()
+    if table is None:
+        return None
+    B, lead = x.shape[0], x.shape[:-1]
+    z = np.concatenate((x.numpy().reshape(B, -1, 3), u.numpy().reshape(B, -1, 2)), -1)
+    out = run_kernel(_gp_derivatives_kernel, z, table, second_order)
+    if out is None:
+        return None
+    shapes = ((3,), (3,), (3, 5), (3, 5), (3, 5, 5), (3, 5, 5))[:6 if second_order else 4]
+    tensors = [torch.from_numpy(a.reshape(*lead, *shape)) for a, shape in zip(out, shapes)]
+    return (*tensors, None, None) if not second_order else tuple(tensors)
+
+
+def _gp_derivatives(z, gp, second_order):
+    """The kernel of :func:`gp_derivatives`: ``z [B, P, 5]`` physical ``[x; u]``, row ``b``
+    on posterior ``gp.source[b]``; the Hessians empty without ``second_order``."""
+    B, P, M = z.shape[0], z.shape[1], gp.Z.shape[2]
+    E = P if second_order else 0
+    mean, var = np.empty((B, P, 3)), np.empty((B, P, 3))
+    d_mean, d_var = np.empty((B, P, 3, 5)), np.empty((B, P, 3, 5))
+    H_mean, H_var = np.empty((B, E, 3, 5, 5)), np.empty((B, E, 3, 5, 5))
+    zn, il2, g_mean, g_var = np.empty(5), np.empty(5), np.empty(5), np.empty(5)
+    c, vk, R = np.empty(M), np.empty(M), np.empty((M, 5))
+    k, G, KG = np.empty(M), np.empty((M, 5)), np.empty((M, 5))
+    h_mean, h_var = np.empty((5, 5)), np.empty((5, 5))
+    for b in range(B):
+        p = gp.source[b]
+        for t in range(P):
+            for j in range(5):
+                zn[j] = (z[b, t, j] - gp.offset[p, j]) / gp.scale[p, j]
+            for d in range(3):
+                sf2, ys = gp.outputscale[p, d], gp.y_scale[p, d]
+                for j in range(5):
+                    il2[j] = 1.0 / gp.lengthscale[p, d, j] ** 2
+                m_n = _kernel_row(zn, gp, p, d, k, R)
+                for m in range(M):
+                    c[m] = k[m] * gp.alpha[p, d, m]
+                Kk = np.dot(gp.K_inv[p, d], k)        # BLAS
+                for m in range(M):                     # vk = k (K_inv k)
+                    vk[m] = k[m] * Kk[m]
+                latent = sf2 - vk.sum()
+                positive = latent > 0.0
+                for j in range(5):                     # -sum c r, 2 sum vk r
+                    gm, gv = 0.0, 0.0
+                    for m in range(M):
+                        gm -= c[m] * R[m, j]
+                        gv += vk[m] * R[m, j]
+                    g_mean[j] = ys * gm / gp.scale[p, j]
+                    g_var[j] = ys * ys * 2.0 * gv / gp.scale[p, j] if positive else 0.0
+                mu, sigma2 = ys * m_n, ys * ys * max(latent, 0.0)
+                prior = sf2 * ys * ys
+                w = min(max(1.0 - sigma2 / prior, 0.0), 1.0)
+                if second_order:
+                    _gp_hessians(k, c, vk, R, il2, gp.K_inv[p, d], gp.scale[p], ys, positive,
+                                 G, KG, h_mean, h_var)
+                    if gp.guard:                       # H(w mean), from the unguarded terms
+                        for i in range(5):
+                            for j in range(5):
+                                h_mean[i, j] = w * h_mean[i, j] - (
+                                    g_mean[i] * g_var[j] + g_var[i] * g_mean[j]
+                                    + mu * h_var[i, j]) / prior
+                if gp.guard:
+                    for j in range(5):
+                        g_mean[j] = w * g_mean[j] - mu / prior * g_var[j]
+                    mu = w * mu
+                if not math.isnan(gp.floor):           # prior ((s - tau)+ / (1 - tau))^2
+                    tau = gp.floor
+                    excess = max(1.0 - w - tau, 0.0) / (1.0 - tau)
+                    d1 = 2.0 * excess / (1.0 - tau)
+                    d2 = 2.0 / prior / (1.0 - tau) ** 2 if excess > 0 else 0.0
+                    sigma2 = prior * excess * excess
+                    if second_order:
+                        for i in range(5):
+                            for j in range(5):
+                                h_var[i, j] = d1 * h_var[i, j] + d2 * g_var[i] * g_var[j]
+                    for j in range(5):
+                        g_var[j] *= d1
+                mean[b, t, d], var[b, t, d] = mu, sigma2
+                d_mean[b, t, d], d_var[b, t, d] = g_mean, g_var
+                if second_order:
+                    H_mean[b, t, d], H_var[b, t, d] = h_mean, h_var
+    return mean, var, d_mean, d_var, H_mean, H_var
+
+
+def _gp_hessians(k, c, vk, R, il2, K_inv, scale, ys, positive, G, KG, h_mean, h_var):
+    """One output's Hessians into ``h_mean, h_var [5, 5]`` (physical units):
+    ``sum c_m (r_m r_m^T - diag(1/l^2))`` and ``-2 (G^T K_inv G + sum vk_m (r_m r_m^T -
+    diag(1/l^2)))``, ``G = [k_m r_m]`` (``G, KG``: ``[M, 5]`` scratch)."""
+    M = k.shape[0]
+    for m in range(M):
+        for j in range(5):
+            G[m, j] = k[m] * R[m, j]
+    KG[:] = np.dot(K_inv, G)                           # BLAS
+    c_sum, vk_sum = c.sum(), vk.sum()
+    for i in range(5):
+        for j in range(i, 5):
+            hm, hv, gkg = 0.0, 0.0, 0.0
+            for m in range(M):
+                rr = R[m, i] * R[m, j]
+                hm += c[m] * rr
+                hv += vk[m] * rr
+                gkg += G[m, i] * KG[m, j]
+            if i == j:
+                hm -= c_sum * il2[i]
+                hv -= vk_sum * il2[i]
+            s2 = scale[i] * scale[j]
+            h_mean[i, j] = h_mean[j, i] = ys * hm / s2
+            h_var[i, j] = h_var[j, i] = -2.0 * ys * ys * (gkg + hv) / s2 if positive else 0.0
+
+
+def path_jets(preview, dt: float, q: torch.Tensor, second_order: bool):
+    """The jets of the path-error step (:func:`~torchdrift.dynamics.path_errors.path_error_step`)
+    over ``q = [mu; mu+; e, chi, s] [B, T, 9]``, compiled (scalar jets of nine seeds): per
+    output ``(v [B, T], g [B, T, 9], h [B, T, 9, 9] or None)``; ``None`` where it does not
+    apply (``float64`` CPU tensors wanting no gradient)."""
+    tables = (preview.curvature, preview.spacing, preview.origin)
+    if (_path_jets_kernel is None or q.ndim != 3 or q.dtype != torch.float64
+            or torch.compiler.is_compiling() or not numpy_ready(q, *tables)
+            or preview.curvature.shape[0] != q.shape[0]):
+        return None
+    out = run_kernel(_path_jets_kernel, np.ascontiguousarray(q.numpy()),
+                     *(_float64(t) for t in tables), float(dt), second_order)
+    if out is None:
+        return None
+    v, g, h = (torch.from_numpy(a) for a in out)
+    return [(v[..., p], g[..., p, :], h[..., p, :, :] if second_order else None)
+            for p in range(3)]
+
+
+def _curvature_jet(table, spacing, origin, s):
+    """:meth:`~torchdrift.dynamics.path_errors.PathPreview.curvature_at` of a jet ``s``:
+    the table's value, its segment's slope inside the table, zero outside."""
+    G = table.shape[0]
+    pos = (s.v - origin) / spacing
+    slope = 0.0
+    if 0.0 <= pos <= G - 1.0:
+        j = int(min(math.floor(pos), G - 2.0))
+        slope = (table[j + 1] - table[j]) / spacing
+    return chain(s, _curvature(table, spacing, origin, s.v), slope, 0.0)
+
+
+def _path_jets(q, curvature, spacing, origin, dt, second_order):
+    """The kernel of :func:`path_jets`: ``v [B, T, 3]``, ``g [B, T, 3, 9]`` and (else
+    empty) ``h [B, T, 3, 9, 9]``."""
+    B, T = q.shape[0], q.shape[1]
+    v, g = np.empty((B, T, 3)), np.empty((B, T, 3, 9))
+    h = np.empty((B, T, 3, 9, 9) if second_order else (0, 0, 3, 9, 9))
+    for b in range(B):
+        for t in range(T):
+            z = _path_seeds(q[b, t, 0], q[b, t, 1], q[b, t, 2], q[b, t, 3], q[b, t, 4],
+                            q[b, t, 5], q[b, t, 6], q[b, t, 7], q[b, t, 8])
+            now, after, errors = (z[0], z[1], z[2]), (z[3], z[4], z[5]), (z[6], z[7], z[8])
+            k = _curvature_jet(curvature[b], spacing[b], origin[b],
+                               path_midpoint(now, after, errors, dt))
+            out = path_error_update(now, after, errors, k, dt, math)
+            for p in range(3):
+                jet = out[p]
+                v[b, t, p] = jet.v
+                for i in range(9):
+                    g[b, t, p, i] = jet.g[i]
+                if second_order:
+                    for e in range(len(_PATH_I)):
+                        h[b, t, p, _PATH_I[e], _PATH_J[e]] = jet.h[e]
+                        h[b, t, p, _PATH_J[e], _PATH_I[e]] = jet.h[e]
+    return v, g, h
+
+
+if numba is not None:
+    _jit = numba.njit(cache=True, error_model="numpy")   # IEEE division and NaNs, as NumPy
+    _rates, _curvature, _kernel_row, _gp_residual, _curvature_jet, _gp_hessians = (
+        _jit(f) for f in (_rates, _curvature, _kernel_row, _gp_residual, _curvature_jet,
+                          _gp_hessians))
+    belief_step, model_row = _jit(_belief_step), _jit(_model_row)
+    _open_loop_kernel, _derivatives_kernel = _jit(_open_loop), _jit(_derivatives)
+    _path_jets_kernel, _gp_derivatives_kernel = _jit(_path_jets), _jit(_gp_derivatives)
+else:                                                  # pragma: no cover
+    belief_step = model_row = _open_loop_kernel = _derivatives_kernel = None
+    _gp_derivatives_kernel = _path_jets_kernel = None
