@@ -125,6 +125,185 @@ def test_the_compiled_riccati_recursion_equals_the_numpy_one(shape):
     assert bool(out[4][0]) and not out[4][1:].any()          # the indefinite stage flagged
 
 
+def _compiled_residual(kind: str):
+    """The residuals the compiled rollouts cover, on 3 scenarios."""
+    from torchdrift.sim.closed_loop import MaskedResidual
+
+    if kind == "none":
+        return None
+    gp = AnalyticGP(3)
+    if kind == "gp":
+        return gp
+    # the closed loop's switch: row 0 off, rows 1-2 on with a blend weight, scenarios swapped
+    return MaskedResidual(gp.guarded().with_variance_floor(0.1), torch.tensor([False, True, True]),
+                          torch.tensor([0, 2, 1]), torch.tensor([1.0, 0.5, 1.0]))
+
+
+@pytest.mark.parametrize(("path_states", "residual"), [(False, "none"), (True, "none"),
+                                                       (False, "gp"), (True, "switched_gp")])
+def test_the_compiled_rollouts_equal_torchs(path_states, residual):
+    # The numba rollouts (closed-loop with gains and a box, open-loop) against torch's steps
+    # (a gradient wanted: not the NumPy path) on per-scenario cars and frictions, a friction
+    # ellipse, the path-error states and GP residuals (plain; guarded, floored and switched
+    # per row as in the closed loop); a NaN start spoils its own candidate only; another
+    # residual or float32 leaves them to the NumPy/torch paths.
+    from torchdrift.control import native
+    from torchdrift.control.ilqr import _closed_loop_rollout
+    from torchdrift.control.ocp import InputBox
+    from torchdrift.dynamics import compiled, integrators
+    from torchdrift.dynamics.belief import ConstantResidual
+    from torchdrift.dynamics.nominal import NominalModel, NominalParams, VehicleParams
+    from torchdrift.dynamics.path_errors import PathErrorDynamics
+    from torchdrift.params import stack_params
+
+    radii = (20.0, 30.0, 45.0)
+    B, S, N = len(radii), 4, 20
+    _, x_ref, u_ref = scenarios(radii)
+    g = torch.Generator().manual_seed(3)
+    params = stack_params([NominalParams(mu=0.9, friction_ellipse_ratio=1.2),
+                           NominalParams(vehicle=VehicleParams(m=1400.0),
+                                         friction_ellipse_ratio=1.2),
+                           NominalParams(friction_ellipse_ratio=1.2)])
+    dynamics = BeliefDynamics(NominalModel(params), _compiled_residual(residual))
+    n = 6
+    if path_states:
+        preview = PathPreview(0.05 * torch.rand(B, 41, generator=g), torch.tensor([1.0, 2.0, 0.5]),
+                              torch.tensor([0.0, 1.0, -2.0]), torch.zeros(B, 3))
+        dynamics, n = PathErrorDynamics(dynamics, preview), 9
+    x = torch.zeros(B, N + 1, n)
+    x[..., :3], x[..., 3:6] = x_ref[:, None], 1e-3
+    x[..., 6:] = 0.5                                         # (no columns without the path)
+    u = u_ref[:, None].expand(B, N, 2).clone()
+    scale = torch.tensor([0.01, 100.0])
+    x0 = x[:, :1].expand(B, S, n) + 0.01 * torch.randn(B, S, n, generator=g)
+    x0[1, 2, 0] = math.nan
+    u_base = u[:, None] + 0.1 * scale * torch.randn(B, S, N, 2, generator=g)
+    K = 0.01 * scale[:, None] * torch.randn(B, N, 2, n + 2, generator=g)
+    boxes = (None, InputBox(torch.tensor([-0.4, -2000.0]), torch.tensor([0.4, 2000.0])),
+             InputBox(torch.tensor([[-0.3, -500.0]] * B), torch.tensor([[0.3, 500.0]] * B)))
+    for box in boxes:
+        fast = native.closed_loop_rollout(dynamics.step, x0, x, u, u_base, K, box)
+        assert fast is not None
+        slow = _closed_loop_rollout(dynamics.step, x0.clone().requires_grad_(True), x, u,
+                                    u_base, K, None if box is None else box.clamp, torch)
+        for a, b in zip(fast, slow, strict=True):
+            torch.testing.assert_close(a, b.detach(), rtol=1e-12, atol=1e-9, equal_nan=True)
+        assert fast[0][1, 2, 1:, :3].isnan().all() and fast[0][1, :2].isfinite().all()
+        if box is not None:
+            assert (fast[1][0] == box.clamp(fast[1])[0]).all()      # inside the box
+    u_open = u_base[:, :2]
+    open_loop = compiled.rollout(dynamics.step, x0[:, :2], u_open)
+    torch.testing.assert_close(open_loop,
+                               integrators._rollout(dynamics.step, x0[:, :2], u_open, torch),
+                               rtol=1e-12, atol=1e-9, equal_nan=True)
+    if residual != "none":                                  # the residual was in the loop
+        nominal = BeliefDynamics(dynamics.nominal)
+        if path_states:
+            nominal = PathErrorDynamics(nominal, preview)
+        apart = (open_loop - compiled.rollout(nominal.step, x0[:, :2], u_open)).abs()
+        assert apart[..., 1:, :6].nan_to_num().amax() > 1e-6
+    assert compiled.ROWS_MATCH_PARAMS       # a new parameter field needs its theta column
+    offset = BeliefDynamics(residual=ConstantResidual(torch.tensor([0.1, 0.0, 0.0])))
+    assert native.closed_loop_rollout(offset.step, x0[..., :6], x[..., :6], u, u_base,
+                                      K[..., :8]) is None
+    assert compiled.rollout(dynamics.step, x0.float(), u_open.float()) is None
+
+
+@pytest.mark.parametrize("path_states", [False, True])
+def test_the_compiled_line_search_equals_torchs(path_states):
+    # The compiled line search (rollouts, costs, choice, LM schedule in one call) against
+    # torch's on a real backward pass of the drift OCP, with the smoothing from the applied
+    # input and a per-scenario ADMM penalty; one scenario with an indefinite Q_uu, one
+    # whose backward pass predicts no decrease, one at the LM limit: every output equal.
+    from dataclasses import replace
+
+    from torchdrift.control import native
+    from torchdrift.control.ilqr import line_search
+    from torchdrift.control.result import Profile
+    from torchdrift.dynamics.path_errors import PathErrorDynamics
+
+    x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0, 25.0, 35.0))
+    B, N = len(x0), 20
+    ocp = DriftOCP(settings=OCPSettings(path_states=path_states, smooth_from_applied=True))
+    if path_states:
+        preview = PathPreview(0.04 + 0.01 * torch.rand(B, 41), torch.ones(B), torch.zeros(B),
+                              0.3 * torch.ones(B, 3))
+        ocp.dynamics.set_preview(preview)
+        assert isinstance(ocp.dynamics, PathErrorDynamics)
+    u = u_ref[:, None].expand(B, N, 2) + torch.tensor([0.02, 150.0])
+    x = ocp.rollout(ocp.initial_belief(x0), u)
+    g = torch.Generator().manual_seed(4)
+    cost = replace(ocp.quadratic_cost(x_ref, u_ref, u_applied=u_ref + 0.01),
+                   penalty=torch.rand(B, 1, 2, generator=g) * torch.tensor([5.0, 1e-6]),
+                   penalty_target=u + 0.01 * torch.randn(B, N, 2, generator=g))
+    J = cost.total(x, u)
+    ilqr = ILQR(ocp.dynamics)
+    mu = torch.full((B,), 1e-6)
+    k, K, dV1, dV2, bad, _, _ = ilqr.backward(ocp.dynamics, cost, x, u, mu, Profile())
+    bad[1] = True                                               # indefinite: no step
+    dV1[2], dV2[2] = -1e-12 * J[2], 0.0                         # flat: converged, no step
+    bad[3], mu[3] = True, 1e10                                  # no step at the LM limit
+    flags = (torch.zeros(B, dtype=torch.bool), torch.zeros(B, dtype=torch.bool),
+             torch.tensor([False, True, False, False, False]))
+    args = (ocp.dynamics.step, cost, ilqr.settings, x, u, J, k, K, dV1, dV2, bad, mu,
+            torch.ones(B), flags)
+    fast = native.line_search(*args)
+    assert fast is not None
+    slow = line_search(*args[:3], x.clone().requires_grad_(True), *args[4:])
+    for a, b in zip((*fast[:5], *fast[5], fast[6]), (*slow[:5], *slow[5], slow[6]),
+                    strict=True):
+        torch.testing.assert_close(a, b.detach(), rtol=1e-12, atol=1e-12)
+    converged, failed, _ = fast[5]
+    assert bool(converged[2]) and not bool(converged[1] | failed[1]) and bool(failed[3])
+    assert (fast[2][[0, 4]] < J[[0, 4]]).all()                  # the others took a step
+    assert native.line_search(*args[:3], x.float(), *args[4:]) is None
+
+
+def test_a_kernel_that_does_not_compile_leaves_its_numpy_path(monkeypatch):
+    # A numba release that types a kernel differently must not lose a run: one warning,
+    # and the NumPy/torch paths give the same solution.
+    from numba.core.errors import TypingError
+
+    from torchdrift.control import native
+    from torchdrift.dynamics import backends, compiled
+
+    def broken(*args):
+        raise TypingError("typed differently by this numba")
+
+    x0, x_ref, u_ref = scenarios((25.0, 40.0))
+    ocp = DriftOCP()
+    ref = ADMMiLQR(ocp).solve(x0, x_ref, u_ref)
+    for name in ("_open_loop_kernel", "_derivatives_kernel"):
+        monkeypatch.setattr(compiled, name, broken)
+    for name in ("_rollout_kernel", "_line_search_kernel", "_kernel"):
+        monkeypatch.setattr(native, name, broken)
+    monkeypatch.setattr(backends, "_FAILED_KERNELS", set())
+    with pytest.warns(RuntimeWarning, match="did not compile"):
+        out = ADMMiLQR(ocp).solve(x0, x_ref, u_ref)
+    assert out.statuses() == ref.statuses()
+    torch.testing.assert_close(out.u, ref.u, rtol=1e-7, atol=1e-8)
+
+
+def test_the_kernel_cache_is_keyed_on_every_model_source(tmp_path, monkeypatch):
+    # numba keys a cached kernel on its own file; the kernels inline the models' code from
+    # other files, so torchdrift's locator keys them on all of those: an edited tire model
+    # recompiles instead of serving stale machine code.
+    from numba.core import caching
+
+    from torchdrift.dynamics import backends, compiled
+
+    impl = caching.CompileResultCacheImpl(compiled._derivatives_kernel.py_func)
+    assert type(impl.locator).__name__.startswith("KernelSources")
+    assert impl.locator.get_source_stamp() == backends.kernel_sources_digest()
+    model = tmp_path / "dynamics" / "tires.py"
+    model.parent.mkdir()
+    model.write_text("B = 12.55\n")
+    monkeypatch.setattr(backends, "_PACKAGE", tmp_path)
+    before = backends.kernel_sources_digest()
+    model.write_text("B = 10.0\n")
+    assert backends.kernel_sources_digest() != before
+
+
 def test_belief_jacobians_match_finite_differences():
     x0, _, u_ref = scenarios()
     dyn = BeliefDynamics()
@@ -452,19 +631,27 @@ def test_mpc_warm_starts_and_swaps_residual():
         mpc.step(x0[:1], x_ref[:1], u_ref[:1])
 
 
+@pytest.mark.parametrize("path", ["compiled", "torch"])
 @pytest.mark.parametrize("variant", ["plain", "variance_guard", "guard_and_floor"])
-def test_gp_jacobians_and_hessians_in_closed_form_match_autograd(variant):
+def test_gp_jacobians_and_hessians_in_closed_form_match_autograd(variant, path):
+    # The closed forms compiled (float64 on the CPU, no gradient wanted) and in torch (here
+    # forced by a gradient on x) against autograd through the posterior's call.
+    from torchdrift.dynamics import compiled
+
     gp = {"plain": AnalyticGP(2), "variance_guard": AnalyticGP(2).guarded(),
           "guard_and_floor": AnalyticGP(2).guarded().with_variance_floor(0.05)}[variant]
     x0, _, u_ref = scenarios((22.0, 38.0))
     g = torch.Generator().manual_seed(5)          # off the dictionary points
     x = x0[:, None] + 0.05 * torch.randn(2, 4, 3, generator=g)
     u = u_ref[:, None] + torch.randn(2, 4, 2, generator=g) * torch.tensor([0.02, 200.0])
-    mean, var, d_mean, d_var = gp.jacobians(x, u)
+    assert compiled.gp_derivatives(gp, x, u, True) is not None
+    x_in = x if path == "compiled" else x.clone().requires_grad_(True)
+    with torch.enable_grad():
+        mean, var, d_mean, d_var = (t.detach() for t in gp.jacobians(x_in, u))
+        h_mean, h_var = (t.detach() for t in gp.hessians(x_in, u))
     m2, v2 = gp(x, u)
     torch.testing.assert_close((mean, var), (m2, v2), rtol=1e-12, atol=1e-15)
     assert (var > 0).sum() > var.numel() // 2       # the floor is passed where it is tested
-    h_mean, h_var = gp.hessians(x, u)
     for b, p, o in ((0, 0, 0), (1, 3, 1), (0, 2, 2)):
         z0 = torch.cat((x, u), -1)[b, p]
         one = gp.select(torch.tensor([b]))

@@ -250,7 +250,7 @@ class ADMMiLQR:
         with prof("guess"):
             warm = self._cold_start(cost, x_ref, u_ref, box) if warm_start is None else warm_start
             x_w, w = self.ilqr.closed_loop_rollout(ocp.dynamics.step, xbar0, warm.x, warm.u,
-                                                   warm.u, warm.K, clamp=box.clamp)
+                                                   warm.u, warm.K, box=box)
         # A model that breaks down along the guess: fall back to the open-loop warm start.
         w = torch.where(torch.isfinite(w), w, box.clamp(warm.u))
         u = w.clone()

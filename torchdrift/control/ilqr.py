@@ -221,9 +221,10 @@ def riccati(F: torch.Tensor, lj, ljj, vx, vxx, mu: torch.Tensor,
     args, m = (F, lj, ljj, vx, vxx, mu, free, Czz), F.shape[-1] - F.shape[-2]
     if m == 2 and numpy_ready(*args):                               # the closed-form solve
         arrays = [None if a is None else a.numpy() for a in args]
+        out = None
         if native.AVAILABLE and all(a is None or a.dtype == np.float64 for a in arrays):
             out = native.riccati_two_inputs(*arrays)                # compiled (numba)
-        else:
+        if out is None:
             out = _riccati(*arrays, np, _solve_spd_2x2, np.eye(2, dtype=arrays[0].dtype))
         return tuple(torch.from_numpy(np.ascontiguousarray(o)) for o in out)
     return _riccati(*args, torch, solve_spd, torch.eye(m, dtype=F.dtype, device=F.device))
@@ -302,8 +303,11 @@ def embed_hessian(H: torch.Tensor, m: int) -> torch.Tensor:
 
 
 def closed_loop_rollout(step, x0: torch.Tensor, x: torch.Tensor, u: torch.Tensor,
-                        u_base: torch.Tensor, K: torch.Tensor, clamp=None):
+                        u_base: torch.Tensor, K: torch.Tensor, box=None):
     """Roll out ``u_i = u_base_i + K_i [x_i' - x_i; u_{i-1}' - u_{i-1}]`` from ``x0``.
+
+    Compiled where the dynamics have a compiled twin (:mod:`torchdrift.control.native`),
+    else in NumPy where the dynamics' ``numpy_step`` applies, else in torch.
 
     Args:
         step: Dynamics ``step(x, u)``.
@@ -311,12 +315,16 @@ def closed_loop_rollout(step, x0: torch.Tensor, x: torch.Tensor, u: torch.Tensor
         x, u: ``[B, N+1, n]``, ``[B, N, m]`` nominal trajectory the gains act around.
         u_base: ``[B, *S, N, m]`` feed-forward controls.
         K: ``[B, N, m, n+m]`` gains.
-        clamp: Optional projection of each control (e.g. onto the box); it takes NumPy
-            arrays where the rollout runs in NumPy (the dynamics' ``numpy_step``).
+        box: Optional :class:`~torchdrift.control.ocp.InputBox` each control is projected
+            onto.
 
     Returns:
         ``x' [B, *S, N+1, n]``, ``u' [B, *S, N, m]``.
     """
+    compiled = native.closed_loop_rollout(step, x0, x, u, u_base, K, box)
+    if compiled is not None:
+        return compiled
+    clamp = None if box is None else box.clamp
     step_numpy = numpy_step(step, x0, x, u, u_base, K)
     if step_numpy is not None:
         arrays = (a.numpy() for a in (x0, x, u, u_base, K))
@@ -326,7 +334,8 @@ def closed_loop_rollout(step, x0: torch.Tensor, x: torch.Tensor, u: torch.Tensor
 
 
 def _closed_loop_rollout(step, x0, x, u, u_base, K, clamp, xp):
-    """:func:`closed_loop_rollout` in the array namespace ``xp`` (``torch`` or NumPy)."""
+    """:func:`closed_loop_rollout` in the array namespace ``xp`` (``torch`` or NumPy);
+    ``clamp``: the box's projection (``InputBox.clamp``) or ``None``."""
     extra = (slice(None),) + (None,) * (x0.ndim - 2)
     xs, us = [x0], []
     x_ref, u_ref = unbind(x[extra], -2), unbind(u[extra], -2)
@@ -575,9 +584,11 @@ class ILQR:
             return (x, u, J, mu, delta, K, grad, (converged, flags[1], flags[2]),
                     torch.zeros_like(converged), costates)
         with profile("rollout"):
-            x, u, J, mu, delta, flags, active = self._line_search(
-                dynamics.step, cost, self.settings, x, u, J, k, K, dV1, dV2, bad, mu, delta,
-                flags)
+            args = (dynamics.step, cost, self.settings, x, u, J, k, K, dV1, dV2, bad, mu,
+                    delta, flags)
+            compiled = None if self.settings.compile else native.line_search(*args)
+            x, u, J, mu, delta, flags, active = (self._line_search(*args) if compiled is None
+                                                 else compiled)
         return x, u, J, mu, delta, K, grad, flags, active, costates
 
     def solve(self, x0: torch.Tensor, u_init: torch.Tensor, cost: QuadraticCost,

@@ -1,4 +1,5 @@
-"""The Riccati recursion of two-input problems as machine code (numba), for the CPU.
+"""The Riccati recursion of two-input problems and the closed-loop rollouts as machine code
+(numba), for the CPU.
 
 The NumPy recursion of :func:`~torchdrift.control.ilqr.riccati` pays ~2-4 us of dispatch for
 each of its ~35 array ops per stage; compiled, a stage of the drift OCP's size (``nz = 8``
@@ -7,11 +8,25 @@ outputs as :func:`~torchdrift.control.ilqr._riccati` (the closed-form ``2 x 2`` 
 free-input mask, the DDP term, ``nan_to_num`` of the gains); used for ``float64`` arrays
 where numba imports (:data:`AVAILABLE`), else the NumPy recursion runs. Compiled on first
 use and cached on disk (numba's ``cache=True``).
+
+The rollouts (:func:`closed_loop_rollout`: every line-search candidate of every iteration)
+run the models' compiled belief step (:mod:`torchdrift.dynamics.compiled`) with the gains
+and the box in one loop: ~70 NumPy calls a stage become a few hundred floating-point
+operations. :func:`line_search` is the whole line search of an iteration in one call (the
+candidates' rollouts, their costs, the choice and the LM schedule), the same algorithm as
+:func:`~torchdrift.control.ilqr.line_search`, whose ~50 small torch ops cost more than
+the rollouts.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+import torch
+
+from torchdrift.dynamics.backends import run_kernel
+from torchdrift.dynamics.compiled import belief_step, compiled_model, model_row
 
 try:
     import numba
@@ -26,13 +41,16 @@ _MAX = np.finfo(np.float64).max
 
 def riccati_two_inputs(F, lj, ljj, vx, vxx, mu, free, Czz):
     """:func:`~torchdrift.control.ilqr._riccati` of ``float64`` NumPy arrays with ``m = 2``
-    (``free``, ``Czz``: ``None`` for none); returns ``k, K, dV1, dV2, bad, Q_u, costates``."""
+    (``free``, ``Czz``: ``None`` for none); returns ``k, K, dV1, dV2, bad, Q_u, costates``
+    (``None`` where the kernel does not compile: see
+    :func:`~torchdrift.dynamics.backends.run_kernel`)."""
     B, N, nj = F.shape[0], F.shape[1], F.shape[3]
     if free is None:
         free = np.ones((B, N, 2))
     if Czz is None:
         Czz = np.zeros((B, N, nj, nj))
-    return _kernel(*(np.ascontiguousarray(a) for a in (F, lj, ljj, vx, vxx, mu, free, Czz)))
+    return run_kernel(_kernel, *(np.ascontiguousarray(a)
+                                 for a in (F, lj, ljj, vx, vxx, mu, free, Czz)))
 
 
 def _recursion(F, lj, ljj, vx, vxx, mu, free, Czz):
@@ -133,3 +151,205 @@ def _recursion(F, lj, ljj, vx, vxx, mu, free, Czz):
 
 
 _kernel = numba.njit(cache=True)(_recursion) if AVAILABLE else None
+
+
+def closed_loop_rollout(step, x0: torch.Tensor, x: torch.Tensor, u: torch.Tensor,
+                        u_base: torch.Tensor, K: torch.Tensor, box=None):
+    """:func:`~torchdrift.control.ilqr.closed_loop_rollout` compiled where the dynamics of
+    the bound ``step`` have a compiled twin
+    (:func:`~torchdrift.dynamics.compiled.compiled_model`) and two inputs; ``None``
+    otherwise (the caller's NumPy or torch path runs).
+
+    ``box``: an :class:`~torchdrift.control.ocp.InputBox` (``lo, hi``: ``[2]`` or ``[B, 2]``)
+    or ``None``.
+    """
+    if not AVAILABLE or u.shape[-1] != 2 or torch.compiler.is_compiling():
+        return None
+    tensors = (x0, x, u, u_base, K) if box is None else (x0, x, u, u_base, K, box.lo, box.hi)
+    model = compiled_model(getattr(step, "__self__", None), x.shape[0], *tensors)
+    if model is None:
+        return None
+    B, n, N = x.shape[0], x.shape[-1], u.shape[1]
+    lead = x0.shape[:-1]
+    if box is None:
+        lo, hi = np.full((B, 2), -np.inf), np.full((B, 2), np.inf)
+    else:
+        lo, hi = (np.broadcast_to(t.numpy(), (B, 2)) for t in (box.lo, box.hi))
+    arrays = [np.ascontiguousarray(a) for a in (
+        x0.numpy().reshape(B, -1, n), x.numpy(), u.numpy(), u_base.numpy().reshape(B, -1, N, 2),
+        K.numpy(), lo, hi)]
+    out = run_kernel(_rollout_kernel, *arrays, model)
+    if out is None:
+        return None
+    xs, us = out
+    return (torch.from_numpy(xs.reshape(*lead, N + 1, n)),
+            torch.from_numpy(us.reshape(*lead, N, 2)))
+
+
+def _rollout(x0, x, u, u_base, K, lo, hi, model):
+    """``x0 [B, S, n]``, ``x [B, N+1, n]``, ``u [B, N, 2]``, ``u_base [B, S, N, 2]``,
+    ``K [B, N, 2, n+2]``, ``lo, hi [B, 2]`` and the
+    :class:`~torchdrift.dynamics.compiled.CompiledModel` -> ``xs [B, S, N+1, n]``,
+    ``us [B, S, N, 2]`` (the clamp keeps NaN, as NumPy's)."""
+    B, S, n = x0.shape
+    N = u.shape[1]
+    xs = np.empty((B, S, N + 1, n))
+    us = np.empty((B, S, N, 2))
+    dz = np.empty(n + 2)
+    for b in range(B):
+        row = model_row(model, b)
+        for s in range(S):
+            _closed_loop(x0[b, s], x[b], u[b], u_base[b, s], K[b], lo[b], hi[b], row, dz,
+                         xs[b, s], us[b, s])
+    return xs, us
+
+
+def _closed_loop(x0, x, u, u_base, K, lo, hi, row, dz, xs, us):
+    """One row's closed-loop rollout into ``xs [N+1, n]``, ``us [N, 2]`` (``dz [n+2]``:
+    scratch)."""
+    n, N = x0.shape[0], u.shape[0]
+    xs[0] = x0
+    dz[n], dz[n + 1] = 0.0, 0.0
+    for i in range(N):
+        for j in range(n):
+            dz[j] = xs[i, j] - x[i, j]
+        for p in range(2):
+            v = u_base[i, p]
+            for c in range(n + 2):
+                v += K[i, p, c] * dz[c]
+            if v > hi[p]:
+                v = hi[p]
+            if v < lo[p]:
+                v = lo[p]
+            us[i, p] = v
+        for p in range(2):
+            dz[n + p] = us[i, p] - u[i, p]
+        belief_step(xs[i], us[i], row, xs[i + 1])
+
+
+_closed_loop = numba.njit(cache=True, error_model="numpy")(_closed_loop) if AVAILABLE else None
+_rollout_kernel = numba.njit(cache=True, error_model="numpy")(_rollout) if AVAILABLE else None
+
+
+def line_search(step, cost, settings, x: torch.Tensor, u: torch.Tensor, J, k, K, dV1, dV2,
+                bad, mu, delta, flags):
+    """:func:`~torchdrift.control.ilqr.line_search` compiled (same arguments and returns),
+    where the dynamics of ``step`` have a compiled twin, two inputs and a cost whose weights
+    are ``[n]`` vectors; ``None`` otherwise (the torch line search runs)."""
+    if not AVAILABLE or u.shape[-1] != 2 or torch.compiler.is_compiling():
+        return None
+    B, N, n = x.shape[0], u.shape[1], x.shape[-1]
+    weights = (cost.Q, cost.q, cost.Qf, cost.qf)
+    if any(w.shape != (n,) for w in weights) or cost.R.shape != (2,):
+        return None
+    optional = (cost.P, cost.u_prev, cost.penalty, cost.penalty_target)
+    model = compiled_model(getattr(step, "__self__", None), B, x, u, J, k, K, dV1, dV2, mu,
+                           delta, *weights, cost.R, cost.x_target, cost.u_target,
+                           *(t for t in optional if t is not None))
+    if model is None:
+        return None
+    zeros = np.zeros((B, 2))
+    P = np.zeros(2) if cost.P is None else cost.P.numpy()
+    penalty = zeros if cost.penalty is None else np.broadcast_to(
+        cost.penalty.numpy().reshape(-1, 2), (B, 2))
+    st = settings
+    f64 = lambda t: np.ascontiguousarray(t.numpy(), dtype=np.float64)  # noqa: E731
+    out = run_kernel(
+        _line_search_kernel,
+        f64(x), f64(u), f64(J), f64(k), f64(K), f64(dV1), f64(dV2), bad.numpy(), f64(mu),
+        f64(delta), *(f.numpy() for f in flags), np.asarray(st.step_sizes, dtype=np.float64),
+        (st.tol, st.accept_ratio, st.mu_factor, st.mu_min, st.mu_max, st.second_order_switch),
+        (*(f64(w) for w in weights), f64(cost.R), np.ascontiguousarray(P, dtype=np.float64),
+         f64(cost.x_target), f64(cost.u_target),
+         zeros if cost.u_prev is None else f64(cost.u_prev), cost.u_prev is not None,
+         np.ascontiguousarray(penalty, dtype=np.float64),
+         np.zeros((B, N, 2)) if cost.penalty_target is None else f64(cost.penalty_target)),
+        model)
+    if out is None:
+        return None
+    x, u, J, mu, delta, converged, failed, near = (torch.from_numpy(a) for a in out)
+    return x, u, J, mu, delta, (converged, failed, near), ~(converged | failed)
+
+
+def _trajectory_cost(xs, us, b, cost):
+    """:meth:`~torchdrift.control.ilqr.QuadraticCost.total` of one row's ``xs [N+1, n]``,
+    ``us [N, 2]`` (``cost``: the tuple :func:`line_search` packs)."""
+    Q, q, Qf, qf, R, P, x_target, u_target, u_prev, has_prev, penalty, penalty_target = cost
+    N, n = us.shape[0], xs.shape[1]
+    total = 0.0
+    for i in range(N):
+        for j in range(n):
+            d = xs[i, j] - x_target[b, i, j]
+            total += Q[j] * d * d + q[j] * xs[i, j]
+        for p in range(2):
+            d = us[i, p] - u_target[b, i, p]
+            e = us[i, p] - penalty_target[b, i, p]
+            total += R[p] * d * d + penalty[b, p] * e * e
+            if i > 0:
+                d = us[i, p] - us[i - 1, p]
+                total += P[p] * d * d
+            elif has_prev:
+                d = us[0, p] - u_prev[b, p]
+                total += P[p] * d * d
+    for j in range(n):
+        d = xs[N, j] - x_target[b, N, j]
+        total += Qf[j] * d * d + qf[j] * xs[N, j]
+    return total
+
+
+def _at_least(v, floor):
+    """``torch.clamp(v, min=floor)`` of a float (NaN stays NaN)."""
+    return v if math.isnan(v) or v >= floor else floor
+
+
+def _line_search(x, u, J, k, K, dV1, dV2, bad, mu, delta, converged, failed, near, alphas,
+                 st, cost, model):
+    """The kernel of :func:`line_search`: ``st = (tol, accept_ratio, mu_factor, mu_min,
+    mu_max, second_order_switch)``; returns ``x, u, J, mu, delta`` and the three flags."""
+    tol, accept, f, mu_min, mu_max, switch = st
+    B, N, n = x.shape[0], u.shape[1], x.shape[2]
+    x_out, u_out = x.copy(), u.copy()
+    J_out, mu_out, delta_out = J.copy(), mu.copy(), delta.copy()
+    conv_out, failed_out, near_out = converged.copy(), failed.copy(), near.copy()
+    xs, us = np.empty((N + 1, n)), np.empty((N, 2))
+    base, dz = np.empty((N, 2)), np.empty(n + 2)
+    no_box = np.array([np.inf, np.inf])
+    for b in range(B):
+        row = model_row(model, b)
+        scale = _at_least(abs(J[b]), 1e-12)
+        flat = not bad[b] and abs(dV1[b] + dV2[b]) <= tol * scale
+        best, best_J = -1, np.inf
+        for s in range(alphas.shape[0]):
+            a = alphas[s]
+            for i in range(N):
+                for p in range(2):
+                    base[i, p] = u[b, i, p] + a * k[b, i, p]
+            _closed_loop(x[b, 0], x[b], u[b], base, K[b], -no_box, no_box, row, dz, xs, us)
+            Jn = _trajectory_cost(xs, us, b, cost)
+            expected = _at_least(-(a * dV1[b] + a * a * dV2[b]), 1e-300)
+            ok = (math.isfinite(Jn) and Jn < J[b] and (J[b] - Jn) / expected > accept
+                  and not (bad[b] or flat))
+            if ok and Jn < best_J:
+                best, best_J = s, Jn
+                x_out[b], u_out[b] = xs, us
+        any_ok = best >= 0
+        done = flat or (any_ok and J[b] - best_J <= tol * scale)
+        if any_ok:
+            J_out[b] = best_J
+        if not flat:
+            delta_out[b] = min(delta[b] / f, 1 / f) if any_ok else max(delta[b] * f, f)
+            mu_out[b] = min(max(mu[b] * delta_out[b], mu_min), mu_max)
+        lost = not any_ok and not done and mu_out[b] >= mu_max
+        close = any_ok and J[b] - J_out[b] <= switch * abs(J_out[b])
+        conv_out[b] |= done
+        failed_out[b] |= lost
+        near_out[b] |= close
+    return x_out, u_out, J_out, mu_out, delta_out, conv_out, failed_out, near_out
+
+
+if AVAILABLE:
+    _trajectory_cost = numba.njit(cache=True, error_model="numpy")(_trajectory_cost)
+    _at_least = numba.njit(cache=True)(_at_least)
+    _line_search_kernel = numba.njit(cache=True, error_model="numpy")(_line_search)
+else:                                                  # pragma: no cover
+    _line_search_kernel = None
