@@ -73,6 +73,13 @@ def stack_params(items: Sequence[P], prefix: str = "") -> P:
     return _replace_fields(first, values)
 
 
+def replace_tensor_fields(params: P, **tensors: torch.Tensor) -> P:
+    """``params`` with the fields ``tensors`` (``[B]`` float64 each) shared, not copied: an
+    in-place update of one of them is seen by every model built on the result (its cached
+    views included, :func:`params_like` and :func:`params_numpy` of float64)."""
+    return _replace_fields(params, tensors)
+
+
 def _map_tensors(params: P, fn) -> P:
     """``params`` with ``fn`` applied to every tensor field (nested dataclasses too)."""
     if not dataclasses.is_dataclass(params):
@@ -125,10 +132,10 @@ def params_like(params: P, like: torch.Tensor) -> P:
 
 def params_numpy(params: P, like: np.ndarray) -> P:
     """:func:`params_like` for NumPy: tensor fields ``[B]`` as arrays ``[B, 1, ...]`` against
-    ``like [B, *T, n]``, in its dtype."""
+    ``like [B, *T, n]``, in its dtype (views of the tensors' memory where that is theirs)."""
     trailing = (1,) * max(like.ndim - 2, 0)
-    return _map_tensors(params, lambda t: t.detach().cpu().numpy().astype(like.dtype).reshape(
-        t.shape[0], *trailing))
+    return _map_tensors(params, lambda t: t.detach().cpu().numpy().astype(
+        like.dtype, copy=False).reshape(t.shape[0], *trailing))
 
 
 def tensors_of(params) -> list[torch.Tensor]:

@@ -1,0 +1,121 @@
+"""Online estimate of the controller's tire friction (not in the paper).
+
+The paper's controller assumes the road's friction ``mu`` (its nominal model, the drift
+equilibria, the first lap's plan); the GP corrects the model only between laps, from lap
+2 on. Where the road is slipperier than assumed (mu 0.8 against a model's 1.0) the first,
+nominal lap spins out before the GP has any data; with the true friction in the model the
+same lap drifts (docs/results.md, seventeenth session). :class:`FrictionEstimator` reads
+each scenario's ``mu`` from the measured transitions: a scalar extended Kalman filter per
+scenario, the friction a random walk, the measurement the next state
+``x_{k+1} = f_n(x_k, u_k; mu) + v`` of the nominal model (:class:`NominalModel`), its
+Jacobian ``df_n/dmu`` by a central difference. The estimate is held in one ``[B]``
+float64 tensor that a nominal model may share (:meth:`FrictionEstimator.share_with`), so
+the MPC, the equilibria and the GP's targets see every update.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from torchdrift.dynamics.nominal import NominalModel
+from torchdrift.errors import ConfigError, ShapeError
+from torchdrift.params import replace_tensor_fields
+
+
+@dataclass(frozen=True)
+class FrictionEstimatorSettings:
+    """Settings of :class:`FrictionEstimator` (off by default: the paper's fixed friction).
+
+    Attributes:
+        enabled: Estimate the controller's friction online (in the closed loop: while a
+            row drives without its GP; a GP arm's estimate is frozen when its GP switches
+            on, so the GP learns the residual of the model it then corrects).
+        initial_std: Prior standard deviation of ``mu`` about the nominal model's value.
+        process_std: Random-walk standard deviation of ``mu`` per control step (how fast
+            a change of the road, e.g. a friction step, is followed).
+        measurement_std: Standard deviations ``[V (m/s), beta (rad), r (rad/s)]`` of the
+            one-step model error other than the friction's (unmodelled dynamics, noise).
+        bounds: Lowest and highest friction the estimate may take, as multiples of the
+            nominal model's (default: never more grip than the model assumes; on a
+            grippier road the estimate cost tracking, docs/results.md, seventeenth
+            session).
+    """
+
+    enabled: bool = False
+    initial_std: float = 0.5
+    process_std: float = 0.003
+    measurement_std: tuple[float, float, float] = (0.05, 0.01, 0.1)
+    bounds: tuple[float, float] = (0.3, 1.0)
+
+    def __post_init__(self):
+        for name in ("initial_std", "process_std"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ConfigError(f"friction.{name} must be a finite number >= 0, got {value!r}")
+        if len(self.measurement_std) != 3 or not all(
+                math.isfinite(s) and s > 0 for s in self.measurement_std):
+            raise ConfigError("friction.measurement_std needs 3 finite entries > 0 "
+                              f"[V, beta, r], got {self.measurement_std!r}")
+        lo, hi = self.bounds if len(self.bounds) == 2 else (math.nan, math.nan)
+        if not (0 < lo < hi and math.isfinite(hi)):
+            raise ConfigError(f"friction.bounds must be [lo, hi] with 0 < lo < hi, "
+                              f"got {self.bounds!r}")
+
+
+class FrictionEstimator:
+    """Per-scenario friction estimates ``mu [B]`` from measured transitions.
+
+    Args:
+        settings: :class:`FrictionEstimatorSettings`.
+        mu0: ``[B]`` prior means (the nominal model's friction per scenario).
+    """
+
+    _STEP = 1e-3          # central-difference step of df_n/dmu
+
+    def __init__(self, settings: FrictionEstimatorSettings, mu0: torch.Tensor):
+        self.settings = settings
+        mu0 = mu0.to(torch.float64)
+        self._bounds = mu0 * settings.bounds[0], mu0 * settings.bounds[1]     # [B] each
+        self.mu = mu0.clamp(*self._bounds).clone()
+        self.variance = torch.full_like(self.mu, settings.initial_std ** 2)
+        self._noise_precision = torch.tensor(settings.measurement_std,
+                                             dtype=torch.float64) ** -2
+
+    def share_with(self, model: NominalModel) -> NominalModel:
+        """``model`` (``B`` rows, or one car for all) whose friction is this estimate: the
+        returned model reads :attr:`mu` at every call, updates included."""
+        return NominalModel(replace_tensor_fields(model.params, mu=self.mu))
+
+    def update(self, model: NominalModel, x: torch.Tensor, u: torch.Tensor,
+               x_next: torch.Tensor, active: torch.Tensor | None = None) -> None:
+        """One filter step for the transitions ``x [B, 3]`` -> ``x_next [B, 3]`` under
+        ``u [B, 2]`` of ``model`` (the parameters of its rows; its friction is replaced by
+        the estimate). Rows not ``active [B]`` (bool) keep their estimate and variance.
+
+        Raises:
+            ShapeError: Shapes other than ``[B, 3], [B, 2], [B, 3]`` with this ``B``.
+        """
+        B = self.mu.shape[0]
+        if x.shape != (B, 3) or u.shape != (B, 2) or x_next.shape != (B, 3):
+            raise ShapeError(f"FrictionEstimator.update takes x, u, x_next of [{B}, 3], "
+                             f"[{B}, 2], [{B}, 3], got {list(x.shape)}, {list(u.shape)}, "
+                             f"{list(x_next.shape)}")
+        h = self._STEP
+
+        def predict(mu):
+            return NominalModel(model.params, mu=mu).step(x, u)
+
+        innovation = x_next - predict(self.mu)
+        jacobian = (predict(self.mu + h) - predict(self.mu - h)) / (2 * h)       # [B, 3]
+        prior = self.variance + self.settings.process_std ** 2
+        information = (jacobian ** 2 * self._noise_precision).sum(-1)             # J^T R^-1 J
+        variance = 1.0 / (1.0 / prior + information)
+        mu = self.mu + variance * (jacobian * self._noise_precision * innovation).sum(-1)
+        ok = torch.isfinite(mu) & torch.isfinite(variance)
+        if active is not None:
+            ok &= active
+        self.mu.copy_(torch.where(ok, mu.clamp(*self._bounds), self.mu))
+        self.variance.copy_(torch.where(ok, variance, self.variance))
