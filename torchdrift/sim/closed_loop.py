@@ -43,6 +43,7 @@ import torch
 from tqdm import tqdm
 
 from torchdrift._io import atomic_write_text
+from torchdrift.control.friction import FrictionEstimator
 from torchdrift.control.mpc import MPC
 from torchdrift.control.result import SolverStatus
 from torchdrift.dynamics.belief import ConstantResidual, ZeroResidual
@@ -53,7 +54,7 @@ from torchdrift.errors import ConfigError, RunInterrupted
 from torchdrift.gp.checkpoint import load_checkpoint, save_checkpoint
 from torchdrift.gp.trainer import GPTrainer
 from torchdrift.logs import LapLog
-from torchdrift.params import select_params, stack_params
+from torchdrift.params import replace_tensor_fields, select_params, stack_params
 from torchdrift.path.frenet import FrenetTracker
 from torchdrift.path.track import Track, TrackSet
 from torchdrift.path.tracking import (
@@ -71,8 +72,8 @@ from torchdrift.sim.scenarios import ExperimentConfig, ScenarioBatch
 log = logging.getLogger(__name__)
 
 _RECORDED = ("x", "u", "x_next", "pose", "x_ref", "u_ref", "e", "pred_err", "model_error",
-             "solve_time", "solver_status", "ipopt_time", "gp_mean", "gp_var", "mu", "lap",
-             "alive")
+             "solve_time", "solver_status", "ipopt_time", "gp_mean", "gp_var", "mu",
+             "mu_estimate", "lap", "alive")
 
 
 @dataclass
@@ -251,6 +252,11 @@ class ClosedLoop:
         self.plant = make_plant(cfg.plant_kind,
                                 stack_params([c.plant_params() for c in row_scenarios]), mu=mu)
         self.nominal = NominalModel(stack_params([c.nominal for c in row_scenarios]))
+        self.friction = None          # the controller's friction estimate (cfg.friction)
+        if cfg.friction.enabled:
+            self.friction = FrictionEstimator(cfg.friction, torch.tensor(
+                [c.nominal.mu for c in row_scenarios], dtype=torch.float64))
+            self.nominal = self.friction.share_with(self.nominal)
         tracks = list(dict.fromkeys(c.track for c in self.batch.scenarios))
         self.track = TrackSet([t.build() for t in tracks],
                               torch.tensor([tracks.index(c.track) for c in row_scenarios]))
@@ -259,7 +265,10 @@ class ClosedLoop:
                                      dtype=torch.float64)
         # The GP of scenario b drives row b only; the nominal twins (rows >= B) never learn.
         learns = cfg.protocol.learn
-        learner_model = NominalModel(stack_params([c.nominal for c in self.batch.scenarios]))
+        learner_params = stack_params([c.nominal for c in self.batch.scenarios])
+        if self.friction is not None:   # the GP learns the residual of its arm's model
+            learner_params = replace_tensor_fields(learner_params, mu=self.friction.mu[:B])
+        learner_model = NominalModel(learner_params)
         if self.gp_checkpoint is not None:
             self.trainer = load_checkpoint(self.gp_checkpoint, num_scenarios=B)
             self.trainer.nominal = learner_model
@@ -277,9 +286,10 @@ class ClosedLoop:
         self._errors = torch.zeros(2, self.rows, dtype=torch.float64)   # [nominal; GP] averages
         if self.compare_ipopt and (self._blend is not None
                                    or proto.gp_input_support is not None
-                                   or proto.gp_in_mpc == "offset"):
+                                   or proto.gp_in_mpc == "offset" or self.friction is not None):
             raise ConfigError("--compare-ipopt does not model protocol.gp_blend_laps, "
-                              "gp_trust_steps, gp_input_support or gp_in_mpc = \"offset\"")
+                              "gp_trust_steps, gp_input_support, gp_in_mpc = \"offset\" "
+                              "or friction.enabled")
         self.mpc = MPC(self.nominal, self._mpc_residual(), cfg.ocp, cfg.admm)
         self._u_bounds = self._input_support()
         self.pid = LookAheadPID(cfg.path, (self.rows,))
@@ -485,6 +495,10 @@ class ClosedLoop:
         x_next = s.meas.x
         gm, gv = (self._recorded or _zero)(x_safe, u)
         model_error = x_next - self.nominal.step(x_safe, u)
+        if self.friction is not None:   # a GP arm's estimate is frozen once its GP is on
+            learning = torch.cat((~self.gp_enabled,
+                                  torch.ones(self.rows - len(self.batch), dtype=torch.bool)))
+            self.friction.update(self.nominal, x_safe, u, x_next, active=driving & learning)
         if cfg.protocol.gp_trust_steps > 0:
             self._update_trust(x_safe, u, model_error, driving)
         B = self.rows
@@ -496,6 +510,8 @@ class ClosedLoop:
                            ("solver_status", res.status),
                            ("ipopt_time", torch.full((B,), ipopt_time)),
                            ("mu", self.plant.mu.clone()),
+                           ("mu_estimate", torch.full((B,), math.nan) if self.friction is None
+                            else self.friction.mu.clone()),
                            ("lap", s.lap.clone()), ("alive", s.alive.clone())):
             s.rec[key].append(value.detach())
         self._check_failures(s, truth, fr.e, driving)
@@ -716,6 +732,8 @@ class ClosedLoop:
                         drift_beta_min=math.radians(p.drift_beta_min_deg))
         m["solver_converged_fraction"] = float(
             (a["solver_status"][b][v] == int(SolverStatus.CONVERGED)).double().mean())
+        if self.friction is not None and v.any():
+            m["mu_estimate"] = float(a["mu_estimate"][b][v][-1])     # at the lap's end
         ip = a["ipopt_time"][b][v]
         if torch.isfinite(ip).all() and ip.numel():
             m["ipopt_time_ms"] = {"median": float(ip.median() * 1e3)}

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field, replace
 
 from torchdrift.config import from_mapping, load_toml
 from torchdrift.control.admm import ADMMSettings
+from torchdrift.control.friction import FrictionEstimatorSettings
 from torchdrift.control.ocp import OCPSettings
 from torchdrift.dynamics.nominal import NominalParams
 from torchdrift.dynamics.plant import ForceActuatedPlantParams, WheelDynamicsPlantParams
@@ -310,6 +311,8 @@ class ExperimentConfig:
         gp: GP trainer settings.
         protocol: Laps, start and failure rules.
         faults: Friction step, sensor noise, a slower steering servo (off by default).
+        friction: Online estimate of the controller's friction (off by default: the
+            paper's fixed ``nominal.mu``).
     """
 
     mu: tuple[float, ...] | float = (1.0,)
@@ -324,6 +327,7 @@ class ExperimentConfig:
     gp: TrainerSettings = field(default_factory=TrainerSettings)
     protocol: ProtocolSettings = field(default_factory=ProtocolSettings)
     faults: FaultSettings = field(default_factory=FaultSettings)
+    friction: FrictionEstimatorSettings = field(default_factory=FrictionEstimatorSettings)
 
     def __post_init__(self):
         if isinstance(self.mu, int | float):

@@ -1,0 +1,104 @@
+import dataclasses
+
+import pytest
+import torch
+from conftest import random_drift_states, small_config
+
+from torchdrift.control.friction import FrictionEstimator, FrictionEstimatorSettings
+from torchdrift.dynamics import NominalModel, NominalParams
+from torchdrift.dynamics.belief import BeliefDynamics, belief
+from torchdrift.dynamics.integrators import rollout
+from torchdrift.errors import ConfigError, ShapeError
+from torchdrift.params import select_params
+from torchdrift.sim.closed_loop import ClosedLoop
+
+
+def _transitions(mu: torch.Tensor, steps: int, seed: int = 0):
+    """``steps`` transitions ``[steps, B, *]`` of the nominal model with friction ``mu [B]``
+    from random drift states and inputs."""
+    B = mu.shape[0]
+    x, u = random_drift_states(steps * B, torch.Generator().manual_seed(seed))
+    x, u = x.reshape(steps, B, 3), u.reshape(steps, B, 2)
+    return x, u, NominalModel(NominalParams(), mu=mu.expand(steps, B)).step(x, u)
+
+
+def test_the_estimate_finds_the_models_friction_and_inactive_rows_keep_theirs():
+    truth = torch.tensor([0.8, 1.2, 0.8], dtype=torch.float64)
+    est = FrictionEstimator(FrictionEstimatorSettings(enabled=True, bounds=(0.3, 2.0)),
+                            torch.ones(3, dtype=torch.float64))
+    model = NominalModel()
+    active = torch.tensor([True, True, False])
+    for x, u, x_next in zip(*_transitions(truth, 100)):
+        est.update(model, x, u, x_next, active=active)
+    torch.testing.assert_close(est.mu[:2], truth[:2], rtol=0, atol=1e-3)
+    assert est.mu[2] == 1.0 and est.variance[2] == 0.5 ** 2      # never updated
+    assert (est.variance[:2] < 0.5 ** 2 / 100).all()            # the data count
+    with pytest.raises(ShapeError, match="x, u, x_next"):
+        est.update(model, x[:2], u, x_next)
+
+
+def test_the_estimate_stays_within_its_bounds_relative_to_the_model():
+    # bounds are multiples of each row's nominal friction; by default never above it
+    est = FrictionEstimator(FrictionEstimatorSettings(enabled=True, bounds=(0.9, 1.1)),
+                            torch.tensor([1.0, 0.8], dtype=torch.float64))
+    for x, u, x_next in zip(*_transitions(torch.tensor([0.5, 0.5], dtype=torch.float64), 10)):
+        est.update(NominalModel(), x, u, x_next)
+    torch.testing.assert_close(est.mu, torch.tensor([0.9, 0.72], dtype=torch.float64))
+    capped = FrictionEstimator(FrictionEstimatorSettings(enabled=True),
+                               torch.ones(1, dtype=torch.float64))
+    for x, u, x_next in zip(*_transitions(torch.tensor([1.3], dtype=torch.float64), 10)):
+        capped.update(NominalModel(), x, u, x_next)
+    assert capped.mu.item() == 1.0
+
+
+def test_a_model_sharing_the_estimate_sees_every_update_on_every_path():
+    # The MPC's model runs in torch, NumPy or compiled loops and caches its parameters'
+    # views; the equilibria select rows of its parameters: all must read the new friction.
+    est = FrictionEstimator(FrictionEstimatorSettings(enabled=True),
+                            torch.ones(2, dtype=torch.float64))
+    shared = est.share_with(NominalModel())
+    x, u = random_drift_states(2, torch.Generator().manual_seed(1))
+    z = belief(x)[:, None].expand(2, 5, 6).contiguous()
+    shared.step(x, u)                                    # fill the views' caches
+    rollout(BeliefDynamics(shared).step, z[:, 0], u[:, None].expand(2, 4, 2))
+    for xs, us, x_next in zip(*_transitions(torch.tensor([0.7, 0.9], dtype=torch.float64), 5)):
+        est.update(shared, xs, us, x_next)
+    fresh = NominalModel(NominalParams(), mu=est.mu.clone())
+    torch.testing.assert_close(shared.step(x, u), fresh.step(x, u), rtol=0, atol=0)
+    x_grad = x.clone().requires_grad_(True)                # the torch path
+    torch.testing.assert_close(shared.step(x_grad, u), fresh.step(x, u), rtol=1e-15, atol=0)
+    plan = u[:, None].expand(2, 4, 2)
+    torch.testing.assert_close(rollout(BeliefDynamics(shared).step, z[:, 0], plan),
+                               rollout(BeliefDynamics(fresh).step, z[:, 0], plan),
+                               rtol=0, atol=0)
+    assert torch.equal(select_params(shared.params, torch.tensor([1, 1, 0])).mu,
+                       est.mu[[1, 1, 0]])
+
+
+def test_bad_estimator_settings_are_named():
+    for bad, match in (({"measurement_std": (0.1, 0.0, 0.1)}, "measurement_std"),
+                       ({"bounds": (1.0, 0.5)}, "bounds"),
+                       ({"process_std": -1.0}, "process_std")):
+        with pytest.raises(ConfigError, match=match):
+            FrictionEstimatorSettings(**bad)
+
+
+def test_the_closed_loop_learns_the_roads_friction_and_freezes_it_for_the_gp():
+    # Two laps on roads of mu 1.0 and 0.9 with a model of 1.0: the estimates part in the
+    # road's direction during lap 1; a GP arm's estimate is frozen once its GP drives (the
+    # GP's targets are the residual of that model), its nominal twin's goes on.
+    cfg = small_config(mu=[1.0, 0.9], protocol={"laps": 2, "max_steps": 110,
+                                                "nominal_arm": True},
+                       friction={"enabled": True})
+    loop = ClosedLoop(cfg, progress=False)
+    rec = loop.run().records
+    mu_hat, lap = rec["mu_estimate"], rec["lap"]
+    end_of_lap1 = int((lap[:, 1] == 1).nonzero().max())
+    assert mu_hat[end_of_lap1, 1] < mu_hat[end_of_lap1, 0] - 0.03
+    lap2 = (lap[:, 0] == 2).nonzero().flatten()[1:]
+    assert loop.gp_enabled.all() and len(lap2) > 5
+    assert (mu_hat[lap2, :2] == mu_hat[lap2[0], :2]).all()           # GP arms: frozen
+    assert (mu_hat[lap2, 2:] != mu_hat[lap2[0], 2:]).any()           # twins: adapting
+    torch.testing.assert_close(loop.trainer.nominal.params.mu, loop.friction.mu[:2])
+    off = dataclasses.replace(cfg, friction=FrictionEstimatorSettings())
+    assert ClosedLoop(off, progress=False).run().records["mu_estimate"].isnan().all()
