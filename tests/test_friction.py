@@ -102,3 +102,16 @@ def test_the_closed_loop_learns_the_roads_friction_and_freezes_it_for_the_gp():
     torch.testing.assert_close(loop.trainer.nominal.params.mu, loop.friction.mu[:2])
     off = dataclasses.replace(cfg, friction=FrictionEstimatorSettings())
     assert ClosedLoop(off, progress=False).run().records["mu_estimate"].isnan().all()
+
+
+def test_with_adapt_with_gp_the_gp_arms_keep_estimating():
+    # Once the GP drives, its arm's estimate follows the error of nominal model + GP mean;
+    # the trainer's model reads the same tensor (its next refit: the newer model's residual).
+    cfg = small_config(mu=[0.9], protocol={"laps": 2, "max_steps": 110, "nominal_arm": False},
+                       friction={"enabled": True, "adapt_with_gp": True})
+    loop = ClosedLoop(cfg, progress=False)
+    rec = loop.run().records
+    lap2 = (rec["lap"][:, 0] == 2).nonzero().flatten()
+    assert loop.gp_enabled.all() and len(lap2) > 5
+    assert (rec["mu_estimate"][lap2, 0] != rec["mu_estimate"][lap2[0], 0]).any()
+    assert loop.trainer.nominal.params.mu.data_ptr() == loop.friction.mu.data_ptr()

@@ -33,6 +33,9 @@ class FrictionEstimatorSettings:
         enabled: Estimate the controller's friction online (in the closed loop: while a
             row drives without its GP; a GP arm's estimate is frozen when its GP switches
             on, so the GP learns the residual of the model it then corrects).
+        adapt_with_gp: Keep estimating a GP arm's friction once its GP drives, from the
+            error of the nominal model plus the GP mean (the GP's next refit learns the
+            residual of the model with the newer estimate).
         initial_std: Prior standard deviation of ``mu`` about the nominal model's value.
         process_std: Random-walk standard deviation of ``mu`` per control step (how fast
             a change of the road, e.g. a friction step, is followed).
@@ -45,6 +48,7 @@ class FrictionEstimatorSettings:
     """
 
     enabled: bool = False
+    adapt_with_gp: bool = False
     initial_std: float = 0.5
     process_std: float = 0.003
     measurement_std: tuple[float, float, float] = (0.05, 0.01, 0.1)

@@ -495,10 +495,8 @@ class ClosedLoop:
         x_next = s.meas.x
         gm, gv = (self._recorded or _zero)(x_safe, u)
         model_error = x_next - self.nominal.step(x_safe, u)
-        if self.friction is not None:   # a GP arm's estimate is frozen once its GP is on
-            learning = torch.cat((~self.gp_enabled,
-                                  torch.ones(self.rows - len(self.batch), dtype=torch.bool)))
-            self.friction.update(self.nominal, x_safe, u, x_next, active=driving & learning)
+        if self.friction is not None:
+            self._estimate_friction(x_safe, u, x_next, gm, driving)
         if cfg.protocol.gp_trust_steps > 0:
             self._update_trust(x_safe, u, model_error, driving)
         B = self.rows
@@ -522,6 +520,17 @@ class ClosedLoop:
             s.lap_start = torch.where(done, torch.full_like(s.lap_start, s.step + 1), s.lap_start)
             s.lap = s.lap + done.long()
         self._write_finished_laps(s)
+
+    def _estimate_friction(self, x, u, x_next, gp_mean, driving) -> None:
+        """One step of the friction estimate of the driving rows: from the nominal model's
+        error, and once a GP arm's GP drives, frozen (the default) or from the error of the
+        nominal model plus the GP mean ``gp_mean [rows, 3]`` (``friction.adapt_with_gp``)."""
+        if self.config.friction.adapt_with_gp:
+            self.friction.update(self.nominal, x, u, x_next - gp_mean, active=driving)
+            return
+        nominal = torch.cat((~self.gp_enabled,
+                             torch.ones(self.rows - len(self.batch), dtype=torch.bool)))
+        self.friction.update(self.nominal, x, u, x_next, active=driving & nominal)
 
     def _shared_draw(self, generator: torch.Generator, *shape: int) -> torch.Tensor:
         """``[*shape[:-1], rows, shape[-1]]`` standard normal: one draw per scenario, shared
