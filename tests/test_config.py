@@ -130,6 +130,19 @@ def test_the_shipped_path_state_config_loads():
     assert cfg.ocp.Q == ExperimentConfig().ocp.Q          # the rest stays the paper's
 
 
+def test_the_friction_adaptive_config_is_the_path_state_one_plus_the_estimate():
+    from pathlib import Path
+
+    from torchdrift.sim.scenarios import ExperimentConfig, flatten
+
+    configs = Path(__file__).parents[1] / "configs"
+    base = flatten(ExperimentConfig.from_toml(configs / "path_states.toml"))
+    adaptive = flatten(ExperimentConfig.from_toml(configs / "friction_adaptive.toml"))
+    changed = {k: v for k, v in adaptive.items() if base[k] != v}
+    assert changed == {"friction.enabled": True, "friction.adapt_with_gp": True,
+                       "protocol.gp_trust_steps": 20}
+
+
 def test_the_lag_scripts_step_mean_is_a_first_order_lag_averaged_over_the_step():
     import sys
     from pathlib import Path
