@@ -11,6 +11,7 @@ from torchdrift.dynamics.integrators import rollout
 from torchdrift.errors import ConfigError, ShapeError
 from torchdrift.params import select_params
 from torchdrift.sim.closed_loop import ClosedLoop
+from torchdrift.sim.report import write_figures
 
 
 def _transitions(mu: torch.Tensor, steps: int, seed: int = 0):
@@ -83,7 +84,7 @@ def test_bad_estimator_settings_are_named():
             FrictionEstimatorSettings(**bad)
 
 
-def test_the_closed_loop_learns_the_roads_friction_and_freezes_it_for_the_gp():
+def test_the_closed_loop_learns_the_roads_friction_and_freezes_it_for_the_gp(tmp_path):
     # Two laps on roads of mu 1.0 and 0.9 with a model of 1.0: the estimates part in the
     # road's direction during lap 1; a GP arm's estimate is frozen once its GP drives (the
     # GP's targets are the residual of that model), its nominal twin's goes on.
@@ -91,7 +92,8 @@ def test_the_closed_loop_learns_the_roads_friction_and_freezes_it_for_the_gp():
                                                 "nominal_arm": True},
                        friction={"enabled": True})
     loop = ClosedLoop(cfg, progress=False)
-    rec = loop.run().records
+    result = loop.run()
+    rec = result.records
     mu_hat, lap = rec["mu_estimate"], rec["lap"]
     end_of_lap1 = int((lap[:, 1] == 1).nonzero().max())
     assert mu_hat[end_of_lap1, 1] < mu_hat[end_of_lap1, 0] - 0.03
@@ -100,8 +102,14 @@ def test_the_closed_loop_learns_the_roads_friction_and_freezes_it_for_the_gp():
     assert (mu_hat[lap2, :2] == mu_hat[lap2[0], :2]).all()           # GP arms: frozen
     assert (mu_hat[lap2, 2:] != mu_hat[lap2[0], 2:]).any()           # twins: adapting
     torch.testing.assert_close(loop.trainer.nominal.params.mu, loop.friction.mu[:2])
+    figures = {f.name for f in write_figures(result, cfg.track.build(), tmp_path, 1)}
+    assert "friction_estimate.png" in figures
+    assert (tmp_path / "friction_estimate.png").stat().st_size > 0
     off = dataclasses.replace(cfg, friction=FrictionEstimatorSettings())
-    assert ClosedLoop(off, progress=False).run().records["mu_estimate"].isnan().all()
+    plain = ClosedLoop(off, progress=False).run()
+    assert plain.records["mu_estimate"].isnan().all()
+    assert "friction_estimate.png" not in {
+        f.name for f in write_figures(plain, cfg.track.build(), tmp_path / "off")}
 
 
 def test_with_adapt_with_gp_the_gp_arms_keep_estimating():

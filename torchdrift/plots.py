@@ -114,6 +114,20 @@ def timing_figure(laps, admm_ms, ipopt_ms, path) -> Path:
     return _save(fig, path)
 
 
+def friction_figure(t, road, arms: list[tuple[str, np.ndarray]], path) -> Path:
+    """The controller's friction estimate over time ``t [T]`` (s), one line per arm
+    ``(name, estimate [T])``, against the road's friction ``road [T]`` (dashed)."""
+    fig, ax = plt.subplots(figsize=(7, 3.4))
+    ax.plot(t, road, "k--", lw=1, label="road (plant)")
+    for name, estimate in arms:
+        ax.plot(t, estimate, lw=1.2, label=f"estimate, {name}")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(r"friction $\mu$")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
 def arm_comparison_figure(mu: list[float], laps: list[list[dict]],
                           nominal_laps: list[list[dict]], path,
                           key: str = "rmse_lateral_m") -> Path:

@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from torchdrift import plots
 from torchdrift._io import atomic_write_csv, atomic_write_text
@@ -176,6 +177,15 @@ def write_figures(result: RunResult, track, out: Path, scenario: int = 0) -> lis
     if result.nominal_laps is not None:
         files.append(plots.arm_comparison_figure(result.mu, result.laps, result.nominal_laps,
                                                  out / "arms.png"))
+    if bool(torch.isfinite(R["mu_estimate"]).any()):      # the friction estimate was on
+        rows = [("GP arm", scenario)] + ([("nominal arm", scenario + len(result.mu))]
+                                          if result.nominal_laps is not None else [])
+        alive = [R["alive"][:, row] for _, row in rows]
+        t = np.arange(len(valid)) * 0.1
+        files.append(plots.friction_figure(
+            t, R["mu"][:, scenario].numpy(),
+            [(name, np.where(a.numpy(), R["mu_estimate"][:, row].numpy(), np.nan))
+             for (name, row), a in zip(rows, alive)], out / "friction_estimate.png"))
     return files
 
 
