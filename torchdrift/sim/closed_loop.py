@@ -528,8 +528,7 @@ class ClosedLoop:
         if self.config.friction.adapt_with_gp:
             self.friction.update(self.nominal, x, u, x_next - gp_mean, active=driving)
             return
-        nominal = torch.cat((~self.gp_enabled,
-                             torch.ones(self.rows - len(self.batch), dtype=torch.bool)))
+        nominal = ~torch.isfinite(self._gp_on_at)        # rows not driving with a GP
         self.friction.update(self.nominal, x, u, x_next, active=driving & nominal)
 
     def _shared_draw(self, generator: torch.Generator, *shape: int) -> torch.Tensor:

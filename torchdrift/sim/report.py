@@ -180,12 +180,10 @@ def write_figures(result: RunResult, track, out: Path, scenario: int = 0) -> lis
     if bool(torch.isfinite(R["mu_estimate"]).any()):      # the friction estimate was on
         rows = [("GP arm", scenario)] + ([("nominal arm", scenario + len(result.mu))]
                                           if result.nominal_laps is not None else [])
-        alive = [R["alive"][:, row] for _, row in rows]
-        t = np.arange(len(valid)) * 0.1
         files.append(plots.friction_figure(
-            t, R["mu"][:, scenario].numpy(),
-            [(name, np.where(a.numpy(), R["mu_estimate"][:, row].numpy(), np.nan))
-             for (name, row), a in zip(rows, alive)], out / "friction_estimate.png"))
+            np.arange(len(valid)) * 0.1, R["mu"][:, scenario].numpy(),
+            [(name, np.where(R["alive"][:, row].numpy(), R["mu_estimate"][:, row].numpy(),
+                             np.nan)) for name, row in rows], out / "friction_estimate.png"))
     return files
 
 
