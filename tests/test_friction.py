@@ -14,13 +14,13 @@ from torchdrift.sim.closed_loop import ClosedLoop
 from torchdrift.sim.report import write_figures
 
 
-def _transitions(mu: torch.Tensor, steps: int, seed: int = 0):
-    """``steps`` transitions ``[steps, B, *]`` of the nominal model with friction ``mu [B]``
-    from random drift states and inputs."""
+def _transitions(mu: torch.Tensor, steps: int, seed: int = 0, params=None):
+    """``steps`` transitions ``[steps, B, *]`` of the nominal model (``params``) with
+    friction ``mu [B]`` from random drift states and inputs."""
     B = mu.shape[0]
     x, u = random_drift_states(steps * B, torch.Generator().manual_seed(seed))
     x, u = x.reshape(steps, B, 3), u.reshape(steps, B, 2)
-    return x, u, NominalModel(NominalParams(), mu=mu.expand(steps, B)).step(x, u)
+    return x, u, NominalModel(params or NominalParams(), mu=mu.expand(steps, B)).step(x, u)
 
 
 def test_the_estimate_finds_the_models_friction_and_inactive_rows_keep_theirs():
@@ -36,6 +36,27 @@ def test_the_estimate_finds_the_models_friction_and_inactive_rows_keep_theirs():
     assert (est.variance[:2] < 0.5 ** 2 / 100).all()            # the data count
     with pytest.raises(ShapeError, match="x, u, x_next"):
         est.update(model, x[:2], u, x_next)
+
+
+def test_the_estimators_own_rear_ellipse_reads_a_coupled_cars_friction():
+    # A car whose rear tire loses lateral grip to the drive force: the uncoupled model
+    # reads that as a lower friction; with the same ellipse in the estimator's model the
+    # friction is found; coupled=False (a learned residual carries the coupling) is the
+    # uncoupled estimate again.
+    truth = torch.tensor([0.8, 1.0], dtype=torch.float64)
+    data = _transitions(truth, 100, params=NominalParams(friction_ellipse_ratio=1.5))
+
+    def estimate(ratio, coupled=True):
+        est = FrictionEstimator(FrictionEstimatorSettings(
+            enabled=True, bounds=(0.3, 2.0), rear_ellipse_ratio=ratio), torch.ones(2).double())
+        for x, u, x_next in zip(*data):
+            est.update(NominalModel(), x, u, x_next, coupled=coupled)
+        return est.mu
+
+    torch.testing.assert_close(estimate(1.5), truth, rtol=0, atol=1e-3)
+    uncoupled = estimate(None)
+    assert ((truth - uncoupled) > 0.02).all()                   # biased low
+    torch.testing.assert_close(estimate(1.5, coupled=False), uncoupled, rtol=0, atol=0)
 
 
 def test_the_estimate_stays_within_its_bounds_relative_to_the_model():
@@ -78,6 +99,7 @@ def test_a_model_sharing_the_estimate_sees_every_update_on_every_path():
 
 def test_bad_estimator_settings_are_named():
     for bad, match in (({"measurement_std": (0.1, 0.0, 0.1)}, "measurement_std"),
+                       ({"rear_ellipse_ratio": 0.0}, "rear_ellipse_ratio"),
                        ({"bounds": (1.0, 0.5)}, "bounds"),
                        ({"process_std": -1.0}, "process_std")):
         with pytest.raises(ConfigError, match=match):

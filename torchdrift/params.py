@@ -30,8 +30,9 @@ from torchdrift.errors import ConfigError
 P = TypeVar("P")
 
 
-def _replace_fields(params: P, values: dict) -> P:
-    """``params`` with ``values`` set, bypassing the validation (the inputs were checked)."""
+def replace_fields(params: P, values: dict) -> P:
+    """``params`` with ``values`` set, bypassing the validation (a stacked dataclass's tensor
+    fields would fail its scalar checks; the values must have been checked)."""
     out = copy.copy(params)
     for name, value in values.items():
         object.__setattr__(out, name, value)
@@ -70,14 +71,14 @@ def stack_params(items: Sequence[P], prefix: str = "") -> P:
                               f"({sorted(set(map(repr, column)))}); it must be equal there")
         else:
             values[f.name] = torch.tensor(column, dtype=torch.float64)
-    return _replace_fields(first, values)
+    return replace_fields(first, values)
 
 
 def replace_tensor_fields(params: P, **tensors: torch.Tensor) -> P:
     """``params`` with the fields ``tensors`` (``[B]`` float64 each) shared, not copied: an
     in-place update of one of them is seen by every model built on the result (its cached
     views included, :func:`params_like` and :func:`params_numpy` of float64)."""
-    return _replace_fields(params, tensors)
+    return replace_fields(params, tensors)
 
 
 def _map_tensors(params: P, fn) -> P:
@@ -93,7 +94,7 @@ def _map_tensors(params: P, fn) -> P:
             mapped = _map_tensors(value, fn)
             if mapped is not value:
                 values[f.name] = mapped
-    return _replace_fields(params, values) if values else params
+    return replace_fields(params, values) if values else params
 
 
 def tensor_fields(params, prefix: str = "") -> list[str]:

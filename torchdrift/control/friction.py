@@ -22,7 +22,7 @@ import torch
 
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.errors import ConfigError, ShapeError
-from torchdrift.params import replace_tensor_fields
+from torchdrift.params import replace_fields, replace_tensor_fields
 
 
 @dataclass(frozen=True)
@@ -45,6 +45,12 @@ class FrictionEstimatorSettings:
             nominal model's (default: never more grip than the model assumes; on a
             grippier road the estimate cost tracking, docs/results.md, seventeenth
             session).
+        rear_ellipse_ratio: The estimator's own model couples the rear tire's lateral force
+            to the drive force by a friction ellipse of this longitudinal/lateral semi-axis
+            ratio (:attr:`NominalParams.friction_ellipse_ratio`; the controller's model
+            keeps its own). ``None``: the controller's model as it is (the paper's has no
+            coupling, and its estimate then reads a drift's lost rear grip as a lower
+            friction: 0.78 on a road of 1.0, docs/results.md, eighteenth session).
     """
 
     enabled: bool = False
@@ -53,6 +59,7 @@ class FrictionEstimatorSettings:
     process_std: float = 0.003
     measurement_std: tuple[float, float, float] = (0.05, 0.01, 0.1)
     bounds: tuple[float, float] = (0.3, 1.0)
+    rear_ellipse_ratio: float | None = None
 
     def __post_init__(self):
         for name in ("initial_std", "process_std"):
@@ -67,6 +74,11 @@ class FrictionEstimatorSettings:
         if not (0 < lo < hi and math.isfinite(hi)):
             raise ConfigError(f"friction.bounds must be [lo, hi] with 0 < lo < hi, "
                               f"got {self.bounds!r}")
+        ratio = self.rear_ellipse_ratio
+        if ratio is not None and not (isinstance(ratio, int | float) and math.isfinite(ratio)
+                                      and ratio > 0):
+            raise ConfigError(f"friction.rear_ellipse_ratio must be a finite number > 0 or "
+                              f"absent, got {ratio!r}")
 
 
 class FrictionEstimator:
@@ -94,10 +106,14 @@ class FrictionEstimator:
         return NominalModel(replace_tensor_fields(model.params, mu=self.mu))
 
     def update(self, model: NominalModel, x: torch.Tensor, u: torch.Tensor,
-               x_next: torch.Tensor, active: torch.Tensor | None = None) -> None:
+               x_next: torch.Tensor, active: torch.Tensor | None = None,
+               coupled: bool = True) -> None:
         """One filter step for the transitions ``x [B, 3]`` -> ``x_next [B, 3]`` under
         ``u [B, 2]`` of ``model`` (the parameters of its rows; its friction is replaced by
-        the estimate). Rows not ``active [B]`` (bool) keep their estimate and variance.
+        the estimate, and where ``coupled``, its rear tire by the settings'
+        ``rear_ellipse_ratio``; ``coupled=False`` where a learned residual in ``x_next``
+        already carries the coupling). Rows not ``active [B]`` (bool) keep their estimate
+        and variance.
 
         Raises:
             ShapeError: Shapes other than ``[B, 3], [B, 2], [B, 3]`` with this ``B``.
@@ -107,10 +123,13 @@ class FrictionEstimator:
             raise ShapeError(f"FrictionEstimator.update takes x, u, x_next of [{B}, 3], "
                              f"[{B}, 2], [{B}, 3], got {list(x.shape)}, {list(u.shape)}, "
                              f"{list(x_next.shape)}")
-        h = self._STEP
+        h, params = self._STEP, model.params
+        if coupled and self.settings.rear_ellipse_ratio is not None:
+            params = replace_fields(params, {"friction_ellipse_ratio":
+                                             float(self.settings.rear_ellipse_ratio)})
 
         def predict(mu):
-            return NominalModel(model.params, mu=mu).step(x, u)
+            return NominalModel(params, mu=mu).step(x, u)
 
         innovation = x_next - predict(self.mu)
         jacobian = (predict(self.mu + h) - predict(self.mu - h)) / (2 * h)       # [B, 3]

@@ -524,12 +524,13 @@ class ClosedLoop:
     def _estimate_friction(self, x, u, x_next, gp_mean, driving) -> None:
         """One step of the friction estimate of the driving rows: from the nominal model's
         error, and once a GP arm's GP drives, frozen (the default) or from the error of the
-        nominal model plus the GP mean ``gp_mean [rows, 3]`` (``friction.adapt_with_gp``)."""
-        if self.config.friction.adapt_with_gp:
-            self.friction.update(self.nominal, x, u, x_next - gp_mean, active=driving)
-            return
+        nominal model (uncoupled) plus the GP mean ``gp_mean [rows, 3]``
+        (``friction.adapt_with_gp``)."""
         nominal = ~torch.isfinite(self._gp_on_at)        # rows not driving with a GP
         self.friction.update(self.nominal, x, u, x_next, active=driving & nominal)
+        if self.config.friction.adapt_with_gp:           # the GP has learned the coupling
+            self.friction.update(self.nominal, x, u, x_next - gp_mean,
+                                 active=driving & ~nominal, coupled=False)
 
     def _shared_draw(self, generator: torch.Generator, *shape: int) -> torch.Tensor:
         """``[*shape[:-1], rows, shape[-1]]`` standard normal: one draw per scenario, shared
