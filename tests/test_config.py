@@ -105,12 +105,16 @@ def test_sensitivity_replicas_reseed_and_pool():
     run = lambda name, failed: {  # noqa: E731
         "variant": name, "gp_failures": sum(failed), "nominal_failures": 0,
         "gp_failed_first": sum(failed),
-        "scenarios": [{"mu": m, "gp_failure": "lap 2" if f else None}
+        "scenarios": [{"mu": m, "gp_failure": "lap 2" if f else None,
+                       "gp_drifting_laps2": 0 if f else 5, "nominal_drifting_laps2": 4}
                       for m, f in zip((1.0, 0.9), failed)]}
     table = sens.pooled_markdown([run("a", [1, 0]), run("a_r2", [1, 1]),
                                   run("b", [0, 0]), run("b_r2", [0, 1])], 2)
-    assert "| a | 2 x 2 | 3 | 0 | 3 | 1.00: 0, 0.90: 1 |" in table
-    assert "| b | 2 x 2 | 1 | 0 | 1 | 1.00: 2, 0.90: 1 |" in table
+    assert "| a | 2 x 2 | 3 | 0 | 3 | 5 / 16 | 1.00: 0, 0.90: 1 |" in table
+    assert "| b | 2 x 2 | 1 | 0 | 1 | 15 / 16 | 1.00: 2, 0.90: 1 |" in table
+    laps = [{"lap": 1, "drifting": True}, {"lap": 2, "drifting": False},
+            {"lap": 3, "drifting": True}]
+    assert sens._drifting_laps2(laps) == 1
 
 
 def test_the_shipped_path_state_config_loads():

@@ -10,7 +10,8 @@ Each variant ``NAME[:key=value,key=value...]`` (dotted keys of the TOML config, 
 TOML syntax) runs ``torchdrift sweep`` (every friction with its nominal twin, one batch)
 in ``OUT/NAME``; ``--base FILE.toml`` adds settings to all. The summary
 (``OUT/summary.md``, ``summary.json``) gives per variant and friction the failures of both
-arms and the GP arm's laps 2+ RMSE over the nominal arm's.
+arms, their drifting laps from lap 2 on, and the GP arm's laps 2+ RMSE over the nominal
+arm's.
 
 One sweep is one sample of a chaotic loop (a change of 1e-12 in one solve changes which
 laps fail). ``--replicas N`` runs every variant N times, replica k >= 2 in ``OUT/NAME_rk``
@@ -71,7 +72,8 @@ def pooled_markdown(results: list[dict], count: int) -> str:
     """Failures per variant summed over its ``count`` replicas (``results`` in the order of
     :func:`replicas`), and per friction how many replicas the GP arm survived."""
     lines = ["| variant | runs | GP arms failed | nominal arms failed | GP arm failed first | "
-             f"per mu: GP arm survived (of {count}) |", "|---|---|---|---|---|---|"]
+             "drifting laps 2+, GP / nominal arm | "
+             f"per mu: GP arm survived (of {count}) |", "|---|---|---|---|---|---|---|"]
     for start in range(0, len(results), count):
         group = results[start:start + count]
         survived: dict[float, int] = {}
@@ -81,8 +83,10 @@ def pooled_markdown(results: list[dict], count: int) -> str:
         totals = [sum(r[key] for r in group)
                   for key in ("gp_failures", "nominal_failures", "gp_failed_first")]
         arms = sum(len(r["scenarios"]) for r in group)
+        drifting = [sum(s[key] for r in group for s in r["scenarios"])
+                    for key in ("gp_drifting_laps2", "nominal_drifting_laps2")]
         lines.append(f"| {group[0]['variant']} | {len(group)} x {arms // len(group)} | "
-                     + " | ".join(map(str, totals)) + " | "
+                     + " | ".join(map(str, totals)) + f" | {drifting[0]} / {drifting[1]} | "
                      + ", ".join(f"{mu:.2f}: {k}" for mu, k in survived.items()) + " |")
     return "\n".join(lines)
 
@@ -119,6 +123,8 @@ def summarize(name: str, folder: Path, status: int) -> dict:
                      "nominal_failure": s.get("nominal_failure"),
                      "gp_rmse_laps2": _mean_rmse(s["laps"]),
                      "nominal_rmse_laps2": _mean_rmse(s.get("nominal_laps", [])),
+                     "gp_drifting_laps2": _drifting_laps2(s["laps"]),
+                     "nominal_drifting_laps2": _drifting_laps2(s.get("nominal_laps", [])),
                      "controlled_rmse": c["controlled"]["rmse_lateral_m"],
                      "gp_worse_survival": c["gp_failed_where_nominal_survived"]})
     common = [r["controlled_rmse"] for r in rows if r["controlled_rmse"] is not None]
@@ -132,6 +138,11 @@ def summarize(name: str, folder: Path, status: int) -> dict:
 def _mean_rmse(laps: list[dict]) -> float | None:
     later = [m["rmse_lateral_m"] for m in laps if m["lap"] >= 2]
     return sum(later) / len(later) if later else None
+
+
+def _drifting_laps2(laps: list[dict]) -> int:
+    """Laps >= 2 that drifted (the sweep's target: every one from lap 2 on)."""
+    return sum(bool(m["drifting"]) for m in laps if m["lap"] >= 2)
 
 
 def summary_markdown(results: list[dict]) -> str:
