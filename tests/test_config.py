@@ -144,7 +144,7 @@ def test_the_friction_adaptive_config_is_the_path_state_one_plus_the_estimate():
     adaptive = flatten(ExperimentConfig.from_toml(configs / "friction_adaptive.toml"))
     changed = {k: v for k, v in adaptive.items() if base[k] != v}
     assert changed == {"friction.enabled": True, "friction.adapt_with_gp": True,
-                       "protocol.gp_trust_steps": 20}
+                       "friction.rear_ellipse_ratio": 2.0, "protocol.gp_trust_steps": 20}
 
 
 def test_the_lag_scripts_step_mean_is_a_first_order_lag_averaged_over_the_step():
