@@ -147,6 +147,19 @@ def test_the_friction_adaptive_config_is_the_path_state_one_plus_the_estimate():
                        "friction.rear_ellipse_ratio": 2.0, "protocol.gp_trust_steps": 20}
 
 
+def test_the_20hz_config_is_the_path_state_one_at_twice_the_rate_same_horizon_time():
+    from pathlib import Path
+
+    from torchdrift.sim.scenarios import ExperimentConfig, flatten
+
+    configs = Path(__file__).parents[1] / "configs"
+    base = flatten(ExperimentConfig.from_toml(configs / "path_states.toml"))
+    fast = flatten(ExperimentConfig.from_toml(configs / "path_states_20hz.toml"))
+    changed = {k: v for k, v in fast.items() if base[k] != v}
+    assert changed == {"protocol.dt": 0.05, "nominal.dt": 0.05, "ocp.horizon": 40}
+    assert fast["ocp.horizon"] * fast["protocol.dt"] == base["ocp.horizon"] * base["protocol.dt"]
+
+
 def test_the_lag_scripts_step_mean_is_a_first_order_lag_averaged_over_the_step():
     import sys
     from pathlib import Path
