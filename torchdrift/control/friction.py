@@ -7,7 +7,8 @@ nominal lap spins out before the GP has any data; with the true friction in the 
 same lap drifts (docs/results.md, seventeenth session). :class:`FrictionEstimator` reads
 each scenario's ``mu`` from the measured transitions: a scalar extended Kalman filter per
 scenario, the friction a random walk, the measurement the next state
-``x_{k+1} = f_n(x_k, u_k; mu) + v`` of the nominal model (:class:`NominalModel`), its
+``x_{k+1} = f_n(x_k, u_k; mu) + v`` of the nominal model (:class:`NominalModel`; with
+``rear_ellipse_ratio``, its rear tire losing lateral grip to the drive force), its
 Jacobian ``df_n/dmu`` by a central difference. The estimate is held in one ``[B]``
 float64 tensor that a nominal model may share (:meth:`FrictionEstimator.share_with`), so
 the MPC, the equilibria and the GP's targets see every update.

@@ -528,9 +528,10 @@ class ClosedLoop:
         (``friction.adapt_with_gp``)."""
         nominal = ~torch.isfinite(self._gp_on_at)        # rows not driving with a GP
         self.friction.update(self.nominal, x, u, x_next, active=driving & nominal)
-        if self.config.friction.adapt_with_gp:           # the GP has learned the coupling
-            self.friction.update(self.nominal, x, u, x_next - gp_mean,
-                                 active=driving & ~nominal, coupled=False)
+        with_gp = driving & ~nominal
+        if self.config.friction.adapt_with_gp and with_gp.any():   # the GP has learned
+            self.friction.update(self.nominal, x, u, x_next - gp_mean,   # the coupling
+                                 active=with_gp, coupled=False)
 
     def _shared_draw(self, generator: torch.Generator, *shape: int) -> torch.Tensor:
         """``[*shape[:-1], rows, shape[-1]]`` standard normal: one draw per scenario, shared
