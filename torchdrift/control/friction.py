@@ -42,6 +42,8 @@ class FrictionEstimatorSettings:
             a change of the road, e.g. a friction step, is followed).
         measurement_std: Standard deviations ``[V (m/s), beta (rad), r (rad/s)]`` of the
             one-step model error other than the friction's (unmodelled dynamics, noise).
+            Both are per control step (the defaults for T_s = 0.1 s; at 0.05 s about
+            ``process_std / sqrt(2)`` and half the ``measurement_std``).
         bounds: Lowest and highest friction the estimate may take, as multiples of the
             nominal model's (default: never more grip than the model assumes; on a
             grippier road the estimate cost tracking, docs/results.md, seventeenth
