@@ -160,6 +160,31 @@ def test_the_20hz_config_is_the_path_state_one_at_twice_the_rate_same_horizon_ti
     assert fast["ocp.horizon"] * fast["protocol.dt"] == base["ocp.horizon"] * base["protocol.dt"]
 
 
+def test_the_closed_loop_runs_at_the_20hz_configs_period():
+    # The loop, the MPC's model and the plant all step 0.05 s: the car moves V * 0.05 per
+    # step (a short horizon and the small test track keep it quick).
+    from pathlib import Path
+
+    import torch
+    from conftest import small_mapping
+
+    from torchdrift.config import read_toml
+    from torchdrift.sim.closed_loop import ClosedLoop
+    from torchdrift.sim.scenarios import ExperimentConfig
+
+    data = read_toml(Path(__file__).parents[1] / "configs" / "path_states_20hz.toml")
+    small = small_mapping(protocol={"nominal_arm": False, "max_steps": 12, "laps": 1})
+    for section in ("track", "gp", "protocol"):
+        data.setdefault(section, {}).update(small[section])
+    data["ocp"]["horizon"] = 10
+    cfg = ExperimentConfig.from_dict(data)
+    rec = ClosedLoop(cfg, progress=False).run().records
+    travelled = (rec["pose"][1:, 0, :2] - rec["pose"][:-1, 0, :2]).norm(dim=-1)
+    speed = 0.5 * (rec["x"][1:, 0, 0] + rec["x"][:-1, 0, 0])
+    assert len(travelled) == 11
+    torch.testing.assert_close(travelled, speed * 0.05, rtol=0.02, atol=0)
+
+
 def test_the_lag_scripts_step_mean_is_a_first_order_lag_averaged_over_the_step():
     import sys
     from pathlib import Path
