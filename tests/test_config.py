@@ -178,7 +178,9 @@ def test_the_closed_loop_runs_at_the_20hz_configs_period():
         data.setdefault(section, {}).update(small[section])
     data["ocp"]["horizon"] = 10
     cfg = ExperimentConfig.from_dict(data)
-    rec = ClosedLoop(cfg, progress=False).run().records
+    result = ClosedLoop(cfg, progress=False).run()
+    rec = result.records
+    assert result.dt == 0.05                  # the figures' time axes read it
     travelled = (rec["pose"][1:, 0, :2] - rec["pose"][:-1, 0, :2]).norm(dim=-1)
     speed = 0.5 * (rec["x"][1:, 0, 0] + rec["x"][:-1, 0, 0])
     assert len(travelled) == 11

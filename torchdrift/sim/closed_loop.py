@@ -200,6 +200,7 @@ class RunResult:
         nominal_laps, nominal_failure: The same for the nominal arm (``None``: not run).
         learning: The first arm learned (``protocol.learn``); ``False``: it is nominal too.
         parameters: Per scenario, the settings that set it apart (dotted names).
+        dt: Control period of the records in s (``protocol.dt``).
     """
 
     mu: list[float]
@@ -211,6 +212,7 @@ class RunResult:
     nominal_failure: list[str | None] | None = None
     learning: bool = True
     parameters: list[dict] = field(default_factory=list)
+    dt: float = 0.1
 
 
 class ClosedLoop:
@@ -617,7 +619,8 @@ class ClosedLoop:
                          wall_time=wall_time, records=records,
                          parameters=list(self.batch.parameters),
                          nominal_laps=self._laps[n:] if twin else None,
-                         nominal_failure=s.failure[n:] if twin else None, learning=proto.learn)
+                         nominal_failure=s.failure[n:] if twin else None, learning=proto.learn,
+                         dt=proto.dt)
 
     def _equilibrium_model(self, shape):
         """``(residual, row index)`` for equilibria of ``shape = (B, S)`` stages: the

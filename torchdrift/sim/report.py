@@ -144,7 +144,7 @@ def write_figures(result: RunResult, track, out: Path, scenario: int = 0) -> lis
     done = [m["lap"] for m in result.laps[scenario]]
     if not done:
         return []
-    R = result.records
+    R, dt = result.records, result.dt
     lap_ids = R["lap"][:, scenario]
     valid = R["alive"][:, scenario]
     first, last = done[0], done[-1]
@@ -160,13 +160,13 @@ def write_figures(result: RunResult, track, out: Path, scenario: int = 0) -> lis
         err.append((n, s, R["e"][idx, scenario].numpy()))
         c = tracking_cost(R["x"][idx, scenario], R["u"][idx, scenario],
                           R["x_ref"][idx, scenario], R["u_ref"][idx, scenario])
-        cost.append((n, (idx - idx[0]).numpy() * 0.1, c.numpy()))
+        cost.append((n, (idx - idx[0]).numpy() * dt, c.numpy()))
     files.append(plots.lateral_error_figure(err, out / "lateral_error.png"))
     files.append(plots.cost_figure(cost, out / "cost.png"))
     idx = sel(last)
     if bool((R["gp_var"][idx, scenario] > 0).any()):     # the last lap ran with a GP
         files.append(plots.compensation_figure(
-            (idx - idx[0]).numpy() * 0.1, R["model_error"][idx, scenario].numpy(),
+            (idx - idx[0]).numpy() * dt, R["model_error"][idx, scenario].numpy(),
             R["gp_mean"][idx, scenario].numpy(),
             R["gp_var"][idx, scenario].clamp(min=0).sqrt().numpy(), last,
             out / "gp_compensation.png"))
@@ -181,7 +181,7 @@ def write_figures(result: RunResult, track, out: Path, scenario: int = 0) -> lis
         rows = [("GP arm", scenario)] + ([("nominal arm", scenario + len(result.mu))]
                                           if result.nominal_laps is not None else [])
         files.append(plots.friction_figure(
-            np.arange(len(valid)) * 0.1, R["mu"][:, scenario].numpy(),
+            np.arange(len(valid)) * dt, R["mu"][:, scenario].numpy(),
             [(name, np.where(R["alive"][:, row].numpy(), R["mu_estimate"][:, row].numpy(),
                              np.nan)) for name, row in rows], out / "friction_estimate.png"))
     return files
