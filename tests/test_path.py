@@ -11,6 +11,7 @@ from torchdrift.dynamics.plant import make_plant
 from torchdrift.errors import ParameterError, ShapeError
 from torchdrift.path import FrenetTracker, LookAheadPID, PathTrackingParams, Track, clothoid_track
 from torchdrift.path.frenet import project
+from torchdrift.path.track import MIN_WIDE_ARC
 from torchdrift.path.tracking import (
     braking_curvature,
     curvature_ahead,
@@ -105,6 +106,24 @@ def test_bad_track_inputs():
         Track.from_waypoints([[0.0, 0.0], [1.0, 0.0]])
     with pytest.raises(ParameterError, match="dk_max"):
         PathTrackingParams(dk_max=0.0)
+
+
+def test_automatic_transition_fits_tighter_radius_ranges():
+    # The default range keeps its 40 m clothoids (the same track point for point) ...
+    default = clothoid_track()
+    assert torch.equal(default.k, clothoid_track(transition=40.0).k)
+    # ... a range where 40 m clothoids would turn the half by more than pi gets the
+    # longest ones that leave a 1 m wide arc: the track still closes and spans the radii.
+    with pytest.raises(ParameterError, match="more than pi"):
+        clothoid_track(15.0, 30.0, transition=40.0)
+    track = clothoid_track(15.0, 30.0)
+    assert float(track.total_turn) == pytest.approx(2 * math.pi, abs=1e-9)
+    assert float(track.k.max()) == pytest.approx(1 / 15.0)
+    assert float(track.k.min()) == pytest.approx(1 / 30.0)
+    wide = float((track.k - 1 / 30.0).abs().lt(1e-9).sum()) * track.ds
+    assert wide == pytest.approx(2 * MIN_WIDE_ARC, abs=2 * track.ds + 1e-9)  # two halves
+    with pytest.raises(ParameterError, match="tight_arc"):
+        clothoid_track(5.0, 30.0, tight_arc=20.0)
 
 
 def test_tightest_point_is_the_middle_of_the_first_tight_arc():

@@ -236,7 +236,14 @@ class TrackSet:
         return TrackSet(self.tracks, self.rows[rows])
 
 
-def clothoid_track(r_min: float = 20.0, r_max: float = 45.0, transition: float = 40.0,
+DEFAULT_TRANSITION = 40.0
+"""Clothoid length in m of :func:`clothoid_track` where the radii leave room for it."""
+
+MIN_WIDE_ARC = 1.0
+"""Shortest ``r_max`` arc in m that an automatic transition length leaves."""
+
+
+def clothoid_track(r_min: float = 20.0, r_max: float = 45.0, transition: float | None = None,
                    tight_arc: float = 4.0, ds: float = 0.1) -> Track:
     """The default closed clothoid track (radius between ``r_min`` and ``r_max``, left turns).
 
@@ -245,13 +252,24 @@ def clothoid_track(r_min: float = 20.0, r_max: float = 45.0, transition: float =
     whose length makes the half turn by exactly ``pi``. The second half repeats the first,
     so the track is point-symmetric and closes.
 
+    ``transition = None`` (automatic): :data:`DEFAULT_TRANSITION` (40 m) where the half
+    still turns by less than ``pi`` with a wide arc of at least :data:`MIN_WIDE_ARC`, else
+    the longest clothoids that leave that wide arc (tighter ranges, e.g. ``r_min = 15`` or
+    ``r_max = 30`` m, would turn by more than ``pi`` in 40 m clothoids).
+
     Raises:
         ParameterError: The radii are not ``0 < r_min <= r_max``, or the tight part alone
-            already turns by more than ``pi``.
+            (with the given ``transition``) already turns by more than ``pi``.
     """
     if not (0 < r_min <= r_max):
         raise ParameterError(f"need 0 < r_min <= r_max, got r_min={r_min}, r_max={r_max}")
     k_lo, k_hi = 1.0 / r_max, 1.0 / r_min
+    if transition is None:
+        room = math.pi - MIN_WIDE_ARC * k_lo - tight_arc * k_hi
+        transition = min(DEFAULT_TRANSITION, room / (k_lo + k_hi))
+        if transition <= 0:
+            raise ParameterError(f"tight_arc = {tight_arc} m of radius {r_min} m alone turns "
+                                 "by more than pi: shorten it")
     turned = transition * (k_lo + k_hi) + tight_arc * k_hi
     if turned >= math.pi:
         raise ParameterError("transition and tight_arc turn by more than pi: shorten them")

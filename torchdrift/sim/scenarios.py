@@ -38,12 +38,13 @@ class TrackSettings:
     """The experiment's track: the clothoid track (:func:`~torchdrift.path.track.clothoid_track`)
     or, with ``waypoints``, a closed spline through them (:meth:`Track.from_waypoints`).
 
-    Long transitions (40 m): with 25 m clothoids the drift equilibrium speed must change
-    between 13.7 and 20.6 m/s within 1.5 s, which the drift controller cannot follow.
+    Long transitions (40 m by default): with 25 m clothoids the drift equilibrium speed must
+    change between 13.7 and 20.6 m/s within 1.5 s, which the drift controller cannot follow.
 
     Attributes:
         r_min, r_max: Smallest and largest radius of the clothoid track in m.
-        transition: Clothoid length between them in m.
+        transition: Clothoid length between them in m; ``None``: 40 m where the radii
+            leave room for it, else the longest that fits (tighter radius ranges).
         tight_arc: Length of the ``r_min`` arc in m.
         waypoints: ``[[X, Y], ...]`` in m of a closed track driven counter-clockwise
             (the drift direction of a negative ``delta_eq``); replaces the clothoid track.
@@ -51,7 +52,7 @@ class TrackSettings:
 
     r_min: float = 20.0
     r_max: float = 45.0
-    transition: float = 40.0
+    transition: float | None = None
     tight_arc: float = 4.0
     waypoints: tuple[tuple[float, ...], ...] | None = None
 
