@@ -10,8 +10,8 @@ from torchdrift.dynamics.path_errors import PathErrorDynamics, PathPreview, path
 from torchdrift.dynamics.plant import make_plant
 from torchdrift.errors import ParameterError, ShapeError
 from torchdrift.path import FrenetTracker, LookAheadPID, PathTrackingParams, Track, clothoid_track
-from torchdrift.path.frenet import project
-from torchdrift.path.track import MIN_WIDE_ARC
+from torchdrift.path.frenet import SEARCH_WINDOW, project
+from torchdrift.path.track import MIN_WIDE_ARC, TrackSet
 from torchdrift.path.tracking import (
     braking_curvature,
     curvature_ahead,
@@ -62,6 +62,28 @@ def test_frenet_projection_round_trip():
     ds = torch.remainder(fs.s - s + track.length / 2, track.length) - track.length / 2
     assert ds.abs().max() < 1e-4
     assert (fs.e - e).abs().max() < 1e-6
+
+
+def test_projection_near_the_previous_progress_equals_the_global_one():
+    # Two tracks row by row (the clothoid one and a 40-point ellipse); the progress guess
+    # within a few m of the answer (one step's travel), across the start line too.
+    th = np.linspace(0, 2 * math.pi, 40, endpoint=False)
+    tracks = TrackSet([clothoid_track(), Track.from_waypoints(np.stack(
+        (30 * np.cos(th), 20 * np.sin(th)), 1))], torch.tensor([0, 1] * 100))
+    g = torch.Generator().manual_seed(1)
+    s = torch.rand(200, generator=g) * tracks.length
+    xy, phi, _ = tracks.at(s)
+    normal = torch.stack((-torch.sin(phi), torch.cos(phi)), -1)
+    xy = xy + ((torch.rand(200, generator=g) - 0.5) * 6)[:, None] * normal
+    near = s + (torch.rand(200, generator=g) - 0.5) * 6
+    everywhere, windowed = project(tracks, xy), project(tracks, xy, near=near)
+    for field in ("s", "e", "phi_p", "k_p"):
+        torch.testing.assert_close(getattr(windowed, field), getattr(everywhere, field),
+                                   rtol=0, atol=1e-12)
+    # a guess further off than the window finds the nearest segment at the window's edge,
+    # and that row is searched globally
+    far = project(tracks, xy, near=s + 2 * SEARCH_WINDOW)
+    torch.testing.assert_close(far.s, everywhere.s, rtol=0, atol=1e-12)
 
 
 def test_tracker_unwraps_and_counts_laps_from_any_start():

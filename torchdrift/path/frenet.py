@@ -5,8 +5,11 @@ For a position ``p`` the nearest table segment ``[q_i, q_{i+1}]`` gives the foot
 ``q = q_i + t (q_{i+1} - q_i)``, the progress ``s = s_i + t ds``, the path angle
 ``phi_p`` and curvature ``k_p`` (interpolated), and the signed lateral error
 ``e = n(phi_p) . (p - q)`` with ``n = [-sin phi_p, cos phi_p]`` (positive: left of the path).
-The search is global (any start point works); :class:`FrenetTracker` unwraps the
-progress across the start line and counts laps.
+The search is global (any start point works), or, given the previous progress, over the
+segments within :data:`SEARCH_WINDOW` of it (what :class:`FrenetTracker` does every step:
+a batch of ``B`` tracks of ``M`` points costs ``B x M`` distances globally); a row whose
+nearest segment lies at the window's edge is searched globally. :class:`FrenetTracker`
+unwraps the progress across the start line and counts laps.
 """
 
 from __future__ import annotations
@@ -43,8 +46,38 @@ def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
     return math.pi - torch.remainder(math.pi - angle, 2 * math.pi)
 
 
-def project(track: Track | TrackSet, xy: torch.Tensor) -> FrenetState:
+SEARCH_WINDOW = 10.0
+"""Half-width in m of the segments searched about a given previous progress."""
+
+
+def _nearest_segment(tracks: TrackSet, p: torch.Tensor, segments: torch.Tensor | None):
+    """Progress ``[B]`` of the nearest foot point on the table segments ``segments [B, W]``
+    (``None``: all of each row's track), and ``[B]`` whether it is the first or last."""
+    rows = tracks.rows
+    if segments is None:
+        table, seg = tracks.xy[rows], tracks.segments[rows]             # [B, M, 2]
+        padding = tracks.padding[rows]
+    else:
+        table, seg = tracks.xy[rows[:, None], segments], tracks.segments[rows[:, None], segments]
+        padding = None
+    seg_len2 = (seg * seg).sum(-1).clamp(min=1e-300)
+    t = (((p[:, None, :] - table) * seg).sum(-1) / seg_len2).clamp(0.0, 1.0)
+    dist2 = ((p[:, None, :] - table - t[..., None] * seg) ** 2).sum(-1)
+    if padding is not None:
+        dist2 = dist2.masked_fill(padding, math.inf)
+    j = dist2.argmin(dim=1)
+    i = j if segments is None else segments.gather(1, j[:, None])[:, 0]
+    s = tracks.s[rows, i] + t.gather(1, j[:, None])[:, 0] * tracks.ds[rows]
+    return s, (j == 0) | (j == dist2.shape[1] - 1)
+
+
+def project(track: Track | TrackSet, xy: torch.Tensor,
+            near: torch.Tensor | None = None) -> FrenetState:
     """Project positions ``xy [B, 2]`` (m) onto ``track`` (one for all, or a row's own).
+
+    ``near``: optional ``[B]`` progress in m close to the answer (the previous step's):
+    only the segments within :data:`SEARCH_WINDOW` of it are searched, and a row whose
+    nearest one lies at the window's edge globally. Without it the search is global.
 
     Raises:
         ShapeError: ``xy`` is not ``[B, 2]``, or not one row per track of a ``TrackSet``.
@@ -55,14 +88,18 @@ def project(track: Track | TrackSet, xy: torch.Tensor) -> FrenetState:
         raise ShapeError(f"xy has {len(xy)} rows for a TrackSet of {len(tracks)}")
     p = xy.to(torch.float64)
     rows = tracks.rows
-    table, seg = tracks.xy[rows], tracks.segments[rows]             # [B, M, 2]
-    seg_len2 = (seg * seg).sum(-1).clamp(min=1e-300)
-    rel = p[:, None, :] - table
-    t = ((rel * seg).sum(-1) / seg_len2).clamp(0.0, 1.0)
-    foot = table + t[..., None] * seg
-    dist2 = ((p[:, None, :] - foot) ** 2).sum(-1).masked_fill(tracks.padding[rows], math.inf)
-    i = dist2.argmin(dim=1)
-    s = tracks.s[rows, i] + t.gather(1, i[:, None])[:, 0] * tracks.ds[rows]
+    if near is None:
+        s, _ = _nearest_segment(tracks, p, None)
+    else:
+        ds, count = tracks.ds[rows], tracks.count[rows]
+        half = math.ceil(SEARCH_WINDOW / float(tracks.ds.min()))
+        start = torch.remainder(near.to(torch.float64), tracks.length) / ds
+        offsets = torch.arange(-half, half + 1)
+        segments = torch.remainder(start.floor().long()[:, None] + offsets, count[:, None])
+        s, at_edge = _nearest_segment(tracks, p, segments)
+        if bool(at_edge.any()):
+            edge = at_edge.nonzero()[:, 0]
+            s[edge] = _nearest_segment(tracks.select(edge), p[edge], None)[0]
     # Newton steps on the interpolated path for the foot point where p - q is normal to
     # the path (not to the chord): ds = t.(p - q) / (1 - k e).
     for _ in range(3):
@@ -106,8 +143,9 @@ class FrenetTracker:
         self.last = first
 
     def update(self, xy: torch.Tensor) -> FrenetState:
-        """Project ``xy [B, 2]`` and advance the unwrapped distance (moves < L/2 per call)."""
-        state = project(self.track, xy)
+        """Project ``xy [B, 2]`` and advance the unwrapped distance (moves < L/2 per call;
+        the search starts about the previous progress, :func:`project`)."""
+        state = project(self.track, xy, near=self._s_prev)
         L = self.track.length
         ds = torch.remainder(state.s - self._s_prev + L / 2, L) - L / 2
         self.distance = self.distance + ds
