@@ -116,10 +116,11 @@ def test_the_compiled_riccati_recursion_equals_the_numpy_one(shape):
     C = 0.01 * g.standard_normal((B, N, nj, nj))
     singular = ljj.copy()
     singular[0, N // 2, nz:, nz:] = -1e3 * np.eye(2)             # Q_uu negative definite
-    for free_, Czz, l2 in ((None, None, ljj), (free, C + C.swapaxes(-1, -2), ljj),
-                           (None, None, singular)):
-        ref = _riccati(F, lj, l2, vx, vxx, 0 * mu, free_, Czz, np, _solve_spd_2x2, np.eye(2))
-        out = native.riccati_two_inputs(F, lj, l2, vx, vxx, 0 * mu, free_, Czz)
+    sparse = F * (g.random(F.shape) > 0.7)       # the kernel skips F's zeros (the belief's)
+    for Fk, free_, Czz, l2 in ((F, None, None, ljj), (F, free, C + C.swapaxes(-1, -2), ljj),
+                               (sparse, free, None, ljj), (F, None, None, singular)):
+        ref = _riccati(Fk, lj, l2, vx, vxx, 0 * mu, free_, Czz, np, _solve_spd_2x2, np.eye(2))
+        out = native.riccati_two_inputs(Fk, lj, l2, vx, vxx, 0 * mu, free_, Czz)
         for a, b in zip(ref, out, strict=True):
             np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12)
     assert bool(out[4][0]) and not out[4][1:].any()          # the indefinite stage flagged

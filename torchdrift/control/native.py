@@ -65,29 +65,41 @@ def _recursion(F, lj, ljj, vx, vxx, mu, free, Czz):
     Qjj = np.empty((nj, nj))
     VF = np.empty((nz, nj))
     H = np.empty((2, 1 + nz))
+    T = np.empty((2, 1 + nz))
     W = np.empty((nz, 1 + nz))
+    rows = np.empty(nz * nj, dtype=np.int64)       # F's nonzeros, row-major: the belief
+    cols = np.empty(nz * nj, dtype=np.int64)       # and input-memory blocks are mostly
+    vals = np.empty(nz * nj)                       # zero (3/4 of a nominal stage's F)
     for b in range(B):
         Vx = vx[b].copy()
         Vxx = vxx[b].copy()
         for i in range(N - 1, -1, -1):
             Fi = F[b, i]
-            for c in range(nj):                                # Q = l + F^T V, F^T V F
-                s = lj[b, i, c]
-                for r in range(nz):
-                    s += Fi[r, c] * Vx[r]
-                Qj[c] = s
+            nnz = 0
+            for q in range(nz):
+                for c in range(nj):
+                    if Fi[q, c] != 0.0:
+                        rows[nnz], cols[nnz], vals[nnz] = q, c, Fi[q, c]
+                        nnz += 1
+            # Q = l + F^T V, F^T V F over the nonzeros; each sum adds its terms in the
+            # order of the dense loop (q ascending), the zero ones left out
+            for c in range(nj):
+                Qj[c] = lj[b, i, c]
             for r in range(nz):
                 for c in range(nj):
-                    s = 0.0
-                    for q in range(nz):
-                        s += Vxx[r, q] * Fi[q, c]
-                    VF[r, c] = s
+                    VF[r, c] = 0.0
+            for k in range(nnz):
+                q, c, f = rows[k], cols[k], vals[k]
+                Qj[c] += f * Vx[q]
+                for r in range(nz):
+                    VF[r, c] += Vxx[r, q] * f
             for r in range(nj):
                 for c in range(nj):
-                    s = ljj[b, i, r, c] + Czz[b, i, r, c]
-                    for q in range(nz):
-                        s += Fi[q, r] * VF[q, c]
-                    Qjj[r, c] = s
+                    Qjj[r, c] = ljj[b, i, r, c] + Czz[b, i, r, c]
+            for k in range(nnz):
+                q, r, f = rows[k], cols[k], vals[k]
+                for c in range(nj):
+                    Qjj[r, c] += f * VF[q, c]
             for r in range(n):
                 costates[b, i, r] = Vx[r]
             for r in range(2):                                 # H = [Q_u Q_uz]
@@ -105,15 +117,18 @@ def _recursion(F, lj, ljj, vx, vxx, mu, free, Czz):
                 h0, h1 = f0 * H[0, c], f1 * H[1, c]
                 G[b, i, 0, c] = -(d * h0 - o * h1) / det
                 G[b, i, 1, c] = -(a * h1 - o * h0) / det
-            # W = K^T (Q_uu G + H) + Q_uz^T G
+            # W = K^T T + Q_uz^T G, T = Q_uu G + H
+            for p in range(2):
+                for c in range(1 + nz):
+                    t = H[p, c]
+                    for q in range(2):
+                        t += Qjj[nz + p, nz + q] * G[b, i, q, c]
+                    T[p, c] = t
             for r in range(nz):
                 for c in range(1 + nz):
                     s = 0.0
                     for p in range(2):
-                        t = H[p, c]
-                        for q in range(2):
-                            t += Qjj[nz + p, nz + q] * G[b, i, q, c]
-                        s += G[b, i, p, 1 + r] * t + Qjj[nz + p, r] * G[b, i, p, c]
+                        s += G[b, i, p, 1 + r] * T[p, c] + Qjj[nz + p, r] * G[b, i, p, c]
                     W[r, c] = s
             for r in range(nz):
                 Vx[r] = Qj[r] + W[r, 0]
