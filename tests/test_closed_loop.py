@@ -539,6 +539,33 @@ def test_a_row_that_finished_its_laps_waits_frozen_for_the_others():
     assert (res.records["solver_status"][finished:, b] == SolverStatus.SKIPPED).all()
 
 
+def test_gp_reference_proximity_weighs_the_gp_by_the_cars_nearness_to_its_reference():
+    from torchdrift.sim.synthetic import lqr_lap
+
+    lap = lqr_lap(torch.tensor([25.0]), steps=40, seed=4)
+    trainer = GPTrainer(1, TrainerSettings(capacity=10, iterations=10, restarts=0))
+    trainer.update(lap.x, lap.u, lap.x_next, lap.valid)
+    loop = ClosedLoop(small_config(mu=[1.0], protocol={"gp_reference_proximity": True}),
+                      progress=False)
+    loop._build()
+    assert loop._blend is not None                      # the weight the GP rows read
+    rows = loop.rows                                     # the scenario and its nominal twin
+    loop._gp = MaskedResidual(trainer.posterior(), torch.tensor([True, False]),
+                              torch.zeros(rows, dtype=torch.long))
+    x_ref, u_ref = lap.x[0, :1].expand(rows, 3), lap.u[0, :1].expand(rows, 2)
+    loop._update_proximity(x_ref, x_ref, u_ref)          # at its reference: full weight
+    torch.testing.assert_close(loop._proximity, torch.ones(rows, dtype=torch.float64))
+    grip = x_ref - torch.tensor([0.0, -0.4, 0.0])          # the slip gone: a grip corner
+    loop._update_proximity(grip, x_ref, u_ref)
+    expected = trainer.posterior().correlation(grip[:1], u_ref[:1], x_ref[:1], u_ref[:1])
+    torch.testing.assert_close(loop._proximity, expected.mean(-1).expand(rows))
+    assert float(loop._proximity[0]) < 0.5
+    loop._gp = MaskedResidual(ConstantResidual(torch.zeros(1, 3)), torch.tensor([True, False]),
+                              torch.zeros(rows, dtype=torch.long))
+    with pytest.raises(ConfigError, match="gp_reference_proximity"):
+        loop._update_proximity(x_ref, x_ref, u_ref)
+
+
 def test_gp_trust_fades_a_gp_that_predicts_worse_than_the_nominal_model_and_back():
     loop = ClosedLoop(small_config(mu=[1.0, 1.0], protocol={"gp_trust_steps": 2}),
                       progress=False)

@@ -363,6 +363,24 @@ def test_the_variance_guard_keeps_the_mean_at_the_data_and_shrinks_it_away():
     assert near > 0.5 and far < near
 
 
+def test_correlation_is_gpytorchs_kernel_between_two_inputs_over_its_outputscale():
+    trainer, _, (x, u, _) = trainer_on_known_residual(2, 60)
+    gp = trainer.posterior()
+    a, b = (x[:, 3], u[:, 3]), (x[:, 17] + torch.tensor([0.5, 0.05, 0.02]), u[:, 17])
+    rows = torch.tensor([1, 0, 1])                    # rows under scenarios 1, 0, 1
+    corr = gp.correlation(a[0][rows], a[1][rows], b[0][rows], b[1][rows], rows)
+    assert corr.shape == (3, 3)
+    kernel = trainer.model.covar_module
+    with torch.no_grad():
+        for i, scenario in enumerate(rows.tolist()):
+            za, zb = (trainer.normalization.inputs(torch.cat(p, -1)[:, None])[scenario, 0]
+                      for p in (a, b))
+            k = kernel(za.expand(3, 1, 5), zb.expand(3, 1, 5)).to_dense()[scenario, :, 0, 0]
+            torch.testing.assert_close(corr[i], k / kernel.outputscale[scenario],
+                                       rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(gp.correlation(*a, *a), torch.ones(2, 3))
+
+
 def test_the_variance_floor_is_zero_at_the_data_and_the_prior_far_from_them():
     trainer, _, (x, u, _) = trainer_on_known_residual(1, 60)
     gp = trainer.posterior()

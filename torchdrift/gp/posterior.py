@@ -174,6 +174,17 @@ class GPPosterior(torch.nn.Module):
                              f"{self.num_scenarios}")
         return self.select(torch.zeros(num_scenarios, dtype=torch.long, device=self.Z.device))
 
+    def correlation(self, x1: torch.Tensor, u1: torch.Tensor, x2: torch.Tensor,
+                    u2: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
+        """``[R, 3]`` kernel correlation ``k(z1, z2) / sigma_f^2`` of each output between the
+        inputs ``[x1; u1]`` and ``[x2; u2]`` (``[R, 3]``, ``[R, 2]`` each), row ``i`` under
+        scenario ``index[i]``'s normalization and lengthscales (default: row ``i``'s): 1
+        where they coincide, towards 0 as they lie more lengthscales apart."""
+        index = torch.arange(len(x1), device=x1.device) if index is None else index
+        scale, ls = self.scale[index], self.lengthscale[index]              # [R, 5], [R, 3, 5]
+        dz = (torch.cat((x1, u1), -1) - torch.cat((x2, u2), -1)) / scale      # [R, 5]
+        return torch.exp(-0.5 * ((dz[:, None, :] / ls) ** 2).sum(-1))
+
     def _kernel(self, x, u, b: dict, xp=torch):
         """Normalized inputs ``z [B,1,P,5]``, ``k_* [B,3,P,M]``, and the leading shape (``b``:
         :meth:`_arrays` of ``x``; ``xp``: their namespace, torch or NumPy's)."""

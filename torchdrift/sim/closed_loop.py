@@ -282,9 +282,12 @@ class ClosedLoop:
             self._gp_on_at[:B] = 0.0
         proto = cfg.protocol
         # the GP mean's weight per row: fade-in (gp_blend_laps) x online trust (gp_trust_steps)
+        # x nearness to the reference (gp_reference_proximity)
         self._blend = torch.ones(self.rows, dtype=torch.float64) \
-            if proto.gp_blend_laps > 0 or proto.gp_trust_steps > 0 else None
+            if proto.gp_blend_laps > 0 or proto.gp_trust_steps > 0 \
+            or proto.gp_reference_proximity else None
         self._trust = torch.ones(self.rows, dtype=torch.float64)
+        self._proximity = torch.ones(self.rows, dtype=torch.float64)
         self._errors = torch.zeros(2, self.rows, dtype=torch.float64)   # [nominal; GP] averages
         if self.compare_ipopt and (self._blend is not None
                                    or proto.gp_input_support is not None
@@ -453,11 +456,13 @@ class ClosedLoop:
         x, pose = s.meas.x, s.meas.pose
         fr = s.tracker.update(pose[:, :2])
         self._friction_step(s)
+        if cfg.protocol.gp_reference_proximity:
+            self._update_proximity(x, s.x_refs[:, 0], s.u_refs[:, 0])
         if self._blend is not None:            # the GP fades in over gp_blend_laps laps
             into = torch.ones_like(self._blend) if cfg.protocol.gp_blend_laps == 0 else (
                 s.tracker.distance - self._gp_on_at) / (
                 cfg.protocol.gp_blend_laps * self.track.length)
-            self._blend.copy_(into.clamp(0.0, 1.0) * self._trust)
+            self._blend.copy_(into.clamp(0.0, 1.0) * self._trust * self._proximity)
         e_la = look_ahead_error(fr, pose[:, 2], x[:, 1], cfg.path.look_ahead)
         k_p = curvature_ahead(self.track, fr, x[:, 0], s.stage_times)
         if cfg.path.braking_deceleration > 0:       # slow down in time for a tight arc
@@ -554,6 +559,17 @@ class ClosedLoop:
         noise = self._shared_draw(self._excitation, 2).to(u)
         on = (lap <= proto.excitation_laps).to(u.device)[:, None]
         return torch.where(on, torch.clamp(u + scale * noise, lo, hi), u)
+
+    def _update_proximity(self, x, x_ref, u_ref) -> None:
+        """``protocol.gp_reference_proximity``: the GP's correlation between the measured
+        state ``x [rows, 3]`` and the last reference state (at the reference input)."""
+        residual = self._gp
+        if residual is None:
+            return
+        correlation = getattr(residual.residual, "correlation", None)
+        if correlation is None:
+            raise ConfigError("protocol.gp_reference_proximity needs a GP residual")
+        self._proximity = correlation(x, u_ref, x_ref, u_ref, residual.source).mean(-1)
 
     def _update_trust(self, x, u, model_error, driving) -> None:
         """Average the one-step prediction errors of the nominal model and of nominal + the

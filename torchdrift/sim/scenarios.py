@@ -123,6 +123,12 @@ class ProtocolSettings:
             mean is weighted by ``clamp(2 - ratio, 0, 1)``, ``ratio`` the GP's average error
             over the nominal's, so a GP that predicts the plant worse than the nominal model
             fades out (and back in once it predicts better).
+        gp_reference_proximity: Weigh the GP mean (not in the paper; off) by how near the
+            car is to its last reference, in the GP's own metric: the kernel correlation
+            between the measured state and the reference state
+            (:meth:`~torchdrift.gp.GPPosterior.correlation` at the reference input, the mean
+            over the three outputs), so that a car far from its drift references (cornering
+            in grip) gets the nominal references and the GP corrects the ones it is near.
         nominal_arm: Also run every scenario as a nominal twin in the same batch, the
             controlled comparison of the GP's effect (doubles the batch).
         gp_variance_guard: Weigh the GP mean by the share of its prior variance the data
@@ -174,6 +180,7 @@ class ProtocolSettings:
     gp_from_lap: int = 2
     gp_blend_laps: float = 0.0
     gp_trust_steps: int = 0
+    gp_reference_proximity: bool = False
     nominal_arm: bool = True
     gp_variance_guard: bool = False
     gp_input_support: float | None = None
