@@ -293,8 +293,8 @@ class ClosedLoop:
                                    or proto.gp_input_support is not None
                                    or proto.gp_in_mpc == "offset" or self.friction is not None):
             raise ConfigError("--compare-ipopt does not model protocol.gp_blend_laps, "
-                              "gp_trust_steps, gp_input_support, gp_in_mpc = \"offset\" "
-                              "or friction.enabled")
+                              "gp_trust_steps, gp_reference_proximity, gp_input_support, "
+                              "gp_in_mpc = \"offset\" or friction.enabled")
         self.mpc = MPC(self.nominal, self._mpc_residual(), cfg.ocp, cfg.admm)
         self._u_bounds = self._input_support()
         self.pid = LookAheadPID(cfg.path, (self.rows,))
