@@ -94,7 +94,7 @@ def project(track: Track | TrackSet, xy: torch.Tensor,
         ds, count = tracks.ds[rows], tracks.count[rows]
         half = math.ceil(SEARCH_WINDOW / float(tracks.ds.min()))
         start = torch.remainder(near.to(torch.float64), tracks.length) / ds
-        offsets = torch.arange(-half, half + 1)
+        offsets = torch.arange(-half, half + 1, device=p.device)
         segments = torch.remainder(start.floor().long()[:, None] + offsets, count[:, None])
         s, at_edge = _nearest_segment(tracks, p, segments)
         if bool(at_edge.any()):
