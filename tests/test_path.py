@@ -146,6 +146,13 @@ def test_automatic_transition_fits_tighter_radius_ranges():
     assert wide == pytest.approx(2 * MIN_WIDE_ARC, abs=2 * track.ds + 1e-9)  # two halves
     with pytest.raises(ParameterError, match="tight_arc"):
         clothoid_track(5.0, 30.0, tight_arc=20.0)
+    # no tight arc at all: the clothoids meet at r_min, the track still closes
+    pure = clothoid_track(tight_arc=0.0)
+    assert float(pure.total_turn) == pytest.approx(2 * math.pi, abs=1e-9)
+    assert max(pure.closure_error()) < 1e-6
+    for bad in ({"tight_arc": -1.0}, {"transition": 0.0}):
+        with pytest.raises(ParameterError, match="need transition > 0"):
+            clothoid_track(**bad)
 
 
 def test_tightest_point_is_the_middle_of_the_first_tight_arc():

@@ -258,11 +258,15 @@ def clothoid_track(r_min: float = 20.0, r_max: float = 45.0, transition: float |
     ``r_max = 30`` m, would turn by more than ``pi`` in 40 m clothoids).
 
     Raises:
-        ParameterError: The radii are not ``0 < r_min <= r_max``, or the tight part alone
-            (with the given ``transition``) already turns by more than ``pi``.
+        ParameterError: The radii are not ``0 < r_min <= r_max``, ``transition`` is not
+            positive or ``tight_arc`` negative, or the tight part alone (with the given
+            ``transition``) already turns by more than ``pi``.
     """
     if not (0 < r_min <= r_max):
         raise ParameterError(f"need 0 < r_min <= r_max, got r_min={r_min}, r_max={r_max}")
+    if not tight_arc >= 0 or (transition is not None and not transition > 0):
+        raise ParameterError(f"need transition > 0 and tight_arc >= 0 (m), got "
+                             f"transition={transition}, tight_arc={tight_arc}")
     k_lo, k_hi = 1.0 / r_max, 1.0 / r_min
     if transition is None:
         room = math.pi - MIN_WIDE_ARC * k_lo - tight_arc * k_hi
@@ -280,7 +284,10 @@ def clothoid_track(r_min: float = 20.0, r_max: float = 45.0, transition: float |
     knots_s = half + [h + v for v in half[1:]]
     half_k = [k_lo, k_hi, k_hi, k_lo, k_lo]
     knots_k = half_k + half_k[1:]
-    return Track.from_curvature(knots_s, knots_k, ds=ds)
+    if tight_arc == 0:                  # the tight arc's two knots coincide: keep one
+        knots_s, knots_k = zip(*(sk for i, sk in enumerate(zip(knots_s, knots_k))
+                                 if i % 4 != 2))
+    return Track.from_curvature(list(knots_s), list(knots_k), ds=ds)
 
 
 def _integral_piecewise_linear(xk, yk, x):
