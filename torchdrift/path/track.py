@@ -278,16 +278,14 @@ def clothoid_track(r_min: float = 20.0, r_max: float = 45.0, transition: float |
     if turned >= math.pi:
         raise ParameterError("transition and tight_arc turn by more than pi: shorten them")
     wide_arc = (math.pi - turned) / k_lo
-    half = [0.0, transition, transition + tight_arc, 2 * transition + tight_arc,
+    arc = [transition + tight_arc] if tight_arc > 0 else []     # no arc: the clothoids meet
+    half = [0.0, transition, *arc, 2 * transition + tight_arc,
             2 * transition + tight_arc + wide_arc]
     h = half[-1]
     knots_s = half + [h + v for v in half[1:]]
-    half_k = [k_lo, k_hi, k_hi, k_lo, k_lo]
+    half_k = [k_lo, k_hi, *([k_hi] if arc else []), k_lo, k_lo]
     knots_k = half_k + half_k[1:]
-    if tight_arc == 0:                  # the tight arc's two knots coincide: keep one
-        knots_s, knots_k = zip(*(sk for i, sk in enumerate(zip(knots_s, knots_k))
-                                 if i % 4 != 2))
-    return Track.from_curvature(list(knots_s), list(knots_k), ds=ds)
+    return Track.from_curvature(knots_s, knots_k, ds=ds)
 
 
 def _integral_piecewise_linear(xk, yk, x):
