@@ -126,6 +126,45 @@ def test_the_compiled_riccati_recursion_equals_the_numpy_one(shape):
     assert bool(out[4][0]) and not out[4][1:].any()          # the indefinite stage flagged
 
 
+
+@pytest.mark.parametrize("smoothing", ["none", "within", "from_applied"])
+def test_the_compiled_lq_backward_equals_the_torch_assembly(smoothing):
+    # The one-call backward pass (the cost's expansion, the augmented Jacobians and the
+    # recursion in numba) against augment + QuadraticCost.expansion + riccati on a real
+    # linearization of the drift OCP: without the smoothing term, with it inside the
+    # horizon only and from the applied input; a per-scenario ADMM penalty, the free-input
+    # mask and a DDP term: the same bits.
+    from dataclasses import replace
+
+    from torchdrift.control import native
+    from torchdrift.control.ilqr import augment, embed_hessian, riccati
+
+    x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0))
+    B = len(x0)
+    ocp = DriftOCP()
+    N = ocp.horizon
+    u = u_ref[:, None].expand(B, N, 2) + torch.tensor([0.02, 150.0])
+    x = ocp.rollout(ocp.initial_belief(x0), u)
+    g = torch.Generator().manual_seed(5)
+    cost = ocp.quadratic_cost(x_ref, u_ref, u_applied=u_ref + 0.01)
+    if smoothing != "from_applied":
+        cost = replace(cost, u_prev=None, P=None if smoothing == "none" else cost.P)
+    cost = replace(cost, penalty=torch.rand(B, 1, 2, generator=g) * torch.tensor([5.0, 1e-6]),
+                   penalty_target=u + 0.01 * torch.randn(B, N, 2, generator=g))
+    A, Bm = ocp.dynamics.linearize(x[:, :-1], u)
+    H = torch.randn(B, N, 8, 8, generator=g, dtype=torch.float64)
+    Czz = embed_hessian(0.01 * (H + H.transpose(-1, -2)), 2)
+    free = (torch.rand(B, N, 2, generator=g) > 0.3).double()
+    mu = torch.full((B,), 1e-6)
+    for args in ((None, None), (free, Czz)):
+        fused = native.lq_backward(A, Bm, cost, x, u, mu, *args)
+        ref = riccati(augment(A, Bm), *cost.expansion(x, u), mu, *args)
+        for a, b in zip(fused, ref, strict=True):
+            np.testing.assert_array_equal(a, b.numpy())
+    assert native.lq_backward(A.float(), Bm, cost, x, u, mu, None, None) is None
+    per_scenario = replace(cost, Q=cost.Q.expand(B, -1))        # weights not [n]: torch
+    assert native.lq_backward(A, Bm, per_scenario, x, u, mu, None, None) is None
+
 def _compiled_residual(kind: str):
     """The residuals the compiled rollouts cover, on 3 scenarios."""
     from torchdrift.sim.closed_loop import MaskedResidual

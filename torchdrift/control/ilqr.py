@@ -289,7 +289,11 @@ def lq_backward(A: torch.Tensor, Bm: torch.Tensor, cost: QuadraticCost, x: torch
                 u: torch.Tensor, mu: torch.Tensor, free: torch.Tensor | None = None,
                 Czz: torch.Tensor | None = None):
     """:func:`riccati` of the Jacobians ``A [B, N, n, n]``, ``B [B, N, n, m]`` and the
-    expansion of ``cost`` along ``x [B, N+1, n]``, ``u [B, N, m]``."""
+    expansion of ``cost`` along ``x [B, N+1, n]``, ``u [B, N, m]`` (one compiled call where
+    :func:`~torchdrift.control.native.lq_backward` applies)."""
+    fused = native.lq_backward(A, Bm, cost, x, u, mu, free, Czz)
+    if fused is not None:
+        return tuple(torch.from_numpy(o) for o in fused)
     return riccati(augment(A, Bm), *cost.expansion(x, u), mu, free, Czz)
 
 

@@ -25,7 +25,7 @@ import math
 import numpy as np
 import torch
 
-from torchdrift.dynamics.backends import run_kernel
+from torchdrift.dynamics.backends import numpy_ready, run_kernel
 from torchdrift.dynamics.compiled import belief_step, compiled_model, model_row
 
 try:
@@ -253,43 +253,138 @@ def line_search(step, cost, settings, x: torch.Tensor, u: torch.Tensor, J, k, K,
     are ``[n]`` vectors; ``None`` otherwise (the torch line search runs)."""
     if not AVAILABLE or u.shape[-1] != 2 or torch.compiler.is_compiling():
         return None
-    B, N, n = x.shape[0], u.shape[1], x.shape[-1]
-    weights = (cost.Q, cost.q, cost.Qf, cost.qf)
-    if any(w.shape != (n,) for w in weights) or cost.R.shape != (2,):
+    packed = _cost_arrays(cost, x, u)
+    if packed is None:
         return None
-    optional = (cost.P, cost.u_prev, cost.penalty, cost.penalty_target)
-    model = compiled_model(getattr(step, "__self__", None), B, x, u, J, k, K, dV1, dV2, mu,
-                           delta, *weights, cost.R, cost.x_target, cost.u_target,
-                           *(t for t in optional if t is not None))
+    model = compiled_model(getattr(step, "__self__", None), x.shape[0], x, u, J, k, K, dV1,
+                           dV2, mu, delta, *_cost_tensors(cost))
     if model is None:
         return None
-    zeros = np.zeros((B, 2))
-    P = np.zeros(2) if cost.P is None else cost.P.numpy()
-    penalty = zeros if cost.penalty is None else np.broadcast_to(
-        cost.penalty.numpy().reshape(-1, 2), (B, 2))
     st = settings
-    f64 = lambda t: np.ascontiguousarray(t.numpy(), dtype=np.float64)  # noqa: E731
     out = run_kernel(
         _line_search_kernel,
-        f64(x), f64(u), f64(J), f64(k), f64(K), f64(dV1), f64(dV2), bad.numpy(), f64(mu),
-        f64(delta), *(f.numpy() for f in flags), np.asarray(st.step_sizes, dtype=np.float64),
+        _f64(x), _f64(u), _f64(J), _f64(k), _f64(K), _f64(dV1), _f64(dV2), bad.numpy(),
+        _f64(mu), _f64(delta), *(f.numpy() for f in flags),
+        np.asarray(st.step_sizes, dtype=np.float64),
         (st.tol, st.accept_ratio, st.mu_factor, st.mu_min, st.mu_max, st.second_order_switch),
-        (*(f64(w) for w in weights), f64(cost.R), np.ascontiguousarray(P, dtype=np.float64),
-         f64(cost.x_target), f64(cost.u_target),
-         zeros if cost.u_prev is None else f64(cost.u_prev), cost.u_prev is not None,
-         np.ascontiguousarray(penalty, dtype=np.float64),
-         np.zeros((B, N, 2)) if cost.penalty_target is None else f64(cost.penalty_target)),
-        model)
+        packed, model)
     if out is None:
         return None
     x, u, J, mu, delta, converged, failed, near = (torch.from_numpy(a) for a in out)
     return x, u, J, mu, delta, (converged, failed, near), ~(converged | failed)
 
 
+def lq_backward(A: torch.Tensor, Bm: torch.Tensor, cost, x: torch.Tensor, u: torch.Tensor,
+                mu: torch.Tensor, free: torch.Tensor | None, Czz: torch.Tensor | None):
+    """:func:`~torchdrift.control.ilqr.lq_backward` compiled (same arguments and returns as
+    NumPy arrays): the cost's expansion, the augmented Jacobians and the recursion in one
+    call, for ``float64`` CPU tensors, two inputs and a cost whose weights are ``[n]``
+    vectors; ``None`` otherwise (the torch assembly runs; measured: its ~25 small ops cost
+    as much as the recursion itself)."""
+    if not AVAILABLE or Bm.shape[-1] != 2:
+        return None
+    packed = _cost_arrays(cost, x, u)
+    tensors = (A, Bm, x, u, mu, free, Czz)
+    if (packed is None or not numpy_ready(*tensors)
+            or any(t is not None and t.dtype != torch.float64 for t in tensors)):
+        return None
+    B, N, n = A.shape[0], A.shape[1], A.shape[-1]
+    free_ = np.ones((B, N, 2)) if free is None else _f64(free)
+    Czz_ = np.zeros((B, N, n + 4, n + 4)) if Czz is None else _f64(Czz)
+    return run_kernel(_lq_kernel, _f64(A), _f64(Bm), _f64(x), _f64(u), packed, _f64(mu),
+                      free_, Czz_)
+
+
+def _f64(t: torch.Tensor) -> np.ndarray:
+    return np.ascontiguousarray(t.numpy(), dtype=np.float64)
+
+
+def _cost_tensors(cost):
+    """The tensors of a :class:`~torchdrift.control.ilqr.QuadraticCost` (``None`` left out)."""
+    optional = (cost.P, cost.u_prev, cost.penalty, cost.penalty_target)
+    return (cost.Q, cost.q, cost.Qf, cost.qf, cost.R, cost.x_target, cost.u_target,
+            *(t for t in optional if t is not None))
+
+
+def _cost_arrays(cost, x: torch.Tensor, u: torch.Tensor):
+    """A :class:`~torchdrift.control.ilqr.QuadraticCost` as the tuple the kernels read
+    (``Q, q, Qf, qf, R, P, x_target, u_target, u_prev, has_prev, penalty [B, 2],
+    penalty_target, has_P, has_penalty``; absent terms zero), or ``None`` where its weights
+    are not ``[n]`` vectors (or ``R`` not ``[2]``)."""
+    B, N, n = x.shape[0], u.shape[1], x.shape[-1]
+    if (any(w.shape != (n,) for w in (cost.Q, cost.q, cost.Qf, cost.qf))
+            or cost.R.shape != (2,) or (cost.P is not None and cost.P.shape != (2,))):
+        return None
+    zeros = np.zeros((B, 2))
+    penalty = zeros if cost.penalty is None else np.broadcast_to(
+        cost.penalty.numpy().reshape(-1, 2), (B, 2))
+    return (_f64(cost.Q), _f64(cost.q), _f64(cost.Qf), _f64(cost.qf), _f64(cost.R),
+            np.zeros(2) if cost.P is None else _f64(cost.P), _f64(cost.x_target),
+            _f64(cost.u_target), zeros if cost.u_prev is None else _f64(cost.u_prev),
+            cost.u_prev is not None, np.ascontiguousarray(penalty, dtype=np.float64),
+            np.zeros((B, N, 2)) if cost.penalty_target is None else _f64(cost.penalty_target),
+            cost.P is not None, cost.penalty is not None)
+
+
+def _lq_parts(A, Bm, x, u, cost):
+    """:meth:`~torchdrift.control.ilqr.QuadraticCost.expansion` and
+    :func:`~torchdrift.control.ilqr.augment` of one call (the same arithmetic, term by
+    term): ``F, lj, ljj, vx, vxx``."""
+    (Q, q, Qf, qf, R, P, x_target, u_target, u_prev, has_prev, penalty, penalty_target,
+     has_P, has_penalty) = cost
+    B, N, n = A.shape[0], A.shape[1], A.shape[2]
+    nz, nj = n + 2, n + 4
+    F = np.zeros((B, N, nz, nj))
+    lj = np.empty((B, N, nj))
+    ljj = np.zeros((B, N, nj, nj))
+    vx = np.zeros((B, nz))
+    vxx = np.zeros((B, nz, nz))
+    for b in range(B):
+        for i in range(N):
+            for r in range(n):
+                for c in range(n):
+                    F[b, i, r, c] = A[b, i, r, c]
+                for p in range(2):
+                    F[b, i, r, nz + p] = Bm[b, i, r, p]
+            F[b, i, n, nz] = 1.0
+            F[b, i, n + 1, nz + 1] = 1.0
+            for j in range(n):
+                lj[b, i, j] = 2.0 * Q[j] * (x[b, i, j] - x_target[b, i, j]) + q[j]
+                ljj[b, i, j, j] = 2.0 * Q[j]
+            for p in range(2):
+                lu = 2.0 * R[p] * (u[b, i, p] - u_target[b, i, p])
+                luu = 2.0 * R[p]
+                if has_penalty:
+                    lu = lu + 2.0 * penalty[b, p] * (u[b, i, p] - penalty_target[b, i, p])
+                    luu = luu + 2.0 * penalty[b, p]
+                Pp = P[p] if has_P and (i > 0 or has_prev) else 0.0  # no u_{-1}: no term
+                if i > 0:
+                    du = u[b, i, p] - u[b, i - 1, p]
+                elif has_prev:
+                    du = u[b, 0, p] - u_prev[b, p]
+                else:
+                    du = 0.0
+                lj[b, i, n + p] = -2.0 * Pp * du
+                lj[b, i, nz + p] = lu + 2.0 * Pp * du
+                ljj[b, i, n + p, n + p] = 2.0 * Pp
+                ljj[b, i, nz + p, nz + p] = luu + 2.0 * Pp
+                ljj[b, i, n + p, nz + p] = -2.0 * Pp
+                ljj[b, i, nz + p, n + p] = -2.0 * Pp
+        for j in range(n):
+            vx[b, j] = 2.0 * Qf[j] * (x[b, N, j] - x_target[b, N, j]) + qf[j]
+            vxx[b, j, j] = 2.0 * Qf[j]
+    return F, lj, ljj, vx, vxx
+
+
+def _lq(A, Bm, x, u, cost, mu, free, Czz):
+    F, lj, ljj, vx, vxx = _lq_parts(A, Bm, x, u, cost)
+    return _kernel(F, lj, ljj, vx, vxx, mu, free, Czz)
+
+
 def _trajectory_cost(xs, us, b, cost):
     """:meth:`~torchdrift.control.ilqr.QuadraticCost.total` of one row's ``xs [N+1, n]``,
     ``us [N, 2]`` (``cost``: the tuple :func:`line_search` packs)."""
-    Q, q, Qf, qf, R, P, x_target, u_target, u_prev, has_prev, penalty, penalty_target = cost
+    Q, q, Qf, qf, R, P, x_target, u_target, u_prev, has_prev, penalty, penalty_target = cost[:12]
     N, n = us.shape[0], xs.shape[1]
     total = 0.0
     for i in range(N):
@@ -366,5 +461,7 @@ if AVAILABLE:
     _trajectory_cost = numba.njit(cache=True, error_model="numpy")(_trajectory_cost)
     _at_least = numba.njit(cache=True)(_at_least)
     _line_search_kernel = numba.njit(cache=True, error_model="numpy")(_line_search)
+    _lq_parts = numba.njit(cache=True)(_lq_parts)
+    _lq_kernel = numba.njit(cache=True)(_lq)
 else:                                                  # pragma: no cover
-    _line_search_kernel = None
+    _line_search_kernel = _lq_kernel = None
