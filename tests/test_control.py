@@ -725,6 +725,33 @@ def test_weighted_second_derivatives_match_finite_differences():
             torch.testing.assert_close(H[..., j], fd, rtol=1e-4, atol=1e-7)
 
 
+
+def test_the_compiled_ddp_term_equals_torchs(monkeypatch):
+    # The weighted belief Hessian (nominal, and with a GP's closed-form Hessians) and its
+    # masked embedding in zeta = [x; p; u], compiled, against the torch expressions: the
+    # same bits, the unflagged scenario's term zero.
+    from torchdrift.control import native
+    from torchdrift.control.ilqr import embed_hessian
+    from torchdrift.dynamics import compiled
+
+    x0, _, u_ref = scenarios((22.0, 38.0))
+    g = torch.Generator().manual_seed(7)
+    xbar = belief(x0)[:, None].expand(2, 5, 6) + 0.01 * torch.randn(2, 5, 6, generator=g)
+    u = u_ref[:, None] + torch.tensor([0.02, 100.0]) * torch.rand(2, 5, 1, generator=g)
+    w = torch.randn(2, 5, 6, generator=g)
+    mask = torch.tensor([True, False])
+    for dyn in (BeliefDynamics(), BeliefDynamics(residual=AnalyticGP(2))):
+        fast = dyn.weighted_hessian(xbar, u, w)
+        with monkeypatch.context() as patch:
+            patch.setattr(compiled, "_weighted_hessian_kernel", None)
+            slow = dyn.weighted_hessian(xbar, u, w)
+        np.testing.assert_array_equal(fast.numpy(), slow.numpy())
+        Czz = native.masked_embedding(fast, 2, mask)
+        ref = embed_hessian(fast, 2) * mask.double().reshape(-1, 1, 1, 1)
+        np.testing.assert_array_equal(Czz.numpy(), ref.numpy())
+        assert Czz[0].abs().max() > 0 and (Czz[1] == 0).all()
+    assert native.masked_embedding(fast.float(), 2, mask) is None
+
 class IndefiniteFirstScenario(BeliefDynamics):
     """Belief dynamics whose second-order term makes scenario 0's ``Q_uu`` indefinite."""
 

@@ -376,8 +376,11 @@ def linearize(dynamics, x: torch.Tensor, u: torch.Tensor,
     else:
         A, Bm = dynamics.linearize(x[:, :-1], u)
         H = weighted(x[:, :-1], u, costates)
-    Czz = embed_hessian(H, u.shape[-1])
-    return A, Bm, Czz * second_order.to(Czz).reshape(-1, 1, 1, 1)
+    Czz = native.masked_embedding(H, u.shape[-1], second_order)
+    if Czz is None:
+        Czz = embed_hessian(H, u.shape[-1])
+        Czz = Czz * second_order.to(Czz).reshape(-1, 1, 1, 1)
+    return A, Bm, Czz
 
 
 def backward_pass(dynamics, cost: QuadraticCost, x, u, mu, free, second_order, costates):

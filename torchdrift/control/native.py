@@ -295,6 +295,31 @@ def lq_backward(A: torch.Tensor, Bm: torch.Tensor, cost, x: torch.Tensor, u: tor
                       free_, Czz_)
 
 
+
+def masked_embedding(H: torch.Tensor, m: int, mask: torch.Tensor):
+    """:func:`~torchdrift.control.ilqr.embed_hessian` of ``H [B, T, k, k]`` times the
+    per-scenario ``mask [B]`` in one call (``float64`` CPU tensors; else ``None``): the
+    DDP term of :func:`~torchdrift.control.ilqr.linearize`."""
+    if not AVAILABLE or H.dtype != torch.float64 or not numpy_ready(H, mask):
+        return None
+    out = run_kernel(_embedding_kernel, _f64(H.reshape(H.shape[0], -1, *H.shape[-2:])), m,
+                     np.ascontiguousarray(mask.numpy(), dtype=np.float64))
+    return None if out is None else torch.from_numpy(out.reshape(
+        *H.shape[:-2], *out.shape[-2:]))
+
+
+def _embedding(H, m, mask):
+    B, T, k = H.shape[0], H.shape[1], H.shape[2]
+    n = k - m
+    out = np.zeros((B, T, k + m, k + m))
+    for b in range(B):
+        for t in range(T):
+            for i in range(k):
+                r = i if i < n else i + m              # [x; u] -> [x; p; u]
+                for j in range(k):
+                    out[b, t, r, j if j < n else j + m] = H[b, t, i, j] * mask[b]
+    return out
+
 def _f64(t: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.numpy(), dtype=np.float64)
 
@@ -463,5 +488,6 @@ if AVAILABLE:
     _line_search_kernel = numba.njit(cache=True, error_model="numpy")(_line_search)
     _lq_parts = numba.njit(cache=True)(_lq_parts)
     _lq_kernel = numba.njit(cache=True)(_lq)
+    _embedding_kernel = numba.njit(cache=True, error_model="numpy")(_embedding)
 else:                                                  # pragma: no cover
-    _line_search_kernel = _lq_kernel = None
+    _line_search_kernel = _lq_kernel = _embedding_kernel = None

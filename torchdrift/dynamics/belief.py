@@ -180,12 +180,20 @@ class BeliefDynamics:
         """
         x = xbar[..., MEAN]
         nominal = self.nominal.step_derivatives(x, u, True) if nominal is None else nominal
-        H = (weights[..., :3, None, None] * nominal[2]).sum(-3)          # [B, T, 5, 5]
         closed = getattr(self.residual, "hessians", None)
+        if closed is not None:                        # compiled where it can be
+            from torchdrift.dynamics.compiled import weighted_belief_hessian
+
+            residual = None if isinstance(self.residual, ZeroResidual) else closed(x, u)
+            fast = weighted_belief_hessian(weights, nominal[2], *(residual or (None, None)))
+            if fast is not None:
+                return fast
+        H = (weights[..., :3, None, None] * nominal[2]).sum(-3)          # [B, T, 5, 5]
         if closed is not None:
-            H_mean, H_var = closed(x, u)
-            H = H + (weights[..., :3, None, None] * H_mean).sum(-3) + (
-                weights[..., 3:, None, None] * H_var).sum(-3)
+            if residual is not None:
+                H_mean, H_var = residual
+                H = H + (weights[..., :3, None, None] * H_mean).sum(-3) + (
+                    weights[..., 3:, None, None] * H_var).sum(-3)
         else:
             with torch.enable_grad():
                 z = torch.cat((x, u), -1).detach().requires_grad_(True)

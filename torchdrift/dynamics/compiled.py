@@ -542,6 +542,49 @@ def _path_jets(q, curvature, spacing, origin, dt, second_order):
     return v, g, h
 
 
+
+def weighted_belief_hessian(weights: torch.Tensor, H_nominal: torch.Tensor,
+                            H_mean: torch.Tensor | None, H_var: torch.Tensor | None):
+    """:meth:`~torchdrift.dynamics.belief.BeliefDynamics.weighted_hessian`'s sums and layout
+    compiled: ``weights [B, T, 6]``, the nominal step's Hessians ``H_nominal [B, T, 3, 5,
+    5]`` and the residual's (``None``: none) -> ``[B, T, 8, 8]`` over ``[mean; var; u]`` (the
+    same arithmetic); ``None`` where it does not apply (``float64`` CPU tensors)."""
+    tensors = (weights, H_nominal, H_mean, H_var)
+    if (_weighted_hessian_kernel is None or not numpy_ready(*tensors)
+            or any(t is not None and t.dtype != torch.float64 for t in tensors)):
+        return None
+    lead = weights.shape[:-1]
+    flat = lambda t, *shape: np.ascontiguousarray(  # noqa: E731
+        t.numpy().reshape(-1, *shape))
+    residual = H_mean is not None
+    empty = np.zeros((0, 3, SEEDS, SEEDS))
+    out = run_kernel(_weighted_hessian_kernel, flat(weights, 6),
+                     flat(H_nominal, 3, SEEDS, SEEDS),
+                     flat(H_mean, 3, SEEDS, SEEDS) if residual else empty,
+                     flat(H_var, 3, SEEDS, SEEDS) if residual else empty, residual)
+    return None if out is None else torch.from_numpy(out.reshape(*lead, 8, 8))
+
+
+def _weighted_hessian(w, Hn, Hm, Hv, residual):
+    """The kernel of :func:`weighted_belief_hessian` over ``P`` flattened points: each sum
+    over the three outputs in their order, the residual's mean and variance terms added
+    after the nominal's, as the torch expression adds them."""
+    P = w.shape[0]
+    full = np.zeros((P, 8, 8))
+    slot = (0, 1, 2, 6, 7)                             # [x; u] -> [mean; var; u]
+    for p in range(P):
+        for i in range(SEEDS):
+            for j in range(SEEDS):
+                h = w[p, 0] * Hn[p, 0, i, j] + w[p, 1] * Hn[p, 1, i, j] + w[p, 2] * Hn[p, 2, i, j]
+                if residual:
+                    hm = w[p, 0] * Hm[p, 0, i, j] + w[p, 1] * Hm[p, 1, i, j] + (
+                        w[p, 2] * Hm[p, 2, i, j])
+                    hv = w[p, 3] * Hv[p, 0, i, j] + w[p, 4] * Hv[p, 1, i, j] + (
+                        w[p, 5] * Hv[p, 2, i, j])
+                    h = h + hm + hv
+                full[p, slot[i], slot[j]] = h
+    return full
+
 if numba is not None:
     _jit = numba.njit(cache=True, error_model="numpy")   # IEEE division and NaNs, as NumPy
     _rates, _curvature, _kernel_row, _gp_residual, _curvature_jet, _gp_hessians = (
@@ -550,6 +593,7 @@ if numba is not None:
     belief_step, model_row = _jit(_belief_step), _jit(_model_row)
     _open_loop_kernel, _derivatives_kernel = _jit(_open_loop), _jit(_derivatives)
     _path_jets_kernel, _gp_derivatives_kernel = _jit(_path_jets), _jit(_gp_derivatives)
+    _weighted_hessian_kernel = _jit(_weighted_hessian)
 else:                                                  # pragma: no cover
     belief_step = model_row = _open_loop_kernel = _derivatives_kernel = None
-    _gp_derivatives_kernel = _path_jets_kernel = None
+    _gp_derivatives_kernel = _path_jets_kernel = _weighted_hessian_kernel = None
