@@ -147,7 +147,11 @@ class ILQRSettings:
         mu_init, mu_min, mu_max, mu_factor: Levenberg-Marquardt schedule on ``Q_uu``
             (Tassa et al. 2012: the factor itself grows by ``mu_factor`` while steps fail
             and shrinks while they succeed, so a run of failures escalates quickly).
-        step_sizes: Line-search candidates, rolled out in parallel.
+        step_sizes: Line-search candidates, in the order they are tried: the search takes
+            the cheapest accepted one up to the first that does not improve on an accepted
+            one (the compiled search rolls no more out: 2-2.4 instead of 6 a row measured
+            on warm-started B = 256 steps, the same choice where the cost is unimodal
+            along the candidates).
         accept_ratio: Minimal actual/expected decrease for a step to be accepted.
         second_order: Keep the dynamics' second derivatives in the backward pass (DDP, with
             the costates of the previous pass) where the dynamics offer
@@ -444,7 +448,8 @@ def line_search(step, cost: QuadraticCost, settings: ILQRSettings, x, u, J, k, K
     """The line search of one iteration and its bookkeeping (one kernel when compiled).
 
     Rolls out every candidate of ``settings.step_sizes`` (:func:`line_search_candidates`),
-    takes the cheapest accepted one, tests convergence and updates the LM schedule.
+    takes the cheapest accepted one before the first that does not improve on an accepted
+    one (see :class:`ILQRSettings`), tests convergence and updates the LM schedule.
 
     Args:
         x, u, J: ``[B, N+1, n]``, ``[B, N, m]``, ``[B]`` current iterate and its cost.
@@ -469,8 +474,14 @@ def line_search(step, cost: QuadraticCost, settings: ILQRSettings, x, u, J, k, K
     ok = (torch.isfinite(Jn) & (Jn < J[:, None]) & (ratio > st.accept_ratio)
           & ~(bad | flat)[:, None])
     any_ok = ok.any(1)
-    # the cheapest accepted step (all candidates are rolled out anyway)
-    sel = torch.where(ok, Jn, torch.full_like(Jn, float("inf"))).argmin(1)
+    # in order, up to the first candidate that does not improve on an accepted one (the
+    # compiled line search rolls no more out); the cheapest accepted one up to there
+    accepted = torch.where(ok, Jn, torch.full_like(Jn, float("inf")))
+    best_before = torch.cat((torch.full_like(Jn[:, :1], float("inf")),
+                             accepted.cummin(1).values[:, :-1]), 1)
+    past = torch.isfinite(best_before) & ~(accepted < best_before)
+    sel = torch.where(past.cumsum(1) > 0, torch.full_like(accepted, float("inf")),
+                      accepted).argmin(1)
     rows = torch.arange(x.shape[0], device=x.device)
     x_new, u_new, J_new = xn[rows, sel], un[rows, sel], Jn[rows, sel]
     converged = flat | (any_ok & (J - J_new <= st.tol * J.abs().clamp(min=1e-12)))

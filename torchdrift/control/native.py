@@ -454,7 +454,7 @@ def _line_search(x, u, J, k, K, dV1, dV2, bad, mu, delta, converged, failed, nea
         scale = _at_least(abs(J[b]), 1e-12)
         flat = not bad[b] and abs(dV1[b] + dV2[b]) <= tol * scale
         best, best_J = -1, np.inf
-        for s in range(alphas.shape[0]):
+        for s in range(0 if bad[b] or flat else alphas.shape[0]):   # no step: no rollout
             a = alphas[s]
             for i in range(N):
                 for p in range(2):
@@ -462,11 +462,12 @@ def _line_search(x, u, J, k, K, dV1, dV2, bad, mu, delta, converged, failed, nea
             _closed_loop(x[b, 0], x[b], u[b], base, K[b], -no_box, no_box, row, dz, xs, us)
             Jn = _trajectory_cost(xs, us, b, cost)
             expected = _at_least(-(a * dV1[b] + a * a * dV2[b]), 1e-300)
-            ok = (math.isfinite(Jn) and Jn < J[b] and (J[b] - Jn) / expected > accept
-                  and not (bad[b] or flat))
+            ok = math.isfinite(Jn) and Jn < J[b] and (J[b] - Jn) / expected > accept
             if ok and Jn < best_J:
                 best, best_J = s, Jn
                 x_out[b], u_out[b] = xs, us
+            elif best >= 0:               # past the best accepted one: the rest not rolled out
+                break
         any_ok = best >= 0
         done = flat or (any_ok and J[b] - best_J <= tol * scale)
         if any_ok:
