@@ -7,7 +7,9 @@ or ``11``, two inputs) is a few hundred floating-point operations. Same algorith
 outputs as :func:`~torchdrift.control.ilqr._riccati` (the closed-form ``2 x 2`` solve, the
 free-input mask, the DDP term, ``nan_to_num`` of the gains); used for ``float64`` arrays
 where numba imports (:data:`AVAILABLE`), else the NumPy recursion runs. Compiled on first
-use and cached on disk (numba's ``cache=True``).
+use and cached on disk (numba's ``cache=True``). :func:`lq_backward` assembles the cost's
+expansion and the augmented Jacobians in the same call, :func:`masked_embedding` the DDP
+term (their torch assembly cost as much as the recursion).
 
 The rollouts (:func:`closed_loop_rollout`: every line-search candidate of every iteration)
 run the models' compiled belief step (:mod:`torchdrift.dynamics.compiled`) with the gains
@@ -295,7 +297,6 @@ def lq_backward(A: torch.Tensor, Bm: torch.Tensor, cost, x: torch.Tensor, u: tor
                       free_, Czz_)
 
 
-
 def masked_embedding(H: torch.Tensor, m: int, mask: torch.Tensor):
     """:func:`~torchdrift.control.ilqr.embed_hessian` of ``H [B, T, k, k]`` times the
     per-scenario ``mask [B]`` in one call (``float64`` CPU tensors; else ``None``): the
@@ -309,6 +310,7 @@ def masked_embedding(H: torch.Tensor, m: int, mask: torch.Tensor):
 
 
 def _embedding(H, m, mask):
+    """The kernel of :func:`masked_embedding`: ``H [B, T, k, k]`` -> ``[B, T, k+m, k+m]``."""
     B, T, k = H.shape[0], H.shape[1], H.shape[2]
     n = k - m
     out = np.zeros((B, T, k + m, k + m))
@@ -319,6 +321,7 @@ def _embedding(H, m, mask):
                 for j in range(k):
                     out[b, t, r, j if j < n else j + m] = H[b, t, i, j] * mask[b]
     return out
+
 
 def _f64(t: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.numpy(), dtype=np.float64)

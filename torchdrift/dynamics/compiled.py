@@ -542,7 +542,6 @@ def _path_jets(q, curvature, spacing, origin, dt, second_order):
     return v, g, h
 
 
-
 def weighted_belief_hessian(weights: torch.Tensor, H_nominal: torch.Tensor,
                             H_mean: torch.Tensor | None, H_var: torch.Tensor | None):
     """:meth:`~torchdrift.dynamics.belief.BeliefDynamics.weighted_hessian`'s sums and layout
@@ -584,6 +583,7 @@ def _weighted_hessian(w, Hn, Hm, Hv, residual):
                     h = h + hm + hv
                 full[p, slot[i], slot[j]] = h
     return full
+
 
 if numba is not None:
     _jit = numba.njit(cache=True, error_model="numpy")   # IEEE division and NaNs, as NumPy
