@@ -213,9 +213,13 @@ def test_masked_residual_masks_values_derivatives_and_selections():
     gp = trainer.posterior()
     masked = MaskedResidual(gp, torch.tensor([True, False]))
     x, u = lap.x[:, :5], lap.u[:, :5]
+    both = (*gp.jacobians(x, u), *gp.hessians(x, u))
+    for a, b in zip(gp.derivatives(x, u), both, strict=True):      # one call, the same bits
+        assert torch.equal(a, b)
     for full, part in ((gp.jacobians(x, u), masked.jacobians(x, u)),
-                       (gp.hessians(x, u), masked.hessians(x, u)), (gp(x, u), masked(x, u))):
-        for f, p in zip(full, part):
+                       (gp.hessians(x, u), masked.hessians(x, u)), (gp(x, u), masked(x, u)),
+                       (both, masked.derivatives(x, u))):
+        for f, p in zip(full, part, strict=True):
             torch.testing.assert_close(p[0], f[0])
             assert (p[1] == 0).all()
     one = masked.select(torch.tensor([1]))
@@ -230,6 +234,7 @@ def test_masked_residual_masks_values_derivatives_and_selections():
     blended = MaskedResidual(gp, torch.tensor([True, True]), weight=weight)
     for full, part, means in ((gp.jacobians(x, u), blended.jacobians(x, u), (0, 2)),
                               (gp.hessians(x, u), blended.hessians(x, u), (0,)),
+                              (both, blended.derivatives(x, u), (0, 2, 4)),
                               (gp(x, u), blended(x, u), (0,))):
         for i, (f, p) in enumerate(zip(full, part)):
             torch.testing.assert_close(p[0], f[0] * (0.25 if i in means else 1.0))

@@ -755,8 +755,8 @@ def test_the_compiled_ddp_term_equals_torchs(monkeypatch):
 class IndefiniteFirstScenario(BeliefDynamics):
     """Belief dynamics whose second-order term makes scenario 0's ``Q_uu`` indefinite."""
 
-    def weighted_hessian(self, x, u, costates, nominal=None):
-        H = super().weighted_hessian(x, u, costates, nominal)
+    def weighted_hessian(self, x, u, costates, nominal=None, residual=None):
+        H = super().weighted_hessian(x, u, costates, nominal, residual)
         H[0, :, -2:, -2:] -= 1e12 * torch.eye(2)
         return H
 

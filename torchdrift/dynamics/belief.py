@@ -169,14 +169,16 @@ class BeliefDynamics:
         return BeliefDynamics(self.nominal.select(index), residual)
 
     def weighted_hessian(self, xbar: torch.Tensor, u: torch.Tensor,
-                         weights: torch.Tensor, nominal: tuple | None = None) -> torch.Tensor:
+                         weights: torch.Tensor, nominal: tuple | None = None,
+                         residual: tuple | None = None) -> torch.Tensor:
         """``sum_k w_k d2F_k`` ``[B, T, 8, 8]`` w.r.t. ``[xbar; u]`` for weights ``[B, T, 6]``.
 
         The second-order term of DDP (``w``: the costate of the next belief). The variance
         entries of ``xbar`` enter ``F`` linearly (their rows and columns are zero). The
         nominal model's part in closed form (its jets; ``nominal``: its second-order
         ``step_derivatives`` here, if computed already); the residual's in its closed form
-        where it offers ``hessians``, else by one double backward of the weighted sum.
+        where it offers ``hessians`` (``residual``: its ``(H_mean, H_var)``, if computed
+        already), else by one double backward of the weighted sum.
         """
         x = xbar[..., MEAN]
         nominal = self.nominal.step_derivatives(x, u, True) if nominal is None else nominal
@@ -184,7 +186,10 @@ class BeliefDynamics:
         if closed is not None:                        # compiled where it can be
             from torchdrift.dynamics.compiled import weighted_belief_hessian
 
-            residual = None if isinstance(self.residual, ZeroResidual) else closed(x, u)
+            if isinstance(self.residual, ZeroResidual):
+                residual = None
+            elif residual is None or residual[0] is None:
+                residual = closed(x, u)
             fast = weighted_belief_hessian(weights, nominal[2], *(residual or (None, None)))
             if fast is not None:
                 return fast
@@ -224,20 +229,31 @@ class BeliefDynamics:
         """:meth:`linearize` and :meth:`weighted_hessian` from one pass of the nominal
         model's second-order jets (which carry the first-order ones): ``(A, B, H)``."""
         nominal = self.nominal.step_derivatives(xbar[..., MEAN], u, True)
-        return (*self.linearize_with_mean(xbar, u, nominal)[1:],
-                self.weighted_hessian(xbar, u, weights, nominal))
+        residual = self.residual_derivatives(xbar, u)
+        return (*self.linearize_with_mean(xbar, u, nominal, residual[:4])[1:],
+                self.weighted_hessian(xbar, u, weights, nominal, residual[4:]))
+
+    def residual_derivatives(self, xbar: torch.Tensor, u: torch.Tensor) -> tuple:
+        """The residual's ``(mean, var, d_mean, d_var, H_mean, H_var)`` at the means of
+        ``xbar``, from its ``derivatives`` (one call) where it has one, else ``None``
+        entries (:meth:`linearize_with_mean` and :meth:`weighted_hessian` then ask it)."""
+        derivatives = getattr(self.residual, "derivatives", None)
+        return (None,) * 6 if derivatives is None else derivatives(xbar[..., MEAN], u)
 
     def linearize_with_mean(self, xbar: torch.Tensor, u: torch.Tensor,
-                            nominal: tuple | None = None):
+                            nominal: tuple | None = None, residual: tuple | None = None):
         """:meth:`linearize` with the next mean ``mu+ [B, T, 3]`` it evaluates on the way:
         ``(mu+, A, B)`` (a path-error layer on top needs both, see
         :mod:`torchdrift.dynamics.path_errors`); ``nominal``: the nominal model's
-        ``step_derivatives`` here, if computed already."""
+        ``step_derivatives`` here, ``residual``: the residual's ``jacobians``, if computed
+        already."""
         x = xbar[..., MEAN]
         x_n, J_n = (self.nominal.step_derivatives(x, u) if nominal is None
                     else nominal)[:2]                                       # [B, T, 3, 5]
         jacobians = getattr(self.residual, "jacobians", None)
-        if jacobians is not None:
+        if residual is not None and residual[0] is not None:
+            mean, _, d_mean, d_var = residual
+        elif jacobians is not None:
             mean, _, d_mean, d_var = jacobians(x, u)
         else:
             mean = self.residual(x, u)[0]

@@ -248,10 +248,11 @@ class PathErrorDynamics:
         tensor = lambda a: None if a is None else torch.from_numpy(np.ascontiguousarray(a))  # noqa: E731
         return [Jet(tensor(p.v), tensor(p.g), tensor(p.h)) for p in path]
 
-    def _chain(self, xbar, u, nominal=None):
+    def _chain(self, xbar, u, nominal=None, residual=None):
         """``mu+ [B, T, 3]`` and ``M = dq/dz [B, T, 9, 8]``, ``z = [mu; e, chi, s; u]``
-        (``nominal``: the nominal model's ``step_derivatives``, if computed already)."""
-        mean_next, A6, B6 = self.base.linearize_with_mean(xbar[..., :6], u, nominal)
+        (``nominal``, ``residual``: the nominal model's ``step_derivatives`` and the
+        residual's ``jacobians``, if computed already)."""
+        mean_next, A6, B6 = self.base.linearize_with_mean(xbar[..., :6], u, nominal, residual)
         M = A6.new_zeros(*A6.shape[:-2], 9, 8)
         M[..., :3, :3] = torch.eye(3, dtype=A6.dtype, device=A6.device)
         M[..., 3:6, :3], M[..., 3:6, 6:] = A6[..., :3, :3], B6[..., :3, :]
@@ -285,13 +286,15 @@ class PathErrorDynamics:
         """:meth:`linearize` and :meth:`weighted_hessian` from one set of jets (the
         second-order ones carry the first-order ones): ``(A, B, H)``."""
         nominal = self.base.nominal.step_derivatives(xbar[..., :3], u, True)
-        mean_next, A6, B6, M = self._chain(xbar, u, nominal)
+        residual = self.base.residual_derivatives(xbar[..., :6], u)
+        mean_next, A6, B6, M = self._chain(xbar, u, nominal, residual[:4])
         path = self._path_jets(xbar, mean_next, second_order=True)
         w = weights[..., PATH]
         Hq = sum(w[..., p, None, None] * path[p].h for p in range(3))       # [B, T, 9, 9]
         through = sum(w[..., p, None] * path[p].g[..., 3:6] for p in range(3))
         head = weights[..., :6] + torch.cat((through, torch.zeros_like(through)), -1)
-        H = self.base.weighted_hessian(xbar[..., :6], u, head, nominal)    # [B, T, 8, 8]
+        H = self.base.weighted_hessian(xbar[..., :6], u, head, nominal,    # [B, T, 8, 8]
+                                       residual[4:])
         full = H.new_zeros(*H.shape[:-2], 11, 11)
         full[..., :6, :6], full[..., :6, 9:] = H[..., :6, :6], H[..., :6, 6:]
         full[..., 9:, :6], full[..., 9:, 9:] = H[..., 6:, :6], H[..., 6:, 6:]

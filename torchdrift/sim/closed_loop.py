@@ -145,6 +145,13 @@ class MaskedResidual:
     def hessians(self, x, u):
         return self._scatter("hessians", x, u, means=(0,))
 
+    def derivatives(self, x, u):
+        """``jacobians`` and ``hessians`` together (one call of the residual's
+        ``derivatives`` where it has one)."""
+        if getattr(self._part, "derivatives", None) is None:
+            return (*self.jacobians(x, u), *self.hessians(x, u))
+        return self._scatter("derivatives", x, u, means=(0, 2, 4))
+
     def select(self, index: torch.Tensor) -> MaskedResidual:
         return MaskedResidual(self.residual, self.enabled[index], self.source[index],
                               None if self.weight is None else self.weight[index])
