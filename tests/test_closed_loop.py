@@ -216,6 +216,19 @@ def test_masked_residual_masks_values_derivatives_and_selections():
     both = (*gp.jacobians(x, u), *gp.hessians(x, u))
     for a, b in zip(gp.derivatives(x, u), both, strict=True):      # one call, the same bits
         assert torch.equal(a, b)
+    some = gp.derivatives(x, u, rows=torch.tensor([False, True]))  # Hessians of row 1 only
+    assert all(torch.equal(a, b) for a, b in zip(some[:4], both[:4]))
+    assert all(torch.equal(a[1], b[1]) and (a[0] == 0).all() for a, b in zip(some[4:], both[4:]))
+    # the DDP term of the flagged scenario alone: the same bits as of both, masked
+    from torchdrift.control.ilqr import linearize
+    from torchdrift.dynamics.belief import BeliefDynamics, belief
+
+    dyn, xs = BeliefDynamics(residual=gp), belief(x)
+    costates = torch.randn(2, 4, 6, generator=torch.Generator().manual_seed(2))
+    flags = torch.tensor([False, True])
+    Czz = linearize(dyn, xs, u[:, :4], flags, costates)[2]
+    ref = linearize(dyn, xs, u[:, :4], torch.tensor([True, True]), costates)[2]
+    assert torch.equal(Czz[1], ref[1]) and (Czz[0] == 0).all() and ref[0].abs().max() > 0
     for full, part in ((gp.jacobians(x, u), masked.jacobians(x, u)),
                        (gp.hessians(x, u), masked.hessians(x, u)), (gp(x, u), masked(x, u)),
                        (both, masked.derivatives(x, u))):

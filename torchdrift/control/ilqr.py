@@ -374,6 +374,8 @@ def linearize(dynamics, x: torch.Tensor, u: torch.Tensor,
     weighted = getattr(dynamics, "weighted_hessian", None)
     if second_order is None or weighted is None:
         return (*dynamics.linearize(x[:, :-1], u), None)
+    # the unflagged scenarios' second derivatives weighed out (not computed where can be)
+    costates = costates * second_order.to(costates).reshape(-1, 1, 1)
     both = getattr(dynamics, "linearize_with_hessian", None)    # one set of jets for both
     if both is not None:
         A, Bm, H = both(x[:, :-1], u, costates)

@@ -229,16 +229,22 @@ class BeliefDynamics:
         """:meth:`linearize` and :meth:`weighted_hessian` from one pass of the nominal
         model's second-order jets (which carry the first-order ones): ``(A, B, H)``."""
         nominal = self.nominal.step_derivatives(xbar[..., MEAN], u, True)
-        residual = self.residual_derivatives(xbar, u)
+        residual = self.residual_derivatives(xbar, u, weights)
         return (*self.linearize_with_mean(xbar, u, nominal, residual[:4])[1:],
                 self.weighted_hessian(xbar, u, weights, nominal, residual[4:]))
 
-    def residual_derivatives(self, xbar: torch.Tensor, u: torch.Tensor) -> tuple:
+    def residual_derivatives(self, xbar: torch.Tensor, u: torch.Tensor,
+                             weights: torch.Tensor) -> tuple:
         """The residual's ``(mean, var, d_mean, d_var, H_mean, H_var)`` at the means of
         ``xbar``, from its ``derivatives`` (one call) where it has one, else ``None``
-        entries (:meth:`linearize_with_mean` and :meth:`weighted_hessian` then ask it)."""
+        entries (:meth:`linearize_with_mean` and :meth:`weighted_hessian` then ask it);
+        Hessians only for the scenarios whose ``weights [B, T, k]`` are not all zero (the
+        others' are not needed: zero weights weigh them out)."""
         derivatives = getattr(self.residual, "derivatives", None)
-        return (None,) * 6 if derivatives is None else derivatives(xbar[..., MEAN], u)
+        if derivatives is None:
+            return (None,) * 6
+        wanted = weights.reshape(len(weights), -1).ne(0).any(1)
+        return derivatives(xbar[..., MEAN], u, rows=wanted)
 
     def linearize_with_mean(self, xbar: torch.Tensor, u: torch.Tensor,
                             nominal: tuple | None = None, residual: tuple | None = None):

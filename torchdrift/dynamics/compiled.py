@@ -364,12 +364,14 @@ def _derivatives(x, u, theta, dt, second_order):
     return value, jacobian, hessians
 
 
-def gp_derivatives(posterior, x: torch.Tensor, u: torch.Tensor, second_order: bool):
+def gp_derivatives(posterior, x: torch.Tensor, u: torch.Tensor, second_order: bool,
+                   rows: torch.Tensor | None = None):
     """:meth:`~torchdrift.gp.GPPosterior.jacobians` (and, with ``second_order``, its
     :meth:`~torchdrift.gp.GPPosterior.hessians`) compiled, the same closed forms point by
     point: ``x [B, *T, 3]``, ``u [B, *T, 2]`` -> ``mean, var [B, *T, 3]``,
     ``d_mean, d_var [B, *T, 3, 5]`` and ``H_mean, H_var [B, *T, 3, 5, 5]`` (``None``
-    without ``second_order``); ``None`` where it does not apply (``float64`` CPU tensors
+    without ``second_order``; ``rows``: optional ``[B]`` bool, the rows whose Hessians are
+    wanted, zeros on the others); ``None`` where it does not apply (``float64`` CPU tensors
     wanting no gradient, one scenario per posterior)."""
     if (_gp_derivatives_kernel is None or x.ndim < 2 or x.dtype != torch.float64
             or u.dtype != torch.float64 or torch.compiler.is_compiling()
@@ -380,7 +382,8 @@ def gp_derivatives(posterior, x: torch.Tensor, u: torch.Tensor, second_order: bo
         return None
     B, lead = x.shape[0], x.shape[:-1]
     z = np.concatenate((x.numpy().reshape(B, -1, 3), u.numpy().reshape(B, -1, 2)), -1)
-    out = run_kernel(_gp_derivatives_kernel, z, table, second_order)
+    wanted = np.ones(B, dtype=np.bool_) if rows is None else rows.numpy().astype(np.bool_)
+    out = run_kernel(_gp_derivatives_kernel, z, table, second_order, wanted)
     if out is None:
         return None
     shapes = ((3,), (3,), (3, 5), (3, 5), (3, 5, 5), (3, 5, 5))[:6 if second_order else 4]
@@ -388,9 +391,10 @@ def gp_derivatives(posterior, x: torch.Tensor, u: torch.Tensor, second_order: bo
     return (*tensors, None, None) if not second_order else tuple(tensors)
 
 
-def _gp_derivatives(z, gp, second_order):
+def _gp_derivatives(z, gp, second_order, wanted):
     """The kernel of :func:`gp_derivatives`: ``z [B, P, 5]`` physical ``[x; u]``, row ``b``
-    on posterior ``gp.source[b]``; the Hessians empty without ``second_order``."""
+    on posterior ``gp.source[b]``; the Hessians empty without ``second_order``, zero on
+    the rows not ``wanted [B]``."""
     B, P, M = z.shape[0], z.shape[1], gp.Z.shape[2]
     E = P if second_order else 0
     mean, var = np.empty((B, P, 3)), np.empty((B, P, 3))
@@ -402,6 +406,9 @@ def _gp_derivatives(z, gp, second_order):
     h_mean, h_var = np.empty((5, 5)), np.empty((5, 5))
     for b in range(B):
         p = gp.source[b]
+        hess = second_order and wanted[b]
+        if second_order and not hess:
+            H_mean[b], H_var[b] = 0.0, 0.0
         for t in range(P):
             for j in range(5):
                 zn[j] = (z[b, t, j] - gp.offset[p, j]) / gp.scale[p, j]
@@ -427,7 +434,7 @@ def _gp_derivatives(z, gp, second_order):
                 mu, sigma2 = ys * m_n, ys * ys * max(latent, 0.0)
                 prior = sf2 * ys * ys
                 w = min(max(1.0 - sigma2 / prior, 0.0), 1.0)
-                if second_order:
+                if hess:
                     _gp_hessians(k, c, vk, R, il2, gp.K_inv[p, d], gp.scale[p], ys, positive,
                                  G, KG, h_mean, h_var)
                     if gp.guard:                       # H(w mean), from the unguarded terms
@@ -446,7 +453,7 @@ def _gp_derivatives(z, gp, second_order):
                     d1 = 2.0 * excess / (1.0 - tau)
                     d2 = 2.0 / prior / (1.0 - tau) ** 2 if excess > 0 else 0.0
                     sigma2 = prior * excess * excess
-                    if second_order:
+                    if hess:
                         for i in range(5):
                             for j in range(5):
                                 h_var[i, j] = d1 * h_var[i, j] + d2 * g_var[i] * g_var[j]
@@ -454,7 +461,7 @@ def _gp_derivatives(z, gp, second_order):
                         g_var[j] *= d1
                 mean[b, t, d], var[b, t, d] = mu, sigma2
                 d_mean[b, t, d], d_var[b, t, d] = g_mean, g_var
-                if second_order:
+                if hess:
                     H_mean[b, t, d], H_var[b, t, d] = h_mean, h_var
     return mean, var, d_mean, d_var, H_mean, H_var
 

@@ -286,7 +286,7 @@ class PathErrorDynamics:
         """:meth:`linearize` and :meth:`weighted_hessian` from one set of jets (the
         second-order ones carry the first-order ones): ``(A, B, H)``."""
         nominal = self.base.nominal.step_derivatives(xbar[..., :3], u, True)
-        residual = self.base.residual_derivatives(xbar[..., :6], u)
+        residual = self.base.residual_derivatives(xbar[..., :6], u, weights)
         mean_next, A6, B6, M = self._chain(xbar, u, nominal, residual[:4])
         path = self._path_jets(xbar, mean_next, second_order=True)
         w = weights[..., PATH]

@@ -271,12 +271,13 @@ class GPPosterior(torch.nn.Module):
                 self._physical(d_mean / in_scale, lead, 1, b),
                 self._physical(d_var / in_scale, lead, 2, b))
 
-    def derivatives(self, x: torch.Tensor, u: torch.Tensor):
+    def derivatives(self, x: torch.Tensor, u: torch.Tensor, rows: torch.Tensor | None = None):
         """:meth:`jacobians` and :meth:`hessians` together: ``(mean, var, d_mean, d_var,
         H_mean, H_var)``, from one compiled call where they are compiled (the second-order
         kernel computes the first-order terms on the way: a DDP linearization asked for them
-        twice)."""
-        fast = gp_derivatives(self, x, u, second_order=True)
+        twice). ``rows``: optional ``[B]`` bool, the scenarios whose Hessians are wanted
+        (the others' may come back zero)."""
+        fast = gp_derivatives(self, x, u, second_order=True, rows=rows)
         if fast is not None:
             return fast
         return (*self.jacobians(x, u), *self.hessians(x, u))

@@ -124,11 +124,12 @@ class MaskedResidual:
         self._rows = self.enabled.nonzero().flatten()
         self._part = residual.select(self.source[self._rows]) if len(self._rows) else None
 
-    def _scatter(self, method: str, x, u, means: tuple[int, ...]) -> tuple[torch.Tensor, ...]:
+    def _scatter(self, method: str, x, u, means: tuple[int, ...],
+                 **kwargs) -> tuple[torch.Tensor, ...]:
         """``method``'s outputs on all rows; those at positions ``means`` are mean terms."""
         if self._part is None:
             return getattr(ZeroResidual(), method)(x, u)
-        part = getattr(self._part, method)(x[self._rows], u[self._rows])
+        part = getattr(self._part, method)(x[self._rows], u[self._rows], **kwargs)
         if self.weight is not None:
             w = self.weight[self._rows]
             part = tuple(t * w.to(t).reshape(-1, *([1] * (t.ndim - 1))) if i in means else t
@@ -145,12 +146,14 @@ class MaskedResidual:
     def hessians(self, x, u):
         return self._scatter("hessians", x, u, means=(0,))
 
-    def derivatives(self, x, u):
+    def derivatives(self, x, u, rows: torch.Tensor | None = None):
         """``jacobians`` and ``hessians`` together (one call of the residual's
-        ``derivatives`` where it has one)."""
+        ``derivatives`` where it has one; ``rows``: see
+        :meth:`~torchdrift.gp.GPPosterior.derivatives`)."""
         if getattr(self._part, "derivatives", None) is None:
             return (*self.jacobians(x, u), *self.hessians(x, u))
-        return self._scatter("derivatives", x, u, means=(0, 2, 4))
+        wanted = None if rows is None else rows[self._rows]
+        return self._scatter("derivatives", x, u, means=(0, 2, 4), rows=wanted)
 
     def select(self, index: torch.Tensor) -> MaskedResidual:
         return MaskedResidual(self.residual, self.enabled[index], self.source[index],
