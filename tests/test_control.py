@@ -164,6 +164,8 @@ def test_the_compiled_lq_backward_equals_the_torch_assembly(smoothing):
     assert native.lq_backward(A.float(), Bm, cost, x, u, mu, None, None) is None
     per_scenario = replace(cost, Q=cost.Q.expand(B, -1))        # weights not [n]: torch
     assert native.lq_backward(A, Bm, per_scenario, x, u, mu, None, None) is None
+    traced = replace(cost, x_target=cost.x_target.clone().requires_grad_(True))
+    assert native.lq_backward(A, Bm, traced, x, u, mu, None, None) is None  # autograd: torch
 
 def _compiled_residual(kind: str):
     """The residuals the compiled rollouts cover, on 3 scenarios."""

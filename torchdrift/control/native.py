@@ -255,12 +255,10 @@ def line_search(step, cost, settings, x: torch.Tensor, u: torch.Tensor, J, k, K,
     are ``[n]`` vectors; ``None`` otherwise (the torch line search runs)."""
     if not AVAILABLE or u.shape[-1] != 2 or torch.compiler.is_compiling():
         return None
-    packed = _cost_arrays(cost, x, u)
-    if packed is None:
-        return None
     model = compiled_model(getattr(step, "__self__", None), x.shape[0], x, u, J, k, K, dV1,
                            dV2, mu, delta, *_cost_tensors(cost))
-    if model is None:
+    packed = None if model is None else _cost_arrays(cost, x, u)
+    if packed is None:
         return None
     st = settings
     out = run_kernel(
@@ -285,10 +283,8 @@ def lq_backward(A: torch.Tensor, Bm: torch.Tensor, cost, x: torch.Tensor, u: tor
     as much as the recursion itself)."""
     if not AVAILABLE or Bm.shape[-1] != 2:
         return None
-    packed = _cost_arrays(cost, x, u)
-    tensors = (A, Bm, x, u, mu, free, Czz)
-    if (packed is None or not numpy_ready(*tensors)
-            or any(t is not None and t.dtype != torch.float64 for t in tensors)):
+    packed = _cost_arrays(cost, x, u) if _float64_cpu(A, Bm, x, u, mu, free, Czz) else None
+    if packed is None:
         return None
     B, N, n = A.shape[0], A.shape[1], A.shape[-1]
     free_ = np.ones((B, N, 2)) if free is None else _f64(free)
@@ -301,7 +297,7 @@ def masked_embedding(H: torch.Tensor, m: int, mask: torch.Tensor):
     """:func:`~torchdrift.control.ilqr.embed_hessian` of ``H [B, T, k, k]`` times the
     per-scenario ``mask [B]`` in one call (``float64`` CPU tensors; else ``None``): the
     DDP term of :func:`~torchdrift.control.ilqr.linearize`."""
-    if not AVAILABLE or H.dtype != torch.float64 or not numpy_ready(H, mask):
+    if not AVAILABLE or not (_float64_cpu(H) and numpy_ready(mask)):
         return None
     out = run_kernel(_embedding_kernel, _f64(H.reshape(H.shape[0], -1, *H.shape[-2:])), m,
                      np.ascontiguousarray(mask.numpy(), dtype=np.float64))
@@ -323,6 +319,13 @@ def _embedding(H, m, mask):
     return out
 
 
+def _float64_cpu(*tensors: torch.Tensor | None) -> bool:
+    """Whether the tensors (``None`` entries ignored) are ``float64`` and NumPy may read
+    them (:func:`~torchdrift.dynamics.backends.numpy_ready`: CPU, no gradient, not traced)."""
+    return numpy_ready(*tensors) and all(t is None or t.dtype == torch.float64
+                                         for t in tensors)
+
+
 def _f64(t: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.numpy(), dtype=np.float64)
 
@@ -338,10 +341,12 @@ def _cost_arrays(cost, x: torch.Tensor, u: torch.Tensor):
     """A :class:`~torchdrift.control.ilqr.QuadraticCost` as the tuple the kernels read
     (``Q, q, Qf, qf, R, P, x_target, u_target, u_prev, has_prev, penalty [B, 2],
     penalty_target, has_P, has_penalty``; absent terms zero), or ``None`` where its weights
-    are not ``[n]`` vectors (or ``R`` not ``[2]``)."""
+    are not ``[n]`` vectors (or ``R`` not ``[2]``) or its tensors not ``float64`` CPU ones
+    NumPy can read."""
     B, N, n = x.shape[0], u.shape[1], x.shape[-1]
     if (any(w.shape != (n,) for w in (cost.Q, cost.q, cost.Qf, cost.qf))
-            or cost.R.shape != (2,) or (cost.P is not None and cost.P.shape != (2,))):
+            or cost.R.shape != (2,) or (cost.P is not None and cost.P.shape != (2,))
+            or not _float64_cpu(*_cost_tensors(cost))):
         return None
     zeros = np.zeros((B, 2))
     penalty = zeros if cost.penalty is None else np.broadcast_to(
