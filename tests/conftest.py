@@ -1,3 +1,5 @@
+import json
+
 import pytest
 import torch
 
@@ -31,8 +33,10 @@ def random_drift_states(n, generator=None):
 
 # A small, fast version of the protocol: short horizon, few ADMM iterations, a near-circle
 # of radius 15 m (about 94 m, 7-8 s a lap).
-# Single-arm unless a test asks for the nominal twin.
-SMALL = {"ocp": {"horizon": 8}, "admm": {"max_iterations": 12},
+# Single-arm unless a test asks for the nominal twin. On the paper's 10 Hz design, which
+# the mechanisms the tests check (batching, logs, faults, options) do not depend on; the
+# library's default design has its own tests (test_config.py, test_closed_loop.py).
+SMALL = {"design": "paper", "ocp": {"horizon": 8}, "admm": {"max_iterations": 12},
          "track": {"r_min": 15.0, "r_max": 15.0, "transition": 1.0, "tight_arc": 1.0},
          "gp": {"capacity": 20, "iterations": 30, "restarts": 0},
          "protocol": {"nominal_arm": False}}
@@ -40,13 +44,25 @@ SMALL = {"ocp": {"horizon": 8}, "admm": {"max_iterations": 12},
 
 def small_mapping(**overrides) -> dict:
     """``SMALL`` with ``overrides`` (tables merged key by key)."""
-    data = {k: dict(v) for k, v in SMALL.items()}
+    data = {k: dict(v) if isinstance(v, dict) else v for k, v in SMALL.items()}
     for key, value in overrides.items():
         if isinstance(value, dict):
             data.setdefault(key, {}).update(value)
         else:
             data[key] = value
     return data
+
+
+def small_toml(path, extra: str = ""):
+    """``SMALL`` written as the TOML file ``path``, then ``extra`` (its lines land in
+    ``[protocol]``, the last section)."""
+    lines = [f"{k} = {json.dumps(v)}" for k, v in SMALL.items() if not isinstance(v, dict)]
+    for section, values in SMALL.items():
+        if isinstance(values, dict):
+            lines.append(f"[{section}]")
+            lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
+    path.write_text("\n".join(lines) + "\n" + extra)
+    return path
 
 
 def small_config(**overrides) -> ExperimentConfig:

@@ -89,15 +89,9 @@ def test_a_failed_refit_never_overwrites_a_checkpoint(tmp_path, capsys):
 
 
 def _small_toml(tmp_path, extra=""):
-    from test_closed_loop import SMALL
+    from conftest import small_toml
 
-    lines = []
-    for section, values in SMALL.items():
-        lines.append(f"[{section}]")
-        lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
-    path = tmp_path / "small.toml"
-    path.write_text("\n".join(lines) + "\n" + extra)
-    return path
+    return small_toml(tmp_path / "small.toml", extra)
 
 
 def _message(err: str) -> str:
@@ -128,7 +122,7 @@ def test_bad_input_is_one_line_and_a_nonzero_exit(tmp_path, capsys):
             ("protocol", 'dt = "0.1"', "'protocol.dt' must be a number"),
             ("admm", "max_iterations = 0", "max_iterations"),
             ("admm", "rho_update_every = 0", "rho_update_every"),
-            ("nominal", "dt = 0.05", "must equal nominal.dt")):
+            ("nominal", "dt = 0.1", "must equal nominal.dt")):
         bad = tmp_path / f"{section}_{len(probes)}.toml"
         bad.write_text(f"[{section}]\n{body}\n")
         probes.append((["laps", "--config", str(bad), "--out", str(tmp_path / "o")], message))

@@ -3,7 +3,7 @@ import math
 
 import pytest
 import torch
-from conftest import SMALL, small_config
+from conftest import small_config, small_mapping, small_toml
 
 from torchdrift.cli import main
 from torchdrift.control import SolverStatus
@@ -174,13 +174,7 @@ def test_config_errors_name_the_key(tmp_path, capsys):
 
 
 def test_sweep_command_on_a_short_run(tmp_path):
-    cfg = tmp_path / "small.toml"
-    lines = []
-    for section, values in SMALL.items():
-        lines.append(f"[{section}]")
-        lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
-    lines += ["max_steps = 15"]                   # still in [protocol]
-    cfg.write_text("\n".join(lines) + "\n")
+    cfg = small_toml(tmp_path / "small.toml", "max_steps = 15\n")     # in [protocol]
     # 15 steps finish no lap: exit 1 ("no lap finished"), the table is written all the same
     assert main(["sweep", "--mu", "1.0", "0.9", "--laps", "1", "--config", str(cfg),
                  "--out", str(tmp_path / "sweep")]) == 1
@@ -608,3 +602,12 @@ def test_gp_trust_fades_a_gp_that_predicts_worse_than_the_nominal_model_and_back
     assert trust[0] < 1.0 and trust[-1] == 1.0
     with pytest.raises(ConfigError, match="gp_trust_steps"):
         small_config(protocol={"gp_trust_steps": -1})
+
+
+def test_the_ipopt_comparison_names_the_path_state_ocp_it_cannot_build():
+    # IPOPT builds the paper's OCP; the default design's path-error states are named, with
+    # the way out, before any step runs.
+    cfg = ExperimentConfig.from_dict({**small_mapping(), "design": "torchdrift"})
+    assert cfg.ocp.path_states
+    with pytest.raises(ConfigError, match=r"configs/paper\.toml"):
+        ClosedLoop(cfg, compare_ipopt=True, progress=False).run()

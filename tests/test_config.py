@@ -134,6 +134,44 @@ def test_the_shipped_path_state_config_loads():
     assert cfg.ocp.Q == ExperimentConfig().ocp.Q          # the rest stays the paper's
 
 
+def test_the_default_design_is_torchdrift_toml_and_paper_toml_the_papers():
+    from dataclasses import replace
+    from pathlib import Path
+
+    from torchdrift.control import ADMMSettings, OCPSettings
+    from torchdrift.dynamics import NominalParams
+    from torchdrift.gp import TrainerSettings
+    from torchdrift.path.tracking import PathTrackingParams
+    from torchdrift.sim.scenarios import ExperimentConfig, ProtocolSettings
+
+    configs = Path(__file__).parents[1] / "configs"
+    default = ExperimentConfig()
+    assert ExperimentConfig.from_toml(configs / "torchdrift.toml") == default
+    # ... the 20 Hz path-state design with the GP weighed by the car's nearness as well
+    fast = ExperimentConfig.from_toml(configs / "path_states_20hz.toml")
+    assert fast == replace(default, protocol=replace(default.protocol,
+                                                     gp_reference_proximity=False))
+    paper = ExperimentConfig.from_toml(configs / "paper.toml")
+    assert paper == ExperimentConfig.paper() != ExperimentConfig()
+    # the paper's design: every section at its dataclass's defaults (the paper's values)
+    assert (paper.nominal, paper.path, paper.ocp, paper.gp, paper.protocol) == (
+        NominalParams(), PathTrackingParams(), OCPSettings(), TrainerSettings(),
+        ProtocolSettings())
+    assert paper.admm == replace(ADMMSettings(), max_iterations=40)
+    # the other keys of a file override the design it names
+    tweaked = ExperimentConfig.from_dict({"design": "paper", "ocp": {"horizon": 30}})
+    assert tweaked.ocp.horizon == 30 and tweaked.nominal.dt == 0.1 and not tweaked.ocp.path_states
+    assert ExperimentConfig.from_dict({"ocp": {"horizon": 30}}).nominal.dt == 0.05
+
+
+def test_an_unknown_design_is_a_named_error():
+    from torchdrift.errors import ConfigError
+    from torchdrift.sim.scenarios import ExperimentConfig
+
+    with pytest.raises(ConfigError, match="design must be one of torchdrift, paper"):
+        ExperimentConfig.from_dict({"design": "carsim"})
+
+
 def test_the_friction_adaptive_config_is_the_path_state_one_plus_the_estimate():
     from pathlib import Path
 

@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from conftest import small_config, small_mapping
+from conftest import small_config, small_mapping, small_toml
 
 from torchdrift.cli import main
 from torchdrift.dynamics import NominalModel, NominalParams
@@ -187,12 +187,7 @@ def test_a_failing_batch_leaves_the_others_and_ray_gives_the_same_table(tmp_path
 
 
 def test_sweep_grid_on_the_command_line(tmp_path, capsys):
-    config = tmp_path / "small.toml"
-    lines = []
-    for section, values in small_mapping(protocol={"max_steps": 6}).items():
-        lines.append(f"[{section}]")
-        lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
-    config.write_text("\n".join(lines) + "\n")
+    config = small_toml(tmp_path / "small.toml", "max_steps = 6\n")     # in [protocol]
     grid = tmp_path / "grid.toml"
     grid.write_text('mu = [1.0, 0.9]\n"force_plant.vehicle.m" = [1140.0, 1300.0]\n')
     out = tmp_path / "out"

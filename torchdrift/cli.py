@@ -346,7 +346,9 @@ def build_parser() -> argparse.ArgumentParser:
     be.set_defaults(func=cmd_bench)
 
     def experiment_options(p, default_out):
-        p.add_argument("--config", help="TOML file with any ExperimentConfig settings")
+        p.add_argument("--config", help="TOML file with any ExperimentConfig settings "
+                                        "(design = \"paper\": on the paper's design instead "
+                                        "of torchdrift's, e.g. configs/paper.toml)")
         p.add_argument("--laps", type=int, help="laps per scenario (default 6)")
         p.add_argument("--plant", choices=("force", "wheel"), help="plant model (default force)")
         p.add_argument("--gp", help="start from this GP checkpoint instead of a nominal lap 1")
@@ -355,7 +357,8 @@ def build_parser() -> argparse.ArgumentParser:
                             "MPC steps after a one-off compile, ~11 min on 2 cores, cached "
                             "on disk)")
         p.add_argument("--compare-ipopt", action="store_true",
-                       help="also time CasADi/IPOPT on every step's OCP")
+                       help="also time CasADi/IPOPT on every step's OCP (the paper's "
+                            "OCP: with --config configs/paper.toml)")
         p.add_argument("--out", default=default_out, help="output folder")
         p.add_argument("--overwrite", action="store_true",
                        help="replace an earlier run's outputs in --out (default: refuse)")

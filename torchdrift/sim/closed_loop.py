@@ -299,6 +299,10 @@ class ClosedLoop:
         self._trust = torch.ones(self.rows, dtype=torch.float64)
         self._proximity = torch.ones(self.rows, dtype=torch.float64)
         self._errors = torch.zeros(2, self.rows, dtype=torch.float64)   # [nominal; GP] averages
+        if self.compare_ipopt and cfg.ocp.path_states:
+            raise ConfigError("--compare-ipopt builds the paper's OCP, without path-error "
+                              "states: run it with design = \"paper\" (configs/paper.toml) "
+                              "or ocp.path_states = false")
         if self.compare_ipopt and (self._blend is not None
                                    or proto.gp_input_support is not None
                                    or proto.gp_in_mpc == "offset" or self.friction is not None):

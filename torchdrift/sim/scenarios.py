@@ -21,7 +21,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field, replace
 
-from torchdrift.config import from_mapping, load_toml
+from torchdrift.config import from_mapping, read_toml
 from torchdrift.control.admm import ADMMSettings
 from torchdrift.control.friction import FrictionEstimatorSettings
 from torchdrift.control.ocp import OCPSettings
@@ -298,14 +298,53 @@ class FaultSettings:
         return any(self.noise_state) or self.noise_position > 0 or self.noise_heading_deg > 0
 
 
-def _realtime_admm() -> ADMMSettings:
-    """The closed loop's solver: a real-time iteration budget of 40 ADMM iterations."""
-    return ADMMSettings(max_iterations=40)
+# Where the closed loop's default design departs from the paper's (every settings
+# dataclass defaults to the paper's values; ``design = "paper"`` keeps them; spelled out in
+# configs/torchdrift.toml). Measured in docs/results.md (twelfth, eighteenth, nineteenth
+# and twenty-first sessions): on the default track no GP arm lost, on two grids of other
+# cars, tracks and frictions 1 of 28 where its nominal twin drives on, and the GP arm's
+# median RMSE 1.00 x its twin's; the paper's design loses 12 of 15 GP arms first on the
+# default track.
+TORCHDRIFT_DESIGN: dict[str, dict] = {
+    # twice the paper's control rate, the same 2 s horizon: the drift equilibrium is
+    # unstable, and at 10 Hz it is lost after lap 1 on roads of mu >= 1.0
+    "nominal": {"dt": 0.05},
+    "protocol": {"dt": 0.05,
+                 # the GP corrects the drift references, weighed by its variance; in the
+                 # MPC's prediction it spun the GP arms where their twins drove on
+                 "gp_in_mpc": "off", "gp_variance_guard": True,
+                 # ... and by the car's nearness to them in the GP's metric: a car cornering
+                 # in grip far from its drift references gets the nominal ones
+                 "gp_reference_proximity": True},
+    # lateral and course errors predicted and weighed in the MPC (Goh et al. 2020), the
+    # smoothing from the applied input, the belief cost tr(Q Sigma) made to count
+    "ocp": {"horizon": 40, "path_states": True, "smooth_from_applied": True,
+            "variance_weight": 100.0},
+    "path": {"kp": 0.001, "ki": 0.0001},       # half the look-ahead PID: the MPC steers too
+    # lengthscales within 0.5-2 data standard deviations: no linear extrapolation of one
+    # lap, no sensor noise read as structure
+    "gp": {"max_lengthscale": 2.0, "min_lengthscale": 0.5},
+    # a real-time budget: 40 ADMM and 60 iLQR iterations per scenario and step
+    "admm": {"max_iterations": 40, "ilqr_budget": 60},
+}
+
+#: The designs a config's top-level ``design`` key chooses between.
+DESIGNS = ("torchdrift", "paper")
+
+
+def _design(section: str, cls):
+    """The default factory of ``section``: ``cls`` with :data:`TORCHDRIFT_DESIGN`'s values."""
+    return lambda: from_mapping(cls, TORCHDRIFT_DESIGN[section], prefix=f"{section}.")
 
 
 @dataclass(frozen=True)
 class ExperimentConfig:
     """Everything a closed-loop run needs.
+
+    The defaults are torchdrift's closed-loop design (:data:`TORCHDRIFT_DESIGN`: 20 Hz,
+    path-error states in the MPC, the GP in the drift references weighed by its variance
+    and by the car's nearness to them);
+    :meth:`paper` (a config's ``design = "paper"``) is the paper's hierarchy at its values.
 
     Attributes:
         mu: Plant friction per scenario (the batch; one number: one scenario).
@@ -325,15 +364,15 @@ class ExperimentConfig:
 
     mu: tuple[float, ...] | float = (1.0,)
     plant_kind: str = "force"
-    nominal: NominalParams = field(default_factory=NominalParams)
+    nominal: NominalParams = field(default_factory=_design("nominal", NominalParams))
     force_plant: ForceActuatedPlantParams = field(default_factory=ForceActuatedPlantParams)
     wheel_plant: WheelDynamicsPlantParams = field(default_factory=WheelDynamicsPlantParams)
     track: TrackSettings = field(default_factory=TrackSettings)
-    path: PathTrackingParams = field(default_factory=PathTrackingParams)
-    ocp: OCPSettings = field(default_factory=OCPSettings)
-    admm: ADMMSettings = field(default_factory=_realtime_admm)
-    gp: TrainerSettings = field(default_factory=TrainerSettings)
-    protocol: ProtocolSettings = field(default_factory=ProtocolSettings)
+    path: PathTrackingParams = field(default_factory=_design("path", PathTrackingParams))
+    ocp: OCPSettings = field(default_factory=_design("ocp", OCPSettings))
+    admm: ADMMSettings = field(default_factory=_design("admm", ADMMSettings))
+    gp: TrainerSettings = field(default_factory=_design("gp", TrainerSettings))
+    protocol: ProtocolSettings = field(default_factory=_design("protocol", ProtocolSettings))
     faults: FaultSettings = field(default_factory=FaultSettings)
     friction: FrictionEstimatorSettings = field(default_factory=FrictionEstimatorSettings)
 
@@ -360,12 +399,31 @@ class ExperimentConfig:
                        steering_rate_max=self.wheel_plant.steering_rate_max * k)
 
     @classmethod
+    def paper(cls) -> ExperimentConfig:
+        """The paper's design: every section at its dataclass's (the paper's) defaults,
+        the solver with the closed loop's 40 ADMM iterations and no iLQR budget."""
+        return cls(nominal=NominalParams(), path=PathTrackingParams(), ocp=OCPSettings(),
+                   admm=ADMMSettings(max_iterations=40), gp=TrainerSettings(),
+                   protocol=ProtocolSettings())
+
+    @classmethod
     def from_toml(cls, path) -> ExperimentConfig:
-        return load_toml(cls, path)
+        return cls.from_dict(read_toml(path))
 
     @classmethod
     def from_dict(cls, data) -> ExperimentConfig:
-        return from_mapping(cls, data)
+        """The config of a plain mapping (a TOML file's): its top-level ``design``
+        (``"torchdrift"``, the default, or ``"paper"``) chooses the defaults its other keys
+        override.
+
+        Raises:
+            ConfigError: An unknown design, key or an impossible value (named).
+        """
+        data = dict(data)
+        design = data.pop("design", "torchdrift")
+        if design not in DESIGNS:
+            raise ConfigError(f"design must be one of {', '.join(DESIGNS)}, got {design!r}")
+        return from_mapping(cls, data, base=cls.paper() if design == "paper" else cls())
 
 
 # Settings that may differ between the scenarios of one batch (dotted names; a section
