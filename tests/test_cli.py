@@ -1,6 +1,8 @@
 import csv
 import json
 
+import pytest
+
 from torchdrift.cli import main
 
 
@@ -28,6 +30,32 @@ def test_refit_command_trains_from_lap_logs(tmp_path):
     assert main(["refit", str(tmp_path / "logs"), "--out", str(out), "--iterations", "30"]) == 0
     trainer = load_checkpoint(out)
     assert trainer.updates == 2 and (trainer.dictionary.count == 50).all()
+
+
+def test_refit_learns_the_residual_of_the_model_at_the_logs_period(tmp_path, capsys):
+    # 20 Hz logs (torchdrift's design): the residual is the plant's step minus the nominal
+    # model's 0.05 s step, not its 0.1 s one; a config of another period is named.
+    from pathlib import Path
+
+    import torch
+
+    from torchdrift.dynamics import NominalModel, NominalParams
+    from torchdrift.errors import DataError
+    from torchdrift.gp.refit import refit_from_logs
+    from torchdrift.sim.synthetic import lqr_lap
+
+    log = lqr_lap(torch.tensor([25.0]), steps=40, dt=0.05)
+    log.save(tmp_path / "logs" / "lap_01.npz")
+    trainer, _ = refit_from_logs(tmp_path / "logs", tmp_path / "gp.pt", iterations=5)
+    assert trainer.nominal.dt == 0.05
+    torch.testing.assert_close(trainer.targets(log.x, log.u, log.x_next),
+                               log.x_next - NominalModel(NominalParams(dt=0.05)).step(log.x, log.u))
+    with pytest.raises(DataError, match=r"step 0\.05 s, the nominal model 0\.1 s"):
+        refit_from_logs(tmp_path / "logs", tmp_path / "gp2.pt", nominal=NominalParams())
+    paper = Path(__file__).parents[1] / "configs" / "paper.toml"
+    _one_line_error(capsys, main(["refit", str(tmp_path / "logs"), "--out",
+                                  str(tmp_path / "gp3.pt"), "--config", str(paper)]),
+                    2, "run's own config")
 
 
 def test_refit_reports_bad_logs_as_an_error(tmp_path, capsys):

@@ -65,11 +65,14 @@ def cmd_equilibria(args: argparse.Namespace) -> int:
 def cmd_refit(args: argparse.Namespace) -> int:
     """Refit the residual GPs from lap logs and write a checkpoint."""
     from torchdrift.gp.refit import refit_from_logs
+    from torchdrift.sim.scenarios import ExperimentConfig
 
     given = {k: v for k, v in (("capacity", args.capacity), ("iterations", args.iterations))
              if v is not None}
-    trainer, reports = refit_from_logs(args.logs, args.out, start=args.start, laps=args.laps,
-                                       **given)
+    run = ExperimentConfig.from_toml(args.config) if args.config else None
+    trainer, reports = refit_from_logs(
+        args.logs, args.out, start=args.start, laps=args.laps,
+        settings=(run or ExperimentConfig()).gp, nominal=run.nominal if run else None, **given)
     for report in reports:
         print(f"update: accepted; points {report.points.tolist()}")
     print(f"wrote {args.out} ({trainer.num_scenarios} scenarios, "
@@ -326,6 +329,8 @@ def build_parser() -> argparse.ArgumentParser:
     rf.add_argument("logs", help="folder with lap_*.npz logs")
     rf.add_argument("--out", required=True, help="checkpoint file to write")
     rf.add_argument("--start", help="checkpoint to continue from")
+    rf.add_argument("--config", help="the run's TOML config: its [gp] settings and nominal "
+                                     "model (default: torchdrift's, at the logs' period)")
     rf.add_argument("--laps", type=int, nargs="+", help="lap numbers to use (default: all)")
     rf.add_argument("--capacity", type=int,
                     help="dictionary points per scenario (default 50; a --start keeps its own)")

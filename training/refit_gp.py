@@ -1,6 +1,7 @@
 """Refit the residual GPs from logged laps to a checkpoint.
 
-    python training/refit_gp.py LOG_DIR --out checkpoints/gp.pt [--start OLD.pt] [--laps 1 2]
+    python training/refit_gp.py LOG_DIR --out checkpoints/gp.pt [--config RUN.toml]
+        [--start OLD.pt] [--laps 1 2]
 
 Same as ``torchdrift refit``; lap logs are written by ``torchdrift laps`` (or by
 ``torchdrift.sim.synthetic.lqr_lap(...).save(...)``).

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from pathlib import Path
 
+from torchdrift.dynamics.nominal import NominalModel, NominalParams
 from torchdrift.errors import DataError
 from torchdrift.gp.checkpoint import load_checkpoint, save_checkpoint
 from torchdrift.gp.trainer import GPTrainer, TrainerSettings, TrainReport
@@ -16,6 +18,7 @@ log = logging.getLogger(__name__)
 
 def refit_from_logs(logs: str | Path, out: str | Path, start: str | Path | None = None,
                     settings: TrainerSettings | None = None, laps: list[int] | None = None,
+                    nominal: NominalParams | None = None,
                     **overrides) -> tuple[GPTrainer, list[TrainReport]]:
     """Feed the lap logs of a folder, in lap order, to a trainer and save a checkpoint.
 
@@ -29,6 +32,8 @@ def refit_from_logs(logs: str | Path, out: str | Path, start: str | Path | None 
             a one-scenario checkpoint is replicated to the logs' scenarios).
         settings: Trainer settings of a fresh trainer (default :class:`TrainerSettings`).
         laps: Optional lap numbers to use (all by default).
+        nominal: The controller's nominal model whose residual the GPs learn (the run's
+            ``nominal``); default: :class:`NominalParams` at the logs' control period.
         overrides: :class:`TrainerSettings` fields to change, e.g. ``iterations=30``, in
             ``settings`` or in the ``start``'s own settings (whose dictionary ``capacity``
             cannot change).
@@ -37,8 +42,9 @@ def refit_from_logs(logs: str | Path, out: str | Path, start: str | Path | None 
         The trainer and one report per lap used.
 
     Raises:
-        DataError: No such laps, logs of different batch sizes, a ``start`` for another
-            batch size, ``out`` is a folder, or an update was rolled back (nothing written).
+        DataError: No such laps, logs of different batch sizes or control periods, a
+            ``nominal`` model of another period, a ``start`` for another batch size,
+            ``out`` is a folder, or an update was rolled back (nothing written).
     """
     out = Path(out)
     if out.is_dir():
@@ -55,6 +61,7 @@ def refit_from_logs(logs: str | Path, out: str | Path, start: str | Path | None 
         raise DataError(f"the lap logs in {logs} hold different numbers of scenarios "
                         f"{sorted(sizes)}")
     B = sizes.pop()
+    model = NominalModel(_model_params(lap_logs, nominal, logs))
     if start:
         trainer = load_checkpoint(start, num_scenarios=B)
         capacity = overrides.get("capacity", trainer.settings.capacity)
@@ -62,8 +69,10 @@ def refit_from_logs(logs: str | Path, out: str | Path, start: str | Path | None 
             raise DataError(f"--start {start} has a dictionary of {trainer.settings.capacity} "
                             f"points; its capacity cannot change to {capacity}")
         trainer.settings = dataclasses.replace(trainer.settings, **overrides)
+        trainer.nominal = model
     else:
-        trainer = GPTrainer(B, dataclasses.replace(settings or TrainerSettings(), **overrides))
+        trainer = GPTrainer(B, dataclasses.replace(settings or TrainerSettings(), **overrides),
+                            model)
     reports = []
     for lap in lap_logs:
         report = trainer.update(lap.x, lap.u, lap.x_next, lap.valid)
@@ -76,3 +85,20 @@ def refit_from_logs(logs: str | Path, out: str | Path, start: str | Path | None 
                         + "; ".join(failed) + "); leave such laps out with --laps")
     save_checkpoint(trainer, out, config={"logs": str(logs), "laps": [lg.lap for lg in lap_logs]})
     return trainer, reports
+
+
+def _model_params(lap_logs, nominal: NominalParams | None, logs) -> NominalParams:
+    """The nominal model's parameters at the logs' control period (``t`` steps by it)."""
+    periods = {round(float(lg.t[1] - lg.t[0]), 9) for lg in lap_logs if len(lg.t) > 1}
+    if len(periods) > 1:
+        raise DataError(f"the lap logs in {logs} have different control periods "
+                        f"{sorted(periods)} s")
+    if not periods:
+        return nominal or NominalParams()
+    period = periods.pop()
+    if nominal is None:
+        return NominalParams(dt=period)
+    if not math.isclose(nominal.dt, period, rel_tol=1e-6):
+        raise DataError(f"the lap logs in {logs} step {period} s, the nominal model "
+                        f"{nominal.dt} s: refit with the run's own config")
+    return nominal

@@ -387,7 +387,8 @@ class ExperimentConfig:
         if not math.isclose(self.protocol.dt, self.nominal.dt, rel_tol=1e-9):
             raise ConfigError(f"protocol.dt = {self.protocol.dt} s must equal nominal.dt = "
                               f"{self.nominal.dt} s (the MPC's model steps once per control "
-                              "period)")
+                              "period; torchdrift's design runs at 0.05 s, the paper's, "
+                              "design = \"paper\", at 0.1 s)")
 
     def plant_params(self):
         """The plant's parameters, with the steering servo of ``faults`` applied."""
