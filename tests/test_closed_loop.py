@@ -363,6 +363,10 @@ def test_a_blended_gp_starts_at_zero_mean_and_full_variance(tmp_path):
             for blend in (0.0, 1.0)]
     at_once, blended = runs
     assert (blended["gp_mean"][0] == 0).all() and (blended["gp_var"][0] > 0).all()
+    # the residual of a 0.1 s step does not fit a run at torchdrift's 0.05 s
+    fast = ExperimentConfig.from_dict({**small_mapping(), "design": "torchdrift"})
+    with pytest.raises(ConfigError, match=r"residual of a 0\.1 s step, this run steps 0\.05 s"):
+        ClosedLoop(fast, gp_checkpoint=tmp_path / "gp.pt", progress=False).run()
     assert (at_once["gp_mean"][0] != 0).any()
     ratio = blended["gp_mean"][1, 0] / at_once["gp_mean"][1, 0]   # about 1 m of ~94 m
     assert 0 < float(ratio.mean()) < 0.05

@@ -232,6 +232,20 @@ def test_checkpoint_round_trip_is_bit_exact(tmp_path):
     b, bv = load_posterior(path)(x, u)
     assert torch.equal(a, b) and torch.equal(av, bv)
     assert not list(tmp_path.glob("*.tmp"))
+    assert restored.nominal.dt == trainer.nominal.dt == 0.1
+
+
+def test_a_checkpoint_keeps_the_period_of_the_step_its_residual_is_of(tmp_path):
+    from torchdrift.dynamics import NominalModel, NominalParams
+
+    lap = lqr_lap(torch.tensor([20.0]), steps=40, dt=0.05)
+    trainer = GPTrainer(1, TrainerSettings(capacity=20, iterations=5, restarts=0),
+                        NominalModel(NominalParams(dt=0.05)))
+    assert trainer.update(lap.x, lap.u, lap.x_next, lap.valid).accepted
+    restored = load_checkpoint(save_checkpoint(trainer, tmp_path / "gp.pt"))
+    assert restored.nominal.dt == 0.05
+    torch.testing.assert_close(restored.targets(lap.x, lap.u, lap.x_next),
+                               trainer.targets(lap.x, lap.u, lap.x_next))
 
 
 def test_corrupt_checkpoints_raise_the_named_error(tmp_path):
@@ -297,6 +311,7 @@ def test_shipped_checkpoint_loads_and_replicates():
     path = Path(__file__).parents[1] / "checkpoints" / "gp_default_track_mu1_lap1.pt"
     trainer = load_checkpoint(path, num_scenarios=3)
     assert trainer.dictionary.count.tolist() == [50, 50, 50]
+    assert trainer.nominal.dt == 0.1                   # fit on the paper's 10 Hz lap
     x, u = random_transitions(1, 4, seed=1)
     mean, var = trainer.posterior()(x.expand(3, 4, 3), u.expand(3, 4, 2))
     torch.testing.assert_close(mean[0], mean[2])       # replicated scenarios agree

@@ -16,6 +16,7 @@ import torch
 
 import torchdrift
 from torchdrift._io import atomic_write
+from torchdrift.dynamics.nominal import NominalModel, NominalParams
 from torchdrift.errors import CheckpointError
 from torchdrift.gp.posterior import GPPosterior
 from torchdrift.gp.residual import Normalization
@@ -41,6 +42,7 @@ def save_checkpoint(trainer: GPTrainer, path: str | Path, config: dict | None = 
         "package_version": torchdrift.__version__,
         "settings": dataclasses.asdict(trainer.settings),
         "config": config or {},
+        "step_dt": float(trainer.nominal.dt),    # the residual is of one step of this length
         "updates": trainer.updates,
         "fits": trainer.fits,
         "normalization": {"offset": nm.offset, "scale": nm.scale, "y_scale": nm.y_scale},
@@ -54,7 +56,9 @@ def load_checkpoint(path: str | Path, num_scenarios: int | None = None) -> GPTra
     """Restore a :class:`GPTrainer` (dictionary, normalization, fitted model).
 
     ``num_scenarios``: a checkpoint of one scenario is replicated to that many (e.g. the
-    shipped checkpoint as the start of a friction sweep).
+    shipped checkpoint as the start of a friction sweep). The trainer's ``nominal`` model
+    steps the checkpoint's ``step_dt`` (the control period its residual is of; checkpoints
+    written before it was stored: 0.1 s, the paper's), its other parameters the defaults.
 
     Raises:
         CheckpointError: The file is missing, corrupt, truncated or incompatible.
@@ -84,7 +88,8 @@ def load_checkpoint(path: str | Path, num_scenarios: int | None = None) -> GPTra
             payload["model"] = {k: rep(v) if v.ndim and v.shape[0] == 1 else v
                                 for k, v in payload["model"].items()}
         B = d["z"].shape[0]
-        trainer = GPTrainer(B, settings)
+        step = float(payload.get("step_dt", NominalParams.dt))
+        trainer = GPTrainer(B, settings, NominalModel(NominalParams(dt=step)))
         trainer.dictionary.load_state(d)
         nm = payload["normalization"]
         normalization = Normalization(nm["offset"], nm["scale"], nm["y_scale"])

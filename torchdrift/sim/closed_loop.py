@@ -283,6 +283,11 @@ class ClosedLoop:
         learner_model = NominalModel(learner_params)
         if self.gp_checkpoint is not None:
             self.trainer = load_checkpoint(self.gp_checkpoint, num_scenarios=B)
+            if not math.isclose(self.trainer.nominal.dt, cfg.nominal.dt, rel_tol=1e-6):
+                raise ConfigError(f"--gp {self.gp_checkpoint} learnt the residual of a "
+                                  f"{self.trainer.nominal.dt} s step, this run steps "
+                                  f"{cfg.nominal.dt} s (the paper's design, configs/paper.toml, "
+                                  "runs at 0.1 s)")
             self.trainer.nominal = learner_model
         else:
             self.trainer = GPTrainer(B, cfg.gp, learner_model)
