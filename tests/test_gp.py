@@ -246,6 +246,19 @@ def test_a_checkpoint_keeps_the_period_of_the_step_its_residual_is_of(tmp_path):
     assert restored.nominal.dt == 0.05
     torch.testing.assert_close(restored.targets(lap.x, lap.u, lap.x_next),
                                trainer.targets(lap.x, lap.u, lap.x_next))
+    # its posterior fits a model of its own period only, also as a view of some scenarios
+    gp = load_posterior(tmp_path / "gp.pt", num_scenarios=2)
+    assert gp.step_dt == gp.select(torch.tensor([1])).guarded().step_dt == 0.05
+    fast = NominalModel(NominalParams(dt=0.05))
+    MPC(fast, gp)
+    eq = solve_drift_equilibrium(torch.tensor([0.05, 0.04]), -0.35, NominalParams(dt=0.05),
+                                 residual=gp)
+    assert eq.converged.all()
+    wrong = r"learnt for 0\.05 s steps, the nominal model steps 0\.1 s"
+    with pytest.raises(ParameterError, match=wrong):
+        MPC(residual=gp)
+    with pytest.raises(ParameterError, match=wrong):
+        solve_drift_equilibrium(torch.tensor([0.05, 0.04]), -0.35, residual=gp)
 
 
 def test_corrupt_checkpoints_raise_the_named_error(tmp_path):

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import torch
 
 from torchdrift._checks import require_positive
-from torchdrift.dynamics.belief import Residual
+from torchdrift.dynamics.belief import Residual, check_residual_step
 from torchdrift.dynamics.nominal import NominalModel, NominalParams
 from torchdrift.errors import ParameterError, ShapeError, StateError
 
@@ -239,6 +239,7 @@ class _FixedPoint:
         self.model = NominalModel(params, mu=mu)
         self.residual, self.D, self.c = residual, embedding, offset
         self.dt = params.dt
+        check_residual_step(residual, self.dt)
 
     def _inputs(self, z: torch.Tensor):
         xu = self.c + (self.D @ z[..., None])[..., 0]

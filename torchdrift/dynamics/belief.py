@@ -20,12 +20,14 @@ model's in closed form by forward-mode jets through its own code
 
 from __future__ import annotations
 
+import math
 from typing import Protocol
 
 import numpy as np
 import torch
 
 from torchdrift.dynamics.nominal import NominalModel
+from torchdrift.errors import ParameterError
 
 MEAN = slice(0, 3)
 """Belief entries of the mean ``[V, beta, r]``."""
@@ -47,12 +49,25 @@ class Residual(Protocol):
     ``select(index) -> Residual`` (the residual of some scenarios; lets a solver drop
     converged scenarios from its batch) and ``forward_numpy(x: ndarray, u: ndarray) ->
     (mean, variance)`` (its call in NumPy: the forward steps then run there, see
-    :mod:`torchdrift.dynamics.backends`; ``tensors``: the tensors it reads).
+    :mod:`torchdrift.dynamics.backends`; ``tensors``: the tensors it reads). ``step_dt``:
+    the length (s) of the step it is the residual of, where it knows it (the GP posterior
+    of a checkpoint does); a model of another step is then an error.
     """
 
     def __call__(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``x [B, *T, 3], u [B, *T, 2] -> (mean [B, *T, 3], variance [B, *T, 3])``."""
         ...
+
+
+def check_residual_step(residual, dt: float) -> None:
+    """Raise :class:`~torchdrift.errors.ParameterError` where ``residual`` is the residual of
+    a step of another length than the model's ``dt`` (s): a GP learns ``x_next - f_n(x,
+    u)`` of one control period and means nothing at another."""
+    step = getattr(residual, "step_dt", None)
+    if step is not None and not math.isclose(step, dt, rel_tol=1e-6):
+        raise ParameterError(f"the residual was learnt for {step} s steps, the nominal model "
+                             f"steps {dt} s: use a model of its period (NominalParams(dt="
+                             f"{step})) or a GP fit at {dt} s")
 
 
 class ZeroResidual:
@@ -137,6 +152,7 @@ class BeliefDynamics:
         self.nominal = nominal or NominalModel()
         self.residual = residual or ZeroResidual()
         self.dt = self.nominal.dt
+        check_residual_step(self.residual, self.dt)
 
     def step(self, xbar: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """``xbar+ [B, *T, 6]`` from ``xbar [B, *T, 6]`` and ``u [B, *T, 2]`` (eq. 22); through

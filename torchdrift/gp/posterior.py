@@ -40,14 +40,19 @@ class GPPosterior(torch.nn.Module):
     ``variance_guard``: the mean is weighed by ``1 - var / prior var`` (see :meth:`guarded`).
     ``variance_floor``: the variance reported is the excess over this share of the prior
     (see :meth:`with_variance_floor`; ``None``: the posterior variance).
+    ``step_dt``: the length (s) of the nominal step whose residual it is (``None``: not
+    known); a model of another step refuses it (see
+    :func:`~torchdrift.dynamics.belief.check_residual_step`).
     """
 
     def __init__(self, Z, alpha, K_inv, lengthscale, outputscale, normalization: Normalization,
-                 variance_guard: bool = False, variance_floor: float | None = None):
+                 variance_guard: bool = False, variance_floor: float | None = None,
+                 step_dt: float | None = None):
         super().__init__()
         if variance_floor is not None and not 0.0 <= variance_floor < 1.0:
             raise ParameterError(f"variance_floor must be in [0, 1), got {variance_floor!r}")
         self.variance_guard, self.variance_floor = variance_guard, variance_floor
+        self.step_dt = step_dt
         values = (Z, alpha, K_inv, lengthscale, outputscale, normalization.offset,
                   normalization.scale, normalization.y_scale)
         for name, value in zip(_BUFFERS, values, strict=True):
@@ -55,7 +60,8 @@ class GPPosterior(torch.nn.Module):
         self._numpy_views = None                     # (key, arrays) of :meth:`_arrays`
 
     @classmethod
-    def from_model(cls, model: BatchResidualGP, normalization: Normalization) -> GPPosterior:
+    def from_model(cls, model: BatchResidualGP, normalization: Normalization,
+                   step_dt: float | None = None) -> GPPosterior:
         """Cache the posterior of a fitted model (in the model's dtype)."""
         hp = model.hyperparameters()
         Z = model.train_inputs[0].detach()                        # [B, 3, M, 5]
@@ -67,7 +73,8 @@ class GPPosterior(torch.nn.Module):
             L = torch.linalg.cholesky(K)
             alpha = torch.cholesky_solve(y.unsqueeze(-1), L).squeeze(-1)
             K_inv = torch.cholesky_inverse(L)
-        return cls(Z, alpha, K_inv, hp["lengthscale"], hp["outputscale"], normalization)
+        return cls(Z, alpha, K_inv, hp["lengthscale"], hp["outputscale"], normalization,
+                   step_dt=step_dt)
 
     @property
     def num_scenarios(self) -> int:
@@ -79,7 +86,7 @@ class GPPosterior(torch.nn.Module):
         other ``variance_guard`` / ``variance_floor``."""
         b = lambda name: getattr(self, name)[index]  # noqa: E731
         flags = {"variance_guard": self.variance_guard,
-                 "variance_floor": self.variance_floor, **flags}
+                 "variance_floor": self.variance_floor, "step_dt": self.step_dt, **flags}
         return GPPosterior(b("Z"), b("alpha"), b("K_inv"), b("lengthscale"), b("outputscale"),
                            Normalization(b("offset"), b("scale"),
                                          b("y_scale") if y_scale is None else y_scale),

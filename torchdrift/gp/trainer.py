@@ -349,7 +349,7 @@ class GPTrainer:
         """
         if self.model is None:
             raise DataError("no GP fitted yet: call update() with a lap of data first")
-        return GPPosterior.from_model(self.model, self.normalization)
+        return GPPosterior.from_model(self.model, self.normalization, step_dt=self.nominal.dt)
 
 
 def _merge_per_scenario(target: BatchResidualGP, models: list[BatchResidualGP],
