@@ -37,8 +37,8 @@ PATH = slice(6, 9)
 """Belief entries of the path errors ``[e, chi, s]``."""
 
 # z = [mu; e, chi, s; u] (8) into [xbar; u] = [mu; var; e, chi, s; u] (11)
-_EMBED = torch.zeros(11, 8, dtype=torch.float64)
-_EMBED[[0, 1, 2, 6, 7, 8, 9, 10], range(8)] = 1.0
+# where z = [mu; e, chi, s; u] sits in [xbar; u] = [mu; var; e, chi, s; u]
+_Z_IN_XBAR_U = torch.tensor([0, 1, 2, 6, 7, 8, 9, 10])
 
 
 @dataclass(frozen=True)
@@ -299,8 +299,9 @@ class PathErrorDynamics:
         full[..., :6, :6], full[..., :6, 9:] = H[..., :6, :6], H[..., :6, 6:]
         full[..., 9:, :6], full[..., 9:, 9:] = H[..., 6:, :6], H[..., 6:, 6:]
         Hz = M.transpose(-1, -2) @ Hq @ M                          # [B, T, 8, 8] over z
-        E = _EMBED.to(Hz)                                          # z -> [xbar; u]
-        return (*self._jacobians(A6, B6, M, path), full + E @ Hz @ E.T)
+        at = _Z_IN_XBAR_U.to(Hz.device)                            # z -> [xbar; u]
+        full[..., at[:, None], at] += Hz
+        return (*self._jacobians(A6, B6, M, path), full)
 
     def select(self, index: torch.Tensor) -> PathErrorDynamics | None:
         """The dynamics of the scenarios ``index`` (``None`` if the base cannot select)."""
