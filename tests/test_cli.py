@@ -52,6 +52,10 @@ def test_refit_learns_the_residual_of_the_model_at_the_logs_period(tmp_path, cap
                                log.x_next - NominalModel(NominalParams(dt=0.05)).step(log.x, log.u))
     with pytest.raises(DataError, match=r"step 0\.05 s, the nominal model 0\.1 s"):
         refit_from_logs(tmp_path / "logs", tmp_path / "gp2.pt", nominal=NominalParams())
+    with pytest.raises(DataError, match=r"learnt the residual of 0\.1 s steps"):
+        refit_from_logs(tmp_path / "logs", tmp_path / "gp2.pt", iterations=5,
+                        start=Path(__file__).parents[1] / "checkpoints"
+                        / "gp_default_track_mu1_lap1.pt")
     paper = Path(__file__).parents[1] / "configs" / "paper.toml"
     _one_line_error(capsys, main(["refit", str(tmp_path / "logs"), "--out",
                                   str(tmp_path / "gp3.pt"), "--config", str(paper)]),

@@ -43,7 +43,8 @@ def refit_from_logs(logs: str | Path, out: str | Path, start: str | Path | None 
 
     Raises:
         DataError: No such laps, logs of different batch sizes or control periods, a
-            ``nominal`` model of another period, a ``start`` for another batch size,
+            ``nominal`` model or a ``start`` of another period, a ``start`` for another
+            batch size,
             ``out`` is a folder, or an update was rolled back (nothing written).
     """
     out = Path(out)
@@ -68,6 +69,9 @@ def refit_from_logs(logs: str | Path, out: str | Path, start: str | Path | None 
         if capacity != trainer.settings.capacity:
             raise DataError(f"--start {start} has a dictionary of {trainer.settings.capacity} "
                             f"points; its capacity cannot change to {capacity}")
+        if not math.isclose(trainer.nominal.dt, model.dt, rel_tol=1e-6):
+            raise DataError(f"--start {start} learnt the residual of {trainer.nominal.dt} s "
+                            f"steps, the logs step {model.dt} s")
         trainer.settings = dataclasses.replace(trainer.settings, **overrides)
         trainer.nominal = model
     else:
