@@ -218,3 +218,16 @@ def test_a_scenario_can_start_at_its_own_drift_equilibrium():
     assert float(x0[0, 0]) == pytest.approx(12.0)           # the paper's start speed
     eq = solve_drift_equilibrium(torch.tensor([1 / 25.0]), math.radians(-20.0))
     torch.testing.assert_close(x0[1], eq.x[0], rtol=0, atol=1e-3)
+
+
+def test_a_grid_over_designs_runs_each_in_its_own_batch():
+    # design is a key like any other: a grid over it compares the paper's design with
+    # torchdrift's (their periods differ, so they cannot share a batch).
+    base = small_mapping(protocol={"max_steps": 3})
+    base.pop("design")
+    sset = ScenarioSet.from_grid({"design": ["paper", "torchdrift"]}, base)
+    batches = sset.batches()
+    assert [indices for indices, _ in batches] == [[0], [1]]
+    assert [b.scenarios[0].nominal.dt for _, b in batches] == [0.1, 0.05]
+    assert [b.scenarios[0].ocp.path_states for _, b in batches] == [False, True]
+    assert sset.parameters(0) == {"mu": 1.0, "design": "paper"}
