@@ -1,5 +1,6 @@
 import csv
 import json
+from pathlib import Path
 
 import pytest
 
@@ -35,8 +36,6 @@ def test_refit_command_trains_from_lap_logs(tmp_path):
 def test_refit_learns_the_residual_of_the_model_at_the_logs_period(tmp_path, capsys):
     # 20 Hz logs (torchdrift's design): the residual is the plant's step minus the nominal
     # model's 0.05 s step, not its 0.1 s one; a config of another period is named.
-    from pathlib import Path
-
     import torch
 
     from torchdrift.dynamics import NominalModel, NominalParams
@@ -158,8 +157,13 @@ def test_bad_input_is_one_line_and_a_nonzero_exit(tmp_path, capsys):
         bad = tmp_path / f"{section}_{len(probes)}.toml"
         bad.write_text(f"[{section}]\n{body}\n")
         probes.append((["laps", "--config", str(bad), "--out", str(tmp_path / "o")], message))
+    # a checkpoint of another step length, named before --out is touched
+    fast_gp = Path(__file__).parents[1] / "checkpoints" / "gp_default_track_mu1_lap1_20hz.pt"
+    probes.append((["laps", "--config", str(small), "--gp", str(fast_gp), "--out",
+                    str(tmp_path / "gp_out")], "learnt the residual of a 0.05 s step"))
     for argv, message in probes:
         _one_line_error(capsys, main(argv), 2, message)
+    assert not (tmp_path / "gp_out").exists()
 
 
 def test_an_impossible_track_in_a_grid_is_named_before_the_folder_is_touched(tmp_path,

@@ -167,6 +167,12 @@ def _run_set(args: argparse.Namespace, scenarios) -> tuple:
 
     configs = scenarios.configs()                       # named errors before any work
     _check_tracks(scenarios, configs)
+    if args.gp:
+        from torchdrift.gp.checkpoint import load_checkpoint, require_step
+
+        trainer = load_checkpoint(args.gp)
+        for dt in sorted({c.nominal.dt for c in configs}):
+            require_step(args.gp, trainer, dt)
     out = _run_folder(args.out, args.overwrite)
     atomic_write_text(out / "config.json", json.dumps(
         {"shared": dataclasses.asdict(configs[0]), "scenarios": list(scenarios.overrides)},

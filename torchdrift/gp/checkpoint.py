@@ -10,6 +10,7 @@ checkpoint, another format version, inconsistent shapes — raises
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import torch
@@ -17,7 +18,7 @@ import torch
 import torchdrift
 from torchdrift._io import atomic_write
 from torchdrift.dynamics.nominal import NominalModel, NominalParams
-from torchdrift.errors import CheckpointError
+from torchdrift.errors import CheckpointError, ConfigError
 from torchdrift.gp.posterior import GPPosterior
 from torchdrift.gp.residual import Normalization
 from torchdrift.gp.trainer import GPTrainer, TrainerSettings
@@ -108,6 +109,15 @@ def load_checkpoint(path: str | Path, num_scenarios: int | None = None) -> GPTra
     _check_values(path, trainer, model)
     trainer.model = model
     return trainer
+
+
+def require_step(path: str | Path, trainer: GPTrainer, dt: float) -> None:
+    """Raise :class:`~torchdrift.errors.ConfigError` where the checkpoint at ``path`` (its
+    ``trainer``) learnt the residual of another step than a run's ``dt`` (s)."""
+    if not math.isclose(trainer.nominal.dt, dt, rel_tol=1e-6):
+        raise ConfigError(f"--gp {path} learnt the residual of a {trainer.nominal.dt} s step, "
+                          f"this run steps {dt} s (the paper's design, configs/paper.toml, "
+                          "runs at 0.1 s)")
 
 
 def _check_values(path: Path, trainer: GPTrainer, model) -> None:

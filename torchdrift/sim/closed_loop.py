@@ -51,7 +51,7 @@ from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.dynamics.plant import Measurement, make_plant
 from torchdrift.equilibrium import solve_drift_equilibrium, solve_drift_equilibrium_at_speed
 from torchdrift.errors import ConfigError, RunInterrupted
-from torchdrift.gp.checkpoint import load_checkpoint, save_checkpoint
+from torchdrift.gp.checkpoint import load_checkpoint, require_step, save_checkpoint
 from torchdrift.gp.trainer import GPTrainer
 from torchdrift.logs import LapLog
 from torchdrift.params import replace_tensor_fields, select_params, stack_params
@@ -283,11 +283,7 @@ class ClosedLoop:
         learner_model = NominalModel(learner_params)
         if self.gp_checkpoint is not None:
             self.trainer = load_checkpoint(self.gp_checkpoint, num_scenarios=B)
-            if not math.isclose(self.trainer.nominal.dt, cfg.nominal.dt, rel_tol=1e-6):
-                raise ConfigError(f"--gp {self.gp_checkpoint} learnt the residual of a "
-                                  f"{self.trainer.nominal.dt} s step, this run steps "
-                                  f"{cfg.nominal.dt} s (the paper's design, configs/paper.toml, "
-                                  "runs at 0.1 s)")
+            require_step(self.gp_checkpoint, self.trainer, cfg.nominal.dt)
             self.trainer.nominal = learner_model
         else:
             self.trainer = GPTrainer(B, cfg.gp, learner_model)
