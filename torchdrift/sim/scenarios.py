@@ -298,6 +298,9 @@ class FaultSettings:
         return any(self.noise_state) or self.noise_position > 0 or self.noise_heading_deg > 0
 
 
+# The closed loop's real-time ADMM budget per step, in either design (the paper gives none).
+CLOSED_LOOP_ADMM_ITERATIONS = 40
+
 # Where the closed loop's default design departs from the paper's (every settings
 # dataclass defaults to the paper's values; ``design = "paper"`` keeps them; spelled out in
 # configs/torchdrift.toml). Measured in docs/results.md (twelfth, eighteenth, nineteenth
@@ -324,8 +327,8 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
     # lengthscales within 0.5-2 data standard deviations: no linear extrapolation of one
     # lap, no sensor noise read as structure
     "gp": {"max_lengthscale": 2.0, "min_lengthscale": 0.5},
-    # a real-time budget: 40 ADMM and 60 iLQR iterations per scenario and step
-    "admm": {"max_iterations": 40, "ilqr_budget": 60},
+    # ... and 60 iLQR iterations per scenario and step
+    "admm": {"max_iterations": CLOSED_LOOP_ADMM_ITERATIONS, "ilqr_budget": 60},
 }
 
 #: The designs a config's top-level ``design`` key chooses between.
@@ -404,7 +407,8 @@ class ExperimentConfig:
         """The paper's design: every section at its dataclass's (the paper's) defaults,
         the solver with the closed loop's 40 ADMM iterations and no iLQR budget."""
         return cls(nominal=NominalParams(), path=PathTrackingParams(), ocp=OCPSettings(),
-                   admm=ADMMSettings(max_iterations=40), gp=TrainerSettings(),
+                   admm=ADMMSettings(max_iterations=CLOSED_LOOP_ADMM_ITERATIONS),
+                   gp=TrainerSettings(),
                    protocol=ProtocolSettings())
 
     @classmethod
