@@ -215,17 +215,24 @@ def test_path_error_step_follows_the_plant_along_a_clothoid_track():
     assert float(true_s - s_start) > 10.0                          # it did drive the bend
 
 
+JET_PATHS = ["fused", "compiled", "numpy", "torch"]
+
+
 def _path_jets_through(path: str, monkeypatch):
-    """Make the path-error jets run ``path``: compiled, NumPy's array jets or torch's."""
+    """Make the path-error jets run ``path``: the one compiled pass over ``z`` (with no
+    learned residual), the compiled path jets chained with the belief's, NumPy's array jets
+    or torch's."""
     from torchdrift.dynamics import compiled
 
-    if path != "compiled":
+    if path != "fused":
+        monkeypatch.setattr(compiled, "path_linearization", lambda *args: None)
+    if path not in ("fused", "compiled"):
         monkeypatch.setattr(compiled, "path_jets", lambda *args: None)
     if path == "torch":
         monkeypatch.setattr(PathErrorDynamics, "numpy_ready", lambda self, *tensors: False)
 
 
-@pytest.mark.parametrize("path", ["compiled", "numpy", "torch"])
+@pytest.mark.parametrize("path", JET_PATHS)
 def test_path_error_jacobians_match_autograd(path, monkeypatch):
     _path_jets_through(path, monkeypatch)
     g = torch.Generator().manual_seed(3)
@@ -244,7 +251,9 @@ def test_path_error_jacobians_match_autograd(path, monkeypatch):
     from torchdrift.dynamics import compiled
 
     q = torch.cat((xbar[..., :3], xbar[..., :3], xbar[..., 6:]), -1)
-    assert (compiled.path_jets(preview, dyn.dt, q, False) is not None) == (path == "compiled")
+    assert ((compiled.path_jets(preview, dyn.dt, q, False) is not None)
+            == (path in ("fused", "compiled")))
+    assert (compiled.path_linearization(dyn, xbar, u, None) is not None) == (path == "fused")
     A, Bm = dyn.linearize(xbar, u)
     z = torch.cat((xbar, u), -1)
     J = torch.autograd.functional.jacobian(
@@ -267,7 +276,7 @@ def test_path_preview_curvature_interpolates_and_holds_past_the_table():
                     errors=torch.zeros(2, 3))
 
 
-@pytest.mark.parametrize("path", ["compiled", "numpy", "torch"])
+@pytest.mark.parametrize("path", JET_PATHS)
 def test_path_error_weighted_hessian_matches_autograd(path, monkeypatch):
     _path_jets_through(path, monkeypatch)
     g = torch.Generator().manual_seed(4)
@@ -294,6 +303,41 @@ def test_path_error_weighted_hessian_matches_autograd(path, monkeypatch):
                 return (w * one.step(z[None, None, :9], z[None, None, 9:])[0, 0]).sum()
             ref = torch.autograd.functional.hessian(weighted, z[b, i])
             torch.testing.assert_close(H[b, i], ref, rtol=1e-8, atol=1e-9)
+
+
+def test_one_pass_path_linearization_equals_the_chained_one(monkeypatch):
+    # Per-scenario frictions, rows with no DDP weight: the compiled pass over z against the
+    # compiled path jets chained with the belief's (roundoff apart); a learned residual
+    # keeps the chained path.
+    from torchdrift.dynamics import compiled
+    from torchdrift.dynamics.belief import ConstantResidual
+    from torchdrift.dynamics.nominal import NominalModel
+
+    g = torch.Generator().manual_seed(5)
+    B, T = 3, 6
+    preview = PathPreview(curvature=0.02 + 0.03 * torch.rand(B, 12, generator=g),
+                          spacing=torch.tensor([2.0, 3.0, 1.5]),
+                          origin=torch.tensor([0.0, 7.0, 2.0]), errors=torch.zeros(B, 3))
+    nominal = NominalModel(mu=torch.tensor([1.0, 0.8, 1.2]))
+    dyn = PathErrorDynamics(BeliefDynamics(nominal), preview)
+    x, u = random_drift_states(B * T, g)
+    xbar = torch.cat((x, 0.01 * torch.rand(B * T, 3, generator=g),
+                      torch.randn(B * T, 1, generator=g), 0.1 * torch.randn(B * T, 1, generator=g),
+                      2 + 15 * torch.rand(B * T, 1, generator=g)), -1).reshape(B, T, 9)
+    u = u.reshape(B, T, 2)
+    w = torch.randn(B, T, 9, generator=g)
+    w[1] = 0.0
+    fast = compiled.path_linearization(dyn, xbar, u, w)
+    assert fast is not None and (fast[2][1] == 0).all()
+    with monkeypatch.context() as patch:
+        patch.setattr(compiled, "path_linearization", lambda *args: None)
+        chained = dyn.linearize_with_hessian(xbar, u, w)
+    for ours, theirs in zip(fast, chained):
+        torch.testing.assert_close(ours, theirs, rtol=1e-12, atol=1e-12)
+    offset = PathErrorDynamics(BeliefDynamics(nominal, ConstantResidual(torch.zeros(B, 3))),
+                               preview)
+    assert compiled.path_linearization(offset, xbar, u, w) is None
+    assert compiled.path_linearization(dyn, xbar.float(), u.float(), None) is None
 
 
 def test_braking_curvature_slows_the_reference_in_time_for_a_tight_arc():

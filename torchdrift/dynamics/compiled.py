@@ -28,7 +28,7 @@ from torchdrift.dynamics.backends import numpy_ready, run_kernel
 from torchdrift.dynamics.belief import BeliefDynamics, ZeroResidual
 from torchdrift.dynamics.nominal import NominalParams, VehicleParams, nominal_rates
 from torchdrift.dynamics.path_errors import PathErrorDynamics, path_error_update, path_midpoint
-from torchdrift.dynamics.scalar_jets import NOMINAL, PATH, chain
+from torchdrift.dynamics.scalar_jets import NOMINAL, PATH, PATH_Z, chain, embedding
 
 try:
     import numba
@@ -56,6 +56,9 @@ SEEDS = 5
 _nominal_seeds, _path_seeds = NOMINAL.seeds, PATH.seeds
 _NOMINAL_I, _NOMINAL_J, _PATH_I, _PATH_J = (NOMINAL.upper_i, NOMINAL.upper_j, PATH.upper_i,
                                             PATH.upper_j)
+_z_seeds, _Z_I, _Z_J = PATH_Z.seeds, PATH_Z.upper_i, PATH_Z.upper_j
+_Z_SLOTS = (0, 1, 2, 6, 7, 8, 9, 10)         # z = [mu; e, chi, s; u] in [xbar; u]
+_nominal_in_z = embedding(NOMINAL, PATH_Z, (0, 1, 2, 6, 7))   # [x; u] in z
 
 
 class GPTable(NamedTuple):
@@ -549,6 +552,77 @@ def _path_jets(q, curvature, spacing, origin, dt, second_order):
     return v, g, h
 
 
+def path_linearization(dynamics, xbar: torch.Tensor, u: torch.Tensor,
+                       weights: torch.Tensor | None):
+    """:meth:`~torchdrift.dynamics.path_errors.PathErrorDynamics.linearize` (``weights``
+    ``None``) or its ``linearize_with_hessian`` (``weights [B, T, 9]``) of the nominal model
+    with no learned residual, compiled in one pass: the nominal step's jets carried into
+    the path step's over ``z = [mu; e, chi, s; u]`` (:data:`PATH_Z`), so that its chain rule
+    and its second-order terms come out of the jets, no ``dq/dz`` products. ``xbar [B, T,
+    9]``, ``u [B, T, 2]`` -> ``A [B, T, 9, 9]``, ``B [B, T, 9, 2]`` and ``H [B, T, 11, 11]``
+    over ``[xbar; u]`` (or ``None``); ``None`` where it does not apply (another residual,
+    not ``float64`` CPU tensors, see :func:`compiled_model`)."""
+    base = getattr(dynamics, "base", None)
+    if (_path_linearization_kernel is None or type(base) is not BeliefDynamics
+            or type(base.residual) is not ZeroResidual or xbar.ndim != 3
+            or torch.compiler.is_compiling()):
+        return None
+    extra = () if weights is None else (weights,)
+    model = compiled_model(dynamics, xbar.shape[0], xbar, u, *extra)
+    if model is None:
+        return None
+    second_order = weights is not None
+    w = np.ascontiguousarray(weights.numpy()) if second_order else np.zeros((0, 0, 9))
+    out = run_kernel(_path_linearization_kernel, np.ascontiguousarray(xbar.numpy()),
+                     np.ascontiguousarray(u.numpy()), w, model.theta, model.dt,
+                     model.curvature, model.spacing, model.origin, second_order)
+    if out is None:
+        return None
+    A, Bm, H = (torch.from_numpy(a) for a in out)
+    return A, Bm, H if second_order else None
+
+
+def _path_linearization(xbar, u, w, theta, dt, curvature, spacing, origin, second_order):
+    """The kernel of :func:`path_linearization`: ``A [B, T, 9, 9]``, ``B [B, T, 9, 2]`` and
+    (else empty) ``H [B, T, 11, 11]``, ``H = sum_k w_k d2F_k`` (the variances' rows are
+    constant: no residual)."""
+    B, T = xbar.shape[0], xbar.shape[1]
+    A, Bm = np.zeros((B, T, 9, 9)), np.zeros((B, T, 9, 2))
+    H = np.zeros((B, T, 11, 11) if second_order else (0, 0, 11, 11))
+    for b in range(B):
+        for t in range(T):
+            x = xbar[b, t]
+            zn = _nominal_seeds(x[0], x[1], x[2], u[b, t, 0], u[b, t, 1])
+            rates = _rates(zn[0], zn[1], zn[2], zn[3], zn[4], theta[b], dt)
+            z = _z_seeds(x[0], x[1], x[2], x[6], x[7], x[8], u[b, t, 0], u[b, t, 1])
+            after = (_nominal_in_z(zn[0] + dt * rates[0]), _nominal_in_z(zn[1] + dt * rates[1]),
+                     _nominal_in_z(zn[2] + dt * rates[2]))
+            now, errors = (z[0], z[1], z[2]), (z[3], z[4], z[5])
+            k = _curvature_jet(curvature[b], spacing[b], origin[b],
+                               path_midpoint(now, after, errors, dt))
+            path = path_error_update(now, after, errors, k, dt, math)
+            outputs = (after[0], after[1], after[2], path[0], path[1], path[2])
+            for o in range(6):
+                row = o if o < 3 else o + 3            # [mu+; e+, chi+, s+] in xbar+
+                g = outputs[o].g
+                for i in range(3):
+                    A[b, t, row, i] = g[i]
+                    if o >= 3:
+                        A[b, t, row, 6 + i] = g[3 + i]
+                Bm[b, t, row, 0], Bm[b, t, row, 1] = g[6], g[7]
+            for j in range(3, 6):
+                A[b, t, j, j] = 1.0
+            if second_order:
+                wb = w[b, t]
+                for e in range(len(_Z_I)):
+                    h = (wb[0] * after[0].h[e] + wb[1] * after[1].h[e] + wb[2] * after[2].h[e]
+                         + wb[6] * path[0].h[e] + wb[7] * path[1].h[e] + wb[8] * path[2].h[e])
+                    r, c = _Z_SLOTS[_Z_I[e]], _Z_SLOTS[_Z_J[e]]
+                    H[b, t, r, c] = h
+                    H[b, t, c, r] = h
+    return A, Bm, H
+
+
 def weighted_belief_hessian(weights: torch.Tensor, H_nominal: torch.Tensor,
                             H_mean: torch.Tensor | None, H_var: torch.Tensor | None):
     """:meth:`~torchdrift.dynamics.belief.BeliefDynamics.weighted_hessian`'s sums and layout
@@ -601,6 +675,8 @@ if numba is not None:
     _open_loop_kernel, _derivatives_kernel = _jit(_open_loop), _jit(_derivatives)
     _path_jets_kernel, _gp_derivatives_kernel = _jit(_path_jets), _jit(_gp_derivatives)
     _weighted_hessian_kernel = _jit(_weighted_hessian)
+    _path_linearization_kernel = _jit(_path_linearization)
 else:                                                  # pragma: no cover
     belief_step = model_row = _open_loop_kernel = _derivatives_kernel = None
     _gp_derivatives_kernel = _path_jets_kernel = _weighted_hessian_kernel = None
+    _path_linearization_kernel = None

@@ -261,7 +261,13 @@ class PathErrorDynamics:
 
     def linearize(self, xbar: torch.Tensor, u: torch.Tensor):
         """Jacobians ``A [B, T, 9, 9]`` and ``B [B, T, 9, 2]`` along ``xbar [B, T, 9]``,
-        ``u [B, T, 2]``: the belief's, and the path errors' by jets chained with it."""
+        ``u [B, T, 2]``: the belief's, and the path errors' by jets chained with it (one
+        compiled pass of the jets over ``z`` where there is no learned residual)."""
+        from torchdrift.dynamics import compiled  # (it imports this module)
+
+        fast = compiled.path_linearization(self, xbar, u, None)
+        if fast is not None:
+            return fast[:2]
         mean_next, A6, B6, M = self._chain(xbar, u)
         return self._jacobians(A6, B6, M, self._path_jets(xbar, mean_next, second_order=False))
 
@@ -284,7 +290,14 @@ class PathErrorDynamics:
     def linearize_with_hessian(self, xbar: torch.Tensor, u: torch.Tensor,
                                weights: torch.Tensor):
         """:meth:`linearize` and :meth:`weighted_hessian` from one set of jets (the
-        second-order ones carry the first-order ones): ``(A, B, H)``."""
+        second-order ones carry the first-order ones): ``(A, B, H)``; one compiled pass of
+        the jets over ``z`` where there is no learned residual (measured: the 64-scenario
+        grid's big iterations spent more in the torch chaining than in the jets)."""
+        from torchdrift.dynamics import compiled  # (it imports this module)
+
+        fast = compiled.path_linearization(self, xbar, u, weights)
+        if fast is not None:
+            return fast
         nominal = self.base.nominal.step_derivatives(xbar[..., :3], u, True)
         residual = self.base.residual_derivatives(xbar[..., :6], u, weights)
         mean_next, A6, B6, M = self._chain(xbar, u, nominal, residual[:4])

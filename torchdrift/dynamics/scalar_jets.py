@@ -5,10 +5,11 @@ array jets, one NumPy or torch call per operation. Here a jet is one point's val
 gradient and Hessian over ``n`` seed variables, a named tuple of floats (no allocation), and
 numba compiles the same model code with ``xp = math``: the arithmetic operators, ``abs``
 and ``math.sin, cos, atan, sqrt, exp, log`` are overloaded for jets, so a jitable model
-function called with jets returns jets. Two families: :data:`NOMINAL` (``n = 5``: the
-nominal model's ``[V, beta, r, delta, F_xr]``) and :data:`PATH` (``n = 9``: the path-error
-step's ``[mu; mu+; e, chi, s]``). A Hessian keeps its upper triangle, row by row
-(``Family.upper_i``, ``Family.upper_j``).
+function called with jets returns jets. Three families: :data:`NOMINAL` (``n = 5``: the
+nominal model's ``[V, beta, r, delta, F_xr]``), :data:`PATH` (``n = 9``: the path-error
+step's ``[mu; mu+; e, chi, s]``) and :data:`PATH_Z` (``n = 8``: the path-error state's
+``z = [mu; e, chi, s; u]``, into which :func:`embedding` carries a nominal jet). A Hessian
+keeps its upper triangle, row by row (``Family.upper_i``, ``Family.upper_j``).
 
 The elementwise tuple expressions are generated once at import (numba has no tuple
 comprehensions); every overload inlines, so a model evaluation is straight-line code.
@@ -86,6 +87,18 @@ def _function(name: str, args: str, body: str, namespace: dict):
     return namespace.pop(name)
 
 
+def embedding(src: Family, dst: Family, slots: tuple[int, ...]):
+    """The compiled ``embed(a)``: a jet of ``src`` as one of ``dst`` whose seed ``slots[i]``
+    is ``src``'s seed ``i`` (``slots`` increasing; the other seeds' derivatives zero)."""
+    where = {slot: i for i, slot in enumerate(slots)}
+    src_upper = {(i, j): k for k, (i, j) in enumerate(zip(src.upper_i, src.upper_j))}
+    grad = [f"a.g[{where[i]}]" if i in where else "0.0" for i in range(dst.n)]
+    hess = [f"a.h[{src_upper[where[i], where[j]]}]" if i in where and j in where else "0.0"
+            for i, j in zip(dst.upper_i, dst.upper_j)]
+    body = f"Jet(a.v, ({', '.join(grad)},), ({', '.join(hess)},))"
+    return numba.njit(inline="always")(_function("embed", "a", body, dst.helpers))
+
+
 def chain(a, v, d1, d2):
     """``f(a)`` of a jet ``a`` from ``f``'s value ``v`` and first and second derivatives
     ``d1``, ``d2`` at ``a.v`` (compiled code only: e.g. a table lookup's slope)."""
@@ -95,7 +108,8 @@ def chain(a, v, d1, d2):
 if numba is not None:
     NOMINAL = _family(5, "ScalarJet")
     PATH = _family(9, "ScalarJet9")
-    _FAMILIES = {f.jet: f for f in (NOMINAL, PATH)}
+    PATH_Z = _family(8, "ScalarJet8")
+    _FAMILIES = {f.jet: f for f in (NOMINAL, PATH, PATH_Z)}
 
     def _of(t) -> Family | None:
         """The family of a numba type (``None``: not a jet)."""
@@ -117,7 +131,7 @@ if numba is not None:
     def _binary(op, bodies):
         """Overload ``op`` with its three implementations per family."""
         implementations = {f.jet: [_function("impl", "a, b", body, f.helpers) for body in bodies]
-                           for f in (NOMINAL, PATH)}
+                           for f in _FAMILIES.values()}
 
         @overload(op)
         def _overload(a, b):
@@ -176,4 +190,4 @@ if numba is not None:
         chain_ = f.chain
         return lambda a, v, d1, d2: chain_(a, v, d1, d2)
 else:                                                  # pragma: no cover
-    NOMINAL = PATH = None
+    NOMINAL = PATH = PATH_Z = None
