@@ -307,8 +307,9 @@ def test_path_error_weighted_hessian_matches_autograd(path, monkeypatch):
 
 def test_one_pass_path_linearization_equals_the_chained_one(monkeypatch):
     # Per-scenario frictions, rows with no DDP weight: the compiled pass over z against the
-    # compiled path jets chained with the belief's (roundoff apart); a learned residual
-    # keeps the chained path.
+    # compiled path jets chained with the belief's (roundoff apart), its first-order jets'
+    # Jacobians the second-order ones' to the bit; a learned residual keeps the chained
+    # path.
     from torchdrift.dynamics import compiled
     from torchdrift.dynamics.belief import ConstantResidual
     from torchdrift.dynamics.nominal import NominalModel
@@ -329,6 +330,8 @@ def test_one_pass_path_linearization_equals_the_chained_one(monkeypatch):
     w[1] = 0.0
     fast = compiled.path_linearization(dyn, xbar, u, w)
     assert fast is not None and (fast[2][1] == 0).all()
+    first = compiled.path_linearization(dyn, xbar, u, None)      # first-order jets
+    assert first[2] is None and torch.equal(first[0], fast[0]) and torch.equal(first[1], fast[1])
     with monkeypatch.context() as patch:
         patch.setattr(compiled, "path_linearization", lambda *args: None)
         chained = dyn.linearize_with_hessian(xbar, u, w)

@@ -28,7 +28,15 @@ from torchdrift.dynamics.backends import numpy_ready, run_kernel
 from torchdrift.dynamics.belief import BeliefDynamics, ZeroResidual
 from torchdrift.dynamics.nominal import NominalParams, VehicleParams, nominal_rates
 from torchdrift.dynamics.path_errors import PathErrorDynamics, path_error_update, path_midpoint
-from torchdrift.dynamics.scalar_jets import NOMINAL, PATH, PATH_Z, chain, embedding
+from torchdrift.dynamics.scalar_jets import (
+    NOMINAL,
+    NOMINAL_FIRST,
+    PATH,
+    PATH_Z,
+    PATH_Z_FIRST,
+    chain,
+    embedding,
+)
 
 try:
     import numba
@@ -57,8 +65,11 @@ _nominal_seeds, _path_seeds = NOMINAL.seeds, PATH.seeds
 _NOMINAL_I, _NOMINAL_J, _PATH_I, _PATH_J = (NOMINAL.upper_i, NOMINAL.upper_j, PATH.upper_i,
                                             PATH.upper_j)
 _z_seeds, _Z_I, _Z_J = PATH_Z.seeds, PATH_Z.upper_i, PATH_Z.upper_j
+_nominal_seeds_first, _z_seeds_first = NOMINAL_FIRST.seeds, PATH_Z_FIRST.seeds
 _Z_SLOTS = (0, 1, 2, 6, 7, 8, 9, 10)         # z = [mu; e, chi, s; u] in [xbar; u]
-_nominal_in_z = embedding(NOMINAL, PATH_Z, (0, 1, 2, 6, 7))   # [x; u] in z
+_X_U_IN_Z = (0, 1, 2, 6, 7)                  # [x; u] in z
+_NOMINAL_IN_Z = {NOMINAL.jet: embedding(NOMINAL, PATH_Z, _X_U_IN_Z),
+                 NOMINAL_FIRST.jet: embedding(NOMINAL_FIRST, PATH_Z_FIRST, _X_U_IN_Z)}
 
 
 class GPTable(NamedTuple):
@@ -346,25 +357,36 @@ def step_derivatives(nominal, x: torch.Tensor, u: torch.Tensor, second_order: bo
 
 def _derivatives(x, u, theta, dt, second_order):
     """``x [B, P, 3]``, ``u [B, P, 2]``, ``theta [B, 9]`` -> ``x+ [B, P, 3]``, the Jacobians
-    ``[B, P, 3, 5]`` and (``second_order``, else empty) the Hessians ``[B, P, 3, 5, 5]``."""
+    ``[B, P, 3, 5]`` and (``second_order``, else empty; first-order jets then) the Hessians
+    ``[B, P, 3, 5, 5]``."""
     B, P = x.shape[0], x.shape[1]
     value = np.empty((B, P, 3))
     jacobian = np.empty((B, P, 3, SEEDS))
     hessians = np.empty((B, P, 3, SEEDS, SEEDS) if second_order else (0, 0, 0, SEEDS, SEEDS))
     for b in range(B):
         for p in range(P):
-            z = _nominal_seeds(x[b, p, 0], x[b, p, 1], x[b, p, 2], u[b, p, 0], u[b, p, 1])
+            xp, up = x[b, p], u[b, p]
+            if not second_order:
+                z = _nominal_seeds_first(xp[0], xp[1], xp[2], up[0], up[1])
+                rates = _rates(z[0], z[1], z[2], z[3], z[4], theta[b], dt)
+                _step_gradients(rates, xp, dt, value[b, p], jacobian[b, p])
+                continue
+            z = _nominal_seeds(xp[0], xp[1], xp[2], up[0], up[1])
             rates = _rates(z[0], z[1], z[2], z[3], z[4], theta[b], dt)
+            _step_gradients(rates, xp, dt, value[b, p], jacobian[b, p])
             for o in range(3):
-                jet = rates[o]
-                value[b, p, o] = x[b, p, o] + dt * jet.v
-                for i in range(SEEDS):
-                    jacobian[b, p, o, i] = (1.0 if i == o else 0.0) + dt * jet.g[i]
-                if second_order:
-                    for k in range(len(_NOMINAL_I)):
-                        hessians[b, p, o, _NOMINAL_I[k], _NOMINAL_J[k]] = dt * jet.h[k]
-                        hessians[b, p, o, _NOMINAL_J[k], _NOMINAL_I[k]] = dt * jet.h[k]
+                for k in range(len(_NOMINAL_I)):
+                    hessians[b, p, o, _NOMINAL_I[k], _NOMINAL_J[k]] = dt * rates[o].h[k]
+                    hessians[b, p, o, _NOMINAL_J[k], _NOMINAL_I[k]] = dt * rates[o].h[k]
     return value, jacobian, hessians
+
+
+def _step_gradients(rates, x, dt, value, jacobian):
+    """``value [3] = x + dt f`` and ``jacobian [3, 5]`` of one point's rate jets."""
+    for o in range(3):
+        value[o] = x[o] + dt * rates[o].v
+        for i in range(SEEDS):
+            jacobian[o, i] = (1.0 if i == o else 0.0) + dt * rates[o].g[i]
 
 
 def gp_derivatives(posterior, x: torch.Tensor, u: torch.Tensor, second_order: bool,
@@ -585,42 +607,70 @@ def path_linearization(dynamics, xbar: torch.Tensor, u: torch.Tensor,
 def _path_linearization(xbar, u, w, theta, dt, curvature, spacing, origin, second_order):
     """The kernel of :func:`path_linearization`: ``A [B, T, 9, 9]``, ``B [B, T, 9, 2]`` and
     (else empty) ``H [B, T, 11, 11]``, ``H = sum_k w_k d2F_k`` (the variances' rows are
-    constant: no residual)."""
+    constant: no residual); first-order jets where no Hessian is wanted (also on the rows
+    whose weights are all zero: their ``H`` is zero)."""
     B, T = xbar.shape[0], xbar.shape[1]
     A, Bm = np.zeros((B, T, 9, 9)), np.zeros((B, T, 9, 2))
     H = np.zeros((B, T, 11, 11) if second_order else (0, 0, 11, 11))
     for b in range(B):
+        row = (theta[b], dt, curvature[b], spacing[b], origin[b])
+        weighted = second_order and np.any(w[b] != 0.0)
         for t in range(T):
-            x = xbar[b, t]
-            zn = _nominal_seeds(x[0], x[1], x[2], u[b, t, 0], u[b, t, 1])
-            rates = _rates(zn[0], zn[1], zn[2], zn[3], zn[4], theta[b], dt)
-            z = _z_seeds(x[0], x[1], x[2], x[6], x[7], x[8], u[b, t, 0], u[b, t, 1])
-            after = (_nominal_in_z(zn[0] + dt * rates[0]), _nominal_in_z(zn[1] + dt * rates[1]),
-                     _nominal_in_z(zn[2] + dt * rates[2]))
-            now, errors = (z[0], z[1], z[2]), (z[3], z[4], z[5])
-            k = _curvature_jet(curvature[b], spacing[b], origin[b],
-                               path_midpoint(now, after, errors, dt))
-            path = path_error_update(now, after, errors, k, dt, math)
-            outputs = (after[0], after[1], after[2], path[0], path[1], path[2])
-            for o in range(6):
-                row = o if o < 3 else o + 3            # [mu+; e+, chi+, s+] in xbar+
-                g = outputs[o].g
-                for i in range(3):
-                    A[b, t, row, i] = g[i]
-                    if o >= 3:
-                        A[b, t, row, 6 + i] = g[3 + i]
-                Bm[b, t, row, 0], Bm[b, t, row, 1] = g[6], g[7]
-            for j in range(3, 6):
-                A[b, t, j, j] = 1.0
-            if second_order:
-                wb = w[b, t]
-                for e in range(len(_Z_I)):
-                    h = (wb[0] * after[0].h[e] + wb[1] * after[1].h[e] + wb[2] * after[2].h[e]
-                         + wb[6] * path[0].h[e] + wb[7] * path[1].h[e] + wb[8] * path[2].h[e])
-                    r, c = _Z_SLOTS[_Z_I[e]], _Z_SLOTS[_Z_J[e]]
-                    H[b, t, r, c] = h
-                    H[b, t, c, r] = h
+            x, ub = xbar[b, t], u[b, t]
+            if not weighted:
+                outputs = _path_point(
+                    _nominal_seeds_first(x[0], x[1], x[2], ub[0], ub[1]),
+                    _z_seeds_first(x[0], x[1], x[2], x[6], x[7], x[8], ub[0], ub[1]), row)
+                _path_jacobians(outputs, A[b, t], Bm[b, t])
+                continue
+            outputs = _path_point(_nominal_seeds(x[0], x[1], x[2], ub[0], ub[1]),
+                                  _z_seeds(x[0], x[1], x[2], x[6], x[7], x[8], ub[0], ub[1]),
+                                  row)
+            _path_jacobians(outputs, A[b, t], Bm[b, t])
+            wb = w[b, t]
+            for e in range(len(_Z_I)):
+                h = (wb[0] * outputs[0].h[e] + wb[1] * outputs[1].h[e]
+                     + wb[2] * outputs[2].h[e] + wb[6] * outputs[3].h[e]
+                     + wb[7] * outputs[4].h[e] + wb[8] * outputs[5].h[e])
+                r, c = _Z_SLOTS[_Z_I[e]], _Z_SLOTS[_Z_J[e]]
+                H[b, t, r, c] = h
+                H[b, t, c, r] = h
     return A, Bm, H
+
+
+def _path_point(zn, z, row):
+    """The jets of ``[mu+; e+, chi+, s+]`` over ``z`` at one point from the seeds ``zn``
+    (over ``[x; u]``) and ``z`` of one family's order; ``row``: the scenario's ``(theta,
+    dt, curvature, spacing, origin)``."""
+    th, dt, table, spacing, origin = row
+    rates = _rates(zn[0], zn[1], zn[2], zn[3], zn[4], th, dt)
+    after = (nominal_in_z(zn[0] + dt * rates[0]), nominal_in_z(zn[1] + dt * rates[1]),
+             nominal_in_z(zn[2] + dt * rates[2]))
+    now, errors = (z[0], z[1], z[2]), (z[3], z[4], z[5])
+    k = _curvature_jet(table, spacing, origin, path_midpoint(now, after, errors, dt))
+    path = path_error_update(now, after, errors, k, dt, math)
+    return after[0], after[1], after[2], path[0], path[1], path[2]
+
+
+def _path_jacobians(outputs, A, Bm):
+    """Rows of ``A [9, 9]`` and ``B [9, 2]`` from the six output jets of :func:`_path_point`
+    (the variances' rows: the identity)."""
+    for o in range(6):
+        r = o if o < 3 else o + 3                  # [mu+; e+, chi+, s+] in xbar+
+        g = outputs[o].g
+        for i in range(3):
+            A[r, i] = g[i]
+            if o >= 3:
+                A[r, 6 + i] = g[3 + i]
+        Bm[r, 0], Bm[r, 1] = g[6], g[7]
+    for j in range(3, 6):
+        A[j, j] = 1.0
+
+
+def nominal_in_z(a):
+    """A nominal jet (over ``[x; u]``) as one over ``z`` of the same order (compiled code
+    only)."""
+    raise NotImplementedError("compiled.nominal_in_z runs in numba-compiled code only")
 
 
 def weighted_belief_hessian(weights: torch.Tensor, H_nominal: torch.Tensor,
@@ -667,6 +717,13 @@ def _weighted_hessian(w, Hn, Hm, Hv, residual):
 
 
 if numba is not None:
+    from numba.extending import overload
+
+    @overload(nominal_in_z)
+    def _nominal_in_z_overload(a):
+        embed = _NOMINAL_IN_Z.get(getattr(a, "instance_class", None))
+        return None if embed is None else (lambda a: embed(a))
+
     _jit = numba.njit(cache=True, error_model="numpy")   # IEEE division and NaNs, as NumPy
     _rates, _curvature, _kernel_row, _gp_residual, _curvature_jet, _gp_hessians = (
         _jit(f) for f in (_rates, _curvature, _kernel_row, _gp_residual, _curvature_jet,
@@ -675,6 +732,8 @@ if numba is not None:
     _open_loop_kernel, _derivatives_kernel = _jit(_open_loop), _jit(_derivatives)
     _path_jets_kernel, _gp_derivatives_kernel = _jit(_path_jets), _jit(_gp_derivatives)
     _weighted_hessian_kernel = _jit(_weighted_hessian)
+    _path_point, _path_jacobians = _jit(_path_point), _jit(_path_jacobians)
+    _step_gradients = _jit(_step_gradients)
     _path_linearization_kernel = _jit(_path_linearization)
 else:                                                  # pragma: no cover
     belief_step = model_row = _open_loop_kernel = _derivatives_kernel = None

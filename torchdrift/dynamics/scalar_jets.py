@@ -8,8 +8,10 @@ and ``math.sin, cos, atan, sqrt, exp, log`` are overloaded for jets, so a jitabl
 function called with jets returns jets. Three families: :data:`NOMINAL` (``n = 5``: the
 nominal model's ``[V, beta, r, delta, F_xr]``), :data:`PATH` (``n = 9``: the path-error
 step's ``[mu; mu+; e, chi, s]``) and :data:`PATH_Z` (``n = 8``: the path-error state's
-``z = [mu; e, chi, s; u]``, into which :func:`embedding` carries a nominal jet). A Hessian
-keeps its upper triangle, row by row (``Family.upper_i``, ``Family.upper_j``).
+``z = [mu; e, chi, s; u]``, into which :func:`embedding` carries a nominal jet), and the
+first-order twins :data:`NOMINAL_FIRST`, :data:`PATH_Z_FIRST` (no Hessians, the same
+gradients to the bit). A Hessian keeps its upper triangle, row by row (``Family.upper_i``,
+``Family.upper_j``).
 
 The elementwise tuple expressions are generated once at import (numba has no tuple
 comprehensions); every overload inlines, so a model evaluation is straight-line code.
@@ -48,24 +50,26 @@ class Family(NamedTuple):
     helpers: dict
 
 
-def _family(n: int, name: str) -> Family:
-    """Generate the jet class of ``n`` seeds and its compiled helpers."""
-    upper = [(i, j) for i in range(n) for j in range(i, n)]
+def _family(n: int, name: str, second_order: bool = True) -> Family:
+    """Generate the jet class of ``n`` seeds and its compiled helpers (without
+    ``second_order`` a jet's ``h`` is the empty tuple: its gradients alone, the same
+    arithmetic, a third to a fifth of the work)."""
+    upper = [(i, j) for i in range(n) for j in range(i, n)] if second_order else []
     helpers = {"Jet": namedtuple(name, "v g h")}
 
     def grad(fmt: str) -> str:
-        return "(" + ", ".join(fmt.format(i=i) for i in range(n)) + ",)"
+        return _tuple(fmt.format(i=i) for i in range(n))
 
     def hess(fmt: str) -> str:
-        return "(" + ", ".join(fmt.format(k=k, i=i, j=j) for k, (i, j) in enumerate(upper)) + ",)"
+        return _tuple(fmt.format(k=k, i=i, j=j) for k, (i, j) in enumerate(upper))
 
     def helper(fname: str, args: str, body: str) -> None:
         helpers[fname] = numba.njit(inline="always")(_function(fname, args, body, helpers))
 
-    unit = lambda i: "(" + ", ".join("1.0" if j == i else "0.0" for j in range(n)) + ",)"  # noqa: E731
-    zeros = "(" + ", ".join(["0.0"] * len(upper)) + ",)"
+    unit = lambda i: _tuple("1.0" if j == i else "0.0" for j in range(n))  # noqa: E731
+    zeros = _tuple(["0.0"] * len(upper))
     helper("seeds", ", ".join(f"z{i}" for i in range(n)),
-           "(" + ", ".join(f"Jet(z{i}, {unit(i)}, {zeros})" for i in range(n)) + ",)")
+           _tuple(f"Jet(z{i}, {unit(i)}, {zeros})" for i in range(n)))
     helper("add", "a, b", f"Jet(a.v + b.v, {grad('a.g[{i}] + b.g[{i}]')}, "
            f"{hess('a.h[{k}] + b.h[{k}]')})")
     helper("mul", "a, b", f"Jet(a.v * b.v, {grad('a.v * b.g[{i}] + b.v * a.g[{i}]')}, "
@@ -77,8 +81,15 @@ def _family(n: int, name: str) -> Family:
            f"{hess('d1 * a.h[{k}] + d2 * a.g[{i}] * a.g[{j}]')})")
     inv = "(1.0 / a.v)"
     helper("reciprocal", "a", f"chain(a, {inv}, -{inv} * {inv}, 2.0 * {inv} * {inv} * {inv})")
-    return Family(n, helpers["Jet"], np.array([i for i, _ in upper]),
-                  np.array([j for _, j in upper]), helpers["seeds"], helpers["chain"], helpers)
+    return Family(n, helpers["Jet"], np.array([i for i, _ in upper], dtype=np.int64),
+                  np.array([j for _, j in upper], dtype=np.int64), helpers["seeds"],
+                  helpers["chain"], helpers)
+
+
+def _tuple(items) -> str:
+    """Python source of the tuple of the source strings ``items``."""
+    items = list(items)
+    return "(" + ", ".join(items) + ",)" if items else "()"
 
 
 def _function(name: str, args: str, body: str, namespace: dict):
@@ -95,7 +106,7 @@ def embedding(src: Family, dst: Family, slots: tuple[int, ...]):
     grad = [f"a.g[{where[i]}]" if i in where else "0.0" for i in range(dst.n)]
     hess = [f"a.h[{src_upper[where[i], where[j]]}]" if i in where and j in where else "0.0"
             for i, j in zip(dst.upper_i, dst.upper_j)]
-    body = f"Jet(a.v, ({', '.join(grad)},), ({', '.join(hess)},))"
+    body = f"Jet(a.v, {_tuple(grad)}, {_tuple(hess)})"
     return numba.njit(inline="always")(_function("embed", "a", body, dst.helpers))
 
 
@@ -109,7 +120,9 @@ if numba is not None:
     NOMINAL = _family(5, "ScalarJet")
     PATH = _family(9, "ScalarJet9")
     PATH_Z = _family(8, "ScalarJet8")
-    _FAMILIES = {f.jet: f for f in (NOMINAL, PATH, PATH_Z)}
+    NOMINAL_FIRST = _family(5, "ScalarJet5First", second_order=False)
+    PATH_Z_FIRST = _family(8, "ScalarJet8First", second_order=False)
+    _FAMILIES = {f.jet: f for f in (NOMINAL, PATH, PATH_Z, NOMINAL_FIRST, PATH_Z_FIRST)}
 
     def _of(t) -> Family | None:
         """The family of a numba type (``None``: not a jet)."""
@@ -190,4 +203,4 @@ if numba is not None:
         chain_ = f.chain
         return lambda a, v, d1, d2: chain_(a, v, d1, d2)
 else:                                                  # pragma: no cover
-    NOMINAL = PATH = PATH_Z = None
+    NOMINAL = PATH = PATH_Z = NOMINAL_FIRST = PATH_Z_FIRST = None
