@@ -124,6 +124,34 @@ def test_the_compiled_riccati_recursion_equals_the_numpy_one(shape):
         for a, b in zip(ref, out, strict=True):
             np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12)
     assert bool(out[4][0]) and not out[4][1:].any()          # the indefinite stage flagged
+    # Inert states (held, uncoupled: the variances of a model with no residual) are left
+    # out of the products: the same results, zero gains on them; one coupling anywhere (a
+    # DDP entry in one stage) and the state is not inert.
+    inert = F.copy()
+    held = [1, n - 1]
+    for j in held:
+        inert[..., j, :], inert[..., :, j] = 0.0, 0.0
+        inert[..., j, j] = 1.0
+    diagonal = ljj.copy()
+    for j in held:
+        cross = diagonal[..., j, j].copy()
+        diagonal[..., j, :], diagonal[..., :, j] = 0.0, 0.0
+        diagonal[..., j, j] = cross
+    coupled = np.zeros((B, N, nj, nj))
+    coupled[:, N - 1, held[0], 0] = coupled[:, N - 1, 0, held[0]] = 0.3
+    for Czz in (None, coupled):
+        ref = _riccati(inert, lj, diagonal, vx, vxx, mu, None, Czz, np, _solve_spd_2x2,
+                       np.eye(2))
+        out = native.riccati_two_inputs(inert, lj, diagonal, vx, vxx, mu, None, Czz)
+        for a, b in zip(ref, out, strict=True):
+            np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12)
+        if Czz is None:
+            assert (out[1][..., held] == 0).all()
+            # V_x after stage 0: the terminal gradient and the gradients of stages 1..N-1
+            np.testing.assert_allclose(out[6][:, 0, held],
+                                       vx[:, held] + lj[:, 1:, held].sum(1), rtol=1e-12)
+        else:
+            assert (out[1][:, :, :, held[0]] != 0).any()
 
 
 

@@ -55,10 +55,38 @@ def riccati_two_inputs(F, lj, ljj, vx, vxx, mu, free, Czz):
                                  for a in (F, lj, ljj, vx, vxx, mu, free, Czz)))
 
 
+def _inert(F, ljj, Czz, vxx, b, n):
+    """``[nz]`` flags of row ``b``'s inert states: ``j < n`` whose ``F`` row and column are
+    ``e_j`` at every stage (held; nothing acts on it, it acts on nothing) and that no cost,
+    DDP or terminal term couples to another (e.g. the belief's variances under a model with
+    no learned residual). Such a state's costate is its gradients summed and its gains are
+    zero: :func:`_recursion` leaves it out of the products (the same bits: its terms in the
+    others are zeros)."""
+    N, nz, nj = F.shape[1], F.shape[2], F.shape[3]
+    inert = np.zeros(nz, dtype=np.bool_)
+    for j in range(n):
+        ok = True
+        for c in range(nz):
+            if c != j and (vxx[b, j, c] != 0.0 or vxx[b, c, j] != 0.0):
+                ok = False
+        i = 0
+        while ok and i < N:
+            for c in range(nj):
+                unit = 1.0 if c == j else 0.0
+                if (F[b, i, j, c] != unit or (c < nz and F[b, i, c, j] != unit)
+                        or (c != j and (ljj[b, i, j, c] != 0.0 or ljj[b, i, c, j] != 0.0))
+                        or Czz[b, i, j, c] != 0.0 or Czz[b, i, c, j] != 0.0):
+                    ok = False
+                    break
+            i += 1
+        inert[j] = ok
+    return inert
+
+
 def _recursion(F, lj, ljj, vx, vxx, mu, free, Czz):
     B, N, nz, nj = F.shape
     n = nz - 2
-    G = np.empty((B, N, 2, 1 + nz))
+    G = np.zeros((B, N, 2, 1 + nz))
     Qu = np.empty((B, N, 2))
     Quu = np.empty((B, N, 2, 2))
     costates = np.empty((B, N, n))
@@ -72,13 +100,26 @@ def _recursion(F, lj, ljj, vx, vxx, mu, free, Czz):
     rows = np.empty(nz * nj, dtype=np.int64)       # F's nonzeros, row-major: the belief
     cols = np.empty(nz * nj, dtype=np.int64)       # and input-memory blocks are mostly
     vals = np.empty(nz * nj)                       # zero (3/4 of a nominal stage's F)
+    az = np.empty(nz, dtype=np.int64)              # the states that are not inert, and
+    aj = np.empty(nj, dtype=np.int64)              # with them the inputs
     for b in range(B):
+        inert = _inert(F, ljj, Czz, vxx, b, n)
+        na = 0
+        for q in range(nz):
+            if not inert[q]:
+                az[na] = q
+                aj[na] = q
+                na += 1
+        aj[na], aj[na + 1] = nz, nz + 1
+        nja = na + 2
         Vx = vx[b].copy()
         Vxx = vxx[b].copy()
         for i in range(N - 1, -1, -1):
             Fi = F[b, i]
             nnz = 0
             for q in range(nz):
+                if inert[q]:
+                    continue
                 for c in range(nj):
                     if Fi[q, c] != 0.0:
                         rows[nnz], cols[nnz], vals[nnz] = q, c, Fi[q, c]
@@ -87,26 +128,31 @@ def _recursion(F, lj, ljj, vx, vxx, mu, free, Czz):
             # order of the dense loop (q ascending), the zero ones left out
             for c in range(nj):
                 Qj[c] = lj[b, i, c]
-            for r in range(nz):
-                for c in range(nj):
-                    VF[r, c] = 0.0
+            for ra in range(na):
+                for ca in range(nja):
+                    VF[az[ra], aj[ca]] = 0.0
             for k in range(nnz):
                 q, c, f = rows[k], cols[k], vals[k]
                 Qj[c] += f * Vx[q]
-                for r in range(nz):
+                for ra in range(na):
+                    r = az[ra]
                     VF[r, c] += Vxx[r, q] * f
-            for r in range(nj):
-                for c in range(nj):
+            for ra in range(nja):
+                r = aj[ra]
+                for ca in range(nja):
+                    c = aj[ca]
                     Qjj[r, c] = ljj[b, i, r, c] + Czz[b, i, r, c]
             for k in range(nnz):
                 q, r, f = rows[k], cols[k], vals[k]
-                for c in range(nj):
+                for ca in range(nja):
+                    c = aj[ca]
                     Qjj[r, c] += f * VF[q, c]
             for r in range(n):
                 costates[b, i, r] = Vx[r]
             for r in range(2):                                 # H = [Q_u Q_uz]
                 H[r, 0] = Qj[nz + r]
-                for c in range(nz):
+                for ca in range(na):
+                    c = az[ca]
                     H[r, 1 + c] = Qjj[nz + r, c]
             f0, f1 = free[b, i, 0], free[b, i, 1]
             a = (Qjj[nz, nz] + mu[b]) * f0 * f0 + (1 - f0)
@@ -115,27 +161,33 @@ def _recursion(F, lj, ljj, vx, vxx, mu, free, Czz):
             det = a * d - o * o
             if a <= 0 or det <= 0:
                 bad[b] = True
-            for c in range(1 + nz):                            # G = -M^-1 (free * H)
+            for ca in range(na + 1):                           # G = -M^-1 (free * H)
+                c = 0 if ca == 0 else 1 + az[ca - 1]
                 h0, h1 = f0 * H[0, c], f1 * H[1, c]
                 G[b, i, 0, c] = -(d * h0 - o * h1) / det
                 G[b, i, 1, c] = -(a * h1 - o * h0) / det
             # W = K^T T + Q_uz^T G, T = Q_uu G + H
             for p in range(2):
-                for c in range(1 + nz):
+                for ca in range(na + 1):
+                    c = 0 if ca == 0 else 1 + az[ca - 1]
                     t = H[p, c]
                     for q in range(2):
                         t += Qjj[nz + p, nz + q] * G[b, i, q, c]
                     T[p, c] = t
-            for r in range(nz):
-                for c in range(1 + nz):
+            for ra in range(na):
+                r = az[ra]
+                for ca in range(na + 1):
+                    c = 0 if ca == 0 else 1 + az[ca - 1]
                     s = 0.0
                     for p in range(2):
                         s += G[b, i, p, 1 + r] * T[p, c] + Qjj[nz + p, r] * G[b, i, p, c]
                     W[r, c] = s
-            for r in range(nz):
-                Vx[r] = Qj[r] + W[r, 0]
-            for r in range(nz):
-                for c in range(r, nz):
+            for r in range(nz):                # an inert state's: its gradient added
+                Vx[r] = Qj[r] + (Vx[r] if inert[r] else W[r, 0])
+            for ra in range(na):
+                r = az[ra]
+                for ca in range(ra, na):
+                    c = az[ca]
                     v = 0.5 * (Qjj[r, c] + W[r, 1 + c] + Qjj[c, r] + W[c, 1 + r])
                     Vxx[r, c] = v
                     Vxx[c, r] = v
@@ -167,7 +219,11 @@ def _recursion(F, lj, ljj, vx, vxx, mu, free, Czz):
     return k, K, dV1, dV2, bad, Qu, costates
 
 
-_kernel = numba.njit(cache=True)(_recursion) if AVAILABLE else None
+if AVAILABLE:
+    _inert = numba.njit(cache=True)(_inert)
+    _kernel = numba.njit(cache=True)(_recursion)
+else:                                                  # pragma: no cover
+    _kernel = None
 
 
 def closed_loop_rollout(step, x0: torch.Tensor, x: torch.Tensor, u: torch.Tensor,
