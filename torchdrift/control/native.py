@@ -50,32 +50,34 @@ def riccati_two_inputs(F, lj, ljj, vx, vxx, mu, free, Czz):
     if free is None:
         free = np.ones((B, N, 2))
     if Czz is None:
-        Czz = np.zeros((B, N, nj, nj))
+        Czz = np.zeros((0, N, nj, nj))
     return run_kernel(_kernel, *(np.ascontiguousarray(a)
                                  for a in (F, lj, ljj, vx, vxx, mu, free, Czz)))
 
 
-def _inert(F, ljj, Czz, vxx, b, n):
-    """``[nz]`` flags of row ``b``'s inert states: ``j < n`` whose ``F`` row and column are
+def _inert(F, ljj, Czz, vxx, src, b, n):
+    """``[nz]`` flags of the inert states of row ``src`` of ``F, ljj, vxx`` (row ``b`` of
+    ``Czz``): ``j < n`` whose ``F`` row and column are
     ``e_j`` at every stage (held; nothing acts on it, it acts on nothing) and that no cost,
     DDP or terminal term couples to another (e.g. the belief's variances under a model with
     no learned residual). Such a state's costate is its gradients summed and its gains are
-    zero: :func:`_recursion` leaves it out of the products (the same bits: its terms in the
+    zero: :func:`_row` leaves it out of the products (the same bits: its terms in the
     others are zeros)."""
     N, nz, nj = F.shape[1], F.shape[2], F.shape[3]
     inert = np.zeros(nz, dtype=np.bool_)
     for j in range(n):
         ok = True
         for c in range(nz):
-            if c != j and (vxx[b, j, c] != 0.0 or vxx[b, c, j] != 0.0):
+            if c != j and (vxx[src, j, c] != 0.0 or vxx[src, c, j] != 0.0):
                 ok = False
         i = 0
         while ok and i < N:
             for c in range(nj):
                 unit = 1.0 if c == j else 0.0
-                if (F[b, i, j, c] != unit or (c < nz and F[b, i, c, j] != unit)
-                        or (c != j and (ljj[b, i, j, c] != 0.0 or ljj[b, i, c, j] != 0.0))
-                        or Czz[b, i, j, c] != 0.0 or Czz[b, i, c, j] != 0.0):
+                if (F[src, i, j, c] != unit or (c < nz and F[src, i, c, j] != unit)
+                        or (c != j and (ljj[src, i, j, c] != 0.0 or ljj[src, i, c, j] != 0.0))
+                        or (Czz.shape[0] > 0
+                            and (Czz[b, i, j, c] != 0.0 or Czz[b, i, c, j] != 0.0))):
                     ok = False
                     break
             i += 1
@@ -83,118 +85,138 @@ def _inert(F, ljj, Czz, vxx, b, n):
     return inert
 
 
+def _buffers(B: int, N: int, nz: int, nj: int):
+    """The recursion's outputs ``(G, Q_u, Q_uu, costates, bad)`` for ``B`` rows and its
+    per-stage scratch."""
+    n = nz - 2
+    out = (np.zeros((B, N, 2, 1 + nz)), np.empty((B, N, 2)), np.empty((B, N, 2, 2)),
+           np.empty((B, N, n)), np.zeros(B, dtype=np.bool_))
+    work = (np.empty(nj), np.empty((nj, nj)), np.empty((nz, nj)), np.empty((2, 1 + nz)),
+            np.empty((2, 1 + nz)), np.empty((nz, 1 + nz)),
+            # F's nonzeros, row-major (the belief and input-memory blocks are mostly zero:
+            # 3/4 of a nominal stage's F), and the states that are not inert (alone, and
+            # with the inputs)
+            np.empty(nz * nj, dtype=np.int64), np.empty(nz * nj, dtype=np.int64),
+            np.empty(nz * nj), np.empty(nz, dtype=np.int64), np.empty(nj, dtype=np.int64))
+    return out, work
+
+
 def _recursion(F, lj, ljj, vx, vxx, mu, free, Czz):
     B, N, nz, nj = F.shape
-    n = nz - 2
-    G = np.zeros((B, N, 2, 1 + nz))
-    Qu = np.empty((B, N, 2))
-    Quu = np.empty((B, N, 2, 2))
-    costates = np.empty((B, N, n))
-    bad = np.zeros(B, dtype=np.bool_)
-    Qj = np.empty(nj)
-    Qjj = np.empty((nj, nj))
-    VF = np.empty((nz, nj))
-    H = np.empty((2, 1 + nz))
-    T = np.empty((2, 1 + nz))
-    W = np.empty((nz, 1 + nz))
-    rows = np.empty(nz * nj, dtype=np.int64)       # F's nonzeros, row-major: the belief
-    cols = np.empty(nz * nj, dtype=np.int64)       # and input-memory blocks are mostly
-    vals = np.empty(nz * nj)                       # zero (3/4 of a nominal stage's F)
-    az = np.empty(nz, dtype=np.int64)              # the states that are not inert, and
-    aj = np.empty(nj, dtype=np.int64)              # with them the inputs
+    out, work = _buffers(B, N, nz, nj)
     for b in range(B):
-        inert = _inert(F, ljj, Czz, vxx, b, n)
-        na = 0
+        _row(F, lj, ljj, vx, vxx, mu, free, Czz, b, b, out, work)
+    return _gains(out)
+
+
+def _row(F, lj, ljj, vx, vxx, mu, free, Czz, src, b, out, work):
+    """The recursion of one row: row ``src`` of ``F, lj, ljj, vx, vxx`` (an array of the
+    whole batch, or of one row assembled for it), row ``b`` of ``mu, free, Czz`` and of
+    the outputs ``out`` (:func:`_buffers`)."""
+    G, Qu, Quu, costates, bad = out
+    Qj, Qjj, VF, H, T, W, rows, cols, vals, az, aj = work
+    N, nz, nj = F.shape[1], F.shape[2], F.shape[3]
+    n = nz - 2
+    ddp = Czz.shape[0] > 0                         # else no DDP term (an empty array)
+    inert = _inert(F, ljj, Czz, vxx, src, b, n)
+    na = 0
+    for q in range(nz):
+        if not inert[q]:
+            az[na] = q
+            aj[na] = q
+            na += 1
+    aj[na], aj[na + 1] = nz, nz + 1
+    nja = na + 2
+    Vx = vx[src].copy()
+    Vxx = vxx[src].copy()
+    for i in range(N - 1, -1, -1):
+        Fi = F[src, i]
+        nnz = 0
         for q in range(nz):
-            if not inert[q]:
-                az[na] = q
-                aj[na] = q
-                na += 1
-        aj[na], aj[na + 1] = nz, nz + 1
-        nja = na + 2
-        Vx = vx[b].copy()
-        Vxx = vxx[b].copy()
-        for i in range(N - 1, -1, -1):
-            Fi = F[b, i]
-            nnz = 0
-            for q in range(nz):
-                if inert[q]:
-                    continue
-                for c in range(nj):
-                    if Fi[q, c] != 0.0:
-                        rows[nnz], cols[nnz], vals[nnz] = q, c, Fi[q, c]
-                        nnz += 1
-            # Q = l + F^T V, F^T V F over the nonzeros; each sum adds its terms in the
-            # order of the dense loop (q ascending), the zero ones left out
+            if inert[q]:
+                continue
             for c in range(nj):
-                Qj[c] = lj[b, i, c]
+                if Fi[q, c] != 0.0:
+                    rows[nnz], cols[nnz], vals[nnz] = q, c, Fi[q, c]
+                    nnz += 1
+        # Q = l + F^T V, F^T V F over the nonzeros; each sum adds its terms in the
+        # order of the dense loop (q ascending), the zero ones left out
+        for c in range(nj):
+            Qj[c] = lj[src, i, c]
+        for ra in range(na):
+            for ca in range(nja):
+                VF[az[ra], aj[ca]] = 0.0
+        for k in range(nnz):
+            q, c, f = rows[k], cols[k], vals[k]
+            Qj[c] += f * Vx[q]
             for ra in range(na):
-                for ca in range(nja):
-                    VF[az[ra], aj[ca]] = 0.0
-            for k in range(nnz):
-                q, c, f = rows[k], cols[k], vals[k]
-                Qj[c] += f * Vx[q]
-                for ra in range(na):
-                    r = az[ra]
-                    VF[r, c] += Vxx[r, q] * f
-            for ra in range(nja):
-                r = aj[ra]
-                for ca in range(nja):
-                    c = aj[ca]
-                    Qjj[r, c] = ljj[b, i, r, c] + Czz[b, i, r, c]
-            for k in range(nnz):
-                q, r, f = rows[k], cols[k], vals[k]
-                for ca in range(nja):
-                    c = aj[ca]
-                    Qjj[r, c] += f * VF[q, c]
-            for r in range(n):
-                costates[b, i, r] = Vx[r]
-            for r in range(2):                                 # H = [Q_u Q_uz]
-                H[r, 0] = Qj[nz + r]
-                for ca in range(na):
-                    c = az[ca]
-                    H[r, 1 + c] = Qjj[nz + r, c]
-            f0, f1 = free[b, i, 0], free[b, i, 1]
-            a = (Qjj[nz, nz] + mu[b]) * f0 * f0 + (1 - f0)
-            o = Qjj[nz, nz + 1] * f0 * f1
-            d = (Qjj[nz + 1, nz + 1] + mu[b]) * f1 * f1 + (1 - f1)
-            det = a * d - o * o
-            if a <= 0 or det <= 0:
-                bad[b] = True
-            for ca in range(na + 1):                           # G = -M^-1 (free * H)
+                r = az[ra]
+                VF[r, c] += Vxx[r, q] * f
+        for ra in range(nja):
+            r = aj[ra]
+            for ca in range(nja):
+                c = aj[ca]
+                Qjj[r, c] = ljj[src, i, r, c] + Czz[b, i, r, c] if ddp else ljj[src, i, r, c]
+        for k in range(nnz):
+            q, r, f = rows[k], cols[k], vals[k]
+            for ca in range(nja):
+                c = aj[ca]
+                Qjj[r, c] += f * VF[q, c]
+        for r in range(n):
+            costates[b, i, r] = Vx[r]
+        for r in range(2):                                 # H = [Q_u Q_uz]
+            H[r, 0] = Qj[nz + r]
+            for ca in range(na):
+                c = az[ca]
+                H[r, 1 + c] = Qjj[nz + r, c]
+        f0, f1 = free[b, i, 0], free[b, i, 1]
+        a = (Qjj[nz, nz] + mu[b]) * f0 * f0 + (1 - f0)
+        o = Qjj[nz, nz + 1] * f0 * f1
+        d = (Qjj[nz + 1, nz + 1] + mu[b]) * f1 * f1 + (1 - f1)
+        det = a * d - o * o
+        if a <= 0 or det <= 0:
+            bad[b] = True
+        for ca in range(na + 1):                           # G = -M^-1 (free * H)
+            c = 0 if ca == 0 else 1 + az[ca - 1]
+            h0, h1 = f0 * H[0, c], f1 * H[1, c]
+            G[b, i, 0, c] = -(d * h0 - o * h1) / det
+            G[b, i, 1, c] = -(a * h1 - o * h0) / det
+        # W = K^T T + Q_uz^T G, T = Q_uu G + H
+        for p in range(2):
+            for ca in range(na + 1):
                 c = 0 if ca == 0 else 1 + az[ca - 1]
-                h0, h1 = f0 * H[0, c], f1 * H[1, c]
-                G[b, i, 0, c] = -(d * h0 - o * h1) / det
-                G[b, i, 1, c] = -(a * h1 - o * h0) / det
-            # W = K^T T + Q_uz^T G, T = Q_uu G + H
-            for p in range(2):
-                for ca in range(na + 1):
-                    c = 0 if ca == 0 else 1 + az[ca - 1]
-                    t = H[p, c]
-                    for q in range(2):
-                        t += Qjj[nz + p, nz + q] * G[b, i, q, c]
-                    T[p, c] = t
-            for ra in range(na):
-                r = az[ra]
-                for ca in range(na + 1):
-                    c = 0 if ca == 0 else 1 + az[ca - 1]
-                    s = 0.0
-                    for p in range(2):
-                        s += G[b, i, p, 1 + r] * T[p, c] + Qjj[nz + p, r] * G[b, i, p, c]
-                    W[r, c] = s
-            for r in range(nz):                # an inert state's: its gradient added
-                Vx[r] = Qj[r] + (Vx[r] if inert[r] else W[r, 0])
-            for ra in range(na):
-                r = az[ra]
-                for ca in range(ra, na):
-                    c = az[ca]
-                    v = 0.5 * (Qjj[r, c] + W[r, 1 + c] + Qjj[c, r] + W[c, 1 + r])
-                    Vxx[r, c] = v
-                    Vxx[c, r] = v
-            for p in range(2):
-                Qu[b, i, p] = Qj[nz + p]
+                t = H[p, c]
                 for q in range(2):
-                    Quu[b, i, p, q] = Qjj[nz + p, nz + q]
+                    t += Qjj[nz + p, nz + q] * G[b, i, q, c]
+                T[p, c] = t
+        for ra in range(na):
+            r = az[ra]
+            for ca in range(na + 1):
+                c = 0 if ca == 0 else 1 + az[ca - 1]
+                s = 0.0
+                for p in range(2):
+                    s += G[b, i, p, 1 + r] * T[p, c] + Qjj[nz + p, r] * G[b, i, p, c]
+                W[r, c] = s
+        for r in range(nz):                # an inert state's: its gradient added
+            Vx[r] = Qj[r] + (Vx[r] if inert[r] else W[r, 0])
+        for ra in range(na):
+            r = az[ra]
+            for ca in range(ra, na):
+                c = az[ca]
+                v = 0.5 * (Qjj[r, c] + W[r, 1 + c] + Qjj[c, r] + W[c, 1 + r])
+                Vxx[r, c] = v
+                Vxx[c, r] = v
+        for p in range(2):
+            Qu[b, i, p] = Qj[nz + p]
+            for q in range(2):
+                Quu[b, i, p, q] = Qjj[nz + p, nz + q]
+
+
+def _gains(out):
+    """``k, K, dV1, dV2, bad, Q_u, costates`` from the recursion's outputs (the gains
+    ``nan_to_num``-ed)."""
+    G, Qu, Quu, costates, bad = out
+    B, N, nz = G.shape[0], G.shape[1], G.shape[3] - 1
     for b in range(B):                                         # nan_to_num of the gains
         for i in range(N):
             for p in range(2):
@@ -220,7 +242,8 @@ def _recursion(F, lj, ljj, vx, vxx, mu, free, Czz):
 
 
 if AVAILABLE:
-    _inert = numba.njit(cache=True)(_inert)
+    _inert, _buffers, _row, _gains = (numba.njit(cache=True)(f)
+                                      for f in (_inert, _buffers, _row, _gains))
     _kernel = numba.njit(cache=True)(_recursion)
 else:                                                  # pragma: no cover
     _kernel = None
@@ -344,7 +367,7 @@ def lq_backward(A: torch.Tensor, Bm: torch.Tensor, cost, x: torch.Tensor, u: tor
         return None
     B, N, n = A.shape[0], A.shape[1], A.shape[-1]
     free_ = np.ones((B, N, 2)) if free is None else _f64(free)
-    Czz_ = np.zeros((B, N, n + 4, n + 4)) if Czz is None else _f64(Czz)
+    Czz_ = np.zeros((0, N, n + 4, n + 4)) if Czz is None else _f64(Czz)
     return run_kernel(_lq_kernel, _f64(A), _f64(Bm), _f64(x), _f64(u), packed, _f64(mu),
                       free_, Czz_)
 
@@ -415,59 +438,63 @@ def _cost_arrays(cost, x: torch.Tensor, u: torch.Tensor):
             cost.P is not None, cost.penalty is not None)
 
 
-def _lq_parts(A, Bm, x, u, cost):
+def _lq_parts(A, Bm, x, u, cost, b, F, lj, ljj, vx, vxx):
     """:meth:`~torchdrift.control.ilqr.QuadraticCost.expansion` and
-    :func:`~torchdrift.control.ilqr.augment` of one call (the same arithmetic, term by
-    term): ``F, lj, ljj, vx, vxx``."""
+    :func:`~torchdrift.control.ilqr.augment` of row ``b`` (the same arithmetic, term by
+    term) into the one-row arrays ``F, lj, ljj, vx, vxx`` (``[1, ...]``; the entries it
+    does not write stay as they are: zeros)."""
     (Q, q, Qf, qf, R, P, x_target, u_target, u_prev, has_prev, penalty, penalty_target,
      has_P, has_penalty) = cost
-    B, N, n = A.shape[0], A.shape[1], A.shape[2]
-    nz, nj = n + 2, n + 4
-    F = np.zeros((B, N, nz, nj))
-    lj = np.empty((B, N, nj))
-    ljj = np.zeros((B, N, nj, nj))
-    vx = np.zeros((B, nz))
-    vxx = np.zeros((B, nz, nz))
-    for b in range(B):
-        for i in range(N):
-            for r in range(n):
-                for c in range(n):
-                    F[b, i, r, c] = A[b, i, r, c]
-                for p in range(2):
-                    F[b, i, r, nz + p] = Bm[b, i, r, p]
-            F[b, i, n, nz] = 1.0
-            F[b, i, n + 1, nz + 1] = 1.0
-            for j in range(n):
-                lj[b, i, j] = 2.0 * Q[j] * (x[b, i, j] - x_target[b, i, j]) + q[j]
-                ljj[b, i, j, j] = 2.0 * Q[j]
+    N, n = A.shape[1], A.shape[2]
+    nz = n + 2
+    for i in range(N):
+        for r in range(n):
+            for c in range(n):
+                F[0, i, r, c] = A[b, i, r, c]
             for p in range(2):
-                lu = 2.0 * R[p] * (u[b, i, p] - u_target[b, i, p])
-                luu = 2.0 * R[p]
-                if has_penalty:
-                    lu = lu + 2.0 * penalty[b, p] * (u[b, i, p] - penalty_target[b, i, p])
-                    luu = luu + 2.0 * penalty[b, p]
-                Pp = P[p] if has_P and (i > 0 or has_prev) else 0.0  # no u_{-1}: no term
-                if i > 0:
-                    du = u[b, i, p] - u[b, i - 1, p]
-                elif has_prev:
-                    du = u[b, 0, p] - u_prev[b, p]
-                else:
-                    du = 0.0
-                lj[b, i, n + p] = -2.0 * Pp * du
-                lj[b, i, nz + p] = lu + 2.0 * Pp * du
-                ljj[b, i, n + p, n + p] = 2.0 * Pp
-                ljj[b, i, nz + p, nz + p] = luu + 2.0 * Pp
-                ljj[b, i, n + p, nz + p] = -2.0 * Pp
-                ljj[b, i, nz + p, n + p] = -2.0 * Pp
+                F[0, i, r, nz + p] = Bm[b, i, r, p]
+        F[0, i, n, nz] = 1.0
+        F[0, i, n + 1, nz + 1] = 1.0
         for j in range(n):
-            vx[b, j] = 2.0 * Qf[j] * (x[b, N, j] - x_target[b, N, j]) + qf[j]
-            vxx[b, j, j] = 2.0 * Qf[j]
-    return F, lj, ljj, vx, vxx
+            lj[0, i, j] = 2.0 * Q[j] * (x[b, i, j] - x_target[b, i, j]) + q[j]
+            ljj[0, i, j, j] = 2.0 * Q[j]
+        for p in range(2):
+            lu = 2.0 * R[p] * (u[b, i, p] - u_target[b, i, p])
+            luu = 2.0 * R[p]
+            if has_penalty:
+                lu = lu + 2.0 * penalty[b, p] * (u[b, i, p] - penalty_target[b, i, p])
+                luu = luu + 2.0 * penalty[b, p]
+            Pp = P[p] if has_P and (i > 0 or has_prev) else 0.0  # no u_{-1}: no term
+            if i > 0:
+                du = u[b, i, p] - u[b, i - 1, p]
+            elif has_prev:
+                du = u[b, 0, p] - u_prev[b, p]
+            else:
+                du = 0.0
+            lj[0, i, n + p] = -2.0 * Pp * du
+            lj[0, i, nz + p] = lu + 2.0 * Pp * du
+            ljj[0, i, n + p, n + p] = 2.0 * Pp
+            ljj[0, i, nz + p, nz + p] = luu + 2.0 * Pp
+            ljj[0, i, n + p, nz + p] = -2.0 * Pp
+            ljj[0, i, nz + p, n + p] = -2.0 * Pp
+    for j in range(n):
+        vx[0, j] = 2.0 * Qf[j] * (x[b, N, j] - x_target[b, N, j]) + qf[j]
+        vxx[0, j, j] = 2.0 * Qf[j]
 
 
 def _lq(A, Bm, x, u, cost, mu, free, Czz):
-    F, lj, ljj, vx, vxx = _lq_parts(A, Bm, x, u, cost)
-    return _kernel(F, lj, ljj, vx, vxx, mu, free, Czz)
+    """The kernel of :func:`lq_backward`, row by row: each row's expansion assembled into
+    one-row arrays that the recursion reads while they are in cache (assembled for the
+    whole batch first, at B = 128, N = 40 the expansion's arrays cost a fifth more)."""
+    B, N, n = A.shape[0], A.shape[1], A.shape[2]
+    nz, nj = n + 2, n + 4
+    F, lj, ljj = np.zeros((1, N, nz, nj)), np.empty((1, N, nj)), np.zeros((1, N, nj, nj))
+    vx, vxx = np.zeros((1, nz)), np.zeros((1, nz, nz))
+    out, work = _buffers(B, N, nz, nj)
+    for b in range(B):
+        _lq_parts(A, Bm, x, u, cost, b, F, lj, ljj, vx, vxx)
+        _row(F, lj, ljj, vx, vxx, mu, free, Czz, 0, b, out, work)
+    return _gains(out)
 
 
 def _trajectory_cost(xs, us, b, cost):
