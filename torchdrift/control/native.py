@@ -5,11 +5,13 @@ The NumPy recursion of :func:`~torchdrift.control.ilqr.riccati` pays ~2-4 us of 
 each of its ~35 array ops per stage; compiled, a stage of the drift OCP's size (``nz = 8``
 or ``11``, two inputs) is a few hundred floating-point operations. Same algorithm and
 outputs as :func:`~torchdrift.control.ilqr._riccati` (the closed-form ``2 x 2`` solve, the
-free-input mask, the DDP term, ``nan_to_num`` of the gains); used for ``float64`` arrays
-where numba imports (:data:`AVAILABLE`), else the NumPy recursion runs. Compiled on first
-use and cached on disk (numba's ``cache=True``). :func:`lq_backward` assembles the cost's
-expansion and the augmented Jacobians in the same call, :func:`masked_embedding` the DDP
-term (their torch assembly cost as much as the recursion).
+free-input mask, the DDP term, ``nan_to_num`` of the gains), over ``F``'s nonzeros and
+without the inert states (:func:`_inert`: the belief's variances under a model with no
+residual); used for ``float64`` arrays where numba imports (:data:`AVAILABLE`), else the
+NumPy recursion runs. Compiled on first use and cached on disk (numba's ``cache=True``).
+:func:`lq_backward` assembles the cost's expansion and the augmented Jacobians in the same
+call, row by row, :func:`masked_embedding` the DDP term (their torch assembly cost as much
+as the recursion).
 
 The rollouts (:func:`closed_loop_rollout`: every line-search candidate of every iteration)
 run the models' compiled belief step (:mod:`torchdrift.dynamics.compiled`) with the gains
