@@ -580,9 +580,12 @@ class ILQR:
         with profile("backward"):
             if Czz is None:
                 return self.lq_backward(A, Bm, cost, x, u, mu, free)
+            # Czz carries the flagged scenarios' term already; masked again only where the
+            # retry flags fewer
             return _gauss_newton_where_indefinite(
-                lambda ddp: self.lq_backward(A, Bm, cost, x, u, mu, free,
-                                             Czz * ddp.to(Czz).reshape(-1, 1, 1, 1)),
+                lambda ddp: self.lq_backward(
+                    A, Bm, cost, x, u, mu, free,
+                    Czz if ddp is second_order else Czz * ddp.to(Czz).reshape(-1, 1, 1, 1)),
                 second_order)
 
     def lq_backward(self, A, Bm, cost: QuadraticCost, x, u, mu, free=None, Czz=None):
