@@ -365,15 +365,15 @@ def _derivatives(x, u, theta, dt, second_order):
     hessians = np.empty((B, P, 3, SEEDS, SEEDS) if second_order else (0, 0, 0, SEEDS, SEEDS))
     for b in range(B):
         for p in range(P):
-            xp, up = x[b, p], u[b, p]
+            xb, ub = x[b, p], u[b, p]
             if not second_order:
-                z = _nominal_seeds_first(xp[0], xp[1], xp[2], up[0], up[1])
+                z = _nominal_seeds_first(xb[0], xb[1], xb[2], ub[0], ub[1])
                 rates = _rates(z[0], z[1], z[2], z[3], z[4], theta[b], dt)
-                _step_gradients(rates, xp, dt, value[b, p], jacobian[b, p])
+                _step_gradients(rates, xb, dt, value[b, p], jacobian[b, p])
                 continue
-            z = _nominal_seeds(xp[0], xp[1], xp[2], up[0], up[1])
+            z = _nominal_seeds(xb[0], xb[1], xb[2], ub[0], ub[1])
             rates = _rates(z[0], z[1], z[2], z[3], z[4], theta[b], dt)
-            _step_gradients(rates, xp, dt, value[b, p], jacobian[b, p])
+            _step_gradients(rates, xb, dt, value[b, p], jacobian[b, p])
             for o in range(3):
                 for k in range(len(_NOMINAL_I)):
                     hessians[b, p, o, _NOMINAL_I[k], _NOMINAL_J[k]] = dt * rates[o].h[k]
