@@ -21,6 +21,11 @@ def require_nonnegative(name: str, value: float) -> None:
         raise ParameterError(f"{name} must be a finite number >= 0, got {value!r}")
 
 
+def same_step(a: float, b: float) -> bool:
+    """Whether two step lengths (s) are the same period (a GP's residual is of one)."""
+    return math.isclose(a, b, rel_tol=1e-6)
+
+
 def require_last_dim(name: str, tensor: torch.Tensor, size: int) -> None:
     """Raise :class:`ShapeError` unless ``tensor`` has shape ``[*B, size]``."""
     if not isinstance(tensor, torch.Tensor):

@@ -20,12 +20,12 @@ model's in closed form by forward-mode jets through its own code
 
 from __future__ import annotations
 
-import math
 from typing import Protocol
 
 import numpy as np
 import torch
 
+from torchdrift._checks import same_step
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.errors import ParameterError
 
@@ -64,7 +64,7 @@ def check_residual_step(residual, dt: float) -> None:
     a step of another length than the model's ``dt`` (s): a GP learns ``x_next - f_n(x,
     u)`` of one control period and means nothing at another."""
     step = getattr(residual, "step_dt", None)
-    if step is not None and not math.isclose(step, dt, rel_tol=1e-6):
+    if step is not None and not same_step(step, dt):
         raise ParameterError(f"the residual was learnt for {step} s steps, the nominal model "
                              f"steps {dt} s: use a model of its period (NominalParams(dt="
                              f"{step})) or a GP fit at {dt} s")

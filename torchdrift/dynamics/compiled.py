@@ -27,7 +27,12 @@ import torch
 from torchdrift.dynamics.backends import numpy_ready, run_kernel
 from torchdrift.dynamics.belief import BeliefDynamics, ZeroResidual
 from torchdrift.dynamics.nominal import NominalParams, VehicleParams, nominal_rates
-from torchdrift.dynamics.path_errors import PathErrorDynamics, path_error_update, path_midpoint
+from torchdrift.dynamics.path_errors import (
+    Z_IN_XBAR_U,
+    PathErrorDynamics,
+    path_error_update,
+    path_midpoint,
+)
 from torchdrift.dynamics.scalar_jets import (
     NOMINAL,
     NOMINAL_FIRST,
@@ -66,7 +71,6 @@ _NOMINAL_I, _NOMINAL_J, _PATH_I, _PATH_J = (NOMINAL.upper_i, NOMINAL.upper_j, PA
                                             PATH.upper_j)
 _z_seeds, _Z_I, _Z_J = PATH_Z.seeds, PATH_Z.upper_i, PATH_Z.upper_j
 _nominal_seeds_first, _z_seeds_first = NOMINAL_FIRST.seeds, PATH_Z_FIRST.seeds
-_Z_SLOTS = (0, 1, 2, 6, 7, 8, 9, 10)         # z = [mu; e, chi, s; u] in [xbar; u]
 _X_U_IN_Z = (0, 1, 2, 6, 7)                  # [x; u] in z
 _NOMINAL_IN_Z = {NOMINAL.jet: embedding(NOMINAL, PATH_Z, _X_U_IN_Z),
                  NOMINAL_FIRST.jet: embedding(NOMINAL_FIRST, PATH_Z_FIRST, _X_U_IN_Z)}
@@ -632,7 +636,7 @@ def _path_linearization(xbar, u, w, theta, dt, curvature, spacing, origin, secon
                 h = (wb[0] * outputs[0].h[e] + wb[1] * outputs[1].h[e]
                      + wb[2] * outputs[2].h[e] + wb[6] * outputs[3].h[e]
                      + wb[7] * outputs[4].h[e] + wb[8] * outputs[5].h[e])
-                r, c = _Z_SLOTS[_Z_I[e]], _Z_SLOTS[_Z_J[e]]
+                r, c = Z_IN_XBAR_U[_Z_I[e]], Z_IN_XBAR_U[_Z_J[e]]
                 H[b, t, r, c] = h
                 H[b, t, c, r] = h
     return A, Bm, H

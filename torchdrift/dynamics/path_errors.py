@@ -36,9 +36,8 @@ from torchdrift.errors import ShapeError
 PATH = slice(6, 9)
 """Belief entries of the path errors ``[e, chi, s]``."""
 
-# z = [mu; e, chi, s; u] (8) into [xbar; u] = [mu; var; e, chi, s; u] (11)
-# where z = [mu; e, chi, s; u] sits in [xbar; u] = [mu; var; e, chi, s; u]
-_Z_IN_XBAR_U = torch.tensor([0, 1, 2, 6, 7, 8, 9, 10])
+Z_IN_XBAR_U = (0, 1, 2, 6, 7, 8, 9, 10)
+"""Where ``z = [mu; e, chi, s; u]`` (8) sits in ``[xbar; u] = [mu; var; e, chi, s; u]`` (11)."""
 
 
 @dataclass(frozen=True)
@@ -312,7 +311,7 @@ class PathErrorDynamics:
         full[..., :6, :6], full[..., :6, 9:] = H[..., :6, :6], H[..., :6, 6:]
         full[..., 9:, :6], full[..., 9:, 9:] = H[..., 6:, :6], H[..., 6:, 6:]
         Hz = M.transpose(-1, -2) @ Hq @ M                          # [B, T, 8, 8] over z
-        at = _Z_IN_XBAR_U.to(Hz.device)                            # z -> [xbar; u]
+        at = torch.tensor(Z_IN_XBAR_U, device=Hz.device)           # z -> [xbar; u]
         full[..., at[:, None], at] += Hz
         return (*self._jacobians(A6, B6, M, path), full)
 

@@ -10,12 +10,12 @@ checkpoint, another format version, inconsistent shapes — raises
 from __future__ import annotations
 
 import dataclasses
-import math
 from pathlib import Path
 
 import torch
 
 import torchdrift
+from torchdrift._checks import same_step
 from torchdrift._io import atomic_write
 from torchdrift.dynamics.nominal import NominalModel, NominalParams
 from torchdrift.errors import CheckpointError, ConfigError
@@ -114,7 +114,7 @@ def load_checkpoint(path: str | Path, num_scenarios: int | None = None) -> GPTra
 def require_step(path: str | Path, trainer: GPTrainer, dt: float) -> None:
     """Raise :class:`~torchdrift.errors.ConfigError` where the checkpoint at ``path`` (its
     ``trainer``) learnt the residual of another step than a run's ``dt`` (s)."""
-    if not math.isclose(trainer.nominal.dt, dt, rel_tol=1e-6):
+    if not same_step(trainer.nominal.dt, dt):
         raise ConfigError(f"--gp {path} learnt the residual of a {trainer.nominal.dt} s step, "
                           f"this run steps {dt} s (the paper's design, configs/paper.toml, "
                           "runs at 0.1 s)")

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 from pathlib import Path
 
+from torchdrift._checks import same_step
 from torchdrift.dynamics.nominal import NominalModel, NominalParams
 from torchdrift.errors import DataError
 from torchdrift.gp.checkpoint import load_checkpoint, save_checkpoint
@@ -69,7 +69,7 @@ def refit_from_logs(logs: str | Path, out: str | Path, start: str | Path | None 
         if capacity != trainer.settings.capacity:
             raise DataError(f"--start {start} has a dictionary of {trainer.settings.capacity} "
                             f"points; its capacity cannot change to {capacity}")
-        if not math.isclose(trainer.nominal.dt, model.dt, rel_tol=1e-6):
+        if not same_step(trainer.nominal.dt, model.dt):
             raise DataError(f"--start {start} learnt the residual of {trainer.nominal.dt} s "
                             f"steps, the logs step {model.dt} s")
         trainer.settings = dataclasses.replace(trainer.settings, **overrides)
@@ -102,7 +102,7 @@ def _model_params(lap_logs, nominal: NominalParams | None, logs) -> NominalParam
     period = periods.pop()
     if nominal is None:
         return NominalParams(dt=period)
-    if not math.isclose(nominal.dt, period, rel_tol=1e-6):
+    if not same_step(nominal.dt, period):
         raise DataError(f"the lap logs in {logs} step {period} s, the nominal model "
                         f"{nominal.dt} s: refit with the run's own config")
     return nominal
