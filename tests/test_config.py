@@ -148,9 +148,11 @@ def test_the_default_design_is_torchdrift_toml_and_paper_toml_the_papers():
     default = ExperimentConfig()
     assert ExperimentConfig.from_toml(configs / "torchdrift.toml") == default
     # ... the 20 Hz path-state design with the GP weighed by the car's nearness as well
+    # and a tighter real-time budget
     fast = ExperimentConfig.from_toml(configs / "path_states_20hz.toml")
     assert fast == replace(default, protocol=replace(default.protocol,
-                                                     gp_reference_proximity=False))
+                                                     gp_reference_proximity=False),
+                           admm=replace(default.admm, ilqr_budget=60))
     paper = ExperimentConfig.from_toml(configs / "paper.toml")
     assert paper == ExperimentConfig.paper() != ExperimentConfig()
     # the paper's design: every section at its dataclass's defaults (the paper's values)

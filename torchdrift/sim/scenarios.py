@@ -327,8 +327,10 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
     # lengthscales within 0.5-2 data standard deviations: no linear extrapolation of one
     # lap, no sensor noise read as structure
     "gp": {"max_lengthscale": 2.0, "min_lengthscale": 0.5},
-    # ... and 60 iLQR iterations per scenario and step
-    "admm": {"max_iterations": CLOSED_LOOP_ADMM_ITERATIONS, "ilqr_budget": 60},
+    # ... and 20 iLQR iterations per scenario and step (60 until the twenty-third session:
+    # the same laps on the default track and on two grids of other cars, the 64-scenario
+    # grid's first 100 steps 21-26 % faster)
+    "admm": {"max_iterations": CLOSED_LOOP_ADMM_ITERATIONS, "ilqr_budget": 20},
 }
 
 #: The designs a config's top-level ``design`` key chooses between.
