@@ -187,6 +187,21 @@ def test_the_friction_adaptive_config_is_the_path_state_one_plus_the_estimate():
                        "friction.rear_ellipse_ratio": 2.0, "protocol.gp_trust_steps": 20}
 
 
+def test_the_friction_config_is_the_default_plus_the_estimate_at_20hz_noise():
+    from pathlib import Path
+
+    from torchdrift.sim.scenarios import ExperimentConfig, flatten
+
+    configs = Path(__file__).parents[1] / "configs"
+    base = flatten(ExperimentConfig())
+    adaptive = flatten(ExperimentConfig.from_toml(configs / "torchdrift_friction.toml"))
+    changed = {k: v for k, v in adaptive.items() if base[k] != v}
+    assert changed == {"friction.enabled": True, "friction.adapt_with_gp": True,
+                       "friction.rear_ellipse_ratio": 2.0, "friction.initial_std": 0.2,
+                       "friction.process_std": 0.0021,
+                       "friction.measurement_std": (0.025, 0.005, 0.05)}
+
+
 def test_the_20hz_config_is_the_path_state_one_at_twice_the_rate_same_horizon_time():
     from pathlib import Path
 
