@@ -139,6 +139,7 @@ def test_the_default_design_is_torchdrift_toml_and_paper_toml_the_papers():
     from pathlib import Path
 
     from torchdrift.control import ADMMSettings, OCPSettings
+    from torchdrift.control.friction import FrictionEstimatorSettings
     from torchdrift.dynamics import NominalParams
     from torchdrift.gp import TrainerSettings
     from torchdrift.path.tracking import PathTrackingParams
@@ -147,18 +148,19 @@ def test_the_default_design_is_torchdrift_toml_and_paper_toml_the_papers():
     configs = Path(__file__).parents[1] / "configs"
     default = ExperimentConfig()
     assert ExperimentConfig.from_toml(configs / "torchdrift.toml") == default
-    # ... the 20 Hz path-state design with the GP weighed by the car's nearness as well
-    # and a tighter real-time budget
+    # ... the 20 Hz path-state design with the GP weighed by the car's nearness as well,
+    # a tighter real-time budget and the friction estimate
     fast = ExperimentConfig.from_toml(configs / "path_states_20hz.toml")
     assert fast == replace(default, protocol=replace(default.protocol,
                                                      gp_reference_proximity=False),
-                           admm=replace(default.admm, ilqr_budget=60))
+                           admm=replace(default.admm, ilqr_budget=60),
+                           friction=FrictionEstimatorSettings())
     paper = ExperimentConfig.from_toml(configs / "paper.toml")
     assert paper == ExperimentConfig.paper() != ExperimentConfig()
     # the paper's design: every section at its dataclass's defaults (the paper's values)
-    assert (paper.nominal, paper.path, paper.ocp, paper.gp, paper.protocol) == (
+    assert (paper.nominal, paper.path, paper.ocp, paper.gp, paper.protocol, paper.friction) == (
         NominalParams(), PathTrackingParams(), OCPSettings(), TrainerSettings(),
-        ProtocolSettings())
+        ProtocolSettings(), FrictionEstimatorSettings())
     assert paper.admm == replace(ADMMSettings(), max_iterations=40)
     # the other keys of a file override the design it names
     tweaked = ExperimentConfig.from_dict({"design": "paper", "ocp": {"horizon": 30}})
@@ -187,19 +189,16 @@ def test_the_friction_adaptive_config_is_the_path_state_one_plus_the_estimate():
                        "friction.rear_ellipse_ratio": 2.0, "protocol.gp_trust_steps": 20}
 
 
-def test_the_friction_config_is_the_default_plus_the_estimate_at_20hz_noise():
+def test_the_low_friction_config_is_the_default_without_the_dead_band():
     from pathlib import Path
 
     from torchdrift.sim.scenarios import ExperimentConfig, flatten
 
     configs = Path(__file__).parents[1] / "configs"
     base = flatten(ExperimentConfig())
-    adaptive = flatten(ExperimentConfig.from_toml(configs / "torchdrift_friction.toml"))
-    changed = {k: v for k, v in adaptive.items() if base[k] != v}
-    assert changed == {"friction.enabled": True, "friction.adapt_with_gp": True,
-                       "friction.rear_ellipse_ratio": 2.0, "friction.initial_std": 0.2,
-                       "friction.process_std": 0.0021,
-                       "friction.measurement_std": (0.025, 0.005, 0.05)}
+    low = flatten(ExperimentConfig.from_toml(configs / "low_friction.toml"))
+    assert {k: v for k, v in low.items() if base[k] != v} == {"friction.dead_band": 0.0}
+    assert base["friction.enabled"] and base["friction.dead_band"] == 0.1
 
 
 def test_the_20hz_config_is_the_path_state_one_at_twice_the_rate_same_horizon_time():

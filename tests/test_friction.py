@@ -38,6 +38,28 @@ def test_the_estimate_finds_the_models_friction_and_inactive_rows_keep_theirs():
         est.update(model, x[:2], u, x_next)
 
 
+def test_the_dead_band_keeps_the_nominal_friction_near_it_and_follows_below():
+    # The controller's friction (the tensor a shared model reads) is the estimate plus the
+    # band, at most the upper bound: a road 5 % slipperier leaves the model at nominal, one
+    # 30 % slipperier gives the estimate + 0.1; the filter's own estimate is unchanged.
+    truth = torch.tensor([0.95, 0.7], dtype=torch.float64)
+    mu0 = torch.ones(2, dtype=torch.float64)
+    plain = FrictionEstimator(FrictionEstimatorSettings(enabled=True), mu0)
+    banded = FrictionEstimator(FrictionEstimatorSettings(enabled=True, dead_band=0.1), mu0)
+    shared = banded.share_with(NominalModel())
+    for x, u, x_next in zip(*_transitions(truth, 60)):
+        plain.update(NominalModel(), x, u, x_next)
+        banded.update(NominalModel(), x, u, x_next)
+    torch.testing.assert_close(banded.mu, plain.mu, rtol=0, atol=0)
+    torch.testing.assert_close(plain.applied, plain.mu, rtol=0, atol=0)
+    torch.testing.assert_close(banded.mu, truth, rtol=0, atol=1e-3)
+    assert banded.applied[0] == 1.0
+    torch.testing.assert_close(banded.applied[1], banded.mu[1] + 0.1, rtol=0, atol=1e-15)
+    assert shared.params.mu.data_ptr() == banded.applied.data_ptr()
+    with pytest.raises(ConfigError, match="dead_band"):
+        FrictionEstimatorSettings(dead_band=-0.1)
+
+
 def test_the_estimators_own_rear_ellipse_reads_a_coupled_cars_friction():
     # A car whose rear tire loses lateral grip to the drive force: the uncoupled model
     # reads that as a lower friction; with the same ellipse in the estimator's model the
@@ -136,7 +158,8 @@ def test_the_closed_loop_learns_the_roads_friction_and_freezes_it_for_the_gp(tmp
 
 def test_with_adapt_with_gp_the_gp_arms_keep_estimating():
     # Once the GP drives, its arm's estimate follows the error of nominal model + GP mean;
-    # the trainer's model reads the same tensor (its next refit: the newer model's residual).
+    # the trainer's model reads the controller's friction tensor (its next refit: the newer
+    # model's residual).
     cfg = small_config(mu=[0.9], protocol={"laps": 2, "max_steps": 110, "nominal_arm": False},
                        friction={"enabled": True, "adapt_with_gp": True})
     loop = ClosedLoop(cfg, progress=False)
@@ -144,4 +167,4 @@ def test_with_adapt_with_gp_the_gp_arms_keep_estimating():
     lap2 = (rec["lap"][:, 0] == 2).nonzero().flatten()
     assert loop.gp_enabled.all() and len(lap2) > 5
     assert (rec["mu_estimate"][lap2, 0] != rec["mu_estimate"][lap2[0], 0]).any()
-    assert loop.trainer.nominal.params.mu.data_ptr() == loop.friction.mu.data_ptr()
+    assert loop.trainer.nominal.params.mu.data_ptr() == loop.friction.applied.data_ptr()

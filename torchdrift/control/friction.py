@@ -54,6 +54,13 @@ class FrictionEstimatorSettings:
             keeps its own). ``None``: the controller's model as it is (the paper's has no
             coupling, and its estimate then reads a drift's lost rear grip as a lower
             friction: 0.78 on a road of 1.0, docs/results.md, eighteenth session).
+        dead_band: The controller's friction is ``min(estimate + dead_band mu0, bounds[1]
+            mu0)`` (``mu0``: the nominal model's): it keeps ``mu0`` until the estimate is
+            more than this fraction below it, and then runs this much above the estimate
+            (0: the estimate itself). An estimator whose model is not the car's reads the
+            nominal road slipperier in a drift (0.9 on a road of 1.0 in the first seconds
+            of a drift, docs/results.md, twenty-third session), and a controller believing
+            that loses the drift.
     """
 
     enabled: bool = False
@@ -63,9 +70,10 @@ class FrictionEstimatorSettings:
     measurement_std: tuple[float, float, float] = (0.05, 0.01, 0.1)
     bounds: tuple[float, float] = (0.3, 1.0)
     rear_ellipse_ratio: float | None = None
+    dead_band: float = 0.0
 
     def __post_init__(self):
-        for name in ("initial_std", "process_std"):
+        for name in ("initial_std", "process_std", "dead_band"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ConfigError(f"friction.{name} must be a finite number >= 0, got {value!r}")
@@ -99,14 +107,21 @@ class FrictionEstimator:
         mu0 = mu0.to(torch.float64)
         self._bounds = mu0 * settings.bounds[0], mu0 * settings.bounds[1]     # [B] each
         self.mu = mu0.clamp(*self._bounds).clone()
+        self._band = settings.dead_band * mu0
+        self.applied = self._controllers(self.mu)
         self.variance = torch.full_like(self.mu, settings.initial_std ** 2)
         self._noise_precision = torch.tensor(settings.measurement_std,
                                              dtype=torch.float64) ** -2
 
+    def _controllers(self, mu: torch.Tensor) -> torch.Tensor:
+        """The controller's friction ``[B]`` for the estimate ``mu [B]`` (``dead_band``)."""
+        return torch.minimum(mu + self._band, self._bounds[1])
+
     def share_with(self, model: NominalModel) -> NominalModel:
-        """``model`` (``B`` rows, or one car for all) whose friction is this estimate: the
-        returned model reads :attr:`mu` at every call, updates included."""
-        return NominalModel(replace_tensor_fields(model.params, mu=self.mu))
+        """``model`` (``B`` rows, or one car for all) whose friction is the controller's,
+        :attr:`applied` (the estimate, or above it by the ``dead_band``): the returned
+        model reads it at every call, updates included."""
+        return NominalModel(replace_tensor_fields(model.params, mu=self.applied))
 
     def update(self, model: NominalModel, x: torch.Tensor, u: torch.Tensor,
                x_next: torch.Tensor, active: torch.Tensor | None = None,
@@ -144,4 +159,5 @@ class FrictionEstimator:
         if active is not None:
             ok &= active
         self.mu.copy_(torch.where(ok, mu.clamp(*self._bounds), self.mu))
+        self.applied.copy_(self._controllers(self.mu))
         self.variance.copy_(torch.where(ok, variance, self.variance))

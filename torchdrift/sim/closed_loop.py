@@ -279,7 +279,8 @@ class ClosedLoop:
         learns = cfg.protocol.learn
         learner_params = stack_params([c.nominal for c in self.batch.scenarios])
         if self.friction is not None:   # the GP learns the residual of its arm's model
-            learner_params = replace_tensor_fields(learner_params, mu=self.friction.mu[:B])
+            learner_params = replace_tensor_fields(learner_params,
+                                                   mu=self.friction.applied[:B])
         learner_model = NominalModel(learner_params)
         if self.gp_checkpoint is not None:
             self.trainer = load_checkpoint(self.gp_checkpoint, num_scenarios=B)

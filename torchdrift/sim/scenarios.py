@@ -303,11 +303,12 @@ CLOSED_LOOP_ADMM_ITERATIONS = 40
 
 # Where the closed loop's default design departs from the paper's (every settings
 # dataclass defaults to the paper's values; ``design = "paper"`` keeps them; spelled out in
-# configs/torchdrift.toml). Measured in docs/results.md (twelfth, eighteenth, nineteenth
-# and twenty-first sessions): on the default track no GP arm lost, on two grids of other
-# cars, tracks and frictions 1 of 28 where its nominal twin drives on, and the GP arm's
-# median RMSE 1.00 x its twin's; the paper's design loses 12 of 15 GP arms first on the
-# default track.
+# configs/torchdrift.toml). Measured in docs/results.md (twelfth, eighteenth, nineteenth,
+# twenty-first and twenty-third sessions): on the default track at mu 0.7-1.1 no arm lost
+# (without the friction estimate both arms at mu <= 0.8), on two grids of other cars,
+# tracks and frictions none (without the estimate the four light cars at mu 0.85, both
+# arms), the GP arm's median RMSE 1.00 x its twin's; the paper's design loses 12 of 15 GP
+# arms first on the default track.
 TORCHDRIFT_DESIGN: dict[str, dict] = {
     # twice the paper's control rate, the same 2 s horizon: the drift equilibrium is
     # unstable, and at 10 Hz it is lost after lap 1 on roads of mu >= 1.0
@@ -331,6 +332,13 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
     # the same laps on the default track and on two grids of other cars, the 64-scenario
     # grid's first 100 steps 21-26 % faster)
     "admm": {"max_iterations": CLOSED_LOOP_ADMM_ITERATIONS, "ilqr_budget": 20},
+    # the road's friction estimated online (noise levels per 0.05 s step), the controller
+    # at most 0.1 above the estimate and never above nominal.mu: on a slipperier road the
+    # nominal first lap spun out (mu <= 0.85), and an estimate followed exactly lost the
+    # drift on the nominal road (it reads a drift ~0.1 slipperier than it is)
+    "friction": {"enabled": True, "adapt_with_gp": True, "rear_ellipse_ratio": 2.0,
+                 "initial_std": 0.2, "process_std": 0.0021,
+                 "measurement_std": (0.025, 0.005, 0.05), "dead_band": 0.1},
 }
 
 #: The designs a config's top-level ``design`` key chooses between.
@@ -348,7 +356,7 @@ class ExperimentConfig:
 
     The defaults are torchdrift's closed-loop design (:data:`TORCHDRIFT_DESIGN`: 20 Hz,
     path-error states in the MPC, the GP in the drift references weighed by its variance
-    and by the car's nearness to them);
+    and by the car's nearness to them, an online friction estimate);
     :meth:`paper` (a config's ``design = "paper"``) is the paper's hierarchy at its values.
 
     Attributes:
@@ -363,8 +371,8 @@ class ExperimentConfig:
         gp: GP trainer settings.
         protocol: Laps, start and failure rules.
         faults: Friction step, sensor noise, a slower steering servo (off by default).
-        friction: Online estimate of the controller's friction (off by default: the
-            paper's fixed ``nominal.mu``).
+        friction: Online estimate of the controller's friction (on by default, with a
+            dead band below ``nominal.mu``; the paper's design: its fixed ``nominal.mu``).
     """
 
     mu: tuple[float, ...] | float = (1.0,)
@@ -379,7 +387,8 @@ class ExperimentConfig:
     gp: TrainerSettings = field(default_factory=_design("gp", TrainerSettings))
     protocol: ProtocolSettings = field(default_factory=_design("protocol", ProtocolSettings))
     faults: FaultSettings = field(default_factory=FaultSettings)
-    friction: FrictionEstimatorSettings = field(default_factory=FrictionEstimatorSettings)
+    friction: FrictionEstimatorSettings = field(
+        default_factory=_design("friction", FrictionEstimatorSettings))
 
     def __post_init__(self):
         if isinstance(self.mu, int | float):
@@ -410,8 +419,8 @@ class ExperimentConfig:
         the solver with the closed loop's 40 ADMM iterations and no iLQR budget."""
         return cls(nominal=NominalParams(), path=PathTrackingParams(), ocp=OCPSettings(),
                    admm=ADMMSettings(max_iterations=CLOSED_LOOP_ADMM_ITERATIONS),
-                   gp=TrainerSettings(),
-                   protocol=ProtocolSettings())
+                   gp=TrainerSettings(), protocol=ProtocolSettings(),
+                   friction=FrictionEstimatorSettings())
 
     @classmethod
     def from_toml(cls, path) -> ExperimentConfig:
