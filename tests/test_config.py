@@ -176,40 +176,37 @@ def test_an_unknown_design_is_a_named_error():
         ExperimentConfig.from_dict({"design": "carsim"})
 
 
-def test_the_friction_adaptive_config_is_the_path_state_one_plus_the_estimate():
+def _settings_changed(base: str | None, variant: str) -> tuple[dict, dict, dict]:
+    """The dotted settings that ``configs/VARIANT.toml`` changes against
+    ``configs/BASE.toml`` (``None``: the library default), and both flattened."""
     from pathlib import Path
 
     from torchdrift.sim.scenarios import ExperimentConfig, flatten
 
     configs = Path(__file__).parents[1] / "configs"
-    base = flatten(ExperimentConfig.from_toml(configs / "path_states.toml"))
-    adaptive = flatten(ExperimentConfig.from_toml(configs / "friction_adaptive.toml"))
-    changed = {k: v for k, v in adaptive.items() if base[k] != v}
+
+    def read(name):
+        return flatten(ExperimentConfig() if name is None
+                       else ExperimentConfig.from_toml(configs / f"{name}.toml"))
+
+    ref, var = read(base), read(variant)
+    return {k: v for k, v in var.items() if ref[k] != v}, ref, var
+
+
+def test_the_friction_adaptive_config_is_the_path_state_one_plus_the_estimate():
+    changed, _, _ = _settings_changed("path_states", "friction_adaptive")
     assert changed == {"friction.enabled": True, "friction.adapt_with_gp": True,
                        "friction.rear_ellipse_ratio": 2.0, "protocol.gp_trust_steps": 20}
 
 
 def test_the_low_friction_config_is_the_default_without_the_dead_band():
-    from pathlib import Path
-
-    from torchdrift.sim.scenarios import ExperimentConfig, flatten
-
-    configs = Path(__file__).parents[1] / "configs"
-    base = flatten(ExperimentConfig())
-    low = flatten(ExperimentConfig.from_toml(configs / "low_friction.toml"))
-    assert {k: v for k, v in low.items() if base[k] != v} == {"friction.dead_band": 0.0}
+    changed, base, _ = _settings_changed(None, "low_friction")
+    assert changed == {"friction.dead_band": 0.0}
     assert base["friction.enabled"] and base["friction.dead_band"] == 0.1
 
 
 def test_the_20hz_config_is_the_path_state_one_at_twice_the_rate_same_horizon_time():
-    from pathlib import Path
-
-    from torchdrift.sim.scenarios import ExperimentConfig, flatten
-
-    configs = Path(__file__).parents[1] / "configs"
-    base = flatten(ExperimentConfig.from_toml(configs / "path_states.toml"))
-    fast = flatten(ExperimentConfig.from_toml(configs / "path_states_20hz.toml"))
-    changed = {k: v for k, v in fast.items() if base[k] != v}
+    changed, base, fast = _settings_changed("path_states", "path_states_20hz")
     assert changed == {"protocol.dt": 0.05, "nominal.dt": 0.05, "ocp.horizon": 40}
     assert fast["ocp.horizon"] * fast["protocol.dt"] == base["ocp.horizon"] * base["protocol.dt"]
 
