@@ -108,12 +108,12 @@ class FrictionEstimator:
         self._bounds = mu0 * settings.bounds[0], mu0 * settings.bounds[1]     # [B] each
         self.mu = mu0.clamp(*self._bounds).clone()
         self._band = settings.dead_band * mu0
-        self.applied = self._controllers(self.mu)
+        self.applied = self._controller_friction(self.mu)
         self.variance = torch.full_like(self.mu, settings.initial_std ** 2)
         self._noise_precision = torch.tensor(settings.measurement_std,
                                              dtype=torch.float64) ** -2
 
-    def _controllers(self, mu: torch.Tensor) -> torch.Tensor:
+    def _controller_friction(self, mu: torch.Tensor) -> torch.Tensor:
         """The controller's friction ``[B]`` for the estimate ``mu [B]`` (``dead_band``)."""
         return torch.minimum(mu + self._band, self._bounds[1])
 
@@ -159,5 +159,5 @@ class FrictionEstimator:
         if active is not None:
             ok &= active
         self.mu.copy_(torch.where(ok, mu.clamp(*self._bounds), self.mu))
-        self.applied.copy_(self._controllers(self.mu))
+        self.applied.copy_(self._controller_friction(self.mu))
         self.variance.copy_(torch.where(ok, variance, self.variance))
