@@ -582,6 +582,35 @@ def test_gp_reference_proximity_weighs_the_gp_by_the_cars_nearness_to_its_refere
         loop._update_proximity(x_ref, x_ref, u_ref)
 
 
+def test_gp_force_margin_keeps_the_gp_references_drive_force_near_the_nominal_ones():
+    # A GP that says the car accelerates less than the model (0.05 m/s a step, a heavier
+    # car) asks for ~20 % more drive force in its drift equilibrium.
+    def references(margin):
+        protocol = {"gp_force_margin": margin, "nominal_arm": True, "gp_in_equilibrium": True}
+        loop = ClosedLoop(small_config(mu=[1.0], protocol=protocol), progress=False)
+        loop._build()
+        loop._gp = MaskedResidual(ConstantResidual(torch.tensor([[-0.05, 0.0, 0.0]])),
+                                  torch.tensor([True, False]), torch.zeros(2, dtype=torch.long))
+        k = torch.full((2, 1), 1 / 15.0, dtype=torch.float64)
+        guess_x = torch.tensor([[[10.0, -0.4, 0.6]]] * 2, dtype=torch.float64)
+        guess_u = torch.tensor([[[-0.3, 3000.0]]] * 2, dtype=torch.float64)
+        return loop._equilibria(k, guess_x, guess_u)
+
+    (x_free, u_free), (x_kept, u_kept) = references(None), references(0.1)
+    nominal = u_free[1, 0, 1]                                # the twin: no GP
+    assert u_free[0, 0, 1] > 1.15 * nominal
+    torch.testing.assert_close(u_kept[0, 0, 1], 1.1 * nominal)       # the margin, met
+    share = (u_kept[0, 0, 1] - nominal) / (u_free[0, 0, 1] - nominal)
+    torch.testing.assert_close(x_kept[0], x_free[1] + share * (x_free[0] - x_free[1]))
+    torch.testing.assert_close(x_kept[1], x_free[1])                  # the twin unchanged
+    # a GP that asks for less drive force is taken as it is
+    gentle = ClosedLoop._gentle(x_free, u_free.flip(0), x_free, u_free,
+                                torch.ones(2, 1, 1, dtype=torch.bool), 0.0)
+    torch.testing.assert_close(gentle[1][0], u_free[1])            # (row 0: less force)
+    with pytest.raises(ConfigError, match="gp_force_margin"):
+        small_config(protocol={"gp_force_margin": -0.1})
+
+
 def test_gp_trust_fades_a_gp_that_predicts_worse_than_the_nominal_model_and_back():
     loop = ClosedLoop(small_config(mu=[1.0, 1.0], protocol={"gp_trust_steps": 2}),
                       progress=False)

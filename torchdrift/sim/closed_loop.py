@@ -672,12 +672,31 @@ class ClosedLoop:
         B, S = k_eq.shape
         residual, per_row = self._equilibrium_model((B, S))
         guess = torch.cat((x_refs[..., :2], u_refs[..., 1:]), -1).reshape(-1, 3)
-        eq = solve_drift_equilibrium(k_eq.reshape(-1), self.steering[per_row],
-                                     select_params(self.nominal.params, per_row),
-                                     residual=residual, initial_guess=guess)
-        ok = eq.converged.reshape(B, S, 1)
-        return (torch.where(ok, eq.x.reshape(B, S, 3), x_refs),
-                torch.where(ok, eq.u.reshape(B, S, 2), u_refs))
+
+        def solve(residual):
+            eq = solve_drift_equilibrium(k_eq.reshape(-1), self.steering[per_row],
+                                         select_params(self.nominal.params, per_row),
+                                         residual=residual, initial_guess=guess)
+            return eq.x.reshape(B, S, 3), eq.u.reshape(B, S, 2), eq.converged.reshape(B, S, 1)
+
+        x, u, ok = solve(residual)
+        margin = self.config.protocol.gp_force_margin
+        if residual is not None and margin is not None:
+            x, u = self._gentle(x, u, *solve(None), margin)
+        return torch.where(ok, x, x_refs), torch.where(ok, u, u_refs)
+
+    @staticmethod
+    def _gentle(x, u, x_nominal, u_nominal, converged, margin: float):
+        """``protocol.gp_force_margin``: the GP's equilibria ``x [B, S, 3]``, ``u [B, S,
+        2]`` moved towards the nominal model's (``x_nominal``, ``u_nominal``, where they
+        ``converged [B, S, 1]``) as far as their drive force exceeds ``(1 + margin)`` times
+        the nominal one's."""
+        excess = u[..., 1:] - u_nominal[..., 1:]
+        allowed = margin * u_nominal[..., 1:].abs()
+        over = converged & (excess > allowed)
+        share = allowed / torch.where(over, excess, 1.0)
+        return (torch.where(over, x_nominal + share * (x - x_nominal), x),
+                torch.where(over, u_nominal + share * (u - u_nominal), u))
 
     def _reachable_equilibria(self, k_eq, speed, x_refs, u_refs):
         """The references ``[B, S, 3]``, ``[B, S, 2]`` with their speed moved into the

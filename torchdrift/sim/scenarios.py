@@ -135,6 +135,17 @@ class ProtocolSettings:
             explain (:meth:`~torchdrift.gp.GPPosterior.guarded`), in the equilibrium and
             the MPC: the model falls back to the nominal one where the GP is unsure
             (``False``: the paper's plain GP mean).
+        gp_force_margin: Keep the GP's drift references gentle (not in the paper;
+            ``None``: off): where the GP-corrected equilibrium of a curvature asks for a
+            drive force ``F_xr`` more than this fraction above the nominal model's
+            equilibrium of the same curvature, the references are taken that far along
+            from the nominal equilibrium towards the GP's (linearly, per stage), so the
+            margin is met. The controller's model has no coupling of the rear tire's drive
+            and lateral force, and a drift it is asked to hold with more drive force than
+            its own costs the plant's rear tire the grip the model counts on (the GP arms
+            of heavier cars spun out there, docs/results.md, twenty-fourth and
+            twenty-fifth sessions); a GP that asks for a gentler drift (less drive force)
+            is taken as it is. ``configs/gp_references.toml`` uses 0.
         gp_input_support: Bound the inputs ``[delta, F_xr]`` of the rows driving with the
             GP to the range of the GP's data, widened on each side by this many of the
             data's standard deviations (per input; not in the paper, ``None``: the OCP's
@@ -183,6 +194,7 @@ class ProtocolSettings:
     gp_reference_proximity: bool = False
     nominal_arm: bool = True
     gp_variance_guard: bool = False
+    gp_force_margin: float | None = None
     gp_input_support: float | None = None
     gp_variance_floor: float | None = None
     gp_online_every: int = 0
@@ -214,11 +226,12 @@ class ProtocolSettings:
         if not (isinstance(self.gp_trust_steps, int) and self.gp_trust_steps >= 0):
             raise ConfigError(f"protocol.gp_trust_steps must be an int >= 0, "
                               f"got {self.gp_trust_steps!r}")
-        if self.gp_input_support is not None and not (
-                isinstance(self.gp_input_support, int | float)
-                and math.isfinite(self.gp_input_support) and self.gp_input_support >= 0):
-            raise ConfigError(f"protocol.gp_input_support must be a finite number >= 0 (or "
-                              f"absent), got {self.gp_input_support!r}")
+        for name in ("gp_input_support", "gp_force_margin"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, int | float)
+                                          and math.isfinite(value) and value >= 0):
+                raise ConfigError(f"protocol.{name} must be a finite number >= 0 (or "
+                                  f"absent), got {value!r}")
         if self.gp_variance_floor is not None and not (
                 isinstance(self.gp_variance_floor, int | float)
                 and 0 <= self.gp_variance_floor < 1):
