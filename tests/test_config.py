@@ -205,6 +205,13 @@ def test_the_low_friction_config_is_the_default_without_the_dead_band():
     assert base["friction.enabled"] and base["friction.dead_band"] == 0.1
 
 
+def test_the_gp_references_config_is_the_default_with_a_force_cap_for_the_nearness_weight():
+    changed, base, _ = _settings_changed(None, "gp_references")
+    assert changed == {"protocol.gp_reference_proximity": False,
+                       "protocol.gp_force_margin": 0.0, "friction.adapt_with_gp": False}
+    assert base["protocol.gp_variance_guard"] and base["friction.enabled"]
+
+
 def test_the_20hz_config_is_the_path_state_one_at_twice_the_rate_same_horizon_time():
     changed, base, fast = _settings_changed("path_states", "path_states_20hz")
     assert changed == {"protocol.dt": 0.05, "nominal.dt": 0.05, "ocp.horizon": 40}
