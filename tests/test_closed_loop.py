@@ -582,6 +582,19 @@ def test_gp_reference_proximity_weighs_the_gp_by_the_cars_nearness_to_its_refere
         loop._update_proximity(x_ref, x_ref, u_ref)
 
 
+def test_gp_drift_gate_weighs_the_gp_by_the_cars_counter_steered_body_slip():
+    loop = ClosedLoop(small_config(mu=[1.0], protocol={"gp_drift_gate": 5.0}), progress=False)
+    beta = torch.tensor([-0.05, -math.radians(7.5), -0.3, 0.3], dtype=torch.float64)
+    x = torch.stack((torch.full_like(beta, 12.0), beta, torch.full_like(beta, 0.6)), -1)
+    # grip (2.9 deg), half-way (7.5 of 5-10 deg), a drift, a slip with the yaw rate's sign
+    torch.testing.assert_close(loop._drift_weight(x), torch.tensor([0.0, 0.5, 1.0, 0.0],
+                                                                   dtype=torch.float64))
+    assert ClosedLoop(small_config(mu=[1.0]), progress=False)._drift_weight(x) == 1.0
+    for bad in (0.0, -5.0, 90.0):
+        with pytest.raises(ConfigError, match="gp_drift_gate"):
+            small_config(protocol={"gp_drift_gate": bad})
+
+
 def test_gp_force_margin_keeps_the_gp_references_drive_force_near_the_nominal_ones():
     # A GP that says the car accelerates less than the model (0.05 m/s a step, a heavier
     # car) asks for ~20 % more drive force in its drift equilibrium.

@@ -294,10 +294,10 @@ class ClosedLoop:
             self._gp_on_at[:B] = 0.0
         proto = cfg.protocol
         # the GP mean's weight per row: fade-in (gp_blend_laps) x online trust (gp_trust_steps)
-        # x nearness to the reference (gp_reference_proximity)
+        # x nearness to the reference (gp_reference_proximity) x drifting (gp_drift_gate)
         self._blend = torch.ones(self.rows, dtype=torch.float64) \
             if proto.gp_blend_laps > 0 or proto.gp_trust_steps > 0 \
-            or proto.gp_reference_proximity else None
+            or proto.gp_reference_proximity or proto.gp_drift_gate is not None else None
         self._trust = torch.ones(self.rows, dtype=torch.float64)
         self._proximity = torch.ones(self.rows, dtype=torch.float64)
         self._errors = torch.zeros(2, self.rows, dtype=torch.float64)   # [nominal; GP] averages
@@ -309,8 +309,8 @@ class ClosedLoop:
                                    or proto.gp_input_support is not None
                                    or proto.gp_in_mpc == "offset" or self.friction is not None):
             raise ConfigError("--compare-ipopt does not model protocol.gp_blend_laps, "
-                              "gp_trust_steps, gp_reference_proximity, gp_input_support, "
-                              "gp_in_mpc = \"offset\" or friction.enabled")
+                              "gp_trust_steps, gp_reference_proximity, gp_drift_gate, "
+                              "gp_input_support, gp_in_mpc = \"offset\" or friction.enabled")
         self.mpc = MPC(self.nominal, self._mpc_residual(), cfg.ocp, cfg.admm)
         self._u_bounds = self._input_support()
         self.pid = LookAheadPID(cfg.path, (self.rows,))
@@ -478,7 +478,8 @@ class ClosedLoop:
             into = torch.ones_like(self._blend) if cfg.protocol.gp_blend_laps == 0 else (
                 s.tracker.distance - self._gp_on_at) / (
                 cfg.protocol.gp_blend_laps * self.track.length)
-            self._blend.copy_(into.clamp(0.0, 1.0) * self._trust * self._proximity)
+            self._blend.copy_(into.clamp(0.0, 1.0) * self._trust * self._proximity
+                              * self._drift_weight(x))
         e_la = look_ahead_error(fr, pose[:, 2], x[:, 1], cfg.path.look_ahead)
         k_p = curvature_ahead(self.track, fr, x[:, 0], s.stage_times)
         if cfg.path.braking_deceleration > 0:       # slow down in time for a tight arc
@@ -586,6 +587,15 @@ class ClosedLoop:
         if correlation is None:
             raise ConfigError("protocol.gp_reference_proximity needs a GP residual")
         self._proximity = correlation(x, u_ref, x_ref, u_ref, residual.source).mean(-1)
+
+    def _drift_weight(self, x) -> torch.Tensor | float:
+        """``protocol.gp_drift_gate``: per row of ``x [rows, 3]``, 0 below the gate's
+        counter-steered body slip, 1 from twice it, linear between (1.0 when off)."""
+        gate = self.config.protocol.gp_drift_gate
+        if gate is None:
+            return 1.0
+        slip = torch.where(torch.sign(x[:, 1]) == -torch.sign(x[:, 2]), x[:, 1].abs(), 0.0)
+        return (slip / math.radians(gate) - 1.0).clamp(0.0, 1.0)
 
     def _update_trust(self, x, u, model_error, driving) -> None:
         """Average the one-step prediction errors of the nominal model and of nominal + the

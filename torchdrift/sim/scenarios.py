@@ -129,6 +129,13 @@ class ProtocolSettings:
             (:meth:`~torchdrift.gp.GPPosterior.correlation` at the reference input, the mean
             over the three outputs), so that a car far from its drift references (cornering
             in grip) gets the nominal references and the GP corrects the ones it is near.
+        gp_drift_gate: Weigh the GP mean (not in the paper; ``None``: off) by whether the
+            car drifts: 0 while the measured counter-steered body slip (``beta`` opposite
+            to the yaw rate) is below this many degrees, 1 from twice it on, linear
+            between; a car cornering in grip gets the nominal drift references, whatever
+            the GP learned of grip cornering (a coarser nearness than
+            ``gp_reference_proximity``, which also mutes a drifting car that does not reach
+            its references).
         nominal_arm: Also run every scenario as a nominal twin in the same batch, the
             controlled comparison of the GP's effect (doubles the batch).
         gp_variance_guard: Weigh the GP mean by the share of its prior variance the data
@@ -192,6 +199,7 @@ class ProtocolSettings:
     gp_blend_laps: float = 0.0
     gp_trust_steps: int = 0
     gp_reference_proximity: bool = False
+    gp_drift_gate: float | None = None
     nominal_arm: bool = True
     gp_variance_guard: bool = False
     gp_force_margin: float | None = None
@@ -232,6 +240,10 @@ class ProtocolSettings:
                                           and math.isfinite(value) and value >= 0):
                 raise ConfigError(f"protocol.{name} must be a finite number >= 0 (or "
                                   f"absent), got {value!r}")
+        gate = self.gp_drift_gate
+        if gate is not None and not (isinstance(gate, int | float) and 0 < gate < 90):
+            raise ConfigError(f"protocol.gp_drift_gate must be in (0, 90) degrees (or absent), "
+                              f"got {gate!r}")
         if self.gp_variance_floor is not None and not (
                 isinstance(self.gp_variance_floor, int | float)
                 and 0 <= self.gp_variance_floor < 1):
