@@ -205,10 +205,11 @@ def test_the_low_friction_config_is_the_default_without_the_dead_band():
     assert base["friction.enabled"] and base["friction.dead_band"] == 0.1
 
 
-def test_the_gp_references_config_is_the_default_with_a_force_cap_for_the_nearness_weight():
+def test_the_gp_references_config_is_the_default_with_a_force_cap_and_a_drift_gate():
     changed, base, _ = _settings_changed(None, "gp_references")
     assert changed == {"protocol.gp_reference_proximity": False,
-                       "protocol.gp_force_margin": 0.0, "friction.adapt_with_gp": False}
+                       "protocol.gp_force_margin": 0.0, "protocol.gp_drift_gate": 5.0,
+                       "friction.adapt_with_gp": False}
     assert base["protocol.gp_variance_guard"] and base["friction.enabled"]
 
 
