@@ -344,7 +344,11 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
                  "gp_in_mpc": "off", "gp_variance_guard": True,
                  # ... and by the car's nearness to them in the GP's metric: a car cornering
                  # in grip far from its drift references gets the nominal ones
-                 "gp_reference_proximity": True},
+                 "gp_reference_proximity": True,
+                 # ... and only while the car drifts (counter-steered body slip above 5 deg,
+                 # fully from 10): in grip the nearness weight alone left the GP arm
+                 # 1.01-1.07 x its twin, drifting laps unchanged (twenty-sixth session)
+                 "gp_drift_gate": 5.0},
     # lateral and course errors predicted and weighed in the MPC (Goh et al. 2020), the
     # smoothing from the applied input, the belief cost tr(Q Sigma) made to count
     "ocp": {"horizon": 40, "path_states": True, "smooth_from_applied": True,
