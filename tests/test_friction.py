@@ -60,6 +60,20 @@ def test_the_dead_band_keeps_the_nominal_friction_near_it_and_follows_below():
         FrictionEstimatorSettings(dead_band=-0.1)
 
 
+def test_above_the_nominal_friction_the_controller_takes_the_estimate_itself():
+    # With an upper bound above the nominal friction, a grippier road's estimate is the
+    # controller's friction (no band added above mu0); below mu0 the band acts as before.
+    truth = torch.tensor([1.2, 0.95, 0.7], dtype=torch.float64)
+    est = FrictionEstimator(FrictionEstimatorSettings(enabled=True, dead_band=0.1,
+                                                      bounds=(0.3, 1.3)),
+                            torch.ones(3, dtype=torch.float64))
+    for x, u, x_next in zip(*_transitions(truth, 60)):
+        est.update(NominalModel(), x, u, x_next)
+    torch.testing.assert_close(est.mu, truth, rtol=0, atol=1e-3)
+    torch.testing.assert_close(est.applied, torch.stack((est.mu[0], torch.tensor(1.0,
+                               dtype=torch.float64), est.mu[2] + 0.1)), rtol=0, atol=1e-15)
+
+
 def test_the_estimators_own_rear_ellipse_reads_a_coupled_cars_friction():
     # A car whose rear tire loses lateral grip to the drive force: the uncoupled model
     # reads that as a lower friction; with the same ellipse in the estimator's model the

@@ -54,10 +54,10 @@ class FrictionEstimatorSettings:
             keeps its own). ``None``: the controller's model as it is (the paper's has no
             coupling, and its estimate then reads a drift's lost rear grip as a lower
             friction: 0.78 on a road of 1.0, docs/results.md, eighteenth session).
-        dead_band: The controller's friction is ``min(estimate + dead_band mu0, bounds[1]
-            mu0)`` (``mu0``: the nominal model's): it keeps ``mu0`` until the estimate is
-            more than this fraction below it, and then runs this much above the estimate
-            (0: the estimate itself). An estimator whose model is not the car's reads the
+        dead_band: The controller's friction is ``max(min(estimate + dead_band mu0, mu0),
+            estimate)`` (``mu0``: the nominal model's): it keeps ``mu0`` until the estimate
+            is more than this fraction below it, and then runs this much above the estimate
+            (0: the estimate itself); above ``mu0`` (``bounds[1] > 1``) it is the estimate. An estimator whose model is not the car's reads the
             nominal road slipperier in a drift (0.9 on a road of 1.0 in the first seconds
             of a drift, docs/results.md, twenty-third session), and a controller believing
             that loses the drift.
@@ -107,15 +107,16 @@ class FrictionEstimator:
         mu0 = mu0.to(torch.float64)
         self._bounds = mu0 * settings.bounds[0], mu0 * settings.bounds[1]     # [B] each
         self.mu = mu0.clamp(*self._bounds).clone()
-        self._band = settings.dead_band * mu0
+        self._mu0, self._band = mu0, settings.dead_band * mu0
         self.applied = self._controller_friction(self.mu)
         self.variance = torch.full_like(self.mu, settings.initial_std ** 2)
         self._noise_precision = torch.tensor(settings.measurement_std,
                                              dtype=torch.float64) ** -2
 
     def _controller_friction(self, mu: torch.Tensor) -> torch.Tensor:
-        """The controller's friction ``[B]`` for the estimate ``mu [B]`` (``dead_band``)."""
-        return torch.minimum(mu + self._band, self._bounds[1])
+        """The controller's friction ``[B]`` for the estimate ``mu [B]`` (``dead_band``
+        below the nominal friction, the estimate itself above it)."""
+        return torch.maximum(torch.minimum(mu + self._band, self._mu0), mu)
 
     def share_with(self, model: NominalModel) -> NominalModel:
         """``model`` (``B`` rows, or one car for all) whose friction is the controller's,
