@@ -57,10 +57,11 @@ class FrictionEstimatorSettings:
         dead_band: The controller's friction is ``max(min(estimate + dead_band mu0, mu0),
             estimate)`` (``mu0``: the nominal model's): it keeps ``mu0`` until the estimate
             is more than this fraction below it, and then runs this much above the estimate
-            (0: the estimate itself); above ``mu0`` (``bounds[1] > 1``) it is the estimate. An estimator whose model is not the car's reads the
-            nominal road slipperier in a drift (0.9 on a road of 1.0 in the first seconds
-            of a drift, docs/results.md, twenty-third session), and a controller believing
-            that loses the drift.
+            (0: the estimate itself); above ``mu0`` (``bounds[1] > 1``) it is the
+            estimate. An estimator whose model is not the car's reads the nominal road
+            slipperier in a drift (0.9 on a road of 1.0 in the first seconds of a drift,
+            docs/results.md, twenty-third session), and a controller believing that loses
+            the drift.
     """
 
     enabled: bool = False
