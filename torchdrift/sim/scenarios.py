@@ -329,11 +329,11 @@ CLOSED_LOOP_ADMM_ITERATIONS = 40
 # Where the closed loop's default design departs from the paper's (every settings
 # dataclass defaults to the paper's values; ``design = "paper"`` keeps them; spelled out in
 # configs/torchdrift.toml). Measured in docs/results.md (twelfth, eighteenth, nineteenth,
-# twenty-first and twenty-third sessions): on the default track at mu 0.7-1.1 no arm lost
-# (without the friction estimate both arms at mu <= 0.8), on two grids of other cars,
-# tracks and frictions none (without the estimate the four light cars at mu 0.85, both
-# arms), the GP arm's median RMSE 1.00 x its twin's; the paper's design loses 12 of 15 GP
-# arms first on the default track.
+# twenty-first, twenty-third and twenty-sixth sessions): on the default track at mu
+# 0.7-1.1 no arm lost (without the friction estimate both arms at mu <= 0.8), on two grids
+# of other cars, tracks and frictions none (without the estimate the four light cars at mu
+# 0.85, both arms), the GP arm's median RMSE 1.00 x its twin's; the paper's design loses
+# 12 of 15 GP arms first on the default track.
 TORCHDRIFT_DESIGN: dict[str, dict] = {
     # twice the paper's control rate, the same 2 s horizon: the drift equilibrium is
     # unstable, and at 10 Hz it is lost after lap 1 on roads of mu >= 1.0
