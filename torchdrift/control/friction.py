@@ -108,7 +108,7 @@ class FrictionEstimator:
         mu0 = mu0.to(torch.float64)
         self._bounds = mu0 * settings.bounds[0], mu0 * settings.bounds[1]     # [B] each
         self.mu = mu0.clamp(*self._bounds).clone()
-        self._mu0, self._band = mu0, settings.dead_band * mu0
+        self._mu0, self._band = mu0.clone(), settings.dead_band * mu0
         self.applied = self._controller_friction(self.mu)
         self.variance = torch.full_like(self.mu, settings.initial_std ** 2)
         self._noise_precision = torch.tensor(settings.measurement_std,
