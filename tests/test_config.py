@@ -148,11 +148,10 @@ def test_the_default_design_is_torchdrift_toml_and_paper_toml_the_papers():
     configs = Path(__file__).parents[1] / "configs"
     default = ExperimentConfig()
     assert ExperimentConfig.from_toml(configs / "torchdrift.toml") == default
-    # ... the 20 Hz path-state design with the GP weighed by the car's nearness and by
-    # its drift as well, a tighter real-time budget and the friction estimate
+    # ... the 20 Hz path-state design with the drive-force cap and the drift gate, a
+    # tighter real-time budget and the friction estimate
     fast = ExperimentConfig.from_toml(configs / "path_states_20hz.toml")
-    assert fast == replace(default, protocol=replace(default.protocol,
-                                                     gp_reference_proximity=False,
+    assert fast == replace(default, protocol=replace(default.protocol, gp_force_margin=None,
                                                      gp_drift_gate=None),
                            admm=replace(default.admm, ilqr_budget=60),
                            friction=FrictionEstimatorSettings())
@@ -206,10 +205,10 @@ def test_the_low_friction_config_is_the_default_without_the_dead_band():
     assert base["friction.enabled"] and base["friction.dead_band"] == 0.1
 
 
-def test_the_gp_references_config_is_the_default_with_a_force_cap_no_nearness_weight():
-    changed, base, _ = _settings_changed(None, "gp_references")
-    assert changed == {"protocol.gp_reference_proximity": False,
-                       "protocol.gp_force_margin": 0.0, "friction.adapt_with_gp": False}
+def test_the_nearness_config_is_the_default_with_the_nearness_weight_for_the_force_cap():
+    changed, base, _ = _settings_changed(None, "nearness")
+    assert changed == {"protocol.gp_reference_proximity": True,
+                       "protocol.gp_force_margin": None, "friction.adapt_with_gp": True}
     # ... and the default's variance guard, drift gate and friction estimate
     assert base["protocol.gp_variance_guard"] and base["friction.enabled"]
     assert base["protocol.gp_drift_gate"] == 5.0

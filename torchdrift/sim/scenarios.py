@@ -152,7 +152,7 @@ class ProtocolSettings:
             its own costs the plant's rear tire the grip the model counts on (the GP arms
             of heavier cars spun out there, docs/results.md, twenty-fourth and
             twenty-fifth sessions); a GP that asks for a gentler drift (less drive force)
-            is taken as it is. ``configs/gp_references.toml`` uses 0.
+            is taken as it is. The default design uses 0.
         gp_input_support: Bound the inputs ``[delta, F_xr]`` of the rows driving with the
             GP to the range of the GP's data, widened on each side by this many of the
             data's standard deviations (per input; not in the paper, ``None``: the OCP's
@@ -329,11 +329,11 @@ CLOSED_LOOP_ADMM_ITERATIONS = 40
 # Where the closed loop's default design departs from the paper's (every settings
 # dataclass defaults to the paper's values; ``design = "paper"`` keeps them; spelled out in
 # configs/torchdrift.toml). Measured in docs/results.md (twelfth, eighteenth, nineteenth,
-# twenty-first, twenty-third and twenty-sixth sessions): on the default track at mu
-# 0.7-1.1 no arm lost (without the friction estimate both arms at mu <= 0.8), on two grids
-# of other cars, tracks and frictions none (without the estimate the four light cars at mu
-# 0.85, both arms), the GP arm's median RMSE 1.00 x its twin's; the paper's design loses
-# 12 of 15 GP arms first on the default track.
+# twenty-first, twenty-third, twenty-fifth and twenty-sixth sessions): on the default track
+# (three replicas of mu 0.7-1.1) one GP arm of 24 lost where its twin drove on, the GP arm
+# 0.41-0.83 x its twin at mu 0.7-0.8; on three grids of other cars, tracks and frictions
+# none of 40 (the previous design with the nearness weight, configs/nearness.toml: 3 of
+# 12 on the third); the paper's design loses 12 of 15 GP arms first on the default track.
 TORCHDRIFT_DESIGN: dict[str, dict] = {
     # twice the paper's control rate, the same 2 s horizon: the drift equilibrium is
     # unstable, and at 10 Hz it is lost after lap 1 on roads of mu >= 1.0
@@ -342,12 +342,11 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
                  # the GP corrects the drift references, weighed by its variance; in the
                  # MPC's prediction it spun the GP arms where their twins drove on
                  "gp_in_mpc": "off", "gp_variance_guard": True,
-                 # ... and by the car's nearness to them in the GP's metric: a car cornering
-                 # in grip far from its drift references gets the nominal ones
-                 "gp_reference_proximity": True,
+                 # ... asking no more drive force than the nominal equilibrium's (heavier
+                 # cars spun out where it asked for more; twenty-fifth session)
+                 "gp_force_margin": 0.0,
                  # ... and only while the car drifts (counter-steered body slip above 5 deg,
-                 # fully from 10): in grip the nearness weight alone left the GP arm
-                 # 1.01-1.07 x its twin, drifting laps unchanged (twenty-sixth session)
+                 # fully from 10): a car cornering in grip tracked worse with them
                  "gp_drift_gate": 5.0},
     # lateral and course errors predicted and weighed in the MPC (Goh et al. 2020), the
     # smoothing from the applied input, the belief cost tr(Q Sigma) made to count
@@ -365,7 +364,9 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
     # at most 0.1 above the estimate and never above nominal.mu: on a slipperier road the
     # nominal first lap spun out (mu <= 0.85), and an estimate followed exactly lost the
     # drift on the nominal road (it reads a drift ~0.1 slipperier than it is)
-    "friction": {"enabled": True, "adapt_with_gp": True, "rear_ellipse_ratio": 2.0,
+    # (a GP arm's estimate frozen when its GP switches on: the GP and the estimate both
+    # explaining the same residual spun the slippery roads' GP arms; twenty-fifth session)
+    "friction": {"enabled": True, "adapt_with_gp": False, "rear_ellipse_ratio": 2.0,
                  "initial_std": 0.2, "process_std": 0.0021,
                  "measurement_std": (0.025, 0.005, 0.05), "dead_band": 0.1},
 }
@@ -384,8 +385,8 @@ class ExperimentConfig:
     """Everything a closed-loop run needs.
 
     The defaults are torchdrift's closed-loop design (:data:`TORCHDRIFT_DESIGN`: 20 Hz,
-    path-error states in the MPC, the GP in the drift references weighed by its variance
-    and by the car's nearness to them, an online friction estimate);
+    path-error states in the MPC, the GP in the drift references weighed by its variance,
+    capped at the nominal drive force, while the car drifts, an online friction estimate);
     :meth:`paper` (a config's ``design = "paper"``) is the paper's hierarchy at its values.
 
     Attributes:
