@@ -281,6 +281,31 @@ def test_nominal_arm_equals_a_nominal_only_run(tmp_path):
     assert load_laps(tmp_path)[0].num_scenarios == 1          # refit input: the GP arm only
 
 
+def test_the_nominal_twin_shares_its_arms_solves_while_the_gp_is_off(monkeypatch):
+    from torchdrift.control.admm import ADMMiLQR
+
+    solved, real = [], ADMMiLQR.solve
+
+    def counted(self, *args, active=None, **kwargs):
+        solved.append(int(active.sum()))
+        return real(self, *args, active=active, **kwargs)
+
+    monkeypatch.setattr(ADMMiLQR, "solve", counted)
+    proto = {"laps": 2, "max_steps": 90, "nominal_arm": True}
+    res = ClosedLoop(small_config(protocol=proto), progress=False).run()
+    monkeypatch.undo()
+    R, lap1 = res.records, res.records["lap"][:, 0] == 1
+    steps = int(lap1.sum())
+    assert 0 < steps < 90
+    assert solved == [1] * steps + [2] * (90 - steps)    # the GP arm differs from lap 2 on
+    assert torch.equal(R["u"][lap1, 0], R["u"][lap1, 1])
+    torch.testing.assert_close(R["x"][lap1, 0], R["x"][lap1, 1], rtol=1e-9, atol=0)
+    every = ClosedLoop(small_config(protocol={**proto, "share_twin_solves": False}),
+                       progress=False).run()
+    torch.testing.assert_close(R["x"], every.records["x"], **SAME_X)
+    torch.testing.assert_close(R["u"], every.records["u"], **SAME_U)
+
+
 def test_the_gp_waits_for_gp_from_lap(tmp_path):
     # refit after lap 1 (a checkpoint is written) but not driven before lap 3: lap 2 of
     # both arms is still nominal, so the arms stay equal to the states' tolerance (two rows

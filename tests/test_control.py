@@ -858,6 +858,34 @@ def test_inactive_scenarios_are_skipped_and_the_others_solved_as_alone():
         torch.testing.assert_close(res.u[b], alone.u[0], rtol=0, atol=1e-10)
 
 
+def test_a_twin_with_the_same_inputs_gets_its_rows_solution_without_a_solve(monkeypatch):
+    x0, x_ref, u_ref = scenarios((25.0, 35.0))
+    # rows 2 and 3 are twins of 0 and 1; row 2 differs in the last bits (as two rows of a
+    # batch may round), row 3 starts 1 cm/s faster: it must be solved
+    x = torch.cat((x0, x0[:1] * (1 + 1e-15), x0[1:] + torch.tensor([0.01, 0.0, 0.0])))
+    x_ref, u_ref, twins = torch.cat((x_ref, x_ref)), torch.cat((u_ref, u_ref)), \
+        torch.tensor([-1, -1, 0, 1])
+    solved, real = [], ADMMiLQR.solve
+
+    def counted(self, *args, active=None, **kwargs):
+        solved.append(None if active is None else active.tolist())
+        return real(self, *args, active=active, **kwargs)
+
+    monkeypatch.setattr(ADMMiLQR, "solve", counted)
+    assert not torch.equal(x[2], x[0])
+    shared, every = MPC(), MPC()
+    for _ in range(2):                       # a cold step, then a warm-started one
+        res, ref = shared.step(x, x_ref, u_ref, twins=twins), every.step(x, x_ref, u_ref)
+        x = shared.solver.ocp.dynamics.step(res.x[:, 0], res.u[:, 0])[:, :3]
+        assert torch.equal(res.u[2], res.u[0]) and torch.equal(res.x[2], res.x[0])
+        assert not torch.equal(res.u[3], res.u[1])
+        torch.testing.assert_close(res.u, ref.u, rtol=0, atol=1e-10)
+        assert res.statuses() == [SolverStatus.CONVERGED] * 4
+    assert solved == [[True, True, False, True], None] * 2
+    with pytest.raises(ShapeError, match="twins must be"):
+        shared.step(x, x_ref, u_ref, twins=torch.tensor([-1, -1, 0, 4]))
+
+
 def test_mpc_step_names_bad_shapes_and_promotes_dtypes():
     eq = solve_drift_equilibrium(1 / torch.tensor([20.0, 30.0]), DELTA)
     with pytest.raises(ShapeError, match="x_ref must have the batch size B = 2"):

@@ -16,6 +16,9 @@ the figures compare the same work:
   the in-process one;
 * ``memory``: a 1,000-scenario batch for a few steps.
 
+The first 100 steps are all lap 1, where a scenario's nominal twin shares its learning
+arm's MPC solves (``protocol.share_twin_solves``); ``--config`` with ``[protocol]
+share_twin_solves = false`` measures two solved rows per scenario, as after lap 1.
 ``--parts`` picks some of them; ``--compile`` runs the solver's compiled kernels
 (``[admm.ilqr] compile``): every process then also loads (or, on a cold inductor cache,
 compiles) its kernels, which its wall time includes. Writes ``OUT/scaling.json`` and

@@ -8,6 +8,8 @@ next warm start (paper Sec. V-A). :meth:`MPC.set_residual` swaps in a new residu
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 
 from torchdrift.control.admm import ADMMiLQR, ADMMSettings
@@ -17,6 +19,12 @@ from torchdrift.dynamics.belief import BeliefDynamics, Residual
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.dynamics.path_errors import PathPreview
 from torchdrift.errors import ParameterError, ShapeError
+
+# Twins' inputs count as equal to this share of the largest entry of each input's
+# component (its last axis: V, beta, r; delta, F_xr; ...) in the row:
+# two rows of one batch can round differently in their last bits (torch's vectorized
+# loops and their scalar tails), far below what moves a solution at the solver's tolerance.
+TWIN_RTOL = 1e-10
 
 
 class MPC:
@@ -63,7 +71,8 @@ class MPC:
     def step(self, x: torch.Tensor, x_ref: torch.Tensor, u_ref: torch.Tensor,
              active: torch.Tensor | None = None,
              path: PathPreview | None = None,
-             u_bounds: tuple[torch.Tensor, torch.Tensor] | None = None) -> SolverResult:
+             u_bounds: tuple[torch.Tensor, torch.Tensor] | None = None,
+             twins: torch.Tensor | None = None) -> SolverResult:
         """Solve from the measured ``x [B, 3]`` toward ``(x_ref [B, 3], u_ref [B, 2])``.
 
         ``active [B]`` (optional): only these scenarios are solved (e.g. the ones still
@@ -72,6 +81,13 @@ class MPC:
         promoted to a common one. ``path``: the path ahead and the path errors now, needed
         exactly when ``OCPSettings.path_states`` is on. ``u_bounds = (lo [B, 2], hi [B, 2])``
         (optional): per-scenario input bounds inside the settings' box.
+
+        ``twins [B]`` long (optional; ``-1``: none): row ``i`` has the residual of row
+        ``twins[i]`` (the caller vouches for that, e.g. two rows with the residual off);
+        where the two rows' states, references, path, bounds, nominal parameters and warm
+        starts are equal too (to :data:`TWIN_RTOL`), row ``i`` is not solved but gets row
+        ``twins[i]``'s solution, the one it would have computed (e.g. a scenario's nominal
+        twin while its learning arm still drives without the GP).
 
         Raises:
             ShapeError: ``x`` is not ``[B, 3]``, the references have another ``B``, or the
@@ -96,18 +112,62 @@ class MPC:
             if path.errors.shape[0] != x.shape[0]:
                 raise ShapeError(f"path has {path.errors.shape[0]} scenarios, x {x.shape[0]}")
             self.solver.ocp.dynamics.set_preview(path)
+        copies = None if twins is None else self._copies(
+            twins, active, (x, x_ref, u_ref, path, u_bounds, self._warm, self.applied_input,
+                            self.nominal.params))
+        if copies is not None:
+            active = ~copies if active is None else active & ~copies
         result = self.solver.solve(x, x_ref, u_ref, warm_start=self._warm,
                                    u_applied=self.applied_input, active=active,
                                    u_bounds=u_bounds)
+        if copies is not None:
+            result = result.with_rows(copies.nonzero().squeeze(1), twins[copies])
         self._warm = result.warm_start.shifted()
         self._applied = result.u[:, 0]
         return result
+
+    @staticmethod
+    def _copies(twins: torch.Tensor, active: torch.Tensor | None, inputs) -> torch.Tensor | None:
+        """``[B]`` bool: the rows to copy from their ``twins`` rather than solve (a twin
+        that is solved itself, every per-row tensor of ``inputs`` equal); ``None``: none."""
+        B = twins.shape[0]
+        if twins.shape != (B,) or bool(((twins < -1) | (twins >= B)).any()):
+            raise ShapeError(f"twins must be [B = {B}] row indices or -1, got {twins.tolist()}")
+        copies = twins >= 0
+        source = twins.clamp(min=0)
+        copies &= ~copies[source]
+        if active is not None:
+            copies &= active & active[source]
+        if not bool(copies.any()):
+            return None
+        for t in _row_tensors(inputs, B):        # per row and last-axis component
+            a, b = (v.reshape(B, -1, t.shape[-1] if t.ndim > 1 else 1) for v in (t, t[source]))
+            if not t.is_floating_point():
+                copies &= (a == b).flatten(1).all(-1)
+                continue
+            gap = torch.where(a == b, 0.0, (a - b).abs()).amax(1)      # inf == inf: no gap
+            copies &= (gap <= TWIN_RTOL * torch.maximum(a.abs(), b.abs()).amax(1)).all(-1)
+        return copies if bool(copies.any()) else None
 
     @property
     def applied_input(self) -> torch.Tensor | None:
         """``[B, 2]`` first control of the last step where the OCP weighs its increment
         (``OCPSettings.smooth_from_applied``), else ``None``."""
         return self._applied if self.ocp_settings.smooth_from_applied else None
+
+
+def _row_tensors(value, B: int):
+    """The tensors with ``B`` rows first in ``value`` (tensors, dataclasses, tuples, nested;
+    ``None`` and numbers skipped)."""
+    if isinstance(value, torch.Tensor):
+        if value.ndim > 0 and value.shape[0] == B:
+            yield value
+    elif isinstance(value, tuple | list):
+        for item in value:
+            yield from _row_tensors(item, B)
+    elif dataclasses.is_dataclass(value):
+        for f in dataclasses.fields(value):
+            yield from _row_tensors(getattr(value, f.name), B)
 
 
 def _common_dtype(*tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:

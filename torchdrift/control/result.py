@@ -6,7 +6,7 @@ import enum
 import time
 from collections import defaultdict
 from contextlib import contextmanager
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import torch
 
@@ -50,6 +50,10 @@ class WarmStart:
         """The warm start of the scenarios ``index``."""
         return WarmStart(**{f.name: None if getattr(self, f.name) is None
                             else getattr(self, f.name)[index] for f in fields(self)})
+
+    def with_rows(self, rows: torch.Tensor, source: torch.Tensor) -> WarmStart:
+        """A copy with the scenarios ``rows [k]`` replaced by the scenarios ``source [k]``."""
+        return _with_rows(self, rows, source)
 
 
 class Profile:
@@ -106,6 +110,25 @@ class SolverResult:
     ilqr_iterations: torch.Tensor | None = None
     gradient: torch.Tensor | None = None
 
+    def with_rows(self, rows: torch.Tensor, source: torch.Tensor) -> SolverResult:
+        """A copy with the scenarios ``rows [k]`` replaced by the scenarios ``source [k]``
+        (every per-scenario tensor, the warm start's too; e.g. rows not solved because
+        they equal others)."""
+        out = _with_rows(self, rows, source)
+        return out if self.warm_start is None else replace(
+            out, warm_start=self.warm_start.with_rows(rows, source))
+
     def statuses(self) -> list[SolverStatus]:
         """Per-scenario statuses as enum members."""
         return [SolverStatus(int(s)) for s in self.status]
+
+
+def _with_rows(result, rows: torch.Tensor, source: torch.Tensor):
+    """``result`` (a dataclass) with rows ``rows`` of its tensor fields replaced by rows
+    ``source`` (the others shared, not copied)."""
+    values = {}
+    for f in fields(result):
+        t = getattr(result, f.name)
+        if isinstance(t, torch.Tensor):
+            values[f.name] = t.index_copy(0, rows, t[source])
+    return replace(result, **values)

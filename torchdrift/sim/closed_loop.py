@@ -508,7 +508,7 @@ class ClosedLoop:
             preview = path_preview(self.track, fr, s.tracker.distance, pose[:, 2], x[:, 1],
                                    x[:, 0], cfg.ocp.horizon * dt).masked(driving)
         res = self.mpc.step(x_safe, *refs, active=driving, path=preview,
-                            u_bounds=self._u_bounds)
+                            u_bounds=self._u_bounds, twins=self._solver_twins())
         u = self._excite(res.u[:, 0], s.lap)
         ipopt_time = float("nan")
         if self.ipopt is not None:
@@ -544,6 +544,19 @@ class ClosedLoop:
             s.lap_start = torch.where(done, torch.full_like(s.lap_start, s.step + 1), s.lap_start)
             s.lap = s.lap + done.long()
         self._write_finished_laps(s)
+
+    def _solver_twins(self) -> torch.Tensor | None:
+        """``[rows]`` for :meth:`MPC.step`'s ``twins``: a nominal twin's learning arm where
+        that arm still drives without its GP (the same controller model: lap 1, or every
+        lap without ``protocol.learn``), ``-1`` elsewhere; ``None`` without twins or
+        ``protocol.share_twin_solves``."""
+        proto, B = self.config.protocol, len(self.batch)
+        if not (proto.nominal_arm and proto.share_twin_solves):
+            return None
+        twins = torch.full((self.rows,), -1, dtype=torch.long)
+        nominal = ~torch.isfinite(self._gp_on_at[:B])
+        twins[B:] = torch.where(nominal, torch.arange(B), -1)
+        return twins
 
     def _estimate_friction(self, x, u, x_next, gp_mean, driving) -> None:
         """One step of the friction estimate of the driving rows: from the nominal model's

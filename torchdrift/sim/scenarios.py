@@ -138,6 +138,10 @@ class ProtocolSettings:
             its references).
         nominal_arm: Also run every scenario as a nominal twin in the same batch, the
             controlled comparison of the GP's effect (doubles the batch).
+        share_twin_solves: While a scenario's learning arm drives without its GP (lap 1),
+            its nominal twin's MPC step is not solved where the two rows' solver inputs are
+            equal but copied from the learning arm (the same solution, computed once);
+            ``False``: every row is solved (the arms may then differ by roundoff in lap 1).
         gp_variance_guard: Weigh the GP mean by the share of its prior variance the data
             explain (:meth:`~torchdrift.gp.GPPosterior.guarded`), in the equilibrium and
             the MPC: the model falls back to the nominal one where the GP is unsure
@@ -201,6 +205,7 @@ class ProtocolSettings:
     gp_reference_proximity: bool = False
     gp_drift_gate: float | None = None
     nominal_arm: bool = True
+    share_twin_solves: bool = True
     gp_variance_guard: bool = False
     gp_force_margin: float | None = None
     gp_input_support: float | None = None
