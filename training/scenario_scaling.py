@@ -12,8 +12,9 @@ the figures compare the same work:
 * ``grid8`` (2 frictions x 2 radius ranges x 2 masses) and ``grid64`` (4 x 4 x 4), each
   one batched process;
 * ``ray``: 16 scenarios as 2 Ray tasks on a local cluster of 1 and of 2 CPUs, timed once
-  its workers have started (the driver's RSS only), and whether the merged table equals
-  the in-process one;
+  its workers have started (torchdrift imported and its compiled kernels loaded by a
+  two-step run; the driver's RSS only), and whether the merged table equals the
+  in-process one;
 * ``memory``: a 1,000-scenario batch for a few steps.
 
 The first 100 steps are all lap 1, where a scenario's nominal twin shares its learning
@@ -69,8 +70,8 @@ def child(spec: dict) -> dict:
 
         ray.init(num_cpus=spec["ray_cpus"], include_dashboard=False, log_to_driver=False)
         ray_address = "local"
-        # start the workers (a Python with torch and torchdrift imported) before the clock
-        warm = ray.remote(num_cpus=1)(_import_torchdrift)
+        # start the workers (torchdrift imported, its kernels loaded) before the clock
+        warm = ray.remote(num_cpus=1)(_start_worker)
         ray.get([warm.remote() for _ in range(spec["ray_cpus"])])
     t, c = time.perf_counter(), time.process_time()
     result = run_scenario_set(sset, None, max_batch=spec.get("max_batch"), progress=False,
@@ -84,8 +85,18 @@ def child(spec: dict) -> dict:
             "rows": rows}
 
 
-def _import_torchdrift() -> None:
-    import torchdrift.sim.sweep  # noqa: F401
+def _start_worker() -> None:
+    """A worker's start: torchdrift imported and its compiled kernels loaded (a two-step
+    run of the default scenario), as a worker that has run a chunk before has them."""
+    import torch
+
+    from torchdrift.sim.scenario_set import ScenarioSet
+    from torchdrift.sim.sweep import run_scenario_set
+
+    torch.set_num_threads(1)
+    torch.set_default_dtype(torch.float64)
+    run_scenario_set(ScenarioSet.from_grid({"mu": [1.0]}, {"protocol": {"max_steps": 2}}),
+                     None, progress=False)
 
 
 def measure(spec: dict) -> dict:
@@ -134,7 +145,7 @@ def main() -> int:
         single = sum(m["wall_s"] for m in figures["single"]) / len(figures["single"])
         ratios["grid64 / (64 x mean single)"] = figures["grid64"]["wall_s"] / (64 * single)
     if "ray" in parts:
-        ray16 = {"grid": GRID64, "only": list(range(0, 64, 4)), "steps": steps // 2,
+        ray16 = {"grid": GRID64, "only": list(range(0, 64, 4)), "steps": steps,
                  "max_batch": 8}
         figures["in_process16"] = run(ray16)
         figures["ray1"] = run({**ray16, "ray_cpus": 1})
