@@ -283,14 +283,23 @@ def test_nominal_arm_equals_a_nominal_only_run(tmp_path):
 
 def test_the_nominal_twin_shares_its_arms_solves_while_the_gp_is_off(monkeypatch):
     from torchdrift.control.admm import ADMMiLQR
+    from torchdrift.dynamics.plant import ForceActuatedPlant
 
-    solved, real = [], ADMMiLQR.solve
+    solved, real, plant_step = [], ADMMiLQR.solve, ForceActuatedPlant.step
 
     def counted(self, *args, active=None, **kwargs):
         solved.append(int(active.sum()))
         return real(self, *args, active=active, **kwargs)
 
+    def rounding_apart(self, state, u, dt):
+        # the twin's row one ulp off, as two rows of a batch can round (seen in one CI
+        # process): the drift amplifies that unless the twin gets its arm's state
+        out = plant_step(self, state, u, dt).clone()
+        out[1] = torch.nextafter(out[1], torch.full_like(out[1], math.inf))
+        return out
+
     monkeypatch.setattr(ADMMiLQR, "solve", counted)
+    monkeypatch.setattr(ForceActuatedPlant, "step", rounding_apart)
     proto = {"laps": 2, "max_steps": 90, "nominal_arm": True}
     res = ClosedLoop(small_config(protocol=proto), progress=False).run()
     monkeypatch.undo()
@@ -298,8 +307,8 @@ def test_the_nominal_twin_shares_its_arms_solves_while_the_gp_is_off(monkeypatch
     steps = int(lap1.sum())
     assert 0 < steps < 90
     assert solved == [1] * steps + [2] * (90 - steps)    # the GP arm differs from lap 2 on
-    assert torch.equal(R["u"][lap1, 0], R["u"][lap1, 1])
-    torch.testing.assert_close(R["x"][lap1, 0], R["x"][lap1, 1], rtol=1e-9, atol=0)
+    for key in ("u", "x", "x_next"):     # the shared solve's input, the synced state
+        assert torch.equal(R[key][lap1, 0], R[key][lap1, 1])
     every = ClosedLoop(small_config(protocol={**proto, "share_twin_solves": False}),
                        progress=False).run()
     torch.testing.assert_close(R["x"], every.records["x"], **SAME_X)

@@ -9,6 +9,7 @@ next warm start (paper Sec. V-A). :meth:`MPC.set_residual` swaps in a new residu
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import replace
 
 import torch
 
@@ -87,7 +88,8 @@ class MPC:
         where the two rows' states, references, path, bounds, nominal parameters and warm
         starts are equal too (to :data:`TWIN_RTOL`), row ``i`` is not solved but gets row
         ``twins[i]``'s solution, the one it would have computed (e.g. a scenario's nominal
-        twin while its learning arm still drives without the GP).
+        twin while its learning arm still drives without the GP); the result's ``twin``
+        says which rows did.
 
         Raises:
             ShapeError: ``x`` is not ``[B, 3]``, the references have another ``B``, or the
@@ -120,8 +122,11 @@ class MPC:
         result = self.solver.solve(x, x_ref, u_ref, warm_start=self._warm,
                                    u_applied=self.applied_input, active=active,
                                    u_bounds=u_bounds)
+        if twins is not None:
+            result = replace(result, twin=torch.full_like(twins, -1))
         if copies is not None:
-            result = result.with_rows(copies.nonzero().squeeze(1), twins[copies])
+            result = replace(result.with_rows(copies.nonzero().squeeze(1), twins[copies]),
+                             twin=torch.where(copies, twins, -1))
         self._warm = result.warm_start.shifted()
         self._applied = result.u[:, 0]
         return result

@@ -95,6 +95,8 @@ class SolverResult:
         ilqr_iterations: ``[B]`` iLQR iterations spent per scenario in total.
         gradient: ``[B, N, 2]`` cost gradient with respect to the controls (iLQR: ``Q_u``
             of the last backward pass), or ``None``.
+        twin: ``[B]`` long, the row whose solution each row got instead of its own solve
+            (:meth:`~torchdrift.control.MPC.step`'s ``twins``; ``-1``: solved), or ``None``.
     """
 
     x: torch.Tensor
@@ -109,6 +111,7 @@ class SolverResult:
     profile: Profile = field(default_factory=Profile, repr=False)
     ilqr_iterations: torch.Tensor | None = None
     gradient: torch.Tensor | None = None
+    twin: torch.Tensor | None = None
 
     def with_rows(self, rows: torch.Tensor, source: torch.Tensor) -> SolverResult:
         """A copy with the scenarios ``rows [k]`` replaced by the scenarios ``source [k]``

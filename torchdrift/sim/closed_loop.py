@@ -514,6 +514,9 @@ class ClosedLoop:
         if self.ipopt is not None:
             ipopt_time = self.ipopt.solve(x_safe, *refs, u_applied=applied).solve_time / self.rows
         s.state = torch.where(driving[:, None], self.plant.step(s.state, u, dt), s.state)
+        if res.twin is not None:    # a shared solve: the same plant and input, the same state
+            shared = (res.twin >= 0)[:, None]
+            s.state = torch.where(shared, s.state[res.twin.clamp(min=0)], s.state)
         truth = self.plant.measure(s.state).x
         s.meas = self._measure(s.state)
         x_next = s.meas.x
@@ -549,7 +552,10 @@ class ClosedLoop:
         """``[rows]`` for :meth:`MPC.step`'s ``twins``: a nominal twin's learning arm where
         that arm still drives without its GP (the same controller model: lap 1, or every
         lap without ``protocol.learn``), ``-1`` elsewhere; ``None`` without twins or
-        ``protocol.share_twin_solves``."""
+        ``protocol.share_twin_solves``. A twin that got its arm's solution also gets its
+        plant state after the step (the same plant, state and input: the same state, but
+        two rows of a batch can round differently, and a drift amplifies that where no
+        feedback of its own corrects it)."""
         proto, B = self.config.protocol, len(self.batch)
         if not (proto.nominal_arm and proto.share_twin_solves):
             return None
