@@ -105,7 +105,7 @@ def test_batch_of_scenario_gps_equals_stacked_single_gps():
         torch.testing.assert_close(v[0], batched_var[b], rtol=0, atol=1e-12)
 
 
-def test_batch_refit_of_one_scenario_equals_its_run_alone():
+def test_batch_refits_of_one_scenario_equal_its_run_alone():
     # The sweep's situation: scenario 1 finishes its first lap while scenario 0 has no
     # data yet. The refit must be accepted, and equal a run of scenario 1 alone
     # (normalization, dictionary and random restarts per scenario).
@@ -123,6 +123,21 @@ def test_batch_refit_of_one_scenario_equals_its_run_alone():
     torch.testing.assert_close(m_batch[1], m_alone[0], rtol=1e-6, atol=1e-9)
     torch.testing.assert_close(v_batch[1], v_alone[0], rtol=1e-6, atol=1e-9)
     assert m_batch[0].abs().max() == 0          # no data yet: a zero residual
+    # Its next lap: only scenario 1 is fitted (a sub-batch), as in its run alone; scenario
+    # 0 keeps its parameters to the bit.
+    x2, u2 = random_transitions(2, 60, seed=4)
+    x2 = x2 + torch.tensor([[[0.0, 0.0, 0.0]], [[2.0, 0.05, 0.0]]])
+    x_next2 = batch.nominal.step(x2, u2) + known_residual(x2, u2)
+    before = {k: v.clone() for k, v in batch.model.state_dict().items()}
+    assert batch.update(x2, u2, x_next2, scenarios=torch.tensor([False, True])).accepted
+    assert alone.update(x2[1:], u2[1:], x_next2[1:]).accepted
+    for key, value in batch.model.state_dict().items():
+        if value.ndim and value.shape[0] == 2:
+            assert torch.equal(value[0], before[key][0]), key
+    m_batch, v_batch = batch.posterior()(x2[:, :7], u2[:, :7])
+    m_alone, v_alone = alone.posterior()(x2[1:, :7], u2[1:, :7])
+    torch.testing.assert_close(m_batch[1], m_alone[0], rtol=1e-6, atol=1e-9)
+    torch.testing.assert_close(v_batch[1], v_alone[0], rtol=1e-6, atol=1e-9)
 
 
 def test_dictionary_invariants():

@@ -73,37 +73,14 @@ class DistanceDictionary:
             raise ShapeError(f"y must be [B, T, 3], got {list(y.shape)}")
         z, y = z.to(self.z), y.to(self.y)
         valid = torch.ones(z.shape[:2], dtype=torch.bool) if valid is None else valid
+        # only the scenarios with points to offer (a lap end of one scenario in a batch of
+        # 64: one scenario's work); the rule acts per scenario
+        rows = valid.any(1).nonzero().flatten()
+        members, targets, count = self.z[rows], self.y[rows], self.count[rows]
         for t in range(z.shape[1]):
-            self._offer_one(z[:, t], y[:, t], valid[:, t])
-
-    def _offer_one(self, p, q, valid):
-        B, C = self.count.shape[0], self.capacity
-        rows = torch.arange(B)
-        member = torch.arange(C)[None, :] < self.count[:, None]                 # [B, C]
-        inf = torch.tensor(float("inf"), dtype=self.z.dtype)
-        d_p = torch.where(member, (self.z - p[:, None]).norm(dim=-1), inf)      # [B, C]
-        finite = torch.isfinite(p).all(-1) & torch.isfinite(q).all(-1)
-        fresh = valid & finite & (d_p.min(1).values > self.min_distance)
-        # not full: append
-        append = fresh & (self.count < C)
-        slot = self.count.clamp(max=C - 1)
-        # full: the closest pair (i, j); replace i, the more crowded of the two
-        pair = torch.cdist(self.z, self.z)
-        pair = torch.where(member[:, :, None] & member[:, None, :], pair, inf)
-        pair = pair + torch.diag_embed(torch.full((B, C), float("inf"), dtype=self.z.dtype))
-        d_min, flat = pair.reshape(B, -1).min(1)
-        i, j = flat // C, flat % C
-        second = pair.sort(-1).values[:, :, 1]                                  # [B, C]
-        victim = torch.where(second[rows, i] <= second[rows, j], i, j)
-        d_without = d_p.clone()
-        d_without[rows, victim] = inf
-        replace = fresh & (self.count == C) & (d_p.min(1).values > d_min) & (
-            d_without.min(1).values > d_min)
-        target = torch.where(append, slot, victim)
-        write = append | replace
-        self.z[rows[write], target[write]] = p[write]
-        self.y[rows[write], target[write]] = q[write]
-        self.count = self.count + append.long()
+            count = _offer_one(members, targets, count, z[rows, t], y[rows, t], valid[rows, t],
+                               self.min_distance)
+        self.z[rows], self.y[rows], self.count[rows] = members, targets, count
 
     def padded(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(z, y)`` of shape ``[B, M, *]`` with ``M = max count``; shorter scenarios repeat
@@ -116,3 +93,36 @@ class DistanceDictionary:
         idx = torch.arange(M)[None, :] % count[:, None]                       # [B, M]
         rows = torch.arange(self.num_scenarios)[:, None]
         return self.z[rows, idx], self.y[rows, idx]
+
+
+def _offer_one(z, y, count, p, q, valid, min_distance: float) -> torch.Tensor:
+    """Offer one point per scenario, ``p [B, 5]``, ``q [B, 3]`` where ``valid [B]``, to the
+    members ``z [B, C, 5]``, ``y [B, C, 3]`` (written in place) of which ``count [B]`` are
+    held; returns the new counts."""
+    B, C = count.shape[0], z.shape[1]
+    rows = torch.arange(B)
+    member = torch.arange(C)[None, :] < count[:, None]                          # [B, C]
+    inf = torch.tensor(float("inf"), dtype=z.dtype)
+    d_p = torch.where(member, (z - p[:, None]).norm(dim=-1), inf)               # [B, C]
+    finite = torch.isfinite(p).all(-1) & torch.isfinite(q).all(-1)
+    fresh = valid & finite & (d_p.min(1).values > min_distance)
+    # not full: append
+    append = fresh & (count < C)
+    slot = count.clamp(max=C - 1)
+    # full: the closest pair (i, j); replace i, the more crowded of the two
+    pair = torch.cdist(z, z)
+    pair = torch.where(member[:, :, None] & member[:, None, :], pair, inf)
+    pair = pair + torch.diag_embed(torch.full((B, C), float("inf"), dtype=z.dtype))
+    d_min, flat = pair.reshape(B, -1).min(1)
+    i, j = flat // C, flat % C
+    second = pair.sort(-1).values[:, :, 1]                                      # [B, C]
+    victim = torch.where(second[rows, i] <= second[rows, j], i, j)
+    d_without = d_p.clone()
+    d_without[rows, victim] = inf
+    replace = fresh & (count == C) & (d_p.min(1).values > d_min) & (
+        d_without.min(1).values > d_min)
+    target = torch.where(append, slot, victim)
+    write = append | replace
+    z[rows[write], target[write]] = p[write]
+    y[rows[write], target[write]] = q[write]
+    return count + append.long()

@@ -279,10 +279,14 @@ class GPTrainer:
                              f"has {lead[0]}" + ("" if scenarios is None else
                                                  f" and scenarios {list(scenarios.shape)}"))
 
-    def _new_model(self) -> BatchResidualGP:
+    def _new_model(self, rows: torch.Tensor | None = None) -> BatchResidualGP:
+        """The GP of the dictionary's scenarios ``rows`` (``None``: all), each padded to the
+        whole batch's ``M`` (its data as in a model of all scenarios)."""
         z, y = self.dictionary.padded()
-        return BatchResidualGP(z, y / self.normalization.y_scale[:, None, :],
-                               min_lengthscale=self.settings.min_lengthscale,
+        y = y / self.normalization.y_scale[:, None, :]
+        if rows is not None:
+            z, y = z[rows], y[rows]
+        return BatchResidualGP(z, y, min_lengthscale=self.settings.min_lengthscale,
                                max_lengthscale=self.settings.max_lengthscale)
 
     def _neg_mll(self, model: BatchResidualGP) -> torch.Tensor:
@@ -304,40 +308,50 @@ class GPTrainer:
         return self._neg_mll(model)
 
     def _refit(self, scenarios: torch.Tensor) -> TrainReport:
+        """Fit the hyperparameters of the ``scenarios [B]`` (all of them on the first fit)
+        and keep each one's previous ones where they explain its data better; the other
+        scenarios keep theirs. Only the refit scenarios are fitted, as a sub-batch (Adam and
+        the likelihood act per scenario, so each one's fit is the one a fit of the whole
+        batch gives it, to roundoff): a lap end of one scenario in a batch of 64 costs one
+        scenario's fit, not 64 (measured 13.8 s before)."""
         st = self.settings
         B = self.num_scenarios
+        previous = self.model
+        rows = torch.arange(B) if previous is None else scenarios.nonzero().flatten()
         # Restarts draw per scenario from (seed + its refit count): a batch refits each
         # scenario as a run of that scenario alone would.
-        gens = [torch.Generator().manual_seed(st.seed + int(n)) for n in self.fits]
-        previous = self.model
+        gens = [torch.Generator().manual_seed(st.seed + int(self.fits[b])) for b in rows]
         candidates = []
         for r in range(st.restarts + 1):
-            model = self._new_model()
+            model = self._new_model(rows)
             if r == 0 and previous is not None:
-                model.load_state_dict(previous.state_dict(), strict=False)
+                model.load_state_dict(_rows_of(previous.state_dict(), rows, B), strict=False)
             elif r > 0:
                 raw = model.covar_module.base_kernel.raw_lengthscale
                 draws = [torch.randn(raw.shape[1:], generator=g, dtype=raw.dtype) for g in gens]
                 with torch.no_grad():
                     raw.copy_(torch.stack(draws))
             candidates.append((self._fit(model), model))
-        losses = torch.stack([c[0] for c in candidates])              # [R, B]
+        losses = torch.stack([c[0] for c in candidates])              # [R, rows]
         losses = torch.where(torch.isfinite(losses), losses, torch.full_like(losses, torch.inf))
-        best = losses.argmin(0)
         fitted = candidates[0][1]
-        _merge_per_scenario(fitted, [c[1] for c in candidates], best)
+        _merge_per_scenario(fitted, [c[1] for c in candidates], losses.argmin(0))
         neg_mll = self._neg_mll(fitted)
+        model = self._new_model()
         kept = torch.zeros(B, dtype=torch.bool)
-        if previous is not None:
-            old = self._new_model()
-            old.load_state_dict(previous.state_dict(), strict=False)
-            old_loss = self._neg_mll(old)
-            kept = ~(neg_mll <= old_loss) | ~scenarios
-            _merge_per_scenario(fitted, [fitted, old], kept.long())
-            neg_mll = torch.where(kept, old_loss, neg_mll)
+        if previous is None:
+            model.load_state_dict(fitted.state_dict())
+        else:
+            model.load_state_dict(previous.state_dict(), strict=False)
+            old_loss = self._neg_mll(model)                            # [B], the current data
+            better = neg_mll <= old_loss[rows]
+            _place_rows(model, fitted, rows, better)
+            kept = torch.ones(B, dtype=torch.bool)
+            kept[rows] = ~better
+            neg_mll = old_loss.index_put((rows,), torch.where(better, neg_mll, old_loss[rows]))
         if not torch.isfinite(neg_mll).all():
             raise DataError("the refit produced a non-finite marginal likelihood")
-        self.model = fitted
+        self.model = model
         return TrainReport(accepted=True, points=self.dictionary.count.clone(),
                            neg_mll=neg_mll, kept_previous=kept)
 
@@ -350,6 +364,24 @@ class GPTrainer:
         if self.model is None:
             raise DataError("no GP fitted yet: call update() with a lap of data first")
         return GPPosterior.from_model(self.model, self.normalization, step_dt=self.nominal.dt)
+
+
+def _rows_of(state: dict, rows: torch.Tensor, B: int) -> dict:
+    """The state dict of a ``B``-scenario model restricted to the scenarios ``rows``."""
+    return {k: v[rows] if v.ndim and v.shape[0] == B else v for k, v in state.items()}
+
+
+def _place_rows(target: BatchResidualGP, part: BatchResidualGP, rows: torch.Tensor,
+                take: torch.Tensor) -> None:
+    """Set the parameters of ``target``'s scenarios ``rows[take]`` to those of ``part``,
+    a model of the scenarios ``rows`` (``take [len(rows)]`` bool)."""
+    B = target.train_targets.shape[0]
+    merged = target.state_dict()
+    for key, value in part.state_dict().items():
+        if value.ndim and value.shape[0] == len(rows) and merged[key].shape[0] == B:
+            merged[key] = merged[key].clone()
+            merged[key][rows[take]] = value[take]
+    target.load_state_dict(merged)
 
 
 def _merge_per_scenario(target: BatchResidualGP, models: list[BatchResidualGP],
