@@ -20,6 +20,7 @@ from torchdrift.dynamics.belief import BeliefDynamics, Residual
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.dynamics.path_errors import PathPreview
 from torchdrift.errors import ParameterError, ShapeError
+from torchdrift.params import tensors_of
 
 # Twins' inputs count as equal to this share of the largest entry of each input's
 # component (its last axis: V, beta, r; delta, F_xr; ...) in the row:
@@ -161,18 +162,18 @@ class MPC:
         return self._applied if self.ocp_settings.smooth_from_applied else None
 
 
-def _row_tensors(value, B: int):
-    """The tensors with ``B`` rows first in ``value`` (tensors, dataclasses, tuples, nested;
-    ``None`` and numbers skipped)."""
-    if isinstance(value, torch.Tensor):
-        if value.ndim > 0 and value.shape[0] == B:
-            yield value
-    elif isinstance(value, tuple | list):
-        for item in value:
-            yield from _row_tensors(item, B)
-    elif dataclasses.is_dataclass(value):
-        for f in dataclasses.fields(value):
-            yield from _row_tensors(getattr(value, f.name), B)
+def _row_tensors(inputs, B: int) -> list[torch.Tensor]:
+    """The tensors with ``B`` rows first among ``inputs`` (tensors, tuples of them, stacked
+    dataclasses: :func:`~torchdrift.params.tensors_of`; ``None`` skipped)."""
+    found = []
+    for value in inputs:
+        if isinstance(value, tuple):
+            found += value
+        elif dataclasses.is_dataclass(value):
+            found += tensors_of(value)
+        elif value is not None:
+            found.append(value)
+    return [t for t in found if t.ndim > 0 and t.shape[0] == B]
 
 
 def _common_dtype(*tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
