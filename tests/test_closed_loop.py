@@ -307,8 +307,11 @@ def test_the_nominal_twin_shares_its_arms_solves_while_the_gp_is_off(monkeypatch
     steps = int(lap1.sum())
     assert 0 < steps < 90
     assert solved == [1] * steps + [2] * (90 - steps)    # the GP arm differs from lap 2 on
-    for key in ("u", "x", "x_next"):     # the shared solve's input, the synced state
+    for key in ("u", "x_next"):          # the shared solve's input, the synced state
         assert torch.equal(R[key][lap1, 0], R[key][lap1, 1])
+    # the measured state from the first synced step on (the start's equilibrium solve may
+    # round the two rows apart, as one fresh-clone CI process did)
+    assert torch.equal(R["x"][1:steps, 0], R["x"][1:steps, 1])
     every = ClosedLoop(small_config(protocol={**proto, "share_twin_solves": False}),
                        progress=False).run()
     torch.testing.assert_close(R["x"], every.records["x"], **SAME_X)
