@@ -132,7 +132,7 @@ def run_kernel(kernel, *args):
     """``kernel(*args)`` of a numba kernel, or ``None`` where numba cannot compile it (a
     numba release whose typing differs from the one tested): a warning, once per kernel,
     and the callers' NumPy or torch path runs instead, so a run is never lost to it."""
-    name = getattr(kernel, "__name__", repr(kernel))
+    name = getattr(kernel, "__name__", None) or repr(kernel)
     if name in _FAILED_KERNELS:
         return None
     try:

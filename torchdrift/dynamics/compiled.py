@@ -244,30 +244,37 @@ def _gp_residual(V, beta, r, delta, F_xr, gp, p, work, out):
     for j in range(5):
         zn[j] = (point[j] - gp.offset[p, j]) / gp.scale[p, j]
     for d in range(3):
-        sf2, ys = gp.outputscale[p, d], gp.y_scale[p, d]
         mean = _kernel_row(zn, gp, p, d, k, R)
-        var = max(sf2 - np.dot(k, np.dot(gp.K_inv[p, d], k)), 0.0) * ys * ys     # BLAS
-        prior = sf2 * ys * ys
-        share = min(var / prior, 1.0)                  # of the prior: 1 - the guard's weight
-        out[d] = mean * ys * (1.0 - share if gp.guard else 1.0)
-        if not math.isnan(gp.floor):
-            var = prior * (max(share - gp.floor, 0.0) / (1.0 - gp.floor)) ** 2
-        out[3 + d] = var
+        latent = gp.outputscale[p, d] - np.dot(k, np.dot(gp.K_inv[p, d], k))     # BLAS
+        out[d], out[3 + d] = _gp_output(mean, latent, gp, p, d)
+
+
+def _gp_output(mean, latent, gp, p, d):
+    """Output ``d`` of posterior ``p`` in physical units from its normalized mean and
+    latent variance: ``(mean, variance)``, the guard and the floor applied."""
+    sf2, ys = gp.outputscale[p, d], gp.y_scale[p, d]
+    var = max(latent, 0.0) * ys * ys
+    prior = sf2 * ys * ys
+    share = min(var / prior, 1.0)                      # of the prior: 1 - the guard's weight
+    if not math.isnan(gp.floor):
+        var = prior * (max(share - gp.floor, 0.0) / (1.0 - gp.floor)) ** 2
+    return mean * ys * (1.0 - share if gp.guard else 1.0), var
 
 
 def _kernel_row(zn, gp, p, d, k, R):
     """Output ``d`` of posterior ``p`` at the normalized point ``zn [5]``: ``k [M]``
     (``k_m = sigma_f^2 exp(-|zn - Z_m|^2_(1/l^2) / 2)``) and ``R [M, 5]``
     (``r_m = (zn - Z_m) / l^2``) filled; returns the normalized mean ``k . alpha``."""
-    sf2, mean = gp.outputscale[p, d], 0.0
-    for m in range(k.shape[0]):
-        q = 0.0
-        for j in range(5):
-            e = zn[j] - gp.Z[p, d, m, j]
-            il2 = 1.0 / gp.lengthscale[p, d, j] ** 2
-            q += e * e * il2
+    sf2, mean, M = gp.outputscale[p, d], 0.0, k.shape[0]
+    k[:] = 0.0                                         # the squared distances first
+    for j in range(5):
+        il2, zj = 1.0 / gp.lengthscale[p, d, j] ** 2, zn[j]
+        for m in range(M):
+            e = zj - gp.Z[p, d, m, j]
+            k[m] += e * e * il2
             R[m, j] = e * il2
-        k[m] = sf2 * math.exp(-0.5 * q)
+    for m in range(M):
+        k[m] = sf2 * math.exp(-0.5 * k[m])
         mean += k[m] * gp.alpha[p, d, m]
     return mean
 
@@ -393,16 +400,11 @@ def _step_gradients(rates, x, dt, value, jacobian):
             jacobian[o, i] = (1.0 if i == o else 0.0) + dt * rates[o].g[i]
 
 
-def gp_derivatives(posterior, x: torch.Tensor, u: torch.Tensor, second_order: bool,
-                   rows: torch.Tensor | None = None):
-    """:meth:`~torchdrift.gp.GPPosterior.jacobians` (and, with ``second_order``, its
-    :meth:`~torchdrift.gp.GPPosterior.hessians`) compiled, the same closed forms point by
-    point: ``x [B, *T, 3]``, ``u [B, *T, 2]`` -> ``mean, var [B, *T, 3]``,
-    ``d_mean, d_var [B, *T, 3, 5]`` and ``H_mean, H_var [B, *T, 3, 5, 5]`` (``None``
-    without ``second_order``; ``rows``: optional ``[B]`` bool, the rows whose Hessians are
-    wanted, zeros on the others); ``None`` where it does not apply (``float64`` CPU tensors
-    wanting no gradient, one scenario per posterior)."""
-    if (_gp_derivatives_kernel is None or x.ndim < 2 or x.dtype != torch.float64
+def _gp_points(kernel, posterior, x: torch.Tensor, u: torch.Tensor):
+    """``(table, z [B, P, 5], lead)`` of a compiled call of ``kernel`` on ``posterior`` at
+    ``x [B, *T, 3]``, ``u [B, *T, 2]`` (``lead = x.shape[:-1]``), or ``None`` where it does
+    not apply (``float64`` CPU tensors wanting no gradient, one scenario per posterior)."""
+    if (kernel is None or x.ndim < 2 or x.dtype != torch.float64
             or u.dtype != torch.float64 or torch.compiler.is_compiling()
             or not numpy_ready(x, u) or x.shape[0] != posterior.num_scenarios):
         return None
@@ -411,6 +413,60 @@ def gp_derivatives(posterior, x: torch.Tensor, u: torch.Tensor, second_order: bo
         return None
     B, lead = x.shape[0], x.shape[:-1]
     z = np.concatenate((x.numpy().reshape(B, -1, 3), u.numpy().reshape(B, -1, 2)), -1)
+    return table, z, lead
+
+
+def gp_forward(posterior, x: torch.Tensor, u: torch.Tensor):
+    """:meth:`~torchdrift.gp.GPPosterior.forward` compiled (:func:`_gp_residual` point by
+    point): ``x [B, *T, 3]``, ``u [B, *T, 2]`` -> ``mean, var [B, *T, 3]``; ``None`` where
+    it does not apply (see :func:`_gp_points`)."""
+    points = _gp_points(_gp_forward_kernel, posterior, x, u)
+    if points is None:
+        return None
+    table, z, lead = points
+    out = run_kernel(_gp_forward_kernel, z, table)
+    if out is None:
+        return None
+    return (torch.from_numpy(out[..., :3]).reshape(*lead, 3),
+            torch.from_numpy(out[..., 3:]).reshape(*lead, 3))
+
+
+def _gp_forward(z, gp):
+    """The kernel of :func:`gp_forward`: ``[B, P, 6]`` mean and variance at the physical
+    ``[x; u]`` points ``z [B, P, 5]``, row ``b`` on posterior ``gp.source[b]`` (per row and
+    output the ``P`` quadratic forms ``k K_inv k`` from one matrix product)."""
+    B, P, M = z.shape[0], z.shape[1], gp.Z.shape[2]
+    out, zn, k = np.empty((B, P, 6)), np.empty((P, 5)), np.empty((P, M))
+    means, R = np.empty(P), np.empty((M, 5))
+    for b in range(B):
+        p = gp.source[b]
+        for t in range(P):
+            for j in range(5):
+                zn[t, j] = (z[b, t, j] - gp.offset[p, j]) / gp.scale[p, j]
+        for d in range(3):
+            for t in range(P):
+                means[t] = _kernel_row(zn[t], gp, p, d, k[t], R)
+            Kk = np.dot(k, gp.K_inv[p, d])             # BLAS: [P, M] (K_inv symmetric)
+            for t in range(P):
+                out[b, t, d], out[b, t, 3 + d] = _gp_output(
+                    means[t], gp.outputscale[p, d] - np.dot(Kk[t], k[t]), gp, p, d)
+    return out
+
+
+def gp_derivatives(posterior, x: torch.Tensor, u: torch.Tensor, second_order: bool,
+                   rows: torch.Tensor | None = None):
+    """:meth:`~torchdrift.gp.GPPosterior.jacobians` (and, with ``second_order``, its
+    :meth:`~torchdrift.gp.GPPosterior.hessians`) compiled, the same closed forms point by
+    point: ``x [B, *T, 3]``, ``u [B, *T, 2]`` -> ``mean, var [B, *T, 3]``,
+    ``d_mean, d_var [B, *T, 3, 5]`` and ``H_mean, H_var [B, *T, 3, 5, 5]`` (``None``
+    without ``second_order``; ``rows``: optional ``[B]`` bool, the rows whose Hessians are
+    wanted, zeros on the others); ``None`` where it does not apply (see
+    :func:`_gp_points`)."""
+    points = _gp_points(_gp_derivatives_kernel, posterior, x, u)
+    if points is None:
+        return None
+    table, z, lead = points
+    B = z.shape[0]
     wanted = np.ones(B, dtype=np.bool_) if rows is None else rows.numpy().astype(np.bool_)
     out = run_kernel(_gp_derivatives_kernel, z, table, second_order, wanted)
     if out is None:
@@ -729,17 +785,19 @@ if numba is not None:
         return None if embed is None else (lambda a: embed(a))
 
     _jit = numba.njit(cache=True, error_model="numpy")   # IEEE division and NaNs, as NumPy
-    _rates, _curvature, _kernel_row, _gp_residual, _curvature_jet, _gp_hessians = (
-        _jit(f) for f in (_rates, _curvature, _kernel_row, _gp_residual, _curvature_jet,
-                          _gp_hessians))
+    _rates, _curvature, _kernel_row, _gp_output, _gp_residual = (
+        _jit(f) for f in (_rates, _curvature, _kernel_row, _gp_output, _gp_residual))
+    _curvature_jet, _gp_hessians = _jit(_curvature_jet), _jit(_gp_hessians)
     belief_step, model_row = _jit(_belief_step), _jit(_model_row)
     _open_loop_kernel, _derivatives_kernel = _jit(_open_loop), _jit(_derivatives)
     _path_jets_kernel, _gp_derivatives_kernel = _jit(_path_jets), _jit(_gp_derivatives)
+    _gp_forward_kernel = _jit(_gp_forward)
     _weighted_hessian_kernel = _jit(_weighted_hessian)
     _path_point, _path_jacobians = _jit(_path_point), _jit(_path_jacobians)
     _step_gradients = _jit(_step_gradients)
     _path_linearization_kernel = _jit(_path_linearization)
 else:                                                  # pragma: no cover
     belief_step = model_row = _open_loop_kernel = _derivatives_kernel = None
-    _gp_derivatives_kernel = _path_jets_kernel = _weighted_hessian_kernel = None
+    _gp_derivatives_kernel = _gp_forward_kernel = _path_jets_kernel = None
+    _weighted_hessian_kernel = None
     _path_linearization_kernel = None

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from torchdrift.dynamics.backends import numpy_math, numpy_ready
-from torchdrift.dynamics.compiled import GPTable, gp_derivatives
+from torchdrift.dynamics.compiled import GPTable, gp_derivatives, gp_forward
 from torchdrift.errors import ParameterError, ShapeError
 from torchdrift.gp.residual import BatchResidualGP, Normalization
 
@@ -58,6 +58,7 @@ class GPPosterior(torch.nn.Module):
         for name, value in zip(_BUFFERS, values, strict=True):
             self.register_buffer(name, value.detach().clone())
         self._numpy_views = None                     # (key, arrays) of :meth:`_arrays`
+        self._table = None                           # (views, table) of :meth:`compiled_gp`
 
     @classmethod
     def from_model(cls, model: BatchResidualGP, normalization: Normalization,
@@ -157,12 +158,17 @@ class GPPosterior(torch.nn.Module):
         :mod:`torchdrift.dynamics.compiled`)."""
         if self.Z.dtype != torch.float64 or not numpy_ready(*self.tensors):
             return None
+        views = self._arrays(np.empty(0))
+        if self._table is not None and self._table[0] is views:
+            return self._table[1]
         B = self.num_scenarios
         floor = np.nan if self.variance_floor is None else float(self.variance_floor)
-        views = self._arrays(np.empty(0))
-        return GPTable(*(np.ascontiguousarray(views[n]) for n in _BUFFERS),
-                       source=np.arange(B, dtype=np.int64), weight=np.ones(B),
-                       guard=bool(self.variance_guard), floor=floor)
+        arrays = [np.ascontiguousarray(views[n]) for n in _BUFFERS]
+        table = GPTable(*arrays, source=np.arange(B, dtype=np.int64), weight=np.ones(B),
+                        guard=bool(self.variance_guard), floor=floor)
+        if all(a is views[n] for a, n in zip(arrays, _BUFFERS, strict=True)):
+            self._table = (views, table)        # views of the buffers: kept with them
+        return table
 
     def input_support(self, margin: float) -> tuple[torch.Tensor, torch.Tensor]:
         """Per scenario the range ``lo, hi [B, 5]`` of the dictionary's inputs ``[x; u]``
@@ -215,8 +221,11 @@ class GPPosterior(torch.nn.Module):
         return t.swapaxes(1, 2).reshape(*lead, 3, *t.shape[3:])
 
     def forward(self, x: torch.Tensor, u: torch.Tensor):
-        """Mean and variance ``[B, *T, 3]`` of the residual at ``x [B,*T,3]``, ``u [B,*T,2]``."""
-        return self._forward(x, u, torch)
+        """Mean and variance ``[B, *T, 3]`` of the residual at ``x [B,*T,3]``, ``u [B,*T,2]``
+        (compiled for ``float64`` CPU tensors that want no gradient:
+        :func:`torchdrift.dynamics.compiled.gp_forward`)."""
+        fast = gp_forward(self, x, u)
+        return self._forward(x, u, torch) if fast is None else fast
 
     def forward_numpy(self, x: np.ndarray, u: np.ndarray):
         """:meth:`forward` on NumPy arrays (the solver's NumPy rollouts, see
