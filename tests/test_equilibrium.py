@@ -61,6 +61,18 @@ def test_no_equilibrium_is_flagged_with_the_reason():
     assert not wrong_sign.converged[0] and "counter-steers" in wrong_sign.reason[0]
 
 
+def test_a_row_without_equilibrium_stops_where_its_newton_stalls():
+    # A curvature the tires cannot hold has a local minimum of the residual norm that is no
+    # root: its damped Newton stops there (not at the iteration limit, which would hold
+    # the whole batch), and the other rows are what they are alone.
+    k = torch.tensor([1.0, 1 / 30.0], dtype=torch.float64)
+    both = solve_drift_equilibrium(k, DELTA, max_iterations=50)
+    alone = solve_drift_equilibrium(k[1:], DELTA)
+    assert both.converged.tolist() == [False, True]
+    assert both.iterations < 10
+    assert torch.equal(both.x[1:], alone.x) and torch.equal(both.u[1:], alone.u)
+
+
 def test_bad_inputs_raise_named_errors():
     k = torch.tensor([0.05, 0.04])
     with pytest.raises(ParameterError, match="finite"):

@@ -260,27 +260,31 @@ class _FixedPoint:
                     for i in range(3)]
             return F.detach(), torch.stack(rows, dim=-2)
         x, u = self._inputs(z)
+        F = self.dt * self.model.derivatives(x, u)
         J = self.model.step_derivatives(x, u)[1] - torch.eye(3, 5, dtype=z.dtype,
                                                               device=z.device)
-        if closed is not None:
-            J = J + closed(x, u)[2]
-        return self(z), J @ self.D
+        if closed is not None:                   # the residual's mean from the same call
+            mean, _, d_mean, _ = closed(x, u)
+            F, J = F + mean, J + d_mean
+        return F, J @ self.D
 
 
 def _newton(equations: _FixedPoint, z: torch.Tensor, tol: float, max_iterations: int):
     """Batched damped Newton on ``equations(z [B, 3]) -> [B, 3]`` from ``z``.
 
     Returns ``(z, residual norm [B], iterations)``; each row stops once its norm is below
-    ``tol`` (the step is the least-squares one, so a singular row does not stop the rest).
+    ``tol`` (the step is the least-squares one, so a singular row does not stop the rest),
+    or where ten halvings of its step do not lower its norm: a local minimum of the norm
+    that is no root (no equilibrium nearby), left where it is, unconverged.
     """
-    iterations = 0
+    iterations, stalled = 0, torch.zeros(z.shape[0], dtype=torch.bool, device=z.device)
     for _ in range(max_iterations):
         iterations += 1
         F, J = equations.with_jacobian(z)
         norm = F.norm(dim=-1)
-        active = ~(norm < tol)
+        active = ~(norm < tol) & ~stalled
         if not active.any():
-            break
+            return z, norm, iterations
         step = torch.linalg.lstsq(J, -F.unsqueeze(-1)).solution.squeeze(-1)
         step = torch.nan_to_num(step)
         # Damped step: halve until the residual norm falls (per scenario).
@@ -288,11 +292,12 @@ def _newton(equations: _FixedPoint, z: torch.Tensor, tol: float, max_iterations:
         for _ in range(10):
             trial = z + alpha.unsqueeze(-1) * step
             with torch.no_grad():
-                better = equations(trial).norm(dim=-1) < norm
+                better = (equations(trial).norm(dim=-1) < norm) | ~active
             if better.all():
                 break
             alpha = torch.where(better, alpha, 0.5 * alpha)
-        z = torch.where(active.unsqueeze(-1), z + alpha.unsqueeze(-1) * step, z)
+        stalled = stalled | ~better
+        z = torch.where((active & better).unsqueeze(-1), z + alpha.unsqueeze(-1) * step, z)
     with torch.no_grad():
         norm = equations(z).norm(dim=-1)
     return z, norm, iterations
