@@ -366,9 +366,16 @@ class GPTrainer:
         return GPPosterior.from_model(self.model, self.normalization, step_dt=self.nominal.dt)
 
 
+def _per_scenario(value: torch.Tensor, B: int) -> bool:
+    """Whether a state-dict entry of a ``B``-scenario model holds one slice per scenario
+    (its first dimension is the batch: GPyTorch's batched parameters and buffers; others,
+    e.g. scalars, are shared)."""
+    return value.ndim > 0 and value.shape[0] == B
+
+
 def _rows_of(state: dict, rows: torch.Tensor, B: int) -> dict:
     """The state dict of a ``B``-scenario model restricted to the scenarios ``rows``."""
-    return {k: v[rows] if v.ndim and v.shape[0] == B else v for k, v in state.items()}
+    return {k: v[rows] if _per_scenario(v, B) else v for k, v in state.items()}
 
 
 def _place_rows(target: BatchResidualGP, part: BatchResidualGP, rows: torch.Tensor,
@@ -378,7 +385,7 @@ def _place_rows(target: BatchResidualGP, part: BatchResidualGP, rows: torch.Tens
     B = target.train_targets.shape[0]
     merged = target.state_dict()
     for key, value in part.state_dict().items():
-        if value.ndim and value.shape[0] == len(rows) and merged[key].shape[0] == B:
+        if _per_scenario(value, len(rows)) and _per_scenario(merged[key], B):
             merged[key] = merged[key].clone()
             merged[key][rows[take]] = value[take]
     target.load_state_dict(merged)
@@ -390,7 +397,7 @@ def _merge_per_scenario(target: BatchResidualGP, models: list[BatchResidualGP],
     states = [m.state_dict() for m in models]
     merged = {}
     for key, value in states[0].items():
-        if value.ndim == 0 or value.shape[0] != choice.shape[0]:
+        if not _per_scenario(value, choice.shape[0]):
             merged[key] = value
             continue
         stacked = torch.stack([s[key] for s in states])           # [R, B, ...]
