@@ -162,6 +162,37 @@ def test_dictionary_invariants():
         DistanceDictionary(1, capacity=1)
 
 
+@pytest.mark.parametrize("capacity", [8, 50])
+def test_the_compiled_dictionary_rule_equals_the_torch_loop(capacity, monkeypatch):
+    # float64 CPU streams run in one compiled call; the torch loop is the reference: a
+    # wandering stream (replacements once full), duplicates, a NaN, invalid points, a
+    # scenario with none, offered in three chunks.
+    from torchdrift.gp import dictionary
+
+    g = torch.Generator().manual_seed(1)
+    z = (0.05 * torch.randn(4, 600, 5, generator=g, dtype=torch.float64)).cumsum(1)
+    y = torch.randn(4, 600, 3, generator=g, dtype=torch.float64)
+    z[0, 100:110] = z[0, 90:100]
+    z[1, 7, 2] = float("nan")
+    valid = torch.rand(4, 600, generator=g) > 0.1
+    valid[3] = False
+
+    def offered():
+        d = DistanceDictionary(4, capacity=capacity)
+        for part in torch.arange(600).chunk(3):
+            d.offer(z[:, part], y[:, part], valid[:, part])
+        return d
+
+    compiled = offered()
+    monkeypatch.setattr(dictionary, "_offer_kernel", None)
+    reference = offered()
+    assert compiled.count.tolist() == [capacity] * 3 + [0]
+    for key, value in reference.state().items():
+        assert torch.equal(compiled.state()[key], value)
+    monkeypatch.undo()
+    assert dictionary._compiled_offer(compiled.z, compiled.y, compiled.count, z, y, valid, 1e-6)
+
+
 def test_online_observations_move_the_posterior_to_new_data_with_the_fit_kept():
     trainer, _, _ = trainer_on_known_residual(2, 60)
     x, u = random_transitions(2, 30, seed=5)

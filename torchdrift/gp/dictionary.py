@@ -14,14 +14,26 @@ rule for an offered point ``p`` with nearest-member distance ``d_p``:
    so the set spreads out over the visited region.
 
 Everything is batched over scenarios (one Python loop over offered points, none over
-scenarios) and deterministic for the same stream.
+scenarios) and deterministic for the same stream; for ``float64`` CPU tensors the whole
+stream runs in one compiled call (numba, :func:`_offer_stream`: the same rule point by
+point, the members' pairwise distances kept up to date instead of recomputed), with the
+torch loop as its fallback.
 """
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import torch
 
+from torchdrift.dynamics.backends import numpy_ready, run_kernel
 from torchdrift.errors import ParameterError, ShapeError
+
+try:
+    import numba
+except ImportError:                                   # pragma: no cover - numba is a dependency
+    numba = None
 
 
 class DistanceDictionary:
@@ -77,6 +89,10 @@ class DistanceDictionary:
         # 64: one scenario's work); the rule acts per scenario
         rows = valid.any(1).nonzero().flatten()
         members, targets, count = self.z[rows], self.y[rows], self.count[rows]
+        if _compiled_offer(members, targets, count, z[rows], y[rows], valid[rows],
+                           self.min_distance):
+            self.z[rows], self.y[rows], self.count[rows] = members, targets, count
+            return
         for t in range(z.shape[1]):
             count = _offer_one(members, targets, count, z[rows, t], y[rows, t], valid[rows, t],
                                self.min_distance)
@@ -126,3 +142,83 @@ def _offer_one(z, y, count, p, q, valid, min_distance: float) -> torch.Tensor:
     z[rows[write], target[write]] = p[write]
     y[rows[write], target[write]] = q[write]
     return count + append.long()
+
+
+def _compiled_offer(z, y, count, p, q, valid, min_distance: float) -> bool:
+    """The stream ``p [B, T, 5]``, ``q [B, T, 3]`` (where ``valid [B, T]``) offered to the
+    members ``z``, ``y`` and ``count`` (as in :func:`_offer_one`, updated in place) in one
+    compiled call; ``False`` where it does not apply (not ``float64`` CPU tensors, numba
+    missing or unable), nothing changed then."""
+    tensors = (z, y, p, q)
+    if (_offer_kernel is None or any(t.dtype != torch.float64 for t in tensors)
+            or not numpy_ready(*tensors, count, valid)):
+        return False
+    arrays = [np.ascontiguousarray(t.numpy()) for t in (z, y, count)]
+    done = run_kernel(_offer_kernel, *arrays, np.ascontiguousarray(p.numpy()),
+                      np.ascontiguousarray(q.numpy()), np.ascontiguousarray(valid.numpy()),
+                      float(min_distance))
+    if done is None:
+        return False
+    for tensor, array in zip((z, y, count), arrays, strict=True):
+        tensor.copy_(torch.from_numpy(array))
+    return True
+
+
+def _distance(a, b):
+    """Euclidean distance of two ``[5]`` points."""
+    d2 = 0.0
+    for k in range(a.shape[0]):
+        d2 += (a[k] - b[k]) ** 2
+    return math.sqrt(d2)
+
+
+def _offer_stream(z, y, count, p, q, valid, min_distance):
+    """The kernel of :func:`_compiled_offer`: the rule of the module docstring, point by
+    point, for each scenario (ties broken as :func:`_offer_one` breaks them: the first
+    closest pair in row-major order, the smaller index where second distances tie)."""
+    B, C, T = z.shape[0], z.shape[1], p.shape[1]
+    pair, d_p = np.empty((C, C)), np.empty(C)
+    for b in range(B):
+        n = count[b]
+        pair[:] = np.inf
+        for i in range(n):
+            for j in range(i + 1, n):
+                pair[i, j] = pair[j, i] = _distance(z[b, i], z[b, j])
+        for t in range(T):
+            if not valid[b, t] or not (np.isfinite(p[b, t]).all() and np.isfinite(q[b, t]).all()):
+                continue
+            nearest = np.inf
+            for m in range(n):
+                d_p[m] = _distance(z[b, m], p[b, t])
+                nearest = min(nearest, d_p[m])
+            if not nearest > min_distance:
+                continue
+            if n < C:
+                target = n
+                n += 1
+            else:
+                d_min, ii, jj = np.inf, 0, 0
+                for i in range(C):
+                    for j in range(C):
+                        if pair[i, j] < d_min:
+                            d_min, ii, jj = pair[i, j], i, j
+                victim = ii if np.sort(pair[ii])[1] <= np.sort(pair[jj])[1] else jj
+                without = np.inf
+                for m in range(C):
+                    if m != victim:
+                        without = min(without, d_p[m])
+                if not (nearest > d_min and without > d_min):
+                    continue
+                target = victim
+            z[b, target], y[b, target] = p[b, t], q[b, t]
+            for m in range(n):
+                pair[target, m] = pair[m, target] = d_p[m] if m != target else np.inf
+        count[b] = n
+    return True
+
+
+if numba is not None:
+    _distance = numba.njit(cache=True, error_model="numpy")(_distance)
+    _offer_kernel = numba.njit(cache=True, error_model="numpy")(_offer_stream)
+else:                                                  # pragma: no cover
+    _offer_kernel = None
