@@ -722,7 +722,7 @@ def test_gp_jacobians_and_hessians_in_closed_form_match_autograd(variant, path):
     m2, v2 = gp(x, u)
     torch.testing.assert_close((mean, var), (m2, v2), rtol=1e-12, atol=1e-15)
     # the call compiled against torch's (a gradient wanted on x)
-    assert compiled.gp_forward(gp, x, u) is not None
+    assert all(t.is_contiguous() for t in compiled.gp_forward(gp, x, u))
     torch.testing.assert_close(gp(x.clone().requires_grad_(True), u), (m2, v2), rtol=1e-12,
                                atol=1e-15)
     assert (var > 0).sum() > var.numel() // 2       # the floor is passed where it is tested

@@ -427,8 +427,8 @@ def gp_forward(posterior, x: torch.Tensor, u: torch.Tensor):
     out = run_kernel(_gp_forward_kernel, z, table)
     if out is None:
         return None
-    return (torch.from_numpy(out[..., :3]).reshape(*lead, 3),
-            torch.from_numpy(out[..., 3:]).reshape(*lead, 3))
+    return tuple(torch.from_numpy(np.ascontiguousarray(part)).reshape(*lead, 3)
+                 for part in (out[..., :3], out[..., 3:]))      # contiguous, as torch's
 
 
 def _gp_forward(z, gp):
