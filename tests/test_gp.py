@@ -162,6 +162,31 @@ def test_dictionary_invariants():
         DistanceDictionary(1, capacity=1)
 
 
+def test_restarts_fitted_side_by_side_keep_the_plain_fit_or_a_better_one():
+    # All starts are fitted in one batch: start 0 must be exactly the fit without
+    # restarts (first fit and refit), and what is kept explains the data at least as well.
+    from dataclasses import replace
+
+    from torchdrift.sim.synthetic import lqr_lap
+
+    base = TrainerSettings(capacity=20, iterations=5, restarts=0)   # short: restarts can win
+    plain, restarted = GPTrainer(3, base), GPTrainer(3, replace(base, restarts=2))
+    took_a_restart = False
+    for seed in (4, 5):
+        lap = lqr_lap(torch.tensor([18.0, 26.0, 34.0]), steps=120, seed=seed)
+        if seed == 5:                            # a refit starts from the current fit
+            restarted.model.load_state_dict(plain.model.state_dict())
+        reports = [t.update(lap.x, lap.u, lap.x_next, lap.valid) for t in (plain, restarted)]
+        assert (reports[1].neg_mll <= reports[0].neg_mll + 1e-9).all()
+        same = (reports[1].neg_mll - reports[0].neg_mll).abs() < 1e-12
+        took_a_restart |= bool((~same).any())
+        for key, value in plain.model.state_dict().items():
+            if value.ndim and value.shape[0] == 3:
+                torch.testing.assert_close(restarted.model.state_dict()[key][same], value[same],
+                                           rtol=0, atol=1e-12)
+    assert took_a_restart
+
+
 @pytest.mark.parametrize("capacity", [8, 50])
 def test_the_compiled_dictionary_rule_equals_the_torch_loop(capacity, monkeypatch):
     # float64 CPU streams run in one compiled call; the torch loop is the reference: a

@@ -321,21 +321,31 @@ class GPTrainer:
         # Restarts draw per scenario from (seed + its refit count): a batch refits each
         # scenario as a run of that scenario alone would.
         gens = [torch.Generator().manual_seed(st.seed + int(self.fits[b])) for b in rows]
-        candidates = []
-        for r in range(st.restarts + 1):
-            model = self._new_model(rows)
-            if r == 0 and previous is not None:
-                model.load_state_dict(_rows_of(previous.state_dict(), rows, B), strict=False)
-            elif r > 0:
-                raw = model.covar_module.base_kernel.raw_lengthscale
-                draws = [torch.randn(raw.shape[1:], generator=g, dtype=raw.dtype) for g in gens]
-                with torch.no_grad():
-                    raw.copy_(torch.stack(draws))
-            candidates.append((self._fit(model), model))
-        losses = torch.stack([c[0] for c in candidates])              # [R, rows]
+        # every start's fit side by side in one batch (start r: block r of len(rows)
+        # scenarios): the fits are independent per scenario, so this is each start's own
+        # fit, at one batch's cost of GPyTorch's per-iteration overhead
+        K, R = len(rows), st.restarts + 1
+        starts = self._new_model(rows.repeat(R))
+        if previous is not None:                                  # start 0: the current fit
+            state = starts.state_dict()
+            for key, value in _rows_of(previous.state_dict(), rows, B).items():
+                if key not in state:
+                    continue
+                if _per_scenario(state[key], R * K) and _per_scenario(value, K):
+                    state[key] = state[key].clone()
+                    state[key][:K] = value
+                else:
+                    state[key] = value
+            starts.load_state_dict(state)
+        raw = starts.covar_module.base_kernel.raw_lengthscale
+        for r in range(1, R):                                     # the others: random draws
+            draws = [torch.randn(raw.shape[1:], generator=g, dtype=raw.dtype) for g in gens]
+            with torch.no_grad():
+                raw[r * K:(r + 1) * K] = torch.stack(draws)
+        losses = self._fit(starts).reshape(R, K)
         losses = torch.where(torch.isfinite(losses), losses, torch.full_like(losses, torch.inf))
-        fitted = candidates[0][1]
-        _merge_per_scenario(fitted, [c[1] for c in candidates], losses.argmin(0))
+        fitted = self._new_model(rows)
+        _best_start(fitted, starts, losses.argmin(0))
         neg_mll = self._neg_mll(fitted)
         model = self._new_model()
         kept = torch.zeros(B, dtype=torch.bool)
@@ -391,16 +401,14 @@ def _place_rows(target: BatchResidualGP, part: BatchResidualGP, rows: torch.Tens
     target.load_state_dict(merged)
 
 
-def _merge_per_scenario(target: BatchResidualGP, models: list[BatchResidualGP],
-                        choice: torch.Tensor) -> None:
-    """Set each scenario's parameters of ``target`` to those of ``models[choice[b]]``."""
-    states = [m.state_dict() for m in models]
-    merged = {}
-    for key, value in states[0].items():
-        if not _per_scenario(value, choice.shape[0]):
-            merged[key] = value
-            continue
-        stacked = torch.stack([s[key] for s in states])           # [R, B, ...]
-        idx = choice.reshape(1, -1, *([1] * (value.ndim - 1))).expand(1, *value.shape)
-        merged[key] = stacked.gather(0, idx)[0]
+def _best_start(target: BatchResidualGP, starts: BatchResidualGP, choice: torch.Tensor) -> None:
+    """Set each scenario ``k``'s parameters of ``target`` (``K`` scenarios) to those of
+    start ``choice[k]`` in ``starts`` (``R`` starts of the ``K`` scenarios, start ``r`` in
+    rows ``r K .. (r + 1) K - 1``)."""
+    K, RK = choice.shape[0], starts.train_targets.shape[0]
+    merged = target.state_dict()
+    for key, value in starts.state_dict().items():
+        if key in merged and _per_scenario(merged[key], K) and _per_scenario(value, RK):
+            blocks = value.reshape(-1, *merged[key].shape)                # [R, K, ...]
+            merged[key] = blocks[choice, torch.arange(K)]
     target.load_state_dict(merged)
