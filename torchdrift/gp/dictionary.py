@@ -89,13 +89,11 @@ class DistanceDictionary:
         # 64: one scenario's work); the rule acts per scenario
         rows = valid.any(1).nonzero().flatten()
         members, targets, count = self.z[rows], self.y[rows], self.count[rows]
-        if _compiled_offer(members, targets, count, z[rows], y[rows], valid[rows],
-                           self.min_distance):
-            self.z[rows], self.y[rows], self.count[rows] = members, targets, count
-            return
-        for t in range(z.shape[1]):
-            count = _offer_one(members, targets, count, z[rows, t], y[rows, t], valid[rows, t],
-                               self.min_distance)
+        if not _compiled_offer(members, targets, count, z[rows], y[rows], valid[rows],
+                               self.min_distance):
+            for t in range(z.shape[1]):
+                count = _offer_one(members, targets, count, z[rows, t], y[rows, t],
+                                   valid[rows, t], self.min_distance)
         self.z[rows], self.y[rows], self.count[rows] = members, targets, count
 
     def padded(self) -> tuple[torch.Tensor, torch.Tensor]:

@@ -327,16 +327,8 @@ class GPTrainer:
         K, R = len(rows), st.restarts + 1
         starts = self._new_model(rows.repeat(R))
         if previous is not None:                                  # start 0: the current fit
-            state = starts.state_dict()
-            for key, value in _rows_of(previous.state_dict(), rows, B).items():
-                if key not in state:
-                    continue
-                if _per_scenario(state[key], R * K) and _per_scenario(value, K):
-                    state[key] = state[key].clone()
-                    state[key][:K] = value
-                else:
-                    state[key] = value
-            starts.load_state_dict(state)
+            _place_rows(starts, _rows_of(previous.state_dict(), rows, B), torch.arange(K),
+                        torch.ones(K, dtype=torch.bool))
         raw = starts.covar_module.base_kernel.raw_lengthscale
         for r in range(1, R):                                     # the others: random draws
             draws = [torch.randn(raw.shape[1:], generator=g, dtype=raw.dtype) for g in gens]
@@ -355,7 +347,7 @@ class GPTrainer:
             model.load_state_dict(previous.state_dict(), strict=False)
             old_loss = self._neg_mll(model)                            # [B], the current data
             better = neg_mll <= old_loss[rows]
-            _place_rows(model, fitted, rows, better)
+            _place_rows(model, fitted.state_dict(), rows, better)
             kept = torch.ones(B, dtype=torch.bool)
             kept[rows] = ~better
             neg_mll = old_loss.index_put((rows,), torch.where(better, neg_mll, old_loss[rows]))
@@ -388,13 +380,13 @@ def _rows_of(state: dict, rows: torch.Tensor, B: int) -> dict:
     return {k: v[rows] if _per_scenario(v, B) else v for k, v in state.items()}
 
 
-def _place_rows(target: BatchResidualGP, part: BatchResidualGP, rows: torch.Tensor,
+def _place_rows(target: BatchResidualGP, part: dict, rows: torch.Tensor,
                 take: torch.Tensor) -> None:
-    """Set the parameters of ``target``'s scenarios ``rows[take]`` to those of ``part``,
-    a model of the scenarios ``rows`` (``take [len(rows)]`` bool)."""
+    """Set the parameters of ``target``'s scenarios ``rows[take]`` to those in ``part``, the
+    state dict of a model of the scenarios ``rows`` (``take [len(rows)]`` bool)."""
     B = target.train_targets.shape[0]
     merged = target.state_dict()
-    for key, value in part.state_dict().items():
+    for key, value in part.items():
         if _per_scenario(value, len(rows)) and _per_scenario(merged[key], B):
             merged[key] = merged[key].clone()
             merged[key][rows[take]] = value[take]
