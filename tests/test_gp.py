@@ -218,6 +218,36 @@ def test_the_compiled_dictionary_rule_equals_the_torch_loop(capacity, monkeypatc
     assert dictionary._compiled_offer(compiled.z, compiled.y, compiled.count, z, y, valid, 1e-6)
 
 
+@pytest.mark.parametrize("bounds", [{}, {"min_lengthscale": 0.05},
+                                    {"min_lengthscale": 0.05, "max_lengthscale": 3.0}])
+def test_the_compiled_fit_equals_gpytorchs_adam_loop(bounds):
+    # The compiled fit must be GPyTorch's loop (its parameters, constraints, likelihood,
+    # torch's Adam), not an approximation of it: the same hyperparameters after 60 steps
+    # from random starts, on a real lap's dictionary; it declines what it cannot run.
+    import copy
+
+    from torchdrift.gp.compiled_fit import compiled_fit
+    from torchdrift.gp.trainer import adam_fit
+
+    trainer, _, _ = trainer_on_known_residual(3, 120, settings=TrainerSettings(
+        capacity=30, iterations=1, restarts=0, **bounds))
+    model = trainer._new_model()
+    with torch.no_grad():
+        model.covar_module.base_kernel.raw_lengthscale.normal_(
+            generator=torch.Generator().manual_seed(2))
+    start, reference = copy.deepcopy(model), copy.deepcopy(model)
+    assert compiled_fit(model, 60, 0.05)
+    adam_fit(reference, 60, 0.05)
+    for (name, value), (_, expected), (_, first) in zip(
+            model.named_parameters(), reference.named_parameters(), start.named_parameters(),
+            strict=True):
+        assert (value - first).abs().max() > 0.1, name            # the fit moved them
+        torch.testing.assert_close(value, expected, rtol=0, atol=1e-10, msg=name)
+    torch.testing.assert_close(trainer._neg_mll(model), trainer._neg_mll(reference),
+                               rtol=1e-10, atol=0)
+    assert not compiled_fit(copy.deepcopy(model).float(), 1, 0.05)
+
+
 def test_online_observations_move_the_posterior_to_new_data_with_the_fit_kept():
     trainer, _, _ = trainer_on_known_residual(2, 60)
     x, u = random_transitions(2, 30, seed=5)

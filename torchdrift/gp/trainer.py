@@ -7,7 +7,8 @@
    whatever they hold,
 2. forms the targets ``y = x_{i+1} - f_n(x_i, u_i)`` and offers the points to the
    distance dictionary (each scenario's normalization is fixed by its first lap),
-3. refits the hyperparameters by Adam on the exact marginal likelihood in float64,
+3. refits the hyperparameters by Adam on the exact marginal likelihood in float64
+   (compiled, :mod:`torchdrift.gp.compiled_fit`, the same loop as GPyTorch's),
    from the previous hyperparameters and from ``restarts`` random initializations,
    keeping per scenario the best; a scenario whose refit is non-finite or worse than
    its previous hyperparameters on the new dictionary keeps the previous ones,
@@ -29,6 +30,7 @@ from linear_operator.utils.errors import NotPSDError
 from torchdrift._checks import require_positive
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.errors import DataError, ParameterError, ShapeError
+from torchdrift.gp.compiled_fit import compiled_fit
 from torchdrift.gp.dictionary import DistanceDictionary
 from torchdrift.gp.posterior import GPPosterior
 from torchdrift.gp.residual import MIN_LENGTHSCALE, BatchResidualGP, Normalization
@@ -297,14 +299,11 @@ class GPTrainer:
             return -(mll(model(*model.train_inputs), model.train_targets)).sum(-1)
 
     def _fit(self, model: BatchResidualGP) -> torch.Tensor:
-        model.train()
-        mll = gpytorch.mlls.ExactMarginalLogLikelihood(model.likelihood, model)
-        opt = torch.optim.Adam(model.parameters(), lr=self.settings.learning_rate)
-        for _ in range(self.settings.iterations):
-            opt.zero_grad()
-            loss = -mll(model(*model.train_inputs), model.train_targets).sum()
-            loss.backward()
-            opt.step()
+        """Adam on the exact marginal likelihood (compiled where it can be, GPyTorch's loop
+        otherwise); returns :meth:`_neg_mll` of the fit."""
+        st = self.settings
+        if not compiled_fit(model, st.iterations, st.learning_rate):
+            adam_fit(model, st.iterations, st.learning_rate)
         return self._neg_mll(model)
 
     def _refit(self, scenarios: torch.Tensor) -> TrainReport:
@@ -366,6 +365,19 @@ class GPTrainer:
         if self.model is None:
             raise DataError("no GP fitted yet: call update() with a lap of data first")
         return GPPosterior.from_model(self.model, self.normalization, step_dt=self.nominal.dt)
+
+
+def adam_fit(model: BatchResidualGP, iterations: int, learning_rate: float) -> None:
+    """``iterations`` steps of ``torch.optim.Adam`` on GPyTorch's exact marginal likelihood
+    of ``model``'s training data (summed over its GPs), in place."""
+    model.train()
+    mll = gpytorch.mlls.ExactMarginalLogLikelihood(model.likelihood, model)
+    opt = torch.optim.Adam(model.parameters(), lr=learning_rate)
+    for _ in range(iterations):
+        opt.zero_grad()
+        loss = -mll(model(*model.train_inputs), model.train_targets).sum()
+        loss.backward()
+        opt.step()
 
 
 def _per_scenario(value: torch.Tensor, B: int) -> bool:
