@@ -55,8 +55,9 @@ class GPPosterior(torch.nn.Module):
         self.step_dt = step_dt
         values = (Z, alpha, K_inv, lengthscale, outputscale, normalization.offset,
                   normalization.scale, normalization.y_scale)
-        for name, value in zip(_BUFFERS, values, strict=True):
-            self.register_buffer(name, value.detach().clone())
+        for name, value in zip(_BUFFERS, values, strict=True):   # row-major: the compiled
+            # calls read them in place (``cholesky_inverse`` returns a transposed layout)
+            self.register_buffer(name, value.detach().clone(memory_format=torch.contiguous_format))
         self._numpy_views = None                     # (key, arrays) of :meth:`_arrays`
         self._table = None                           # (views, table) of :meth:`compiled_gp`
 
