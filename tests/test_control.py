@@ -161,11 +161,11 @@ def test_the_compiled_lq_backward_equals_the_torch_assembly(smoothing):
     # recursion in numba) against augment + QuadraticCost.expansion + riccati on a real
     # linearization of the drift OCP: without the smoothing term, with it inside the
     # horizon only and from the applied input; a per-scenario ADMM penalty, the free-input
-    # mask and a DDP term: the same bits.
+    # mask, a DDP term and its Gauss-Newton retry: the same bits.
     from dataclasses import replace
 
     from torchdrift.control import native
-    from torchdrift.control.ilqr import augment, embed_hessian, riccati
+    from torchdrift.control.ilqr import augment, embed_hessian, lq_backward, riccati
 
     x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0))
     B = len(x0)
@@ -189,6 +189,22 @@ def test_the_compiled_lq_backward_equals_the_torch_assembly(smoothing):
         ref = riccati(augment(A, Bm), *cost.expansion(x, u), mu, *args)
         for a, b in zip(fused, ref, strict=True):
             np.testing.assert_array_equal(a, b.numpy())
+    # a DDP term that makes Q_uu indefinite in scenario 0 only: the rows it makes indefinite
+    # are retried alone, in the same call, as the torch path's second pass of the batch
+    bent = Czz * torch.tensor([1.0, 1e-6, 1e-6]).reshape(-1, 1, 1, 1)   # small: definite
+    retry = torch.ones(B, dtype=torch.bool)
+    fused = native.lq_backward(A, Bm, cost, x, u, mu, free, bent, retry)
+    indefinite = riccati(augment(A, Bm), *cost.expansion(x, u), mu, free, bent)[4]
+    assert indefinite[0] and not indefinite.all()
+    ref = riccati(augment(A, Bm), *cost.expansion(x, u), mu, free,
+                  bent * (~indefinite).double().reshape(-1, 1, 1, 1))
+    assert not ref[4].any()
+    for a, b in zip(fused, ref, strict=True):
+        np.testing.assert_array_equal(a, b.numpy())
+    traced_mu = mu.clone().requires_grad_(True)                  # autograd: the torch path
+    for a, b in zip(lq_backward(A, Bm, cost, x, u, traced_mu, free, bent, retry), ref,
+                    strict=True):
+        torch.testing.assert_close(a.detach(), b, rtol=1e-12, atol=1e-12)
     assert native.lq_backward(A.float(), Bm, cost, x, u, mu, None, None) is None
     per_scenario = replace(cost, Q=cost.Q.expand(B, -1))        # weights not [n]: torch
     assert native.lq_backward(A, Bm, per_scenario, x, u, mu, None, None) is None

@@ -291,14 +291,21 @@ def _solve_spd_2x2(M: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 def lq_backward(A: torch.Tensor, Bm: torch.Tensor, cost: QuadraticCost, x: torch.Tensor,
                 u: torch.Tensor, mu: torch.Tensor, free: torch.Tensor | None = None,
-                Czz: torch.Tensor | None = None):
+                Czz: torch.Tensor | None = None, retry: torch.Tensor | None = None):
     """:func:`riccati` of the Jacobians ``A [B, N, n, n]``, ``B [B, N, n, m]`` and the
     expansion of ``cost`` along ``x [B, N+1, n]``, ``u [B, N, m]`` (one compiled call where
-    :func:`~torchdrift.control.native.lq_backward` applies)."""
-    fused = native.lq_backward(A, Bm, cost, x, u, mu, free, Czz)
+    :func:`~torchdrift.control.native.lq_backward` applies); the scenarios of ``retry [B]``
+    (bool) whose ``Q_uu`` the DDP term ``Czz`` makes indefinite are solved again without it
+    (:func:`_gauss_newton_where_indefinite`; compiled: those rows alone, in the same call)."""
+    fused = native.lq_backward(A, Bm, cost, x, u, mu, free, Czz, retry)
     if fused is not None:
         return tuple(torch.from_numpy(o) for o in fused)
-    return riccati(augment(A, Bm), *cost.expansion(x, u), mu, free, Czz)
+    expansion = cost.expansion(x, u)
+    if retry is None:
+        return riccati(augment(A, Bm), *expansion, mu, free, Czz)
+    return _gauss_newton_where_indefinite(
+        lambda ddp: riccati(augment(A, Bm), *expansion, mu, free, _ddp_rows(Czz, ddp, retry)),
+        retry)
 
 
 def embed_hessian(H: torch.Tensor, m: int) -> torch.Tensor:
@@ -401,6 +408,12 @@ def _zero_hessian(A: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """The DDP term ``Czz [B, N, n+2m, n+2m]`` of no second order (zeros)."""
     nj = A.shape[-1] + 2 * u.shape[-1]
     return A.new_zeros(*A.shape[:-2], nj, nj)
+
+
+def _ddp_rows(Czz: torch.Tensor, ddp: torch.Tensor, flagged: torch.Tensor) -> torch.Tensor:
+    """The DDP term ``Czz`` (which carries the ``flagged [B]`` scenarios' terms) of the
+    scenarios ``ddp [B]`` only."""
+    return Czz if ddp is flagged else Czz * ddp.to(Czz).reshape(-1, 1, 1, 1)
 
 
 def _gauss_newton_where_indefinite(backward, second_order: torch.Tensor):
@@ -580,21 +593,22 @@ class ILQR:
         with profile("backward"):
             if Czz is None:
                 return self.lq_backward(A, Bm, cost, x, u, mu, free)
-            # Czz carries the flagged scenarios' term already; masked again only where the
-            # retry flags fewer
-            return _gauss_newton_where_indefinite(
-                lambda ddp: self.lq_backward(
-                    A, Bm, cost, x, u, mu, free,
-                    Czz if ddp is second_order else Czz * ddp.to(Czz).reshape(-1, 1, 1, 1)),
-                second_order)
+            # Czz carries the flagged scenarios' term already
+            return self.lq_backward(A, Bm, cost, x, u, mu, free, Czz, retry=second_order)
 
-    def lq_backward(self, A, Bm, cost: QuadraticCost, x, u, mu, free=None, Czz=None):
+    def lq_backward(self, A, Bm, cost: QuadraticCost, x, u, mu, free=None, Czz=None,
+                    retry=None):
         """:func:`lq_backward`; compiled, every call has a mask and a second-order term
-        (ones, zeros), so that one graph serves every call."""
+        (ones, zeros), so that one graph serves every call (and a ``retry`` is a second
+        call, outside the graph)."""
         if self.settings.compile:
             free = torch.ones_like(u) if free is None else free
             Czz = _zero_hessian(A, u) if Czz is None else Czz
-        return self._lq_backward(A, Bm, cost, x, u, mu, free, Czz)
+            if retry is not None:
+                return _gauss_newton_where_indefinite(
+                    lambda ddp: self._lq_backward(A, Bm, cost, x, u, mu, free,
+                                                  _ddp_rows(Czz, ddp, retry)), retry)
+        return self._lq_backward(A, Bm, cost, x, u, mu, free, Czz, retry)
 
     def _iterate(self, dynamics, cost, x, u, J, mu, delta, profile, free, flags, costates):
         """One iteration for the scenarios in the batch; returns the new iterate, the

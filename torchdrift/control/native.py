@@ -57,9 +57,9 @@ def riccati_two_inputs(F, lj, ljj, vx, vxx, mu, free, Czz):
                                  for a in (F, lj, ljj, vx, vxx, mu, free, Czz)))
 
 
-def _inert(F, ljj, Czz, vxx, src, b, n):
+def _inert(F, ljj, Czz, vxx, src, b, n, ddp):
     """``[nz]`` flags of the inert states of row ``src`` of ``F, ljj, vxx`` (row ``b`` of
-    ``Czz``): ``j < n`` whose ``F`` row and column are
+    ``Czz``, read where ``ddp``): ``j < n`` whose ``F`` row and column are
     ``e_j`` at every stage (held; nothing acts on it, it acts on nothing) and that no cost,
     DDP or terminal term couples to another (e.g. the belief's variances under a model with
     no learned residual). Such a state's costate is its gradients summed and its gains are
@@ -78,8 +78,7 @@ def _inert(F, ljj, Czz, vxx, src, b, n):
                 unit = 1.0 if c == j else 0.0
                 if (F[src, i, j, c] != unit or (c < nz and F[src, i, c, j] != unit)
                         or (c != j and (ljj[src, i, j, c] != 0.0 or ljj[src, i, c, j] != 0.0))
-                        or (Czz.shape[0] > 0
-                            and (Czz[b, i, j, c] != 0.0 or Czz[b, i, c, j] != 0.0))):
+                        or (ddp and (Czz[b, i, j, c] != 0.0 or Czz[b, i, c, j] != 0.0))):
                     ok = False
                     break
             i += 1
@@ -107,20 +106,19 @@ def _recursion(F, lj, ljj, vx, vxx, mu, free, Czz):
     B, N, nz, nj = F.shape
     out, work = _buffers(B, N, nz, nj)
     for b in range(B):
-        _row(F, lj, ljj, vx, vxx, mu, free, Czz, b, b, out, work)
+        _row(F, lj, ljj, vx, vxx, mu, free, Czz, b, b, out, work, Czz.shape[0] > 0)
     return _gains(out)
 
 
-def _row(F, lj, ljj, vx, vxx, mu, free, Czz, src, b, out, work):
+def _row(F, lj, ljj, vx, vxx, mu, free, Czz, src, b, out, work, ddp):
     """The recursion of one row: row ``src`` of ``F, lj, ljj, vx, vxx`` (an array of the
-    whole batch, or of one row assembled for it), row ``b`` of ``mu, free, Czz`` and of
-    the outputs ``out`` (:func:`_buffers`)."""
+    whole batch, or of one row assembled for it), row ``b`` of ``mu, free, Czz`` (the DDP
+    term, added where ``ddp``) and of the outputs ``out`` (:func:`_buffers`)."""
     G, Qu, Quu, costates, bad = out
     Qj, Qjj, VF, H, T, W, rows, cols, vals, az, aj = work
     N, nz, nj = F.shape[1], F.shape[2], F.shape[3]
     n = nz - 2
-    ddp = Czz.shape[0] > 0                         # else no DDP term (an empty array)
-    inert = _inert(F, ljj, Czz, vxx, src, b, n)
+    inert = _inert(F, ljj, Czz, vxx, src, b, n, ddp)
     na = 0
     for q in range(nz):
         if not inert[q]:
@@ -356,22 +354,27 @@ def line_search(step, cost, settings, x: torch.Tensor, u: torch.Tensor, J, k, K,
 
 
 def lq_backward(A: torch.Tensor, Bm: torch.Tensor, cost, x: torch.Tensor, u: torch.Tensor,
-                mu: torch.Tensor, free: torch.Tensor | None, Czz: torch.Tensor | None):
+                mu: torch.Tensor, free: torch.Tensor | None, Czz: torch.Tensor | None,
+                retry: torch.Tensor | None = None):
     """:func:`~torchdrift.control.ilqr.lq_backward` compiled (same arguments and returns as
     NumPy arrays): the cost's expansion, the augmented Jacobians and the recursion in one
     call, for ``float64`` CPU tensors, two inputs and a cost whose weights are ``[n]``
     vectors; ``None`` otherwise (the torch assembly runs; measured: its ~25 small ops cost
-    as much as the recursion itself)."""
+    as much as the recursion itself). A row of ``retry [B]`` (bool) whose ``Q_uu`` the DDP
+    term makes indefinite is run again at once without it (Gauss-Newton), alone."""
     if not AVAILABLE or Bm.shape[-1] != 2:
         return None
-    packed = _cost_arrays(cost, x, u) if _float64_cpu(A, Bm, x, u, mu, free, Czz) else None
+    ready = _float64_cpu(A, Bm, x, u, mu, free, Czz) and numpy_ready(retry)
+    packed = _cost_arrays(cost, x, u) if ready else None
     if packed is None:
         return None
     B, N, n = A.shape[0], A.shape[1], A.shape[-1]
     free_ = np.ones((B, N, 2)) if free is None else _f64(free)
     Czz_ = np.zeros((0, N, n + 4, n + 4)) if Czz is None else _f64(Czz)
+    retry_ = np.zeros(B, dtype=np.bool_) if retry is None else \
+        np.ascontiguousarray(retry.numpy(), dtype=np.bool_)
     return run_kernel(_lq_kernel, _f64(A), _f64(Bm), _f64(x), _f64(u), packed, _f64(mu),
-                      free_, Czz_)
+                      free_, Czz_, retry_)
 
 
 def masked_embedding(H: torch.Tensor, m: int, mask: torch.Tensor):
@@ -484,18 +487,25 @@ def _lq_parts(A, Bm, x, u, cost, b, F, lj, ljj, vx, vxx):
         vxx[0, j, j] = 2.0 * Qf[j]
 
 
-def _lq(A, Bm, x, u, cost, mu, free, Czz):
+def _lq(A, Bm, x, u, cost, mu, free, Czz, retry):
     """The kernel of :func:`lq_backward`, row by row: each row's expansion assembled into
     one-row arrays that the recursion reads while they are in cache (assembled for the
-    whole batch first, at B = 128, N = 40 the expansion's arrays cost a fifth more)."""
+    whole batch first, at B = 128, N = 40 the expansion's arrays cost a fifth more); a
+    ``retry`` row found indefinite with the DDP term is run again without it (a second
+    pass of the whole batch cost 4 % of a 64-scenario sweep)."""
     B, N, n = A.shape[0], A.shape[1], A.shape[2]
     nz, nj = n + 2, n + 4
     F, lj, ljj = np.zeros((1, N, nz, nj)), np.empty((1, N, nj)), np.zeros((1, N, nj, nj))
     vx, vxx = np.zeros((1, nz)), np.zeros((1, nz, nz))
     out, work = _buffers(B, N, nz, nj)
+    ddp = Czz.shape[0] > 0
     for b in range(B):
         _lq_parts(A, Bm, x, u, cost, b, F, lj, ljj, vx, vxx)
-        _row(F, lj, ljj, vx, vxx, mu, free, Czz, 0, b, out, work)
+        _row(F, lj, ljj, vx, vxx, mu, free, Czz, 0, b, out, work, ddp)
+        if ddp and retry[b] and out[4][b]:
+            out[0][b] = 0.0                    # the gains of states inert only without it
+            out[4][b] = False
+            _row(F, lj, ljj, vx, vxx, mu, free, Czz, 0, b, out, work, False)
     return _gains(out)
 
 

@@ -17,10 +17,10 @@ iteration (a lap end's refit 0.07-0.10 s in all):
 - the same optimizer: ``torch.optim.Adam``'s update, step by step.
 
 The result equals the GPyTorch loop's to roundoff (measured: hyperparameters within
-1e-13 after 120 iterations; the test holds them to 1e-10 after 60). It does not apply (``False``, the model untouched, and the caller
-runs the GPyTorch loop) without numba, for tensors other than ``float64`` on the CPU, for a
-constraint it does not know, or where a Cholesky factorization fails (GPyTorch would add
-jitter; the torch path does exactly that).
+1e-13 after 120 iterations; the test holds them to 1e-10 after 60). It does not apply
+(``False``, the model untouched, and the caller runs the GPyTorch loop) without numba, for
+tensors other than ``float64`` on the CPU, for a constraint it does not know, or where a
+Cholesky factorization fails (GPyTorch would add jitter; the torch path does exactly that).
 """
 
 from __future__ import annotations
