@@ -248,6 +248,24 @@ def test_the_compiled_fit_equals_gpytorchs_adam_loop(bounds):
     assert not compiled_fit(copy.deepcopy(model).float(), 1, 0.05)
 
 
+def test_the_compiled_fit_declines_a_kernel_matrix_it_cannot_factor():
+    # Coinciding points, an outputscale of 1e14 and the smallest noise: K's second pivot
+    # rounds to zero. The kernel must say so and leave the model as it was (the trainer
+    # then runs GPyTorch's loop, which adds jitter or raises NotPSDError).
+    import copy
+
+    from torchdrift.gp.compiled_fit import compiled_fit
+
+    model = BatchResidualGP(torch.zeros(1, 6, 5), torch.randn(1, 6, 3))
+    with torch.no_grad():
+        model.covar_module.raw_outputscale.fill_(1e14)
+        model.likelihood.noise_covar.raw_noise.fill_(-20.0)
+    before = copy.deepcopy(model.state_dict())
+    assert not compiled_fit(model, 3, 0.05)
+    for key, value in model.state_dict().items():
+        assert torch.equal(value, before[key]), key
+
+
 def test_online_observations_move_the_posterior_to_new_data_with_the_fit_kept():
     trainer, _, _ = trainer_on_known_residual(2, 60)
     x, u = random_transitions(2, 30, seed=5)
