@@ -296,16 +296,15 @@ def lq_backward(A: torch.Tensor, Bm: torch.Tensor, cost: QuadraticCost, x: torch
     expansion of ``cost`` along ``x [B, N+1, n]``, ``u [B, N, m]`` (one compiled call where
     :func:`~torchdrift.control.native.lq_backward` applies); the scenarios of ``retry [B]``
     (bool) whose ``Q_uu`` the DDP term ``Czz`` makes indefinite are solved again without it
-    (:func:`_gauss_newton_where_indefinite`; compiled: those rows alone, in the same call)."""
+    (:func:`_lq_pass_where_definite`; compiled: those rows alone, in the same call)."""
     fused = native.lq_backward(A, Bm, cost, x, u, mu, free, Czz, retry)
     if fused is not None:
         return tuple(torch.from_numpy(o) for o in fused)
     expansion = cost.expansion(x, u)
     if retry is None:
         return riccati(augment(A, Bm), *expansion, mu, free, Czz)
-    return _gauss_newton_where_indefinite(
-        lambda ddp: riccati(augment(A, Bm), *expansion, mu, free, _ddp_rows(Czz, ddp, retry)),
-        retry)
+    return _lq_pass_where_definite(
+        lambda ddp_term: riccati(augment(A, Bm), *expansion, mu, free, ddp_term), Czz, retry)
 
 
 def embed_hessian(H: torch.Tensor, m: int) -> torch.Tensor:
@@ -410,10 +409,13 @@ def _zero_hessian(A: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     return A.new_zeros(*A.shape[:-2], nj, nj)
 
 
-def _ddp_rows(Czz: torch.Tensor, ddp: torch.Tensor, flagged: torch.Tensor) -> torch.Tensor:
-    """The DDP term ``Czz`` (which carries the ``flagged [B]`` scenarios' terms) of the
-    scenarios ``ddp [B]`` only."""
-    return Czz if ddp is flagged else Czz * ddp.to(Czz).reshape(-1, 1, 1, 1)
+def _lq_pass_where_definite(lq_pass, Czz: torch.Tensor, flagged: torch.Tensor):
+    """``lq_pass(Czz)`` through :func:`_gauss_newton_where_indefinite`: ``Czz`` carries the
+    DDP terms of the ``flagged [B]`` scenarios; the second pass drops the terms of those
+    it found indefinite."""
+    return _gauss_newton_where_indefinite(
+        lambda ddp: lq_pass(Czz if ddp is flagged else Czz * ddp.to(Czz).reshape(-1, 1, 1, 1)),
+        flagged)
 
 
 def _gauss_newton_where_indefinite(backward, second_order: torch.Tensor):
@@ -605,9 +607,9 @@ class ILQR:
             free = torch.ones_like(u) if free is None else free
             Czz = _zero_hessian(A, u) if Czz is None else Czz
             if retry is not None:
-                return _gauss_newton_where_indefinite(
-                    lambda ddp: self._lq_backward(A, Bm, cost, x, u, mu, free,
-                                                  _ddp_rows(Czz, ddp, retry)), retry)
+                return _lq_pass_where_definite(
+                    lambda ddp_term: self._lq_backward(A, Bm, cost, x, u, mu, free, ddp_term),
+                    Czz, retry)
         return self._lq_backward(A, Bm, cost, x, u, mu, free, Czz, retry)
 
     def _iterate(self, dynamics, cost, x, u, J, mu, delta, profile, free, flags, costates):

@@ -29,7 +29,7 @@ import math
 
 import numpy as np
 import torch
-from gpytorch.constraints import GreaterThan, Interval, LessThan
+from gpytorch.constraints import GreaterThan, Interval
 
 from torchdrift.dynamics.backends import numpy_ready, run_kernel
 
@@ -90,7 +90,7 @@ def _bounds(constraint) -> tuple[float, float] | None:
     """``(lower, upper)`` of a scalar GPyTorch constraint whose transform the kernel knows
     (``upper = inf``: ``lower + softplus``; finite: ``lower + (upper - lower) sigmoid``);
     ``None`` for any other."""
-    if constraint is None or isinstance(constraint, LessThan) or not constraint.enforced:
+    if constraint is None or not constraint.enforced:
         return None
     lower, upper = constraint.lower_bound, constraint.upper_bound
     if lower.numel() != 1 or upper.numel() != 1:
