@@ -12,7 +12,7 @@ from torchdrift.dynamics.belief import ConstantResidual
 from torchdrift.errors import ConfigError
 from torchdrift.gp import GPTrainer, TrainerSettings
 from torchdrift.logs import load_laps
-from torchdrift.path.frenet import FrenetTracker
+from torchdrift.path.frenet import FrenetTracker, project
 from torchdrift.sim.closed_loop import ClosedLoop, MaskedResidual
 from torchdrift.sim.metrics import lap_metrics
 from torchdrift.sim.report import table_markdown
@@ -694,3 +694,28 @@ def test_the_ipopt_comparison_names_the_path_state_ocp_it_cannot_build():
     assert cfg.ocp.path_states
     with pytest.raises(ConfigError, match=r"configs/paper\.toml"):
         ClosedLoop(cfg, compare_ipopt=True, progress=False).run()
+
+
+def test_curvature_learning_probes_after_lap_two_and_reports_the_gain_per_lap():
+    # A short clothoid track (R 15-18 m, ~90 steps a lap): lap 1 teaches nothing, lap 2
+    # sets a probe with the sign of its error's slope on the curvature deviation; laps 1-2
+    # are those of a run without it, lap 3's references differ.
+    track = {"r_min": 15.0, "r_max": 18.0, "transition": 10.0, "tight_arc": 10.0}
+    kwargs = dict(mu=[1.0], track=track, protocol={"laps": 3, "max_steps": 400})
+    plain = ClosedLoop(small_config(**kwargs), progress=False).run()
+    loop = ClosedLoop(small_config(path={"curvature_learning_gain": 0.7}, **kwargs),
+                      progress=False)
+    res = loop.run()
+    assert res.failure == [None] and plain.failure == [None]
+    gains = [lap["curvature_gain"] for lap in res.laps[0]]
+    lap = res.records["lap"][:, 0]
+    two = (lap == 2) & res.records["alive"][:, 0]
+    foot = project(loop.scenario_track(0), res.records["pose"][two, 0, :2])
+    slope = (res.records["e"][two, 0] * (foot.k_p - loop._mean_curvature[0])).sum()
+    assert gains[:2] == [0.0, 0.0] and gains[2] == pytest.approx(0.1 * float(slope.sign()))
+    earlier = int((lap <= 2).sum())
+    assert int((plain.records["lap"][:, 0] <= 2).sum()) == earlier
+    torch.testing.assert_close(res.records["x_ref"][:earlier], plain.records["x_ref"][:earlier],
+                               **SAME_X)
+    third = res.records["x_ref"][earlier:earlier + 20]
+    assert not torch.allclose(third, plain.records["x_ref"][earlier:earlier + 20])

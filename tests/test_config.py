@@ -269,3 +269,10 @@ def test_the_lag_scripts_step_mean_is_a_first_order_lag_averaged_over_the_step()
         want[k] = total / fine
     torch.testing.assert_close(got[0], want, rtol=1e-3, atol=1e-3)
     assert torch.equal(step_mean_inputs(u, (0.0, 0.0), dt), u)     # ideal actuators
+
+
+def test_the_curvature_learning_config_is_the_default_with_the_learned_gain():
+    changed, base, _ = _settings_changed(None, "curvature_learning")
+    assert changed == {"path.curvature_learning_gain": 0.7}
+    assert base["path.curvature_learning_gain"] == 0.0
+    assert base["path.curvature_learning_max"] == 0.3

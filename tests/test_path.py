@@ -11,6 +11,7 @@ from torchdrift.dynamics.plant import make_plant
 from torchdrift.errors import ParameterError, ShapeError
 from torchdrift.path import FrenetTracker, LookAheadPID, PathTrackingParams, Track, clothoid_track
 from torchdrift.path.frenet import SEARCH_WINDOW, project
+from torchdrift.path.lap_learning import PROBE, CurvatureGainLearner
 from torchdrift.path.track import MIN_WIDE_ARC, TrackSet
 from torchdrift.path.tracking import (
     braking_curvature,
@@ -371,3 +372,43 @@ def test_curvature_bounds_cover_the_track_and_keep_the_configured_range_on_the_d
     k = reference_curvature(torch.tensor([[0.001, 0.03, 0.2]]), 0.0, torch.tensor([[0.01]]),
                             torch.tensor([[0.1]]))
     torch.testing.assert_close(k, torch.tensor([[0.01, 0.03, 0.1]]))
+
+
+def test_curvature_learning_drives_the_laps_error_slope_on_the_curvature_to_zero():
+    # A synthetic loop whose lap error slope is p(theta) = 120 - 300 theta (m^2), 60 in the
+    # first lap; row 1 never finishes a lap.
+    learner = CurvatureGainLearner(2, gain=0.7, max_step=0.15, max_gain=0.6)
+    d = torch.linspace(-0.015, 0.015, 50)
+
+    def lap(number, first=False):
+        p = 60.0 if first else 120.0 - 300.0 * float(learner.theta[0])
+        for di in d:
+            learner.record(torch.stack((di, di)), torch.stack((p * di, 5.0 * di)),
+                           torch.tensor([True, True]))
+        assert float(learner.error_slope[0]) == pytest.approx(p)
+        learner.end_lap(torch.tensor([True, False]), torch.tensor([number, number]))
+        return float(learner.theta[0])
+
+    # lap 1 teaches nothing; lap 2 a probe with its slope's sign
+    assert lap(1, first=True) == 0.0
+    assert lap(2) == pytest.approx(PROBE) and not torch.isfinite(learner.slope[0])
+    # lap 3: the secant of laps 2 and 3 is the line itself: 0.7 of the way to its root 0.4,
+    # at most 0.15 a lap
+    assert lap(3) == pytest.approx(0.1 + 0.15)
+    assert float(learner.slope[0]) == pytest.approx(-300.0)
+    assert lap(4) == pytest.approx(0.25 + 0.7 * 0.15)
+    for number in range(5, 12):
+        lap(number)
+    assert float(learner.theta[0]) == pytest.approx(0.4, abs=1e-4)
+    # row 1 kept its record (slope 5) and learned nothing; the feed-forward's formula
+    assert float(learner.error_slope[1]) == pytest.approx(5.0) and learner.theta[1] == 0
+    k_p, k_mean = torch.tensor([[0.05, 0.03], [0.05, 0.03]]), torch.tensor([0.04, 0.04])
+    assert torch.allclose(learner.adapted(k_p, k_mean), torch.tensor(
+        [[0.05 + 0.4 * 0.01, 0.03 - 0.4 * 0.01], [0.05, 0.03]]), atol=1e-6)
+    # the bounds on a step and on theta
+    bounded = CurvatureGainLearner(1, gain=1.0, max_step=0.25, max_gain=0.3)
+    bounded.slope[0] = -1.0
+    for expected in (0.25, 0.3):
+        bounded.record(torch.tensor([0.01]), torch.tensor([10.0]), torch.tensor([True]))
+        bounded.end_lap(torch.tensor([True]), torch.tensor([3]))
+        assert float(bounded.theta[0]) == pytest.approx(expected)

@@ -65,6 +65,13 @@ class PathTrackingParams:
             (True, the paper); False: the equilibrium is taken at ``k_p`` and ``dk`` acts
             through the yaw-rate reference only (with ``yaw_rate_from_speed``), so a lateral
             correction does not also move the speed reference.
+        curvature_learning_gain: Learn a gain ``theta`` of the reference curvature's
+            deviation from the track's mean, ``k_eq = k_p + theta (k_p - k_mean) + dk``,
+            from lap to lap (not in the paper; 0: off): the share of a secant step that
+            makes the lap's lateral error uncorrelated with the curvature
+            (:mod:`torchdrift.path.lap_learning`).
+        curvature_learning_max_step: Bound of one lap's change of ``theta``.
+        curvature_learning_max: Bound of ``|theta|``.
     """
 
     look_ahead: float = 30.0
@@ -80,10 +87,15 @@ class PathTrackingParams:
     correct_equilibrium: bool = True
     braking_deceleration: float = 0.0
     reference_acceleration: float = 0.0
+    curvature_learning_gain: float = 0.0
+    curvature_learning_max_step: float = 0.15
+    curvature_learning_max: float = 0.3
 
     def __post_init__(self):
-        require_positive("PathTrackingParams.dk_max", self.dk_max)
-        for name in ("braking_deceleration", "reference_acceleration"):
+        for name in ("dk_max", "curvature_learning_max_step", "curvature_learning_max"):
+            require_positive(f"PathTrackingParams.{name}", getattr(self, name))
+        for name in ("braking_deceleration", "reference_acceleration",
+                     "curvature_learning_gain"):
             require_nonnegative(f"PathTrackingParams.{name}", getattr(self, name))
         if not 0 < self.k_eq_min < self.k_eq_max:
             raise ParameterError("PathTrackingParams needs 0 < k_eq_min < k_eq_max")

@@ -56,6 +56,7 @@ from torchdrift.gp.trainer import GPTrainer
 from torchdrift.logs import LapLog
 from torchdrift.params import replace_tensor_fields, select_params, stack_params
 from torchdrift.path.frenet import FrenetTracker
+from torchdrift.path.lap_learning import CurvatureGainLearner
 from torchdrift.path.track import Track, TrackSet
 from torchdrift.path.tracking import (
     LookAheadPID,
@@ -317,6 +318,12 @@ class ClosedLoop:
         bounds = torch.tensor([curvature_bounds(t.k, cfg.path) for t in self.track.tracks],
                               dtype=torch.float64)[self.track.rows]         # [rows, 2]
         self._k_bounds = bounds[:, :1], bounds[:, 1:]
+        # the reference curvature's gain about the track's mean, learned from lap to lap
+        self.curvature_learning = None if cfg.path.curvature_learning_gain == 0 else \
+            CurvatureGainLearner(self.rows, cfg.path.curvature_learning_gain,
+                                 cfg.path.curvature_learning_max_step,
+                                 cfg.path.curvature_learning_max)
+        self._mean_curvature = (self.track.turn / self.track.track_length)[self.track.rows]
         self.ipopt = self._ipopt() if self.compare_ipopt else None
 
     @property
@@ -482,6 +489,8 @@ class ClosedLoop:
                               * self._drift_weight(x))
         e_la = look_ahead_error(fr, pose[:, 2], x[:, 1], cfg.path.look_ahead)
         k_p = curvature_ahead(self.track, fr, x[:, 0], s.stage_times)
+        if self.curvature_learning is not None:
+            k_p = self.curvature_learning.adapted(k_p, self._mean_curvature)
         if cfg.path.braking_deceleration > 0:       # slow down in time for a tight arc
             k_p = torch.maximum(k_p, braking_curvature(
                 self.track, fr, x[:, 0], s.x_refs[:, 0, 0] * s.x_refs[:, 0, 2],
@@ -542,8 +551,13 @@ class ClosedLoop:
         self._check_failures(s, truth, fr.e, driving)
         self._observe_online(s)
         done = s.alive & driving & (s.tracker.distance >= s.lap.double() * self.track.length)
+        if self.curvature_learning is not None:
+            self.curvature_learning.record(fr.k_p - self._mean_curvature, fr.e,
+                                           s.alive & driving)
         if done.any():
             self._end_laps(done, s.lap, s.rec)
+            if self.curvature_learning is not None:     # after the laps' metrics read it
+                self.curvature_learning.end_lap(done, s.lap)
             s.lap_start = torch.where(done, torch.full_like(s.lap_start, s.step + 1), s.lap_start)
             s.lap = s.lap + done.long()
         self._write_finished_laps(s)
@@ -827,6 +841,8 @@ class ClosedLoop:
             (a["solver_status"][b][v] == int(SolverStatus.CONVERGED)).double().mean())
         if self.friction is not None and v.any():
             m["mu_estimate"] = float(a["mu_estimate"][b][v][-1])     # at the lap's end
+        if self.curvature_learning is not None:
+            m["curvature_gain"] = float(self.curvature_learning.theta[b])   # the lap's
         ip = a["ipopt_time"][b][v]
         if torch.isfinite(ip).all() and ip.numel():
             m["ipopt_time_ms"] = {"median": float(ip.median() * 1e3)}
