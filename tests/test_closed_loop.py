@@ -632,6 +632,32 @@ def test_gp_drift_gate_weighs_the_gp_by_the_cars_counter_steered_body_slip():
             small_config(protocol={"gp_drift_gate": bad})
 
 
+def test_gp_slip_guard_halves_the_gp_after_a_lap_that_drifts_deeper_than_the_nominal_ones():
+    # Two scenarios; lap 1 without a GP at 30 deg of counter-steered body slip at most (a
+    # 40 deg slip with the yaw rate's sign does not count), then scenario 0's GP drives.
+    loop = ClosedLoop(small_config(mu=[1.0, 0.9], protocol={"gp_slip_guard": 3.0}),
+                      progress=False)
+    loop._build()
+    assert loop._blend is not None                   # the guard weighs the GP mean
+
+    def lap(number, deepest_deg):
+        beta = -torch.tensor([[10.0, deepest_deg, 20.0], [10.0, 30.0, -40.0]]).deg2rad()
+        x = torch.stack((torch.full_like(beta, 12.0), beta, torch.full_like(beta, 0.6)), -1)
+        arrays = {"x": x, "valid": torch.tensor([[True, True, True], [True, True, True]])}
+        loop._guard_slip(arrays, torch.tensor([True, True]), number)
+        return loop._slip_trust.tolist()
+
+    assert lap(1, 30.0) == [1.0, 1.0]
+    loop._gp_on_at[0] = float(loop.track.length[0])  # the GP from lap 2 on
+    assert lap(2, 32.9) == [1.0, 1.0]                # within 3 deg
+    assert lap(3, 33.5) == [0.5, 1.0]                # deeper: halved, and again
+    assert lap(4, 40.0) == [0.25, 1.0]
+    assert float(loop._nominal_slip[1]) == pytest.approx(math.radians(30.0))
+    for bad in (0.0, 90.0):
+        with pytest.raises(ConfigError, match="gp_slip_guard"):
+            small_config(protocol={"gp_slip_guard": bad})
+
+
 def test_gp_force_margin_keeps_the_gp_references_drive_force_near_the_nominal_ones():
     # A GP that says the car accelerates less than the model (0.05 m/s a step, a heavier
     # car) asks for ~20 % more drive force in its drift equilibrium.

@@ -72,6 +72,12 @@ from torchdrift.sim.scenarios import ExperimentConfig, ScenarioBatch
 
 log = logging.getLogger(__name__)
 
+
+def _counter_slip(x: torch.Tensor) -> torch.Tensor:
+    """``|beta|`` (rad) where the body slip of ``x [rows, 3]`` is counter-steered (opposite
+    to the yaw rate), 0 elsewhere, ``[rows]``."""
+    return torch.where(torch.sign(x[:, 1]) == -torch.sign(x[:, 2]), x[:, 1].abs(), 0.0)
+
 _RECORDED = ("x", "u", "x_next", "pose", "x_ref", "u_ref", "e", "pred_err", "model_error",
              "solve_time", "solver_status", "ipopt_time", "gp_mean", "gp_var", "mu",
              "mu_estimate", "lap", "alive")
@@ -296,10 +302,14 @@ class ClosedLoop:
         proto = cfg.protocol
         # the GP mean's weight per row: fade-in (gp_blend_laps) x online trust (gp_trust_steps)
         # x nearness to the reference (gp_reference_proximity) x drifting (gp_drift_gate)
+        # x the laps' body slip (gp_slip_guard)
         self._blend = torch.ones(self.rows, dtype=torch.float64) \
             if proto.gp_blend_laps > 0 or proto.gp_trust_steps > 0 \
-            or proto.gp_reference_proximity or proto.gp_drift_gate is not None else None
+            or proto.gp_reference_proximity or proto.gp_drift_gate is not None \
+            or proto.gp_slip_guard is not None else None
         self._trust = torch.ones(self.rows, dtype=torch.float64)
+        self._slip_trust = torch.ones(self.rows, dtype=torch.float64)
+        self._nominal_slip = torch.zeros(self.rows, dtype=torch.float64)   # rad, laps w/o GP
         self._proximity = torch.ones(self.rows, dtype=torch.float64)
         self._errors = torch.zeros(2, self.rows, dtype=torch.float64)   # [nominal; GP] averages
         if self.compare_ipopt and cfg.ocp.path_states:
@@ -486,7 +496,7 @@ class ClosedLoop:
                 s.tracker.distance - self._gp_on_at) / (
                 cfg.protocol.gp_blend_laps * self.track.length)
             self._blend.copy_(into.clamp(0.0, 1.0) * self._trust * self._proximity
-                              * self._drift_weight(x))
+                              * self._drift_weight(x) * self._slip_trust)
         e_la = look_ahead_error(fr, pose[:, 2], x[:, 1], cfg.path.look_ahead)
         k_p = curvature_ahead(self.track, fr, x[:, 0], s.stage_times)
         if self.curvature_learning is not None:
@@ -627,8 +637,29 @@ class ClosedLoop:
         gate = self.config.protocol.gp_drift_gate
         if gate is None:
             return 1.0
-        slip = torch.where(torch.sign(x[:, 1]) == -torch.sign(x[:, 2]), x[:, 1].abs(), 0.0)
-        return (slip / math.radians(gate) - 1.0).clamp(0.0, 1.0)
+        return (_counter_slip(x) / math.radians(gate) - 1.0).clamp(0.0, 1.0)
+
+    def _guard_slip(self, lap_arrays, finished: torch.Tensor, number: int) -> None:
+        """``protocol.gp_slip_guard``: from the ``finished [rows]`` rows' lap ``number``, the
+        deepest counter-steered body slip of the laps driven without a GP, and a halved GP
+        weight where a lap driven with it went deeper by more than the guard."""
+        guard = self.config.protocol.gp_slip_guard
+        if guard is None:
+            return
+        x, valid = lap_arrays["x"], lap_arrays["valid"]
+        deepest = torch.where(valid, _counter_slip(x.reshape(-1, 3)).reshape(valid.shape),
+                              0.0).amax(-1)                                   # [rows]
+        with_gp = self._gp_on_at <= (number - 1) * self.track.length         # the whole lap
+        self._nominal_slip = torch.where(finished & ~with_gp,
+                                         torch.maximum(self._nominal_slip, deepest),
+                                         self._nominal_slip)
+        deeper = finished & with_gp & (self._nominal_slip > 0) & (
+            deepest > self._nominal_slip + math.radians(guard))
+        for b in deeper.nonzero().flatten().tolist():
+            log.info("%s: lap %d's body slip %.1f deg, %.1f deg without the GP: GP weight "
+                     "halved", self._row_name(b), number, math.degrees(float(deepest[b])),
+                     math.degrees(float(self._nominal_slip[b])))
+        self._slip_trust = torch.where(deeper, 0.5 * self._slip_trust, self._slip_trust)
 
     def _update_trust(self, x, u, model_error, driving) -> None:
         """Average the one-step prediction errors of the nominal model and of nominal + the
@@ -813,6 +844,7 @@ class ClosedLoop:
         for number in sorted(set(lap[done].tolist())):
             who = done & (lap == number)
             a = self._lap_arrays(number, rec)
+            self._guard_slip(a, who, number)
             learners = who[:B] & (number < self.laps[:B])       # a next lap to learn for
             if cfg.protocol.learn and learners.any():
                 report = self.trainer.update(a["x"][:B], a["u"][:B], a["x_next"][:B],

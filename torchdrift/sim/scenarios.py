@@ -136,6 +136,11 @@ class ProtocolSettings:
             the GP learned of grip cornering (a coarser nearness than
             ``gp_reference_proximity``, which also mutes a drifting car that does not reach
             its references).
+        gp_slip_guard: Halve a GP arm's GP weight for its next laps (not in the paper;
+            ``None``: off) after each lap driven with its GP whose deepest counter-steered
+            body slip exceeds that of the arm's laps without it (lap 1) by more than this
+            many degrees (a GP whose drift deepens lap after lap spun out where its twin
+            drove on; docs/results.md, thirtieth session).
         nominal_arm: Also run every scenario as a nominal twin in the same batch, the
             controlled comparison of the GP's effect (doubles the batch).
         share_twin_solves: While a scenario's learning arm drives without its GP (lap 1),
@@ -204,6 +209,7 @@ class ProtocolSettings:
     gp_trust_steps: int = 0
     gp_reference_proximity: bool = False
     gp_drift_gate: float | None = None
+    gp_slip_guard: float | None = None
     nominal_arm: bool = True
     share_twin_solves: bool = True
     gp_variance_guard: bool = False
@@ -245,10 +251,11 @@ class ProtocolSettings:
                                           and math.isfinite(value) and value >= 0):
                 raise ConfigError(f"protocol.{name} must be a finite number >= 0 (or "
                                   f"absent), got {value!r}")
-        gate = self.gp_drift_gate
-        if gate is not None and not (isinstance(gate, int | float) and 0 < gate < 90):
-            raise ConfigError(f"protocol.gp_drift_gate must be in (0, 90) degrees (or absent), "
-                              f"got {gate!r}")
+        for name in ("gp_drift_gate", "gp_slip_guard"):
+            gate = getattr(self, name)
+            if gate is not None and not (isinstance(gate, int | float) and 0 < gate < 90):
+                raise ConfigError(f"protocol.{name} must be in (0, 90) degrees (or absent), "
+                                  f"got {gate!r}")
         if self.gp_variance_floor is not None and not (
                 isinstance(self.gp_variance_floor, int | float)
                 and 0 <= self.gp_variance_floor < 1):
@@ -352,7 +359,11 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
                  "gp_force_margin": 0.0,
                  # ... and only while the car drifts (counter-steered body slip above 5 deg,
                  # fully from 10): a car cornering in grip tracked worse with them
-                 "gp_drift_gate": 5.0},
+                 "gp_drift_gate": 5.0,
+                 # ... halved after a lap that drifted 3 deg deeper than the nominal lap 1
+                 # (a GP arm's drift deepening lap after lap spun out where its twin drove
+                 # on; thirtieth session)
+                 "gp_slip_guard": 3.0},
     # lateral and course errors predicted and weighed in the MPC (Goh et al. 2020), the
     # smoothing from the applied input, the belief cost tr(Q Sigma) made to count
     "ocp": {"horizon": 40, "path_states": True, "smooth_from_applied": True,
