@@ -632,13 +632,14 @@ def test_gp_drift_gate_weighs_the_gp_by_the_cars_counter_steered_body_slip():
             small_config(protocol={"gp_drift_gate": bad})
 
 
-def test_gp_slip_guard_halves_the_gp_after_a_lap_that_drifts_deeper_than_the_nominal_ones():
+def test_gp_slip_guard_mutes_the_gp_beyond_the_nominal_laps_body_slip():
     # Two scenarios; lap 1 without a GP at 30 deg of counter-steered body slip at most (a
     # 40 deg slip with the yaw rate's sign does not count), then scenario 0's GP drives.
     loop = ClosedLoop(small_config(mu=[1.0, 0.9], protocol={"gp_slip_guard": 3.0}),
                       progress=False)
     loop._build()
     assert loop._blend is not None                   # the guard weighs the GP mean
+    assert ClosedLoop(small_config(mu=[1.0]), progress=False)._slip_weight(None) == 1.0
 
     def lap(number, deepest_deg):
         beta = -torch.tensor([[10.0, deepest_deg, 20.0], [10.0, 30.0, -40.0]]).deg2rad()
@@ -653,6 +654,10 @@ def test_gp_slip_guard_halves_the_gp_after_a_lap_that_drifts_deeper_than_the_nom
     assert lap(3, 33.5) == [0.5, 1.0]                # deeper: halved, and again
     assert lap(4, 40.0) == [0.25, 1.0]
     assert float(loop._nominal_slip[1]) == pytest.approx(math.radians(30.0))
+    # within a lap: no GP while the slip is more than 3 deg deeper than lap 1 went
+    beta = -torch.tensor([32.0, 33.5]).deg2rad()
+    x = torch.stack((torch.full_like(beta, 12.0), beta, torch.full_like(beta, 0.6)), -1)
+    assert loop._slip_weight(x).tolist() == [0.25, 0.0]
     for bad in (0.0, 90.0):
         with pytest.raises(ConfigError, match="gp_slip_guard"):
             small_config(protocol={"gp_slip_guard": bad})

@@ -496,7 +496,7 @@ class ClosedLoop:
                 s.tracker.distance - self._gp_on_at) / (
                 cfg.protocol.gp_blend_laps * self.track.length)
             self._blend.copy_(into.clamp(0.0, 1.0) * self._trust * self._proximity
-                              * self._drift_weight(x) * self._slip_trust)
+                              * self._drift_weight(x) * self._slip_weight(x))
         e_la = look_ahead_error(fr, pose[:, 2], x[:, 1], cfg.path.look_ahead)
         k_p = curvature_ahead(self.track, fr, x[:, 0], s.stage_times)
         if self.curvature_learning is not None:
@@ -638,6 +638,17 @@ class ClosedLoop:
         if gate is None:
             return 1.0
         return (_counter_slip(x) / math.radians(gate) - 1.0).clamp(0.0, 1.0)
+
+    def _slip_weight(self, x) -> torch.Tensor | float:
+        """``protocol.gp_slip_guard``: per row of ``x [rows, 3]``, the laps' halvings, and 0
+        while the counter-steered body slip is deeper than the laps without the GP went by
+        more than the guard (where the GP would extrapolate; 1.0 when off)."""
+        guard = self.config.protocol.gp_slip_guard
+        if guard is None:
+            return 1.0
+        beyond = (self._nominal_slip > 0) & (
+            _counter_slip(x) > self._nominal_slip + math.radians(guard))
+        return torch.where(beyond, 0.0, self._slip_trust)
 
     def _guard_slip(self, lap_arrays, finished: torch.Tensor, number: int) -> None:
         """``protocol.gp_slip_guard``: from the ``finished [rows]`` rows' lap ``number``, the

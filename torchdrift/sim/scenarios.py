@@ -136,11 +136,12 @@ class ProtocolSettings:
             the GP learned of grip cornering (a coarser nearness than
             ``gp_reference_proximity``, which also mutes a drifting car that does not reach
             its references).
-        gp_slip_guard: Halve a GP arm's GP weight for its next laps (not in the paper;
-            ``None``: off) after each lap driven with its GP whose deepest counter-steered
-            body slip exceeds that of the arm's laps without it (lap 1) by more than this
-            many degrees (a GP whose drift deepens lap after lap spun out where its twin
-            drove on; docs/results.md, thirtieth session).
+        gp_slip_guard: Mute a GP arm's GP (not in the paper; ``None``: off) while its
+            counter-steered body slip is deeper than its laps without the GP (lap 1) went by
+            more than this many degrees (where the GP, fit on those laps, extrapolates),
+            and halve its weight for the next laps after each lap driven with it that went
+            there (a GP whose drift deepened lap after lap spun out where its twin drove
+            on; docs/results.md, thirtieth session).
         nominal_arm: Also run every scenario as a nominal twin in the same batch, the
             controlled comparison of the GP's effect (doubles the batch).
         share_twin_solves: While a scenario's learning arm drives without its GP (lap 1),
