@@ -141,7 +141,8 @@ class ProtocolSettings:
             more than this many degrees (where the GP, fit on those laps, extrapolates),
             and halve its weight for the next laps after each lap driven with it that went
             there (a GP whose drift deepened lap after lap spun out where its twin drove
-            on; docs/results.md, thirtieth session).
+            on; docs/results.md, thirtieth session). A GP from a checkpoint drives from lap
+            1: with no lap without it, the guard does not act.
         nominal_arm: Also run every scenario as a nominal twin in the same batch, the
             controlled comparison of the GP's effect (doubles the batch).
         share_twin_solves: While a scenario's learning arm drives without its GP (lap 1),
