@@ -94,13 +94,11 @@ class PathTrackingParams:
     def __post_init__(self):
         for name in ("dk_max", "curvature_learning_max_step", "curvature_learning_max"):
             require_positive(f"PathTrackingParams.{name}", getattr(self, name))
-        for name in ("braking_deceleration", "reference_acceleration",
-                     "curvature_learning_gain"):
+        for name in ("look_ahead", "kp", "ki", "kd", "curvature_preview", "braking_deceleration",
+                     "reference_acceleration", "curvature_learning_gain"):
             require_nonnegative(f"PathTrackingParams.{name}", getattr(self, name))
         if not 0 < self.k_eq_min < self.k_eq_max:
             raise ParameterError("PathTrackingParams needs 0 < k_eq_min < k_eq_max")
-        for name in ("look_ahead", "kp", "ki", "kd", "curvature_preview"):
-            require_nonnegative(f"PathTrackingParams.{name}", getattr(self, name))
         if not (self.correct_equilibrium or self.yaw_rate_from_speed):
             raise ParameterError("PathTrackingParams.correct_equilibrium = False needs "
                                  "yaw_rate_from_speed = True (else dk acts nowhere)")

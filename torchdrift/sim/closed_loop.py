@@ -74,9 +74,10 @@ log = logging.getLogger(__name__)
 
 
 def _counter_slip(x: torch.Tensor) -> torch.Tensor:
-    """``|beta|`` (rad) where the body slip of ``x [rows, 3]`` is counter-steered (opposite
-    to the yaw rate), 0 elsewhere, ``[rows]``."""
-    return torch.where(torch.sign(x[:, 1]) == -torch.sign(x[:, 2]), x[:, 1].abs(), 0.0)
+    """``|beta|`` (rad) where the body slip of ``x [*, 3]`` is counter-steered (opposite to
+    the yaw rate), 0 elsewhere, ``[*]``."""
+    beta, r = x[..., 1], x[..., 2]
+    return torch.where(torch.sign(beta) == -torch.sign(r), beta.abs(), 0.0)
 
 _RECORDED = ("x", "u", "x_next", "pose", "x_ref", "u_ref", "e", "pred_err", "model_error",
              "solve_time", "solver_status", "ipopt_time", "gp_mean", "gp_var", "mu",
@@ -658,8 +659,7 @@ class ClosedLoop:
         if guard is None:
             return
         x, valid = lap_arrays["x"], lap_arrays["valid"]
-        deepest = torch.where(valid, _counter_slip(x.reshape(-1, 3)).reshape(valid.shape),
-                              0.0).amax(-1)                                   # [rows]
+        deepest = torch.where(valid, _counter_slip(x), 0.0).amax(-1)           # [rows]
         with_gp = self._gp_on_at <= (number - 1) * self.track.length         # the whole lap
         self._nominal_slip = torch.where(finished & ~with_gp,
                                          torch.maximum(self._nominal_slip, deepest),
