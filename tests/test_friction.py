@@ -60,6 +60,24 @@ def test_the_dead_band_keeps_the_nominal_friction_near_it_and_follows_below():
         FrictionEstimatorSettings(dead_band=-0.1)
 
 
+def test_a_relative_band_runs_a_fraction_of_the_estimate_above_it():
+    # relative_band: the band is dead_band times the estimate, so a slippery road's
+    # controller friction sits 10 % above its estimate (0.77 for 0.7, not 0.8); near mu0
+    # it keeps mu0 as the absolute band does, and the filter's estimate is the same.
+    truth = torch.tensor([0.95, 0.7], dtype=torch.float64)
+    mu0 = torch.ones(2, dtype=torch.float64)
+    absolute = FrictionEstimator(FrictionEstimatorSettings(enabled=True, dead_band=0.1), mu0)
+    relative = FrictionEstimator(FrictionEstimatorSettings(enabled=True, dead_band=0.1,
+                                                           relative_band=True), mu0)
+    for x, u, x_next in zip(*_transitions(truth, 60)):
+        absolute.update(NominalModel(), x, u, x_next)
+        relative.update(NominalModel(), x, u, x_next)
+    torch.testing.assert_close(relative.mu, absolute.mu, rtol=0, atol=0)
+    assert relative.applied[0] == 1.0
+    torch.testing.assert_close(relative.applied[1], 1.1 * relative.mu[1], rtol=0, atol=1e-15)
+    assert relative.applied[1] < absolute.applied[1] - 0.02
+
+
 def test_above_the_nominal_friction_the_controller_takes_the_estimate_itself():
     # With an upper bound above the nominal friction, a grippier road's estimate is the
     # controller's friction (no band added above mu0); below mu0 the band acts as before.

@@ -62,6 +62,10 @@ class FrictionEstimatorSettings:
             slipperier in a drift (0.9 on a road of 1.0 in the first seconds of a drift,
             docs/results.md, twenty-third session), and a controller believing that loses
             the drift.
+        relative_band: The band is ``dead_band`` times the estimate instead of ``mu0``
+            (``max(min(estimate (1 + dead_band), mu0), estimate)``): the same near ``mu0``,
+            less above a slippery road's estimate (an estimator's relative error; 0.64
+            instead of 0.7 for an estimate of 0.58).
     """
 
     enabled: bool = False
@@ -72,6 +76,7 @@ class FrictionEstimatorSettings:
     bounds: tuple[float, float] = (0.3, 1.0)
     rear_ellipse_ratio: float | None = None
     dead_band: float = 0.0
+    relative_band: bool = False
 
     def __post_init__(self):
         for name in ("initial_std", "process_std", "dead_band"):
@@ -108,7 +113,7 @@ class FrictionEstimator:
         mu0 = mu0.to(torch.float64)
         self._bounds = mu0 * settings.bounds[0], mu0 * settings.bounds[1]     # [B] each
         self.mu = mu0.clamp(*self._bounds).clone()
-        self._mu0, self._band = mu0.clone(), settings.dead_band * mu0
+        self._mu0 = mu0.clone()
         self.applied = self._controller_friction(self.mu)
         self.variance = torch.full_like(self.mu, settings.initial_std ** 2)
         self._noise_precision = torch.tensor(settings.measurement_std,
@@ -117,7 +122,8 @@ class FrictionEstimator:
     def _controller_friction(self, mu: torch.Tensor) -> torch.Tensor:
         """The controller's friction ``[B]`` for the estimate ``mu [B]`` (``dead_band``
         below the nominal friction, the estimate itself above it)."""
-        return torch.maximum(torch.minimum(mu + self._band, self._mu0), mu)
+        band = self.settings.dead_band * (mu if self.settings.relative_band else self._mu0)
+        return torch.maximum(torch.minimum(mu + band, self._mu0), mu)
 
     def share_with(self, model: NominalModel) -> NominalModel:
         """``model`` (``B`` rows, or one car for all) whose friction is the controller's,
