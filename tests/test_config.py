@@ -277,3 +277,20 @@ def test_the_curvature_learning_config_is_the_default_with_the_learned_gain():
     assert changed == {"path.curvature_learning_gain": 0.7}
     assert base["path.curvature_learning_gain"] == 0.0
     assert base["path.curvature_learning_max"] == 0.3
+
+
+def test_every_grid_in_configs_grids_builds_its_scenarios():
+    # The constructed grids the docs measure on (configs/grids/*.toml): each a Cartesian
+    # product of valid dotted keys (an unknown key or value fails here, not in a sweep).
+    import math
+    from pathlib import Path
+
+    from torchdrift.config import read_toml
+    from torchdrift.sim.scenario_set import ScenarioSet
+
+    grids = sorted((Path(__file__).parents[1] / "configs" / "grids").glob("*.toml"))
+    assert [g.stem for g in grids] == ["g1", "g2", "g3", "g4", "g5", "g64"]
+    for grid in grids:
+        values = read_toml(grid)
+        expected = math.prod(len(v) for v in values.values())
+        assert len(ScenarioSet.from_grid_file(grid).configs()) == expected

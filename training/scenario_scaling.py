@@ -39,8 +39,7 @@ from pathlib import Path
 from torchdrift.config import read_toml
 from torchdrift.sim.report import rows_match
 
-GRID64 = {"mu": [1.1, 1.0, 0.9, 0.8], "track.r_min": [20.0, 25.0, 30.0, 35.0],
-          "force_plant.vehicle.m": [1000.0, 1140.0, 1300.0, 1450.0]}
+GRID64 = read_toml(Path(__file__).resolve().parents[1] / "configs" / "grids" / "g64.toml")
 GRID8 = {"mu": [1.0, 0.9], "track.r_min": [20.0, 30.0], "force_plant.vehicle.m": [1140.0, 1300.0]}
 PARTS = ("single", "grid8", "grid64", "ray", "memory")
 
