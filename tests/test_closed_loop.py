@@ -692,6 +692,31 @@ def test_gp_force_margin_keeps_the_gp_references_drive_force_near_the_nominal_on
         small_config(protocol={"gp_force_margin": -0.1})
 
 
+def test_gp_equilibrium_fallback_takes_the_nominal_equilibrium_where_the_gps_has_none():
+    # A GP claiming 2 rad/s more yaw rate every step: no tire force balances it, so its
+    # drift equilibrium does not converge. Without the fallback the GP row keeps its last
+    # reference (the Newton guess); with it, the nominal model's (its twin's) equilibrium.
+    def references(fallback):
+        protocol = {"gp_equilibrium_fallback": fallback, "nominal_arm": True,
+                    "gp_in_equilibrium": True}
+        loop = ClosedLoop(small_config(mu=[1.0], protocol=protocol), progress=False)
+        loop._build()
+        loop._gp = MaskedResidual(ConstantResidual(torch.tensor([[0.0, 0.0, 2.0]])),
+                                  torch.tensor([True, False]), torch.zeros(2, dtype=torch.long))
+        k = torch.full((2, 1), 1 / 15.0, dtype=torch.float64)
+        guess_x = torch.tensor([[[10.0, -0.4, 0.6]]] * 2, dtype=torch.float64)
+        guess_u = torch.tensor([[[-0.3, 3000.0]]] * 2, dtype=torch.float64)
+        return loop._equilibria(k, guess_x, guess_u), (guess_x, guess_u)
+
+    (x_held, u_held), (guess_x, guess_u) = references(False)
+    torch.testing.assert_close(x_held[0], guess_x[0])              # held: the guess
+    torch.testing.assert_close(u_held[0], guess_u[0])
+    assert float(x_held[1, 0, 0]) > 11.0                           # the twin's converged
+    (x_back, u_back), _ = references(True)
+    torch.testing.assert_close(x_back, x_held[1].expand_as(x_back))   # both rows: nominal
+    torch.testing.assert_close(u_back, u_held[1].expand_as(u_back))
+
+
 def test_gp_trust_fades_a_gp_that_predicts_worse_than_the_nominal_model_and_back():
     loop = ClosedLoop(small_config(mu=[1.0, 1.0], protocol={"gp_trust_steps": 2}),
                       progress=False)

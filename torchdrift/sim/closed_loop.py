@@ -752,7 +752,9 @@ class ClosedLoop:
         """Drift equilibria ``[B, S, 3]``, ``[B, S, 2]`` for the curvatures ``k_eq [B, S]``.
 
         Nominal model plus the GP mean (if on and ``gp_in_equilibrium``); the previous
-        references are the Newton guess and stay where a solve does not converge.
+        references are the Newton guess and stay where a solve does not converge (with
+        ``protocol.gp_equilibrium_fallback``, the nominal model's where only the GP's
+        does not).
         """
         B, S = k_eq.shape
         residual, per_row = self._equilibrium_model((B, S))
@@ -765,9 +767,15 @@ class ClosedLoop:
             return eq.x.reshape(B, S, 3), eq.u.reshape(B, S, 2), eq.converged.reshape(B, S, 1)
 
         x, u, ok = solve(residual)
-        margin = self.config.protocol.gp_force_margin
-        if residual is not None and margin is not None:
-            x, u = self._gentle(x, u, *solve(None), margin)
+        proto = self.config.protocol
+        margin, fallback = proto.gp_force_margin, proto.gp_equilibrium_fallback
+        if residual is not None and (margin is not None or fallback):
+            x_nominal, u_nominal, ok_nominal = solve(None)
+            if margin is not None:
+                x, u = self._gentle(x, u, x_nominal, u_nominal, ok_nominal, margin)
+            if fallback:
+                x, u = torch.where(ok, x, x_nominal), torch.where(ok, u, u_nominal)
+                ok = ok | ok_nominal
         return torch.where(ok, x, x_refs), torch.where(ok, u, u_refs)
 
     @staticmethod

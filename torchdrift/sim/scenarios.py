@@ -143,6 +143,12 @@ class ProtocolSettings:
             there (a GP whose drift deepened lap after lap spun out where its twin drove
             on; docs/results.md, thirtieth session). A GP from a checkpoint drives from lap
             1: with no lap without it, the guard does not act.
+        gp_equilibrium_fallback: Where a stage's drift equilibrium with the GP does not
+            converge (the GP's model has none there: it extrapolates) but the nominal
+            model's does, take the nominal one (not in the paper; off: the stage keeps its
+            previous reference: a GP arm that held one for 2.8 s along an arc spun out
+            where it ended; with the fallback its reference jumps to the nominal one
+            instead, docs/results.md, thirty-first session).
         nominal_arm: Also run every scenario as a nominal twin in the same batch, the
             controlled comparison of the GP's effect (doubles the batch).
         share_twin_solves: While a scenario's learning arm drives without its GP (lap 1),
@@ -212,6 +218,7 @@ class ProtocolSettings:
     gp_reference_proximity: bool = False
     gp_drift_gate: float | None = None
     gp_slip_guard: float | None = None
+    gp_equilibrium_fallback: bool = False
     nominal_arm: bool = True
     share_twin_solves: bool = True
     gp_variance_guard: bool = False
