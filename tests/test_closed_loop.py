@@ -717,6 +717,35 @@ def test_gp_equilibrium_fallback_takes_the_nominal_equilibrium_where_the_gps_has
     torch.testing.assert_close(u_back, u_held[1].expand_as(u_back))
 
 
+def test_gp_reference_rate_moves_the_gps_correction_of_the_references_at_a_bounded_rate():
+    # The GP's references 1 m/s faster than the nominal model's (and more drive force): at
+    # 2 m/s^2 the correction grows by 2 dt m/s a step, its entries in proportion, from
+    # none; where an equilibrium did not converge the references and the kept correction
+    # stay as they are.
+    loop = ClosedLoop(small_config(mu=[1.0], protocol={"gp_reference_rate": 2.0}),
+                      progress=False)
+    loop._build()
+    step = 2.0 * loop.config.protocol.dt
+    x_nominal = torch.tensor([[[12.0, -0.45, 0.6]]] * 2, dtype=torch.float64)
+    u_nominal = torch.tensor([[[-0.35, 3000.0]]] * 2, dtype=torch.float64)
+    shift_x = torch.tensor([1.0, -0.05, 0.04], dtype=torch.float64)
+    shift_u = torch.tensor([0.01, 400.0], dtype=torch.float64)
+    x, u = x_nominal + shift_x, u_nominal + shift_u
+    both = torch.tensor([True, False])[:, None, None]
+    for n in (1, 2):
+        x_out, u_out = loop._rate_limited(x, u, x_nominal, u_nominal, both, step)
+        torch.testing.assert_close(x_out[0], x_nominal[0] + n * step * shift_x)
+        torch.testing.assert_close(u_out[0], u_nominal[0] + n * step * shift_u)
+        torch.testing.assert_close(x_out[1], x[1])                   # not converged: as is
+    assert float(loop._reference_correction[1].abs().max()) == 0.0
+    for _ in range(10):                                              # reached, then held
+        x_out, _ = loop._rate_limited(x, u, x_nominal, u_nominal, both, step)
+    torch.testing.assert_close(x_out[0], x[0])
+    for bad in (0.0, -1.0, math.inf):
+        with pytest.raises(ConfigError, match="gp_reference_rate"):
+            small_config(protocol={"gp_reference_rate": bad})
+
+
 def test_gp_trust_fades_a_gp_that_predicts_worse_than_the_nominal_model_and_back():
     loop = ClosedLoop(small_config(mu=[1.0, 1.0], protocol={"gp_trust_steps": 2}),
                       progress=False)

@@ -335,6 +335,7 @@ class ClosedLoop:
                                  cfg.path.curvature_learning_max_step,
                                  cfg.path.curvature_learning_max)
         self._mean_curvature = (self.track.turn / self.track.track_length)[self.track.rows]
+        self._reference_correction = None           # gp_reference_rate's last correction
         self.ipopt = self._ipopt() if self.compare_ipopt else None
 
     @property
@@ -769,14 +770,35 @@ class ClosedLoop:
         x, u, ok = solve(residual)
         proto = self.config.protocol
         margin, fallback = proto.gp_force_margin, proto.gp_equilibrium_fallback
-        if residual is not None and (margin is not None or fallback):
+        rate = proto.gp_reference_rate
+        if residual is not None and (margin is not None or fallback or rate is not None):
             x_nominal, u_nominal, ok_nominal = solve(None)
             if margin is not None:
                 x, u = self._gentle(x, u, x_nominal, u_nominal, ok_nominal, margin)
             if fallback:
                 x, u = torch.where(ok, x, x_nominal), torch.where(ok, u, u_nominal)
                 ok = ok | ok_nominal
+            if rate is not None:
+                x, u = self._rate_limited(x, u, x_nominal, u_nominal, ok & ok_nominal,
+                                          rate * proto.dt)
         return torch.where(ok, x, x_refs), torch.where(ok, u, u_refs)
+
+    def _rate_limited(self, x, u, x_nominal, u_nominal, both, step: float):
+        """``protocol.gp_reference_rate``: the GP's correction of the references ``x [B, S,
+        3]``, ``u [B, S, 2]`` (their difference from the nominal model's) moved from the
+        last step's towards this one's by at most ``step`` m/s in speed, its other entries
+        in proportion, where both equilibria converged (``both [B, S, 1]``; elsewhere the
+        references and the kept correction as they are)."""
+        correction = torch.cat((x - x_nominal, u - u_nominal), -1)          # [B, S, 5]
+        last = self._reference_correction
+        if last is None or last.shape != correction.shape:
+            last = torch.zeros_like(correction)
+        change = correction - last
+        share = (step / change[..., :1].abs().clamp(min=1e-12)).clamp(max=1.0)
+        moved = torch.where(both, last + share * change, last)
+        self._reference_correction = moved
+        return (torch.where(both, x_nominal + moved[..., :3], x),
+                torch.where(both, u_nominal + moved[..., 3:], u))
 
     @staticmethod
     def _gentle(x, u, x_nominal, u_nominal, converged, margin: float):

@@ -149,6 +149,13 @@ class ProtocolSettings:
             previous reference: a GP arm that held one for 2.8 s along an arc spun out
             where it ended; with the fallback its reference jumps to the nominal one
             instead, docs/results.md, thirty-first session).
+        gp_reference_rate: Let the GP's correction of the drift references (their
+            difference from the nominal model's equilibria) change by at most this many
+            m/s^2 in speed, its other entries in proportion (not in the paper; ``None``:
+            off): the GP's equilibria jump (up to 2 m/s from one step to the next where the
+            nominal ones move by at most 0.2), and at such a jump the MPC takes the
+            counter-steer off and a GP arm spun out where its twin drove on
+            (docs/results.md, thirty-first session).
         nominal_arm: Also run every scenario as a nominal twin in the same batch, the
             controlled comparison of the GP's effect (doubles the batch).
         share_twin_solves: While a scenario's learning arm drives without its GP (lap 1),
@@ -219,6 +226,7 @@ class ProtocolSettings:
     gp_drift_gate: float | None = None
     gp_slip_guard: float | None = None
     gp_equilibrium_fallback: bool = False
+    gp_reference_rate: float | None = None
     nominal_arm: bool = True
     share_twin_solves: bool = True
     gp_variance_guard: bool = False
@@ -270,6 +278,11 @@ class ProtocolSettings:
                 and 0 <= self.gp_variance_floor < 1):
             raise ConfigError(f"protocol.gp_variance_floor must be in [0, 1) (or absent), "
                               f"got {self.gp_variance_floor!r}")
+        rate = self.gp_reference_rate
+        if rate is not None and not (isinstance(rate, int | float) and math.isfinite(rate)
+                                     and rate > 0):
+            raise ConfigError(f"protocol.gp_reference_rate must be a finite number > 0 (or "
+                              f"absent), got {rate!r}")
         for name in ("excitation_steering_deg", "excitation_force"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
