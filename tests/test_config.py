@@ -152,7 +152,9 @@ def test_the_default_design_is_torchdrift_toml_and_paper_toml_the_papers():
     # tighter real-time budget and the friction estimate
     fast = ExperimentConfig.from_toml(configs / "path_states_20hz.toml")
     assert fast == replace(default, protocol=replace(default.protocol, gp_force_margin=None,
-                                                     gp_drift_gate=None, gp_slip_guard=None),
+                                                     gp_drift_gate=None, gp_slip_guard=None,
+                                                     gp_equilibrium_fallback=False,
+                                                     gp_reference_rate=None),
                            admm=replace(default.admm, ilqr_budget=60),
                            friction=FrictionEstimatorSettings())
     paper = ExperimentConfig.from_toml(configs / "paper.toml")
@@ -209,7 +211,8 @@ def test_the_nearness_config_is_the_default_with_the_nearness_weight_for_the_for
     changed, base, _ = _settings_changed(None, "nearness")
     assert changed == {"protocol.gp_reference_proximity": True,
                        "protocol.gp_force_margin": None, "friction.adapt_with_gp": True,
-                       "protocol.gp_slip_guard": None}
+                       "protocol.gp_slip_guard": None, "protocol.gp_equilibrium_fallback": False,
+                       "protocol.gp_reference_rate": None}
     # ... and the default's variance guard, drift gate and friction estimate
     assert base["protocol.gp_variance_guard"] and base["friction.enabled"]
     assert base["protocol.gp_drift_gate"] == 5.0

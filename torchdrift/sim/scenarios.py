@@ -385,7 +385,12 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
                  # ... halved after a lap that drifted 3 deg deeper than the nominal lap 1
                  # (a GP arm's drift deepening lap after lap spun out where its twin drove
                  # on; thirtieth session)
-                 "gp_slip_guard": 3.0},
+                 "gp_slip_guard": 3.0,
+                 # ... the nominal equilibrium where the GP's has none, and the GP's
+                 # correction of the references moving at most 2 m/s^2 (held and jumping
+                 # references spun GP arms: 3 of 192 lost on three draws of the 64-grid
+                 # against 8; thirty-first session)
+                 "gp_equilibrium_fallback": True, "gp_reference_rate": 2.0},
     # lateral and course errors predicted and weighed in the MPC (Goh et al. 2020), the
     # smoothing from the applied input, the belief cost tr(Q Sigma) made to count
     "ocp": {"horizon": 40, "path_states": True, "smooth_from_applied": True,
