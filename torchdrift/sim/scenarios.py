@@ -262,12 +262,14 @@ class ProtocolSettings:
         if not (isinstance(self.gp_trust_steps, int) and self.gp_trust_steps >= 0):
             raise ConfigError(f"protocol.gp_trust_steps must be an int >= 0, "
                               f"got {self.gp_trust_steps!r}")
-        for name in ("gp_input_support", "gp_force_margin"):
+        for name, strict in (("gp_input_support", False), ("gp_force_margin", False),
+                             ("gp_reference_rate", True)):
             value = getattr(self, name)
             if value is not None and not (isinstance(value, int | float)
-                                          and math.isfinite(value) and value >= 0):
-                raise ConfigError(f"protocol.{name} must be a finite number >= 0 (or "
-                                  f"absent), got {value!r}")
+                                          and math.isfinite(value)
+                                          and (value > 0 if strict else value >= 0)):
+                raise ConfigError(f"protocol.{name} must be a finite number "
+                                  f"{'>' if strict else '>='} 0 (or absent), got {value!r}")
         for name in ("gp_drift_gate", "gp_slip_guard"):
             gate = getattr(self, name)
             if gate is not None and not (isinstance(gate, int | float) and 0 < gate < 90):
@@ -278,11 +280,6 @@ class ProtocolSettings:
                 and 0 <= self.gp_variance_floor < 1):
             raise ConfigError(f"protocol.gp_variance_floor must be in [0, 1) (or absent), "
                               f"got {self.gp_variance_floor!r}")
-        rate = self.gp_reference_rate
-        if rate is not None and not (isinstance(rate, int | float) and math.isfinite(rate)
-                                     and rate > 0):
-            raise ConfigError(f"protocol.gp_reference_rate must be a finite number > 0 (or "
-                              f"absent), got {rate!r}")
         for name in ("excitation_steering_deg", "excitation_force"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
