@@ -752,8 +752,11 @@ class ClosedLoop:
     def _equilibria(self, k_eq, x_refs, u_refs):
         """Drift equilibria ``[B, S, 3]``, ``[B, S, 2]`` for the curvatures ``k_eq [B, S]``.
 
-        Nominal model plus the GP mean (if on and ``gp_in_equilibrium``); the previous
-        references are the Newton guess and stay where a solve does not converge (with
+        Nominal model plus the GP mean (if on and ``gp_in_equilibrium``), then held to
+        ``protocol.gp_force_margin`` (:meth:`_gentle`; at margin 0 a correction passes whole
+        or not at all on the sign of its drive-force excess) and moved at most at
+        ``protocol.gp_reference_rate`` (:meth:`_rate_limited`); the previous references are
+        the Newton guess and stay where a solve does not converge (with
         ``protocol.gp_equilibrium_fallback``, the nominal model's where only the GP's
         does not).
         """
