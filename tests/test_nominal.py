@@ -1,4 +1,5 @@
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -175,9 +176,39 @@ def test_the_optional_rear_friction_ellipse_costs_lateral_grip_for_drive_force()
         torch.testing.assert_close(torch.tensor(fn(z).full()).flatten(), got[i])
 
 
-@pytest.mark.parametrize("ellipse", [None, 1.2], ids=["paper", "friction_ellipse"])
+def test_the_optional_load_transfer_moves_axle_load_to_the_rear_with_drive_force():
+    from torchdrift.dynamics.nominal import single_track_rates
+    from torchdrift.dynamics.tires import simplified_pacejka, slip_angles
+
+    x, u = random_drift_states(50)
+    loaded = NominalParams(cg_height=0.5, friction_ellipse_ratio=1.0)
+    V, beta, r = x.unbind(-1)
+    delta, F_xr = u.unbind(-1)
+    veh = loaded.vehicle
+    shift = 0.5 * F_xr / (veh.a + veh.b)
+    F_zf, F_zr = (load + sign * shift for load, sign in zip(veh.static_axle_loads(), (-1, 1)))
+    alpha_f, alpha_r = slip_angles(V, beta, r, delta, veh.a, veh.b)
+    F_yf = simplified_pacejka(alpha_f, F_zf, 1.0, loaded.B, loaded.C)
+    share = (F_xr / F_zr).abs()
+    moderate = share < 0.9                        # away from the ellipse's smooth floor
+    F_yr = simplified_pacejka(alpha_r, F_zr, 1.0, loaded.B, loaded.C) * torch.sqrt(
+        (1 - share**2).clamp(min=0.01))
+    expected = torch.stack(single_track_rates(V, beta, r, delta, F_xr, F_yf, F_yr, veh), -1)
+    got = NominalModel(loaded).derivatives(x, u)
+    torch.testing.assert_close(got[moderate], expected[moderate], rtol=1e-6, atol=1e-6)
+    coasting = torch.stack((u[:, 0], torch.zeros(50)), -1)          # no drive force: static
+    torch.testing.assert_close(NominalModel(loaded).derivatives(x, coasting),
+                               NominalModel(replace(loaded, cg_height=None)).derivatives(
+                                   x, coasting), rtol=0, atol=1e-12)
+    with pytest.raises(ParameterError, match="cg_height"):
+        NominalParams(cg_height=-0.1)
+
+
+@pytest.mark.parametrize("options", [{}, {"friction_ellipse_ratio": 1.2},
+                                     {"friction_ellipse_ratio": 1.2, "cg_height": 0.5}],
+                         ids=["paper", "friction_ellipse", "load_transfer"])
 @pytest.mark.parametrize("path", ["compiled", "numpy", "torch"])
-def test_closed_form_derivatives_match_autograd(ellipse, path):
+def test_closed_form_derivatives_match_autograd(options, path):
     # The jets (forward mode through the model's own code: compiled scalar jets, NumPy's
     # and torch's array jets) against reverse-mode autograd, for two cars stacked in one
     # batch; the rear tire's friction ellipse near its floor in one point.
@@ -186,9 +217,8 @@ def test_closed_form_derivatives_match_autograd(ellipse, path):
     from torchdrift.dynamics.nominal import _step_jets
     from torchdrift.params import stack_params
 
-    cars = [NominalParams(friction_ellipse_ratio=ellipse),
-            NominalParams(mu=0.8, friction_ellipse_ratio=ellipse,
-                          vehicle=VehicleParams(m=1400.0, I_z=1300.0))]
+    cars = [NominalParams(**options),
+            NominalParams(mu=0.8, vehicle=VehicleParams(m=1400.0, I_z=1300.0), **options)]
     model = NominalModel(stack_params(cars))
     x, u = random_drift_states(6)
     x, u = x.double().reshape(2, 3, 3), u.double().reshape(2, 3, 2)

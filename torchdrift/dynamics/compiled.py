@@ -5,7 +5,7 @@ The models are written once against a math namespace ``xp``; their functions are
 :func:`~torchdrift.dynamics.backends.jitable`, so numba compiles the same code with
 Python's ``math`` module as ``xp`` and the parameters as named tuples of the dataclasses'
 field names (:class:`VehicleRow`, :class:`NominalRow`), built per row from a table
-``theta [B, 9]`` (:data:`THETA_COLUMNS`). Covered: :class:`BeliefDynamics` of the nominal
+``theta [B, 10]`` (:data:`THETA_COLUMNS`). Covered: :class:`BeliefDynamics` of the nominal
 model with no learned residual (:class:`ZeroResidual`) or a GP posterior (a residual whose
 ``compiled_gp()`` returns its :class:`GPTable`: the plain, guarded and floored
 :class:`~torchdrift.gp.GPPosterior`, and the closed loop's per-row switch of one), with or
@@ -51,12 +51,14 @@ except ImportError:                                   # pragma: no cover - numba
 VehicleRow = namedtuple("VehicleRow", "m a b I_z g")
 """One scenario's :class:`~torchdrift.dynamics.nominal.VehicleParams` in compiled code."""
 
-NominalRow = namedtuple("NominalRow", "vehicle mu B C dt friction_ellipse_ratio")
+NominalRow = namedtuple("NominalRow", "vehicle mu B C dt friction_ellipse_ratio cg_height")
 """One scenario's :class:`~torchdrift.dynamics.nominal.NominalParams` in compiled code."""
 
-THETA_COLUMNS = ("m", "a", "b", "I_z", "g", "mu", "B", "C", "friction_ellipse_ratio")
+THETA_COLUMNS = ("m", "a", "b", "I_z", "g", "mu", "B", "C", "friction_ellipse_ratio",
+                 "cg_height")
 """Columns of the parameter table ``theta``: the vehicle's, the friction the model uses (its
-per-scenario override included), the tire's, and the ellipse ratio (NaN: none)."""
+per-scenario override included), the tire's, the ellipse ratio and the height of the load
+transfer (NaN: none)."""
 
 ROWS_MATCH_PARAMS = (
     VehicleRow._fields == tuple(f.name for f in fields(VehicleParams))
@@ -126,7 +128,7 @@ class CompiledModel(NamedTuple):
     """The arrays a compiled belief step reads (all ``float64``).
 
     Attributes:
-        theta: ``[B, 9]`` nominal parameters per scenario (:data:`THETA_COLUMNS`).
+        theta: ``[B, 10]`` nominal parameters per scenario (:data:`THETA_COLUMNS`).
         dt: Step length in s.
         curvature, spacing, origin: The path preview (``[B, G]``, ``[B]``, ``[B]``; see
             :class:`~torchdrift.dynamics.path_errors.PathPreview`), placeholders without
@@ -189,15 +191,16 @@ def _float64(t: torch.Tensor) -> np.ndarray:
 
 
 def _theta(nominal, batch: int) -> np.ndarray | None:
-    """``theta [B, 9]`` of a :class:`~torchdrift.dynamics.nominal.NominalModel` (``None``
+    """``theta [B, 10]`` of a :class:`~torchdrift.dynamics.nominal.NominalModel` (``None``
     where its friction or parameters are neither shared nor one per scenario)."""
     if not ROWS_MATCH_PARAMS:
         return None
     p, v = nominal.params, nominal.params.vehicle
     mu = p.mu if nominal.mu is None else nominal.mu
-    ratio = math.nan if p.friction_ellipse_ratio is None else p.friction_ellipse_ratio
+    ratio, height = (math.nan if value is None else value
+                     for value in (p.friction_ellipse_ratio, p.cg_height))
     theta = np.empty((batch, len(THETA_COLUMNS)))
-    for i, value in enumerate((v.m, v.a, v.b, v.I_z, v.g, mu, p.B, p.C, ratio)):
+    for i, value in enumerate((v.m, v.a, v.b, v.I_z, v.g, mu, p.B, p.C, ratio, height)):
         if not isinstance(value, torch.Tensor) or value.ndim == 0:
             theta[:, i] = float(value)
             continue
@@ -214,10 +217,18 @@ def _theta(nominal, batch: int) -> np.ndarray | None:
 def _rates(V, beta, r, delta, F_xr, th, dt):
     """:func:`~torchdrift.dynamics.nominal.nominal_rates` of one row, ``th``: its ``theta``."""
     vehicle = VehicleRow(th[0], th[1], th[2], th[3], th[4])
-    if math.isnan(th[8]):
-        params = NominalRow(vehicle, th[5], th[6], th[7], dt, None)
+    # each option None or a number: four typed calls (numba prunes the None branches;
+    # the rows' types differ, so each branch returns)
+    if math.isnan(th[8]) and math.isnan(th[9]):
+        params = NominalRow(vehicle, th[5], th[6], th[7], dt, None, None)
         return nominal_rates(V, beta, r, delta, F_xr, params, th[5], math)
-    params = NominalRow(vehicle, th[5], th[6], th[7], dt, th[8])
+    if math.isnan(th[9]):
+        params = NominalRow(vehicle, th[5], th[6], th[7], dt, th[8], None)
+        return nominal_rates(V, beta, r, delta, F_xr, params, th[5], math)
+    if math.isnan(th[8]):
+        params = NominalRow(vehicle, th[5], th[6], th[7], dt, None, th[9])
+        return nominal_rates(V, beta, r, delta, F_xr, params, th[5], math)
+    params = NominalRow(vehicle, th[5], th[6], th[7], dt, th[8], th[9])
     return nominal_rates(V, beta, r, delta, F_xr, params, th[5], math)
 
 
@@ -367,7 +378,7 @@ def step_derivatives(nominal, x: torch.Tensor, u: torch.Tensor, second_order: bo
 
 
 def _derivatives(x, u, theta, dt, second_order):
-    """``x [B, P, 3]``, ``u [B, P, 2]``, ``theta [B, 9]`` -> ``x+ [B, P, 3]``, the Jacobians
+    """``x [B, P, 3]``, ``u [B, P, 2]``, ``theta [B, 10]`` -> ``x+ [B, P, 3]``, the Jacobians
     ``[B, P, 3, 5]`` and (``second_order``, else empty; first-order jets then) the Hessians
     ``[B, P, 3, 5, 5]``."""
     B, P = x.shape[0], x.shape[1]

@@ -10,9 +10,11 @@ with ``F_y{f,r} = -mu F_z{f,r} sin(C atan(B alpha_{f,r}))`` and static axle load
 ``F_zf = m g b / (a + b)``, ``F_zr = m g a / (a + b)``. The discrete model
 ``f_n`` (eq. 18) is explicit Euler with ``T_s = 0.1 s``.
 
-Option beyond the paper (``NominalParams.friction_ellipse_ratio``): the rear tire's
+Options beyond the paper: ``NominalParams.friction_ellipse_ratio``, the rear tire's
 friction ellipse, ``F_yr * sqrt(1 - (F_xr / (k mu F_zr))^2)`` (smoothly floored), the
-coupling that makes drive force cost rear lateral grip; the paper's model has none.
+coupling that makes drive force cost rear lateral grip; ``NominalParams.cg_height``, the
+longitudinal load transfer ``h F_xr / (a + b)`` from the front axle to the rear one, which
+gives the rear tire back grip as the drive force grows. The paper's model has neither.
 """
 
 from __future__ import annotations
@@ -91,6 +93,10 @@ class NominalParams:
         dt: Sampling time ``T_s`` of the discrete model in s.
         friction_ellipse_ratio: ``k``, the longitudinal/lateral semi-axis ratio of a rear
             friction ellipse (1: the friction circle); ``None``: the paper's uncoupled model.
+        cg_height: ``h`` in m, the centre of gravity's height: the drive force's
+            acceleration ``F_xr / m`` moves ``h F_xr / (a + b)`` of load from the front axle
+            to the rear (no drag or rolling resistance in this model); ``None``: the
+            paper's static loads.
     """
 
     vehicle: VehicleParams = field(default_factory=VehicleParams)
@@ -99,6 +105,7 @@ class NominalParams:
     C: float = 1.494
     dt: float = 0.1
     friction_ellipse_ratio: float | None = None
+    cg_height: float | None = None
 
     # equal within one batch of scenarios (one model step per control period)
     BATCH_UNIFORM: ClassVar[tuple[str, ...]] = ("dt",)
@@ -108,6 +115,8 @@ class NominalParams:
             require_positive(f"NominalParams.{name}", getattr(self, name))
         if self.friction_ellipse_ratio is not None:
             require_positive("NominalParams.friction_ellipse_ratio", self.friction_ellipse_ratio)
+        if self.cg_height is not None:
+            require_positive("NominalParams.cg_height", self.cg_height)
 
 
 @jitable
@@ -134,12 +143,28 @@ def single_track_rates(V, beta, r, delta, F_xr, F_yf, F_yr, vehicle: VehiclePara
 def nominal_rates(V, beta, r, delta, F_xr, params: NominalParams, mu, xp=torch):
     """Nominal continuous dynamics component-wise (eqs. 13-17), for any math namespace."""
     veh = params.vehicle
-    F_zf, F_zr = static_axle_loads(veh)
     alpha_f, alpha_r = slip_angles(V, beta, r, delta, veh.a, veh.b, xp)
-    F_yf = simplified_pacejka(alpha_f, F_zf, mu, params.B, params.C, xp)
-    F_yr = simplified_pacejka(alpha_r, F_zr, mu, params.B, params.C, xp)
-    F_yr = _friction_ellipse(F_yr, F_xr, params.friction_ellipse_ratio, mu, F_zr, xp)
+    F_yf, F_yr = _lateral_forces(alpha_f, alpha_r, F_xr, params, mu,
+                                 params.friction_ellipse_ratio, params.cg_height, xp)
     return single_track_rates(V, beta, r, delta, F_xr, F_yf, F_yr, veh, xp)
+
+
+@jitable
+def _lateral_forces(alpha_f, alpha_r, F_xr, params, mu, ratio, height, xp):
+    """``(F_yf, F_yr)`` on the static axle loads or, with a ``height``, with ``height
+    F_xr / (a + b)`` of load moved to the rear; the rear one within its friction ellipse
+    of ``ratio``. (Each branch returns the tire forces, of one type in compiled code.)"""
+    veh = params.vehicle
+    F_zf, F_zr = static_axle_loads(veh)
+    if height is None:
+        F_yr = simplified_pacejka(alpha_r, F_zr, mu, params.B, params.C, xp)
+        return (simplified_pacejka(alpha_f, F_zf, mu, params.B, params.C, xp),
+                _friction_ellipse(F_yr, F_xr, ratio, mu, F_zr, xp))
+    shift = F_xr * (height / (veh.a + veh.b))
+    F_zr_loaded = F_zr + shift
+    F_yr = simplified_pacejka(alpha_r, F_zr_loaded, mu, params.B, params.C, xp)
+    return (simplified_pacejka(alpha_f, F_zf - shift, mu, params.B, params.C, xp),
+            _friction_ellipse(F_yr, F_xr, ratio, mu, F_zr_loaded, xp))
 
 
 @jitable
