@@ -717,6 +717,35 @@ def test_mpc_warm_starts_and_swaps_residual():
         mpc.step(x0[:1], x_ref[:1], u_ref[:1])
 
 
+
+
+def test_mpc_cold_restart_keeps_the_cheaper_of_the_warm_and_the_cold_solution():
+    # A warm start from other scenarios' plans (the arcs' order reversed) and a budget of
+    # 2 iLQR iterations, so that the warm-started solves stop unconverged: with
+    # cold_restart those rows are solved again from the references and each keeps the
+    # cheaper solution, the same as the two solves side by side.
+    from torchdrift.control.result import SolverStatus
+
+    x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0))
+    other = torch.tensor([2, 1, 0])
+    restarting = MPC(solver_settings=ADMMSettings(ilqr_budget=2, cold_restart=True))
+    plain = MPC(solver_settings=ADMMSettings(ilqr_budget=2))
+    for mpc in (restarting, plain):
+        mpc.step(x0[other], x_ref[other], u_ref[other])     # no warm start: no restart
+    warm = plain._warm
+    result = restarting.step(x0, x_ref, u_ref)
+    from_warm = plain.solver.solve(x0, x_ref, u_ref, warm_start=warm)
+    retry = from_warm.status != SolverStatus.CONVERGED
+    cold = plain.solver.solve(x0, x_ref, u_ref, active=retry)
+    take = retry & (cold.cost < from_warm.cost)
+    assert bool(take.any())
+    expected = torch.where(take[:, None, None], cold.u, from_warm.u)
+    torch.testing.assert_close(result.u, expected, rtol=0, atol=0)
+    torch.testing.assert_close(result.cost, torch.where(take, cold.cost, from_warm.cost),
+                               rtol=0, atol=0)
+    torch.testing.assert_close(restarting._warm.u, torch.where(
+        take[:, None, None], cold.warm_start.shifted().u, from_warm.warm_start.shifted().u))
+
 @pytest.mark.parametrize("path", ["compiled", "torch"])
 @pytest.mark.parametrize("variant", ["plain", "variance_guard", "guard_and_floor"])
 def test_gp_jacobians_and_hessians_in_closed_form_match_autograd(variant, path):

@@ -91,6 +91,11 @@ class ADMMSettings:
             its slowest scenario costs: the budget bounds that tail.
         qp_solver: u-step QP solver of the paper split: ``"proxsuite"`` or any solver
             name ``qpsolvers`` knows.
+        cold_restart: In :meth:`~torchdrift.control.MPC.step`, a scenario whose
+            warm-started solve stops unconverged (its budget spent, or failed) is solved
+            again from the cold start (the references with LQR gains), and the cheaper
+            solution kept: the shifted plan of an unstable drift can hold the solver in a
+            poorer local optimum than the references lead to.
         ilqr: Settings of the inner iLQR.
     """
 
@@ -112,6 +117,7 @@ class ADMMSettings:
     polish_refinements: int = 5
     ilqr_budget: int | None = None
     qp_solver: str = "proxsuite"
+    cold_restart: bool = False
     ilqr: ILQRSettings = field(default_factory=ILQRSettings)
 
     def __post_init__(self):

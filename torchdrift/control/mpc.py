@@ -15,7 +15,7 @@ import torch
 
 from torchdrift.control.admm import ADMMiLQR, ADMMSettings
 from torchdrift.control.ocp import DriftOCP, OCPSettings
-from torchdrift.control.result import SolverResult, WarmStart
+from torchdrift.control.result import SolverResult, SolverStatus, WarmStart
 from torchdrift.dynamics.belief import BeliefDynamics, Residual
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.dynamics.path_errors import PathPreview
@@ -123,6 +123,8 @@ class MPC:
         result = self.solver.solve(x, x_ref, u_ref, warm_start=self._warm,
                                    u_applied=self.applied_input, active=active,
                                    u_bounds=u_bounds)
+        if self.solver_settings.cold_restart and self._warm is not None:
+            result = self._cold_restarted(result, x, x_ref, u_ref, active, u_bounds)
         if twins is not None:
             result = replace(result, twin=torch.full_like(twins, -1))
         if copies is not None:
@@ -131,6 +133,21 @@ class MPC:
         self._warm = result.warm_start.shifted()
         self._applied = result.u[:, 0]
         return result
+
+    def _cold_restarted(self, result: SolverResult, x, x_ref, u_ref, active,
+                        u_bounds) -> SolverResult:
+        """``ADMMSettings.cold_restart``: the rows of ``result`` that stopped unconverged
+        solved again from the cold start, each keeping the cheaper of its two solutions."""
+        retry = (result.status == SolverStatus.MAX_ITERATIONS) | (
+            result.status == SolverStatus.FAILED)
+        if active is not None:
+            retry &= active
+        if not bool(retry.any()):
+            return result
+        cold = self.solver.solve(x, x_ref, u_ref, u_applied=self.applied_input, active=retry,
+                                 u_bounds=u_bounds)
+        better = retry & (cold.cost < result.cost) & (cold.status != SolverStatus.FAILED)
+        return result.with_rows_of(cold, better.nonzero().squeeze(1))
 
     @staticmethod
     def _copies(twins: torch.Tensor, active: torch.Tensor | None, inputs) -> torch.Tensor | None:

@@ -121,17 +121,27 @@ class SolverResult:
         return out if self.warm_start is None else replace(
             out, warm_start=self.warm_start.with_rows(rows, source))
 
+    def with_rows_of(self, other: SolverResult, rows: torch.Tensor) -> SolverResult:
+        """A copy with the scenarios ``rows [k]`` taken from ``other`` (a solve of the same
+        batch; every per-scenario tensor, the warm start's too), its solve time added."""
+        out = _with_rows(self, rows, rows, other)
+        if self.warm_start is not None:
+            out = replace(out, warm_start=_with_rows(self.warm_start, rows, rows,
+                                                     other.warm_start))
+        return replace(out, solve_time=self.solve_time + other.solve_time)
+
     def statuses(self) -> list[SolverStatus]:
         """Per-scenario statuses as enum members."""
         return [SolverStatus(int(s)) for s in self.status]
 
 
-def _with_rows(result, rows: torch.Tensor, source: torch.Tensor):
+def _with_rows(result, rows: torch.Tensor, source: torch.Tensor, other=None):
     """``result`` (a dataclass) with rows ``rows`` of its tensor fields replaced by rows
-    ``source`` (the others shared, not copied)."""
+    ``source`` of ``other``'s (default: its own; the others shared, not copied)."""
+    other = result if other is None else other
     values = {}
     for f in fields(result):
         t = getattr(result, f.name)
         if isinstance(t, torch.Tensor):
-            values[f.name] = t.index_copy(0, rows, t[source])
+            values[f.name] = t.index_copy(0, rows, getattr(other, f.name)[source])
     return replace(result, **values)
