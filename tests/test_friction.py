@@ -9,7 +9,7 @@ from torchdrift.dynamics import NominalModel, NominalParams
 from torchdrift.dynamics.belief import BeliefDynamics, belief
 from torchdrift.dynamics.integrators import rollout
 from torchdrift.errors import ConfigError, ShapeError
-from torchdrift.params import select_params
+from torchdrift.params import select_params, stack_params
 from torchdrift.sim.closed_loop import ClosedLoop
 from torchdrift.sim.report import write_figures
 
@@ -111,6 +111,43 @@ def test_the_estimators_own_rear_ellipse_reads_a_coupled_cars_friction():
     uncoupled = estimate(None)
     assert ((truth - uncoupled) > 0.02).all()                   # biased low
     torch.testing.assert_close(estimate(1.5, coupled=False), uncoupled, rtol=0, atol=0)
+
+
+def test_the_mass_estimate_finds_a_heavier_cars_mass_and_its_friction_beside_it():
+    # Transitions of cars of 1450 and 900 kg (the model's 1140) at mu 0.8 and 1.0, a rear
+    # friction circle with load transfer: over 300 steps the two-state filter finds the
+    # mass to 1 % and the friction to 0.005, the model shared with the controller reads
+    # the estimate, the filter's mass stays in its bounds, and without estimate_mass it
+    # has none.
+    truth_mu = torch.tensor([0.8, 1.0], dtype=torch.float64)
+    truth_m = torch.tensor([1450.0, 900.0], dtype=torch.float64)
+    car = NominalParams(friction_ellipse_ratio=1.0, cg_height=0.5)
+    heavier = stack_params([dataclasses.replace(car, vehicle=dataclasses.replace(
+        car.vehicle, m=float(m))) for m in truth_m])
+    x, u = (t.reshape(300, 2, -1) for t in random_drift_states(600, torch.Generator()
+                                                                .manual_seed(0)))
+    truth = NominalModel(heavier, mu=truth_mu)
+    x_next = torch.stack([truth.step(xk, uk) for xk, uk in zip(x, u)])
+    settings = FrictionEstimatorSettings(enabled=True, bounds=(0.3, 2.0), estimate_mass=True)
+    m0 = torch.full((2,), car.vehicle.m, dtype=torch.float64)
+    est = FrictionEstimator(settings, torch.ones(2, dtype=torch.float64), m0)
+    shared = est.share_with(NominalModel(car))
+    for xk, uk, xn in zip(x, u, x_next):
+        est.update(shared, xk, uk, xn)
+    torch.testing.assert_close(est.mu, truth_mu, rtol=0, atol=5e-3)
+    torch.testing.assert_close(est.mass, truth_m, rtol=1e-2, atol=0)
+    assert shared.params.vehicle.m.data_ptr() == est.mass.data_ptr()
+    assert est.variance.shape == (2,) and (est.variance < 0.5 ** 2 / 100).all()
+    bounded = FrictionEstimator(dataclasses.replace(settings, mass_bounds=(0.9, 1.1)),
+                                torch.ones(2, dtype=torch.float64), m0)
+    for xk, uk, xn in zip(x[:20], u[:20], x_next[:20]):
+        bounded.update(NominalModel(car), xk, uk, xn)
+    assert (bounded.mass <= 1.1 * m0 + 1e-9).all() and (bounded.mass >= 0.9 * m0 - 1e-9).all()
+    assert FrictionEstimator(FrictionEstimatorSettings(enabled=True), m0 / m0).mass is None
+    with pytest.raises(ShapeError, match="m0"):
+        FrictionEstimator(settings, torch.ones(2, dtype=torch.float64))
+    with pytest.raises(ConfigError, match="mass_bounds"):
+        FrictionEstimatorSettings(mass_bounds=(1.2, 0.8))
 
 
 def test_the_estimate_stays_within_its_bounds_relative_to_the_model():

@@ -66,6 +66,16 @@ class FrictionEstimatorSettings:
             (``max(min(estimate (1 + dead_band), mu0), estimate)``): the same near ``mu0``,
             less above a slippery road's estimate (an estimator's relative error; 0.64
             instead of 0.7 for an estimate of 0.58).
+        estimate_mass: Also estimate the car's mass, a second state of the filter (its
+            prior the nominal model's ``m``), shared with the controller's model like the
+            friction: a model whose rear tire is coupled to the drive force
+            (:attr:`NominalParams.friction_ellipse_ratio`) is only as good as its axle
+            loads, and a heavier car than the model's spun out (docs/results.md,
+            thirty-third session). The drive force's share of the dynamics
+            (``F_xr / m``) makes the mass observable apart from the friction.
+        mass_initial_std, mass_process_std: Prior standard deviation and random walk per
+            control step of the mass, as fractions of the nominal mass.
+        mass_bounds: Lowest and highest mass, as multiples of the nominal mass.
     """
 
     enabled: bool = False
@@ -77,9 +87,14 @@ class FrictionEstimatorSettings:
     rear_ellipse_ratio: float | None = None
     dead_band: float = 0.0
     relative_band: bool = False
+    estimate_mass: bool = False
+    mass_initial_std: float = 0.2
+    mass_process_std: float = 1e-4
+    mass_bounds: tuple[float, float] = (0.5, 2.0)
 
     def __post_init__(self):
-        for name in ("initial_std", "process_std", "dead_band"):
+        for name in ("initial_std", "process_std", "dead_band", "mass_initial_std",
+                     "mass_process_std"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ConfigError(f"friction.{name} must be a finite number >= 0, got {value!r}")
@@ -87,10 +102,12 @@ class FrictionEstimatorSettings:
                 math.isfinite(s) and s > 0 for s in self.measurement_std):
             raise ConfigError("friction.measurement_std needs 3 finite entries > 0 "
                               f"[V, beta, r], got {self.measurement_std!r}")
-        lo, hi = self.bounds if len(self.bounds) == 2 else (math.nan, math.nan)
-        if not (0 < lo < hi and math.isfinite(hi)):
-            raise ConfigError(f"friction.bounds must be [lo, hi] with 0 < lo < hi, "
-                              f"got {self.bounds!r}")
+        for name in ("bounds", "mass_bounds"):
+            bounds = getattr(self, name)
+            lo, hi = bounds if len(bounds) == 2 else (math.nan, math.nan)
+            if not (0 < lo < hi and math.isfinite(hi)):
+                raise ConfigError(f"friction.{name} must be [lo, hi] with 0 < lo < hi, "
+                                  f"got {bounds!r}")
         ratio = self.rear_ellipse_ratio
         if ratio is not None and not (isinstance(ratio, int | float) and math.isfinite(ratio)
                                       and ratio > 0):
@@ -104,11 +121,19 @@ class FrictionEstimator:
     Args:
         settings: :class:`FrictionEstimatorSettings`.
         mu0: ``[B]`` prior means (the nominal model's friction per scenario).
+        m0: ``[B]`` the nominal model's mass per scenario (kg), the prior of the mass
+            estimate (needed with ``settings.estimate_mass``).
+
+    Attributes:
+        mu, variance: ``[B]`` friction estimate and its variance.
+        applied: ``[B]`` the controller's friction (see ``dead_band``).
+        mass: ``[B]`` mass estimate in kg (``None`` without ``estimate_mass``).
     """
 
-    _STEP = 1e-3          # central-difference step of df_n/dmu
+    _STEP = 1e-3          # central-difference step of df_n/dmu (and, relative, of df_n/dm)
 
-    def __init__(self, settings: FrictionEstimatorSettings, mu0: torch.Tensor):
+    def __init__(self, settings: FrictionEstimatorSettings, mu0: torch.Tensor,
+                 m0: torch.Tensor | None = None):
         self.settings = settings
         mu0 = mu0.to(torch.float64)
         self._bounds = mu0 * settings.bounds[0], mu0 * settings.bounds[1]     # [B] each
@@ -118,6 +143,16 @@ class FrictionEstimator:
         self.variance = torch.full_like(self.mu, settings.initial_std ** 2)
         self._noise_precision = torch.tensor(settings.measurement_std,
                                              dtype=torch.float64) ** -2
+        self.mass = None
+        if settings.estimate_mass:
+            if m0 is None or m0.shape != mu0.shape:
+                raise ShapeError(f"friction.estimate_mass needs the nominal masses m0 [B = "
+                                 f"{mu0.shape[0]}], got {None if m0 is None else list(m0.shape)}")
+            self._m0 = m0.to(torch.float64).clone()
+            self.mass = self._m0.clone()
+            self._mass_bounds = tuple(self._m0 * b for b in settings.mass_bounds)
+            self._cov = torch.diag_embed(torch.stack(
+                (self.variance, (settings.mass_initial_std * self._m0) ** 2), -1))
 
     def _controller_friction(self, mu: torch.Tensor) -> torch.Tensor:
         """The controller's friction ``[B]`` for the estimate ``mu [B]`` (``dead_band``
@@ -129,7 +164,11 @@ class FrictionEstimator:
         """``model`` (``B`` rows, or one car for all) whose friction is the controller's,
         :attr:`applied` (the estimate, or above it by the ``dead_band``): the returned
         model reads it at every call, updates included."""
-        return NominalModel(replace_tensor_fields(model.params, mu=self.applied))
+        params = replace_tensor_fields(model.params, mu=self.applied)
+        if self.mass is not None:            # ... and its mass the estimate
+            params = replace_fields(params, {"vehicle": replace_tensor_fields(
+                params.vehicle, m=self.mass)})
+        return NominalModel(params)
 
     def update(self, model: NominalModel, x: torch.Tensor, u: torch.Tensor,
                x_next: torch.Tensor, active: torch.Tensor | None = None,
@@ -154,6 +193,10 @@ class FrictionEstimator:
             params = replace_fields(params, {"friction_ellipse_ratio":
                                              float(self.settings.rear_ellipse_ratio)})
 
+        if self.mass is not None:
+            self._update_with_mass(params, x, u, x_next, active)
+            return
+
         def predict(mu):
             return NominalModel(params, mu=mu).step(x, u)
 
@@ -169,3 +212,35 @@ class FrictionEstimator:
         self.mu.copy_(torch.where(ok, mu.clamp(*self._bounds), self.mu))
         self.applied.copy_(self._controller_friction(self.mu))
         self.variance.copy_(torch.where(ok, variance, self.variance))
+
+    def _update_with_mass(self, params, x, u, x_next, active) -> None:
+        """:meth:`update` of the two-state filter ``[mu, m]`` (``settings.estimate_mass``):
+        the information form with a ``[B, 2, 2]`` covariance, the Jacobian by central
+        differences."""
+        h, hm, st = self._STEP, self._STEP * self._m0, self.settings
+
+        def predict(mu, m):
+            car = replace_fields(params, {"vehicle": replace_fields(params.vehicle, {"m": m})})
+            return NominalModel(car, mu=mu).step(x, u)
+
+        mu, m = self.mu, self.mass
+        innovation = x_next - predict(mu, m)                                     # [B, 3]
+        jacobian = torch.stack(((predict(mu + h, m) - predict(mu - h, m)) / (2 * h),
+                                (predict(mu, m + hm) - predict(mu, m - hm)) / (2 * hm)[:, None]),
+                               -1)                                               # [B, 3, 2]
+        walk = torch.stack((torch.full_like(mu, st.process_std ** 2),
+                            (st.mass_process_std * self._m0) ** 2), -1)
+        prior = self._cov + torch.diag_embed(walk)
+        information = torch.einsum("bki,k,bkj->bij", jacobian, self._noise_precision, jacobian)
+        cov = torch.linalg.inv(torch.linalg.inv(prior) + information)
+        step = torch.einsum("bij,bkj,k,bk->bi", cov, jacobian, self._noise_precision,
+                            innovation)
+        new_mu, new_m = mu + step[:, 0], m + step[:, 1]
+        ok = torch.isfinite(new_mu) & torch.isfinite(new_m) & torch.isfinite(cov).all(-1).all(-1)
+        if active is not None:
+            ok &= active
+        self.mu.copy_(torch.where(ok, new_mu.clamp(*self._bounds), mu))
+        self.mass.copy_(torch.where(ok, new_m.clamp(*self._mass_bounds), m))
+        self.applied.copy_(self._controller_friction(self.mu))
+        self._cov.copy_(torch.where(ok[:, None, None], cov, self._cov))
+        self.variance.copy_(self._cov[:, 0, 0])

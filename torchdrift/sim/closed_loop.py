@@ -54,7 +54,7 @@ from torchdrift.errors import ConfigError, RunInterrupted
 from torchdrift.gp.checkpoint import load_checkpoint, require_step, save_checkpoint
 from torchdrift.gp.trainer import GPTrainer
 from torchdrift.logs import LapLog
-from torchdrift.params import replace_tensor_fields, select_params, stack_params
+from torchdrift.params import replace_fields, replace_tensor_fields, select_params, stack_params
 from torchdrift.path.frenet import FrenetTracker
 from torchdrift.path.lap_learning import CurvatureGainLearner
 from torchdrift.path.track import Track, TrackSet
@@ -274,8 +274,10 @@ class ClosedLoop:
         self.nominal = NominalModel(stack_params([c.nominal for c in row_scenarios]))
         self.friction = None          # the controller's friction estimate (cfg.friction)
         if cfg.friction.enabled:
-            self.friction = FrictionEstimator(cfg.friction, torch.tensor(
-                [c.nominal.mu for c in row_scenarios], dtype=torch.float64))
+            self.friction = FrictionEstimator(cfg.friction, *(torch.tensor(
+                values, dtype=torch.float64) for values in (
+                    [c.nominal.mu for c in row_scenarios],
+                    [c.nominal.vehicle.m for c in row_scenarios])))
             self.nominal = self.friction.share_with(self.nominal)
         tracks = list(dict.fromkeys(c.track for c in self.batch.scenarios))
         self.track = TrackSet([t.build() for t in tracks],
@@ -289,6 +291,10 @@ class ClosedLoop:
         if self.friction is not None:   # the GP learns the residual of its arm's model
             learner_params = replace_tensor_fields(learner_params,
                                                    mu=self.friction.applied[:B])
+            if self.friction.mass is not None:
+                learner_params = replace_fields(learner_params, {
+                    "vehicle": replace_tensor_fields(learner_params.vehicle,
+                                                     m=self.friction.mass[:B])})
         learner_model = NominalModel(learner_params)
         if self.gp_checkpoint is not None:
             self.trainer = load_checkpoint(self.gp_checkpoint, num_scenarios=B)
@@ -917,6 +923,8 @@ class ClosedLoop:
             (a["solver_status"][b][v] == int(SolverStatus.CONVERGED)).double().mean())
         if self.friction is not None and v.any():
             m["mu_estimate"] = float(a["mu_estimate"][b][v][-1])     # at the lap's end
+            if self.friction.mass is not None:
+                m["mass_estimate"] = float(self.friction.mass[b])
         if self.curvature_learning is not None:
             m["curvature_gain"] = float(self.curvature_learning.theta[b])   # the lap's
         ip = a["ipopt_time"][b][v]

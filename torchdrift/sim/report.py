@@ -23,7 +23,7 @@ TABLE_METRICS = (("rmse_lateral_m", "RMSE lateral error (m)"),
 METRIC_FIELDS = ("steps", "rmse_lateral_m", "max_lateral_m", "avg_cost", "avg_prediction_error",
                  "solve_time_median_ms", "solve_time_p95_ms", "solve_time_max_ms",
                  "solver_converged_fraction", "drifting_fraction", "drifting", "mu_estimate",
-                 "curvature_gain")
+                 "mass_estimate", "curvature_gain")
 
 
 def arms(result: RunResult) -> list[tuple[str, list[list[dict]], list[str | None]]]:
@@ -42,7 +42,8 @@ def _metric_cells(m: dict) -> dict:
             "solve_time_max_ms": t.get("max"),
             "solver_converged_fraction": m.get("solver_converged_fraction"),
             "drifting_fraction": m.get("drifting_fraction"), "drifting": m.get("drifting"),
-            "mu_estimate": m.get("mu_estimate"), "curvature_gain": m.get("curvature_gain")}
+            "mu_estimate": m.get("mu_estimate"), "mass_estimate": m.get("mass_estimate"),
+            "curvature_gain": m.get("curvature_gain")}
 
 
 def tidy_rows(result: RunResult, scenarios=None, keys=("mu",)) -> list[dict]:
