@@ -155,8 +155,8 @@ def test_the_default_design_is_torchdrift_toml_and_paper_toml_the_papers():
                                                      gp_drift_gate=None, gp_slip_guard=None,
                                                      gp_equilibrium_fallback=False,
                                                      gp_reference_rate=None),
-                           admm=replace(default.admm, ilqr_budget=60),
-                           friction=FrictionEstimatorSettings())
+                           admm=replace(default.admm, ilqr_budget=60, cold_restart=False),
+                           nominal=NominalParams(dt=0.05), friction=FrictionEstimatorSettings())
     paper = ExperimentConfig.from_toml(configs / "paper.toml")
     assert paper == ExperimentConfig.paper() != ExperimentConfig()
     # the paper's design: every section at its dataclass's defaults (the paper's values)
@@ -207,12 +207,35 @@ def test_the_low_friction_config_is_the_default_without_the_dead_band():
     assert base["friction.enabled"] and base["friction.dead_band"] == 0.1
 
 
+def test_the_uncoupled_config_is_the_default_before_the_coupled_rear_tire():
+    # "none" switches an optional setting off (TOML has no null)
+    changed, base, _ = _settings_changed(None, "uncoupled")
+    assert changed == {"nominal.cg_height": None, "nominal.friction_ellipse_ratio": None,
+                       "admm.cold_restart": False, "friction.estimate_mass": False}
+    assert base["nominal.cg_height"] == 0.5 and base["nominal.friction_ellipse_ratio"] == 1.0
+
+
+def test_none_turns_only_an_optional_setting_off():
+    from torchdrift.errors import ConfigError
+    from torchdrift.sim.scenarios import ExperimentConfig
+
+    config = ExperimentConfig.from_dict({"admm": {"ilqr_budget": "none"}})
+    assert config.admm.ilqr_budget is None
+    with pytest.raises(ConfigError, match=r"'ocp\.horizon' must be an integer, got 'none'"):
+        ExperimentConfig.from_dict({"ocp": {"horizon": "none"}})
+    with pytest.raises(ConfigError, match='must be a number or "none"'):
+        ExperimentConfig.from_dict({"nominal": {"cg_height": "low"}})
+
+
 def test_the_nearness_config_is_the_default_with_the_nearness_weight_for_the_force_cap():
     changed, base, _ = _settings_changed(None, "nearness")
     assert changed == {"protocol.gp_reference_proximity": True,
                        "protocol.gp_force_margin": None, "friction.adapt_with_gp": True,
                        "protocol.gp_slip_guard": None, "protocol.gp_equilibrium_fallback": False,
-                       "protocol.gp_reference_rate": None}
+                       "protocol.gp_reference_rate": None,
+                       # ... and the uncoupled model of its time
+                       "nominal.cg_height": None, "nominal.friction_ellipse_ratio": None,
+                       "admm.cold_restart": False, "friction.estimate_mass": False}
     # ... and the default's variance guard, drift gate and friction estimate
     assert base["protocol.gp_variance_guard"] and base["friction.enabled"]
     assert base["protocol.gp_drift_gate"] == 5.0

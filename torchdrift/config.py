@@ -36,7 +36,8 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "",
         cls: A dataclass type.
         data: Mapping of field names to values; missing fields keep the values of
             ``base`` (or the defaults). A nested section overrides the enclosing field's
-            default instance, so e.g. ``[admm]`` keeps defaults chosen by the parent.
+            default instance, so e.g. ``[admm]`` keeps defaults chosen by the parent. An
+            optional setting (one that may be ``None``) is switched off by ``"none"``.
         prefix: Dotted path of ``data`` inside a larger config (for error messages).
         base: Instance whose values the missing fields keep.
 
@@ -63,6 +64,8 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], prefix: str = "",
             nested_base = getattr(base, key) if base is not None else None
             kwargs[key] = from_mapping(hint, value, prefix=f"{dotted}.", base=nested_base)
         else:
+            if value == "none" and not _matches(value, hint) and _matches(None, hint):
+                value = None                   # TOML has no null: "none" turns an option off
             _check_type(dotted, value, hint)
             kwargs[key] = tuple(value) if isinstance(value, list) else value
     try:
@@ -102,7 +105,7 @@ def _describe(hint: Any) -> str:
     if origin in (typing.Union, types.UnionType):
         return " or ".join(_describe(h) for h in typing.get_args(hint))
     if hint is type(None):
-        return "absent"
+        return '"none"'
     if origin is tuple:
         return f"a list of {_describe(typing.get_args(hint)[0]).removeprefix('a ')}s"
     return _TYPE_NAMES.get(hint, getattr(hint, "__name__", str(hint)))

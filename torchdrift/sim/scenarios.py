@@ -367,8 +367,12 @@ CLOSED_LOOP_ADMM_ITERATIONS = 40
 # 12 on the third); the paper's design loses 12 of 15 GP arms first on the default track.
 TORCHDRIFT_DESIGN: dict[str, dict] = {
     # twice the paper's control rate, the same 2 s horizon: the drift equilibrium is
-    # unstable, and at 10 Hz it is lost after lap 1 on roads of mu >= 1.0
-    "nominal": {"dt": 0.05},
+    # unstable, and at 10 Hz it is lost after lap 1 on roads of mu >= 1.0; the rear tire's
+    # friction circle and the load the drive force moves onto it (the car's centre of
+    # gravity 0.5 m high): without the pair the drift at mu >= 1.05 was lost after lap 1
+    # and roads of mu <= 0.65 spun out in lap 1, either alone spun the cars out
+    # (thirty-third session)
+    "nominal": {"dt": 0.05, "cg_height": 0.5, "friction_ellipse_ratio": 1.0},
     "protocol": {"dt": 0.05,
                  # the GP corrects the drift references, weighed by its variance; in the
                  # MPC's prediction it spun the GP arms where their twins drove on
@@ -399,16 +403,23 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
     # ... and 20 iLQR iterations per scenario and step (60 until the twenty-third session:
     # the same laps on the default track and on two grids of other cars, the 64-scenario
     # grid's first 100 steps 21-26 % faster)
-    "admm": {"max_iterations": CLOSED_LOOP_ADMM_ITERATIONS, "ilqr_budget": 20},
+    "admm": {"max_iterations": CLOSED_LOOP_ADMM_ITERATIONS, "ilqr_budget": 20,
+             # a step whose warm-started solve spends its budget is solved again from
+             # the references, the cheaper kept (the coupled model's shifted plan held
+             # the solver in a spin; thirty-third session)
+             "cold_restart": True},
     # the road's friction estimated online (noise levels per 0.05 s step), the controller
     # at most 0.1 above the estimate and never above nominal.mu: on a slipperier road the
     # nominal first lap spun out (mu <= 0.85), and an estimate followed exactly lost the
     # drift on the nominal road (it reads a drift ~0.1 slipperier than it is)
     # (a GP arm's estimate frozen when its GP switches on: the GP and the estimate both
     # explaining the same residual spun the slippery roads' GP arms; twenty-fifth session)
+    # (the car's mass estimated beside it: the coupled model of a heavier car than its
+    # own spun out; thirty-third session)
     "friction": {"enabled": True, "adapt_with_gp": False, "rear_ellipse_ratio": 2.0,
                  "initial_std": 0.2, "process_std": 0.0021,
-                 "measurement_std": (0.025, 0.005, 0.05), "dead_band": 0.1},
+                 "measurement_std": (0.025, 0.005, 0.05), "dead_band": 0.1,
+                 "estimate_mass": True},
 }
 
 #: The designs a config's top-level ``design`` key chooses between.
