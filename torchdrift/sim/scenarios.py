@@ -359,12 +359,13 @@ CLOSED_LOOP_ADMM_ITERATIONS = 40
 
 # Where the closed loop's default design departs from the paper's (every settings
 # dataclass defaults to the paper's values; ``design = "paper"`` keeps them; spelled out in
-# configs/torchdrift.toml). Measured in docs/results.md (twelfth, eighteenth, nineteenth,
-# twenty-first, twenty-third, twenty-fifth and twenty-sixth sessions): on the default track
-# (three replicas of mu 0.7-1.1) one GP arm of 24 lost where its twin drove on, the GP arm
-# 0.41-0.83 x its twin at mu 0.7-0.8; on three grids of other cars, tracks and frictions
-# none of 40 (the previous design with the nearness weight, configs/nearness.toml: 3 of
-# 12 on the third); the paper's design loses 12 of 15 GP arms first on the default track.
+# configs/torchdrift.toml). Measured in docs/results.md (twelfth to thirty-third sessions):
+# on the default track (two draws of mu 0.55-1.1) no arm of 44 lost, every lap from lap 2
+# drifting, the GP arm 0.78-0.81 x its twin at mu 1.0 and 0.62-0.66 x at 0.9-0.95; on the
+# 64-scenario grid no arm of 128 lost; on six constructed grids of other cars, tracks and
+# frictions 3 GP arms of 66 lost where their twins drove on (the uncoupled model before the
+# thirty-third session, configs/uncoupled.toml: 2, and both arms of 3 more scenarios); the
+# paper's design loses 12 of 15 GP arms first on the default track.
 TORCHDRIFT_DESIGN: dict[str, dict] = {
     # twice the paper's control rate, the same 2 s horizon: the drift equilibrium is
     # unstable, and at 10 Hz it is lost after lap 1 on roads of mu >= 1.0; the rear tire's
@@ -436,8 +437,9 @@ class ExperimentConfig:
     """Everything a closed-loop run needs.
 
     The defaults are torchdrift's closed-loop design (:data:`TORCHDRIFT_DESIGN`: 20 Hz,
-    path-error states in the MPC, the GP in the drift references weighed by its variance,
-    capped at the nominal drive force, while the car drifts, an online friction estimate);
+    path-error states in the MPC, whose model couples the rear tire to the drive force,
+    the GP in the drift references weighed by its variance, capped at the nominal drive
+    force, while the car drifts, an online estimate of the friction and the mass);
     :meth:`paper` (a config's ``design = "paper"``) is the paper's hierarchy at its values.
 
     Attributes:
