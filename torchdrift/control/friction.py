@@ -164,11 +164,17 @@ class FrictionEstimator:
         """``model`` (``B`` rows, or one car for all) whose friction is the controller's,
         :attr:`applied` (the estimate, or above it by the ``dead_band``): the returned
         model reads it at every call, updates included."""
-        params = replace_tensor_fields(model.params, mu=self.applied)
-        if self.mass is not None:            # ... and its mass the estimate
+        return NominalModel(self.shared_params(model.params))
+
+    def shared_params(self, params, rows: slice = slice(None)):
+        """``params`` (of the scenarios ``rows`` of this estimator) with their friction the
+        controller's and, with ``estimate_mass``, their mass the estimate: views of the
+        estimator's tensors, so every update is seen."""
+        params = replace_tensor_fields(params, mu=self.applied[rows])
+        if self.mass is not None:
             params = replace_fields(params, {"vehicle": replace_tensor_fields(
-                params.vehicle, m=self.mass)})
-        return NominalModel(params)
+                params.vehicle, m=self.mass[rows])})
+        return params
 
     def update(self, model: NominalModel, x: torch.Tensor, u: torch.Tensor,
                x_next: torch.Tensor, active: torch.Tensor | None = None,

@@ -54,7 +54,7 @@ from torchdrift.errors import ConfigError, RunInterrupted
 from torchdrift.gp.checkpoint import load_checkpoint, require_step, save_checkpoint
 from torchdrift.gp.trainer import GPTrainer
 from torchdrift.logs import LapLog
-from torchdrift.params import replace_fields, replace_tensor_fields, select_params, stack_params
+from torchdrift.params import select_params, stack_params
 from torchdrift.path.frenet import FrenetTracker
 from torchdrift.path.lap_learning import CurvatureGainLearner
 from torchdrift.path.track import Track, TrackSet
@@ -289,12 +289,7 @@ class ClosedLoop:
         learns = cfg.protocol.learn
         learner_params = stack_params([c.nominal for c in self.batch.scenarios])
         if self.friction is not None:   # the GP learns the residual of its arm's model
-            learner_params = replace_tensor_fields(learner_params,
-                                                   mu=self.friction.applied[:B])
-            if self.friction.mass is not None:
-                learner_params = replace_fields(learner_params, {
-                    "vehicle": replace_tensor_fields(learner_params.vehicle,
-                                                     m=self.friction.mass[:B])})
+            learner_params = self.friction.shared_params(learner_params, slice(0, B))
         learner_model = NominalModel(learner_params)
         if self.gp_checkpoint is not None:
             self.trainer = load_checkpoint(self.gp_checkpoint, num_scenarios=B)
