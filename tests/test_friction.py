@@ -150,6 +150,41 @@ def test_the_mass_estimate_finds_a_heavier_cars_mass_and_its_friction_beside_it(
         FrictionEstimatorSettings(mass_bounds=(1.2, 0.8))
 
 
+def test_a_held_controller_friction_follows_the_estimates_falls_only():
+    # hold(): from the controller's friction at the hold, it falls as far as the estimate
+    # falls below its highest value since (a road 0.2 slipperier: 0.2 lower) and stays
+    # where the road gets grippier; rows not held follow as before, and rows not
+    # mass_active keep their mass.
+    car = NominalParams(friction_ellipse_ratio=1.0, cg_height=0.5)
+    mu0 = torch.ones(3, dtype=torch.float64)
+    m0 = torch.full((3,), car.vehicle.m, dtype=torch.float64)
+    est = FrictionEstimator(FrictionEstimatorSettings(enabled=True, bounds=(0.3, 2.0),
+                                                      estimate_mass=True, dead_band=0.1),
+                            mu0, m0)
+    model = NominalModel(car)
+    for x, u, x_next in zip(*_transitions(torch.full((3,), 0.9, dtype=torch.float64), 100,
+                                          params=car)):
+        est.update(model, x, u, x_next)
+    held = torch.tensor([True, True, False])
+    est.hold(held)
+    assert torch.isnan(est.peak[2]) and (est.applied == 1.0).all()     # the dead band
+    at_hold, mass_at_hold = est.mu.clone(), est.mass.clone()
+    road = torch.tensor([0.7, 1.1, 1.1], dtype=torch.float64)          # down, up, up
+    for x, u, x_next in zip(*_transitions(road, 200, seed=1, params=car)):
+        est.update(model, x, u, x_next, mass_active=~held)
+        est.hold(held)                                     # again: the first hold stays
+    torch.testing.assert_close(est.mu, road, rtol=0, atol=5e-3)       # the filter runs
+    torch.testing.assert_close(est.peak[:2], torch.stack((at_hold[0], est.mu[1])),
+                               rtol=0, atol=1e-2)
+    torch.testing.assert_close(est.applied[0], 1.0 - (est.peak[0] - est.mu[0]), rtol=0,
+                               atol=1e-12)
+    assert 0.77 < est.applied[0] < 0.83 and est.applied[1] == 1.0
+    assert est.applied[2] == est.mu[2]                     # above mu0: the estimate
+    assert (est.mass[:2] == mass_at_hold[:2]).all() and est.mass[2] != mass_at_hold[2]
+    with pytest.raises(ConfigError, match="adapt_with_gp"):
+        FrictionEstimatorSettings(follow_drop_with_gp=True)
+
+
 def test_the_estimate_stays_within_its_bounds_relative_to_the_model():
     # bounds are multiples of each row's nominal friction; by default never above it
     est = FrictionEstimator(FrictionEstimatorSettings(enabled=True, bounds=(0.9, 1.1)),
@@ -237,3 +272,21 @@ def test_with_adapt_with_gp_the_gp_arms_keep_estimating():
     assert loop.gp_enabled.all() and len(lap2) > 5
     assert (rec["mu_estimate"][lap2, 0] != rec["mu_estimate"][lap2[0], 0]).any()
     assert loop.trainer.nominal.params.mu.data_ptr() == loop.friction.applied.data_ptr()
+
+
+def test_with_follow_drop_with_gp_a_gp_arm_follows_a_friction_step_down():
+    # A friction step (mu 1.0 -> 0.7 as lap 2 begins): the GP arm's estimate (nominal
+    # model + GP mean) follows it, its controller friction falls from its value at the
+    # switch-on by as much, and the mass stays frozen once the GP drives.
+    cfg = small_config(mu=[1.0], protocol={"laps": 2, "max_steps": 110, "nominal_arm": False},
+                       friction={"enabled": True, "adapt_with_gp": True,
+                                 "follow_drop_with_gp": True, "estimate_mass": True},
+                       faults={"friction_step_factor": 0.7, "friction_step_lap": 2,
+                               "friction_step_fraction": 0.0})
+    loop = ClosedLoop(cfg, progress=False)
+    lap1 = loop.run().laps[0][0]
+    est = loop.friction
+    assert loop.gp_enabled.all() and est.peak[0] >= lap1["mu_estimate"]
+    assert est.mu[0] < est.peak[0] - 0.05                   # the road: 0.3 slipperier
+    torch.testing.assert_close(est.applied[0], est.held[0] - (est.peak[0] - est.mu[0]))
+    assert est.mass[0] == lap1["mass_estimate"]              # frozen

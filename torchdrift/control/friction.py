@@ -37,6 +37,15 @@ class FrictionEstimatorSettings:
         adapt_with_gp: Keep estimating a GP arm's friction once its GP drives, from the
             error of the nominal model plus the GP mean (the GP's next refit learns the
             residual of the model with the newer estimate).
+        follow_drop_with_gp: With ``adapt_with_gp``: a GP arm's controller friction is
+            held at its value when the GP switches on and follows the estimate only down,
+            by as much as the estimate fell below its highest value since (a road
+            slipperier than the one the GP learned on, e.g. a friction step; a frozen
+            estimate believing 11 % more grip than the road lost the GP arm,
+            docs/results.md, thirty-fourth session); its mass estimate stays frozen. The
+            estimate with the GP mean reads a drift's friction near the road's (0.99 on a
+            road of 1.0, the nominal model's 0.86-0.93), so its falls are the road's, not
+            the drift's.
         initial_std: Prior standard deviation of ``mu`` about the nominal model's value.
         process_std: Random-walk standard deviation of ``mu`` per control step (how fast
             a change of the road, e.g. a friction step, is followed).
@@ -80,6 +89,7 @@ class FrictionEstimatorSettings:
 
     enabled: bool = False
     adapt_with_gp: bool = False
+    follow_drop_with_gp: bool = False
     initial_std: float = 0.5
     process_std: float = 0.003
     measurement_std: tuple[float, float, float] = (0.05, 0.01, 0.1)
@@ -113,6 +123,9 @@ class FrictionEstimatorSettings:
                                       and ratio > 0):
             raise ConfigError(f"friction.rear_ellipse_ratio must be a finite number > 0 or "
                               f"absent, got {ratio!r}")
+        if self.follow_drop_with_gp and not self.adapt_with_gp:
+            raise ConfigError("friction.follow_drop_with_gp follows the estimate of "
+                              "friction.adapt_with_gp: set both")
 
 
 class FrictionEstimator:
@@ -127,6 +140,8 @@ class FrictionEstimator:
     Attributes:
         mu, variance: ``[B]`` friction estimate and its variance.
         applied: ``[B]`` the controller's friction (see ``dead_band``).
+        held, peak: ``[B]`` the controller's friction at :meth:`hold` and the highest
+            estimate since (``nan`` where not held).
         mass: ``[B]`` mass estimate in kg (``None`` without ``estimate_mass``).
     """
 
@@ -139,6 +154,8 @@ class FrictionEstimator:
         self._bounds = mu0 * settings.bounds[0], mu0 * settings.bounds[1]     # [B] each
         self.mu = mu0.clamp(*self._bounds).clone()
         self._mu0 = mu0.clone()
+        self.peak = torch.full_like(self.mu, math.nan)
+        self.held = torch.full_like(self.mu, math.nan)
         self.applied = self._controller_friction(self.mu)
         self.variance = torch.full_like(self.mu, settings.initial_std ** 2)
         self._noise_precision = torch.tensor(settings.measurement_std,
@@ -158,7 +175,22 @@ class FrictionEstimator:
         """The controller's friction ``[B]`` for the estimate ``mu [B]`` (``dead_band``
         below the nominal friction, the estimate itself above it)."""
         band = self.settings.dead_band * (mu if self.settings.relative_band else self._mu0)
-        return torch.maximum(torch.minimum(mu + band, self._mu0), mu)
+        applied = torch.maximum(torch.minimum(mu + band, self._mu0), mu)
+        held = (self.held - (self.peak - mu)).clamp(min=self._bounds[0])
+        return torch.where(torch.isnan(self.held), applied, held)
+
+    def hold(self, rows: torch.Tensor) -> None:
+        """From now on the controller's friction of the ``rows [B]`` (bool) is its present
+        value less the estimate's fall below its highest value since
+        (``follow_drop_with_gp``; rows already held keep their hold)."""
+        new = rows & torch.isnan(self.held)
+        self.held.copy_(torch.where(new, self.applied, self.held))
+        self.peak.copy_(torch.where(new, self.mu, self.peak))
+
+    def _follow(self) -> None:
+        """The controller's friction after an update of :attr:`mu` (the peaks first)."""
+        self.peak.copy_(torch.maximum(self.peak, self.mu))        # nan stays nan
+        self.applied.copy_(self._controller_friction(self.mu))
 
     def share_with(self, model: NominalModel) -> NominalModel:
         """``model`` (``B`` rows, or one car for all) whose friction is the controller's,
@@ -178,13 +210,13 @@ class FrictionEstimator:
 
     def update(self, model: NominalModel, x: torch.Tensor, u: torch.Tensor,
                x_next: torch.Tensor, active: torch.Tensor | None = None,
-               coupled: bool = True) -> None:
+               coupled: bool = True, mass_active: torch.Tensor | None = None) -> None:
         """One filter step for the transitions ``x [B, 3]`` -> ``x_next [B, 3]`` under
         ``u [B, 2]`` of ``model`` (the parameters of its rows; its friction is replaced by
         the estimate, and where ``coupled``, its rear tire by the settings'
         ``rear_ellipse_ratio``; ``coupled=False`` where a learned residual in ``x_next``
         already carries the coupling). Rows not ``active [B]`` (bool) keep their estimate
-        and variance.
+        and variance; rows not ``mass_active [B]`` (default: ``active``) keep their mass.
 
         Raises:
             ShapeError: Shapes other than ``[B, 3], [B, 2], [B, 3]`` with this ``B``.
@@ -200,7 +232,8 @@ class FrictionEstimator:
                                              float(self.settings.rear_ellipse_ratio)})
 
         if self.mass is not None:
-            self._update_with_mass(params, x, u, x_next, active)
+            self._update_with_mass(params, x, u, x_next, active,
+                                   active if mass_active is None else mass_active)
             return
 
         def predict(mu):
@@ -216,10 +249,10 @@ class FrictionEstimator:
         if active is not None:
             ok &= active
         self.mu.copy_(torch.where(ok, mu.clamp(*self._bounds), self.mu))
-        self.applied.copy_(self._controller_friction(self.mu))
+        self._follow()
         self.variance.copy_(torch.where(ok, variance, self.variance))
 
-    def _update_with_mass(self, params, x, u, x_next, active) -> None:
+    def _update_with_mass(self, params, x, u, x_next, active, mass_active) -> None:
         """:meth:`update` of the two-state filter ``[mu, m]`` (``settings.estimate_mass``):
         the information form with a ``[B, 2, 2]`` covariance, the Jacobian by central
         differences."""
@@ -246,7 +279,8 @@ class FrictionEstimator:
         if active is not None:
             ok &= active
         self.mu.copy_(torch.where(ok, new_mu.clamp(*self._bounds), mu))
-        self.mass.copy_(torch.where(ok, new_m.clamp(*self._mass_bounds), m))
-        self.applied.copy_(self._controller_friction(self.mu))
+        keep_mass = ok if mass_active is None else ok & mass_active
+        self.mass.copy_(torch.where(keep_mass, new_m.clamp(*self._mass_bounds), m))
+        self._follow()
         self._cov.copy_(torch.where(ok[:, None, None], cov, self._cov))
         self.variance.copy_(self._cov[:, 0, 0])

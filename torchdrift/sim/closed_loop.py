@@ -595,13 +595,18 @@ class ClosedLoop:
         """One step of the friction estimate of the driving rows: from the nominal model's
         error, and once a GP arm's GP drives, frozen (the default) or from the error of the
         nominal model (uncoupled) plus the GP mean ``gp_mean [rows, 3]``
-        (``friction.adapt_with_gp``)."""
+        (``friction.adapt_with_gp``; with ``follow_drop_with_gp`` the controller follows
+        only its falls)."""
+        settings = self.config.friction
         nominal = ~torch.isfinite(self._gp_on_at)        # rows not driving with a GP
         self.friction.update(self.nominal, x, u, x_next, active=driving & nominal)
         with_gp = driving & ~nominal
-        if self.config.friction.adapt_with_gp and with_gp.any():   # the GP has learned
-            self.friction.update(self.nominal, x, u, x_next - gp_mean,   # the coupling
-                                 active=with_gp, coupled=False)
+        if settings.follow_drop_with_gp:
+            self.friction.hold(~nominal)
+        if settings.adapt_with_gp and with_gp.any():   # the GP has learned the coupling
+            frozen_mass = torch.zeros_like(with_gp) if settings.follow_drop_with_gp else None
+            self.friction.update(self.nominal, x, u, x_next - gp_mean, active=with_gp,
+                                 coupled=False, mass_active=frozen_mass)
 
     def _shared_draw(self, generator: torch.Generator, *shape: int) -> torch.Tensor:
         """``[*shape[:-1], rows, shape[-1]]`` standard normal: one draw per scenario, shared
