@@ -173,7 +173,8 @@ class FrictionEstimator:
 
     def _controller_friction(self, mu: torch.Tensor) -> torch.Tensor:
         """The controller's friction ``[B]`` for the estimate ``mu [B]`` (``dead_band``
-        below the nominal friction, the estimate itself above it)."""
+        below the nominal friction, the estimate itself above it; a held row's
+        :meth:`hold`)."""
         band = self.settings.dead_band * (mu if self.settings.relative_band else self._mu0)
         applied = torch.maximum(torch.minimum(mu + band, self._mu0), mu)
         held = (self.held - (self.peak - mu)).clamp(min=self._bounds[0])
@@ -279,8 +280,8 @@ class FrictionEstimator:
         if active is not None:
             ok &= active
         self.mu.copy_(torch.where(ok, new_mu.clamp(*self._bounds), mu))
-        keep_mass = ok if mass_active is None else ok & mass_active
-        self.mass.copy_(torch.where(keep_mass, new_m.clamp(*self._mass_bounds), m))
+        mass_ok = ok if mass_active is None else ok & mass_active
+        self.mass.copy_(torch.where(mass_ok, new_m.clamp(*self._mass_bounds), m))
         self._follow()
         self._cov.copy_(torch.where(ok[:, None, None], cov, self._cov))
         self.variance.copy_(self._cov[:, 0, 0])
