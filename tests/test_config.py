@@ -211,8 +211,15 @@ def test_the_uncoupled_config_is_the_default_before_the_coupled_rear_tire():
     # "none" switches an optional setting off (TOML has no null)
     changed, base, _ = _settings_changed(None, "uncoupled")
     assert changed == {"nominal.cg_height": None, "nominal.friction_ellipse_ratio": None,
-                       "admm.cold_restart": False, "friction.estimate_mass": False}
+                       "admm.cold_restart": False, "friction.estimate_mass": False,
+                       "friction.adapt_with_gp": False, "friction.follow_drop_with_gp": False}
     assert base["nominal.cg_height"] == 0.5 and base["nominal.friction_ellipse_ratio"] == 1.0
+
+
+def test_the_frozen_estimate_config_is_the_default_with_a_gp_arms_estimate_frozen():
+    changed, base, _ = _settings_changed(None, "frozen_estimate")
+    assert changed == {"friction.adapt_with_gp": False, "friction.follow_drop_with_gp": False}
+    assert base["friction.enabled"] and base["friction.estimate_mass"]
 
 
 def test_none_turns_only_an_optional_setting_off():
@@ -230,7 +237,8 @@ def test_none_turns_only_an_optional_setting_off():
 def test_the_nearness_config_is_the_default_with_the_nearness_weight_for_the_force_cap():
     changed, base, _ = _settings_changed(None, "nearness")
     assert changed == {"protocol.gp_reference_proximity": True,
-                       "protocol.gp_force_margin": None, "friction.adapt_with_gp": True,
+                       "protocol.gp_force_margin": None,
+                       "friction.follow_drop_with_gp": False,   # it follows rises too
                        "protocol.gp_slip_guard": None, "protocol.gp_equilibrium_fallback": False,
                        "protocol.gp_reference_rate": None,
                        # ... and the uncoupled model of its time

@@ -593,10 +593,10 @@ class ClosedLoop:
 
     def _estimate_friction(self, x, u, x_next, gp_mean, driving) -> None:
         """One step of the friction estimate of the driving rows: from the nominal model's
-        error, and once a GP arm's GP drives, frozen (the default) or from the error of the
-        nominal model (uncoupled) plus the GP mean ``gp_mean [rows, 3]``
-        (``friction.adapt_with_gp``; with ``follow_drop_with_gp`` the controller follows
-        only its falls)."""
+        error, and once a GP arm's GP drives, frozen (``friction.adapt_with_gp`` off) or
+        from the error of the nominal model (uncoupled) plus the GP mean
+        ``gp_mean [rows, 3]`` (with ``follow_drop_with_gp`` the controller follows only
+        its falls)."""
         settings = self.config.friction
         nominal = ~torch.isfinite(self._gp_on_at)        # rows not driving with a GP
         self.friction.update(self.nominal, x, u, x_next, active=driving & nominal)

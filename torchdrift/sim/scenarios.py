@@ -417,8 +417,11 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
     # explaining the same residual spun the slippery roads' GP arms; twenty-fifth session)
     # (the car's mass estimated beside it: the coupled model of a heavier car than its
     # own spun out; thirty-third session)
-    "friction": {"enabled": True, "adapt_with_gp": False, "rear_ellipse_ratio": 2.0,
-                 "initial_std": 0.2, "process_std": 0.0021,
+    # (... and the frozen friction followed down by the estimate of the nominal model plus
+    # the GP mean, as far as it falls below its highest value: a frozen estimate lost the
+    # GP arm in a friction step, and the heavy cars' GP arms; thirty-fourth session)
+    "friction": {"enabled": True, "adapt_with_gp": True, "follow_drop_with_gp": True,
+                 "rear_ellipse_ratio": 2.0, "initial_std": 0.2, "process_std": 0.0021,
                  "measurement_std": (0.025, 0.005, 0.05), "dead_band": 0.1,
                  "estimate_mass": True},
 }
