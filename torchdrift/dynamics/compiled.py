@@ -248,15 +248,17 @@ def _curvature(table, spacing, origin, s):
 def _gp_residual(V, beta, r, delta, F_xr, gp, p, work, out):
     """Mean ``out[:3]`` and variance ``out[3:]`` of posterior ``p`` of ``gp`` (a
     :class:`GPTable`) at one point: :meth:`~torchdrift.gp.GPPosterior.forward`
-    (``work``: ``[6 M + 5]`` scratch)."""
+    (``work``: ``[7 M + 5]`` scratch)."""
     M = gp.Z.shape[2]
     k, zn, R = work[:M], work[M:M + 5], work[M + 5:6 * M + 5].reshape(M, 5)
+    Kk = work[6 * M + 5:7 * M + 5]
     point = (V, beta, r, delta, F_xr)
     for j in range(5):
         zn[j] = (point[j] - gp.offset[p, j]) / gp.scale[p, j]
     for d in range(3):
         mean = _kernel_row(zn, gp, p, d, k, R)
-        latent = gp.outputscale[p, d] - np.dot(k, np.dot(gp.K_inv[p, d], k))     # BLAS
+        np.dot(gp.K_inv[p, d], k, Kk)                  # BLAS, into the scratch
+        latent = gp.outputscale[p, d] - np.dot(k, Kk)
         out[d], out[3 + d] = _gp_output(mean, latent, gp, p, d)
 
 
@@ -333,7 +335,7 @@ def _model_row(model, b):
     """Row ``b`` of a :class:`CompiledModel`, as :func:`belief_step` reads it (with its
     scratch space)."""
     gp = model.gp
-    work = np.empty(6 * gp.Z.shape[2] + 11)
+    work = np.empty(7 * gp.Z.shape[2] + 11)
     return (model.theta[b], model.dt, model.curvature[b], model.spacing[b], model.origin[b],
             gp, gp.source[b], gp.weight[b], work)
 
@@ -490,15 +492,18 @@ def gp_derivatives(posterior, x: torch.Tensor, u: torch.Tensor, second_order: bo
 def _gp_derivatives(z, gp, second_order, wanted):
     """The kernel of :func:`gp_derivatives`: ``z [B, P, 5]`` physical ``[x; u]``, row ``b``
     on posterior ``gp.source[b]``; the Hessians empty without ``second_order``, zero on
-    the rows not ``wanted [B]``."""
+    the rows not ``wanted [B]``. Per row and output the ``P`` points' products with
+    ``K_inv`` are two matrix products (``K_inv [k_1 .. k_P]`` and, for the Hessians,
+    ``K_inv [G_1 .. G_P]``, ``G_t = [k_tm r_tm] [M, 5]``): one BLAS call each instead of
+    ``P`` small ones."""
     B, P, M = z.shape[0], z.shape[1], gp.Z.shape[2]
     E = P if second_order else 0
     mean, var = np.empty((B, P, 3)), np.empty((B, P, 3))
     d_mean, d_var = np.empty((B, P, 3, 5)), np.empty((B, P, 3, 5))
     H_mean, H_var = np.empty((B, E, 3, 5, 5)), np.empty((B, E, 3, 5, 5))
-    zn, il2, g_mean, g_var = np.empty(5), np.empty(5), np.empty(5), np.empty(5)
-    c, vk, R = np.empty(M), np.empty(M), np.empty((M, 5))
-    k, G, KG = np.empty(M), np.empty((M, 5)), np.empty((M, 5))
+    zn, il2, g_mean, g_var = np.empty((P, 5)), np.empty(5), np.empty(5), np.empty(5)
+    c, vk, means = np.empty(M), np.empty(M), np.empty(P)
+    k, R, G = np.empty((P, M)), np.empty((P, M, 5)), np.empty((M, 5 * E))
     h_mean, h_var = np.empty((5, 5)), np.empty((5, 5))
     for b in range(B):
         p = gp.source[b]
@@ -507,32 +512,40 @@ def _gp_derivatives(z, gp, second_order, wanted):
             H_mean[b], H_var[b] = 0.0, 0.0
         for t in range(P):
             for j in range(5):
-                zn[j] = (z[b, t, j] - gp.offset[p, j]) / gp.scale[p, j]
-            for d in range(3):
-                sf2, ys = gp.outputscale[p, d], gp.y_scale[p, d]
-                for j in range(5):
-                    il2[j] = 1.0 / gp.lengthscale[p, d, j] ** 2
-                m_n = _kernel_row(zn, gp, p, d, k, R)
+                zn[t, j] = (z[b, t, j] - gp.offset[p, j]) / gp.scale[p, j]
+        for d in range(3):
+            sf2, ys, K_inv = gp.outputscale[p, d], gp.y_scale[p, d], gp.K_inv[p, d]
+            for j in range(5):
+                il2[j] = 1.0 / gp.lengthscale[p, d, j] ** 2
+            for t in range(P):
+                means[t] = _kernel_row(zn[t], gp, p, d, k[t], R[t])
+            Kk = np.dot(k, K_inv)                      # BLAS: [P, M] (K_inv symmetric)
+            if hess:
+                for t in range(P):
+                    for m in range(M):
+                        for j in range(5):
+                            G[m, 5 * t + j] = k[t, m] * R[t, m, j]
+                KG = np.dot(K_inv, G)                  # BLAS: [M, 5 P]
+            for t in range(P):
                 for m in range(M):
-                    c[m] = k[m] * gp.alpha[p, d, m]
-                Kk = np.dot(gp.K_inv[p, d], k)        # BLAS
-                for m in range(M):                     # vk = k (K_inv k)
-                    vk[m] = k[m] * Kk[m]
+                    c[m] = k[t, m] * gp.alpha[p, d, m]
+                    vk[m] = k[t, m] * Kk[t, m]         # vk = k (K_inv k)
                 latent = sf2 - vk.sum()
                 positive = latent > 0.0
                 for j in range(5):                     # -sum c r, 2 sum vk r
                     gm, gv = 0.0, 0.0
                     for m in range(M):
-                        gm -= c[m] * R[m, j]
-                        gv += vk[m] * R[m, j]
+                        gm -= c[m] * R[t, m, j]
+                        gv += vk[m] * R[t, m, j]
                     g_mean[j] = ys * gm / gp.scale[p, j]
                     g_var[j] = ys * ys * 2.0 * gv / gp.scale[p, j] if positive else 0.0
-                mu, sigma2 = ys * m_n, ys * ys * max(latent, 0.0)
+                mu, sigma2 = ys * means[t], ys * ys * max(latent, 0.0)
                 prior = sf2 * ys * ys
                 w = min(max(1.0 - sigma2 / prior, 0.0), 1.0)
                 if hess:
-                    _gp_hessians(k, c, vk, R, il2, gp.K_inv[p, d], gp.scale[p], ys, positive,
-                                 G, KG, h_mean, h_var)
+                    _gp_hessians(c, vk, R[t], il2, G[:, 5 * t:5 * t + 5],
+                                 KG[:, 5 * t:5 * t + 5], gp.scale[p], ys, positive,
+                                 h_mean, h_var)
                     if gp.guard:                       # H(w mean), from the unguarded terms
                         for i in range(5):
                             for j in range(5):
@@ -562,15 +575,11 @@ def _gp_derivatives(z, gp, second_order, wanted):
     return mean, var, d_mean, d_var, H_mean, H_var
 
 
-def _gp_hessians(k, c, vk, R, il2, K_inv, scale, ys, positive, G, KG, h_mean, h_var):
-    """One output's Hessians into ``h_mean, h_var [5, 5]`` (physical units):
+def _gp_hessians(c, vk, R, il2, G, KG, scale, ys, positive, h_mean, h_var):
+    """One output's Hessians at one point into ``h_mean, h_var [5, 5]`` (physical units):
     ``sum c_m (r_m r_m^T - diag(1/l^2))`` and ``-2 (G^T K_inv G + sum vk_m (r_m r_m^T -
-    diag(1/l^2)))``, ``G = [k_m r_m]`` (``G, KG``: ``[M, 5]`` scratch)."""
-    M = k.shape[0]
-    for m in range(M):
-        for j in range(5):
-            G[m, j] = k[m] * R[m, j]
-    KG[:] = np.dot(K_inv, G)                           # BLAS
+    diag(1/l^2)))``, ``G = [k_m r_m] [M, 5]``, ``KG = K_inv G``."""
+    M = c.shape[0]
     c_sum, vk_sum = c.sum(), vk.sum()
     for i in range(5):
         for j in range(i, 5):
