@@ -465,6 +465,21 @@ def test_an_optimum_inside_the_box_needs_no_admm_iteration():
     assert ((ours.cost - ref.cost) / ref.cost).abs().max() < 1e-6
 
 
+def test_a_first_w_step_stopped_by_its_limit_continues_without_admm_iterations():
+    # Two iLQR iterations cannot solve these problems; the first w-step (a polish with no
+    # bound held) is continued where it stopped, so no ADMM iteration runs (each would
+    # pull the iterate back toward the last one by its penalty) and the optimum is the
+    # one found without the limit.
+    x0, x_ref, u_ref = scenarios()
+    ocp = DriftOCP()
+    short = ADMMiLQR(ocp, ADMMSettings(first_iterations=2)).solve(x0, x_ref, u_ref)
+    free = ADMMiLQR(ocp).solve(x0, x_ref, u_ref)
+    assert (free.ilqr_iterations > 2).all()
+    assert short.statuses() == [SolverStatus.CONVERGED] * 4
+    assert (short.iterations == 0).all()
+    torch.testing.assert_close(short.cost, free.cost, rtol=1e-8, atol=0)
+
+
 @needs_casadi
 def test_a_binding_box_converges_along_a_warm_started_sequence():
     # The steering bound binds (delta <= -0.30 rad at R = 20 m needs ~ -0.35 rad).

@@ -20,9 +20,13 @@ Polishing (as OSQP does for QPs, Stellato et al. 2020): the inputs on a bound wh
 duals push outward (``y < 0`` at the lower bound, ``y > 0`` at the upper one) are held and the OCP
 solved over the other inputs by iLQR; the result is accepted when it satisfies the KKT
 conditions (inside the box, the cost gradient at the held inputs pointing out of the
-box) and is then exact. The first w-step is such a polish with the warm start's active
-set (empty without active duals: the unconstrained problem, so a step whose optimum lies
-inside the box is solved before any ADMM iteration), and ADMM polishes every
+box) and is then exact. A polish whose iLQR stops at its iteration limit is continued
+from where it stopped (within ``polish_refinements``): ADMM iterations in between would
+pull it back toward its last iterate by their penalty (a GP scenario with no bound
+active spent 24 ADMM iterations and 214 iLQR ones instead of 53). The first w-step is
+such a polish with the warm start's active set (empty without active duals: the
+unconstrained problem, so a step whose optimum lies inside the box is solved before any
+ADMM iteration), and ADMM polishes every
 ``polish_every`` iterations when its active set changed (or the last polish stopped at its
 iteration limit), so a binding box costs a few ADMM iterations to find the active set, not
 the many that the consensus needs to reach it.
@@ -384,7 +388,8 @@ class ADMMiLQR:
         Accepted (``done``) where the iLQR converged inside the box with the cost gradient
         at the held inputs pointing out of the box; there ``w = u`` is the solution. A
         rejected set is refined (held inputs whose gradient points into the box are freed,
-        free inputs outside the box are held at the bound) up to ``polish_refinements`` times.
+        free inputs outside the box are held at the bound), and an iLQR stopped at its
+        limit continued, up to ``polish_refinements`` times.
         The others keep the polished ``w`` when it is finite (a better ADMM iterate).
         ``memory = (tried, unsettled)``: the active set polished last per scenario, and
         whether that iLQR stopped at its iteration limit (updated in place).
@@ -469,9 +474,10 @@ def polish_verdict(lower, upper, lo, hi, gradient, x_new, u_new, cost, mu_new, K
         w, x_w, u, mu, K, done: The ADMM iterates of these scenarios.
 
     Returns:
-        ``(retry, lower, upper, unsettled)``: the scenarios whose active set is refined
-        (held inputs whose gradient points into the box freed, free inputs outside the box
-        held at the bound) and whether the iLQR stopped at its iteration limit; and the
+        ``(retry, lower, upper, unsettled)``: the scenarios polished again (their active
+        set refined: held inputs whose gradient points into the box freed, free inputs
+        outside the box held at the bound; or their iLQR continued where it stopped at its
+        iteration limit), that set, and whether the iLQR stopped at its limit; and the
         updated ``(w, x_w, u, mu, K, done)``: a finite polish replaces ``w`` (a better ADMM
         iterate), one that satisfies the KKT conditions is the solution ``u = w`` (``done``).
     """
@@ -479,12 +485,12 @@ def polish_verdict(lower, upper, lo, hi, gradient, x_new, u_new, cost, mu_new, K
     below, above = ~lower & (u_new < lo), ~upper & (u_new > hi)
     finite = torch.isfinite(cost)
     off = (wrong | below | above).any(-1).any(-1)
+    at_limit = status == int(SolverStatus.MAX_ITERATIONS)
     kkt = finite & (status == int(SolverStatus.CONVERGED)) & ~off
-    retry = finite & ~kkt & off
+    retry = finite & ~kkt & (off | at_limit)
     f3 = finite[:, None, None]
     news = (torch.where(f3, u_new, w), torch.where(f3, x_new, x_w),
             torch.where(kkt[:, None, None], u_new, u), torch.where(finite, mu_new, mu),
             torch.where(f3[..., None], K_new, K), done | kkt)
-    flags = (retry, (lower & ~wrong) | below, (upper & ~wrong) | above,
-             status == int(SolverStatus.MAX_ITERATIONS))
+    flags = (retry, (lower & ~wrong) | below, (upper & ~wrong) | above, at_limit)
     return flags, news
