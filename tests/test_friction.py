@@ -185,6 +185,38 @@ def test_a_held_controller_friction_follows_the_estimates_falls_only():
         FrictionEstimatorSettings(follow_drop_with_gp=True)
 
 
+def test_a_rise_the_gp_absorbed_is_not_read_as_a_fall():
+    # A held row on a road that gets grippier (0.7 -> 0.8) whose GP then learns the rise:
+    # the measurement with the new GP mean is the road of the held friction (0.7) again.
+    # Without absorb_rises() the estimate's way back from its peak reads as a fall of 0.1;
+    # after it the controller's friction stays, and a real fall is still followed.
+    est = FrictionEstimator(FrictionEstimatorSettings(enabled=True),
+                            torch.ones(3, dtype=torch.float64))
+    model = NominalModel()
+
+    def drive(road, seed):
+        for x, u, x_next in zip(*_transitions(torch.tensor(road, dtype=torch.float64), 200,
+                                              seed=seed)):
+            est.update(model, x, u, x_next)
+
+    drive([0.7, 0.7, 0.7], 0)
+    est.hold(torch.tensor([True, True, False]))
+    drive([0.8, 0.8, 0.8], 1)                                    # grippier: held rows stay
+    torch.testing.assert_close(est.applied[:2], torch.full((2,), 0.7, dtype=torch.float64),
+                               rtol=0, atol=5e-3)
+    assert (est.peak[:2] > 0.79).all()
+    est.absorb_rises(torch.tensor([True, False, True]))         # row 2 is not held
+    assert est.mu[0] == est.peak[0] == est.held[0] == est.applied[0]
+    assert torch.isnan(est.peak[2]) and est.mu[2] > 0.79 and est.peak[1] > 0.79
+    drive([0.7, 0.7, 0.7], 2)                                    # the GP learned the rise
+    torch.testing.assert_close(est.applied, torch.tensor([0.7, 0.6, 0.7], dtype=torch.float64),
+                               rtol=0, atol=1e-2)
+    drive([0.6, 0.6, 0.6], 3)                                    # a real fall
+    assert abs(est.applied[0] - 0.6) < 1e-2
+    est.absorb_rises(torch.ones(3, dtype=torch.bool))            # below its hold: kept
+    assert abs(est.applied[0] - 0.6) < 1e-2 and est.held[0] > 0.69
+
+
 def test_the_estimate_stays_within_its_bounds_relative_to_the_model():
     # bounds are multiples of each row's nominal friction; by default never above it
     est = FrictionEstimator(FrictionEstimatorSettings(enabled=True, bounds=(0.9, 1.1)),
@@ -274,19 +306,28 @@ def test_with_adapt_with_gp_the_gp_arms_keep_estimating():
     assert loop.trainer.nominal.params.mu.data_ptr() == loop.friction.applied.data_ptr()
 
 
-def test_with_follow_drop_with_gp_a_gp_arm_follows_a_friction_step_down():
-    # A friction step (mu 1.0 -> 0.7 as lap 2 begins): the GP arm's estimate (nominal
+def test_with_follow_drop_with_gp_a_gp_arm_follows_a_friction_step_down(monkeypatch):
+    # A friction step (mu 1.0 -> 0.9 as lap 2 begins): the GP arm's estimate (nominal
     # model + GP mean) follows it, its controller friction falls from its value at the
-    # switch-on by as much, and the mass stays frozen once the GP drives.
-    cfg = small_config(mu=[1.0], protocol={"laps": 2, "max_steps": 110, "nominal_arm": False},
+    # switch-on by as much and stays there through the refit after lap 2 (each refit
+    # calls absorb_rises, which leaves an estimate below the hold as it is), and the mass
+    # stays frozen once the GP drives.
+    cfg = small_config(mu=[1.0], protocol={"laps": 3, "max_steps": 300, "nominal_arm": False,
+                                           "gp_in_mpc": "off"},
                        friction={"enabled": True, "adapt_with_gp": True,
                                  "follow_drop_with_gp": True, "estimate_mass": True},
-                       faults={"friction_step_factor": 0.7, "friction_step_lap": 2,
+                       faults={"friction_step_factor": 0.9, "friction_step_lap": 2,
                                "friction_step_fraction": 0.0})
+    absorbed = []                      # the refits' calls of absorb_rises, then the real one
+    real = FrictionEstimator.absorb_rises
+    monkeypatch.setattr(FrictionEstimator, "absorb_rises",
+                        lambda self, rows: (absorbed.append(rows.tolist()), real(self, rows)))
     loop = ClosedLoop(cfg, progress=False)
-    lap1 = loop.run().laps[0][0]
+    lap1, lap2, _ = loop.run().laps[0]
     est = loop.friction
+    assert absorbed == [[True], [True]]                      # after laps 1 and 2
     assert loop.gp_enabled.all() and est.peak[0] >= lap1["mu_estimate"]
-    assert est.mu[0] < est.peak[0] - 0.05                   # the road: 0.3 slipperier
+    assert est.mu[0] < est.peak[0] - 0.05                   # the road: 0.1 slipperier
+    assert est.applied[0] < lap2["mu_estimate"] + 0.05      # where lap 2 fell to
     torch.testing.assert_close(est.applied[0], est.held[0] - (est.peak[0] - est.mu[0]))
     assert est.mass[0] == lap1["mass_estimate"]              # frozen

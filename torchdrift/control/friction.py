@@ -46,6 +46,15 @@ class FrictionEstimatorSettings:
             estimate with the GP mean reads a drift's friction near the road's (0.99 on a
             road of 1.0, the nominal model's 0.86-0.93), so its falls are the road's, not
             the drift's.
+        absorb_rises_at_refit: With ``follow_drop_with_gp``: each accepted refit of a held
+            row's GP lowers its estimate and the estimate's highest value to the held
+            friction where above it (:meth:`FrictionEstimator.absorb_rises`): the refit GP
+            has learned the grip the road had above it, so the estimate with the new GP
+            mean would fall back, and that is not a fall of the road (without it, a road
+            grippier by 15 % from lap 3 on put a GP arm's controller at 0.63 on a road of
+            0.805; resetting the hold to the controller's friction at every refit instead
+            let the estimate's noise lower it lap after lap; docs/results.md,
+            thirty-fourth and thirty-fifth sessions).
         initial_std: Prior standard deviation of ``mu`` about the nominal model's value.
         process_std: Random-walk standard deviation of ``mu`` per control step (how fast
             a change of the road, e.g. a friction step, is followed).
@@ -90,6 +99,7 @@ class FrictionEstimatorSettings:
     enabled: bool = False
     adapt_with_gp: bool = False
     follow_drop_with_gp: bool = False
+    absorb_rises_at_refit: bool = True
     initial_std: float = 0.5
     process_std: float = 0.003
     measurement_std: tuple[float, float, float] = (0.05, 0.01, 0.1)
@@ -141,7 +151,7 @@ class FrictionEstimator:
         mu, variance: ``[B]`` friction estimate and its variance.
         applied: ``[B]`` the controller's friction (see ``dead_band``).
         held, peak: ``[B]`` the controller's friction at :meth:`hold` and the highest
-            estimate since (``nan`` where not held).
+            estimate since (both lowered by :meth:`absorb_rises`; ``nan`` where not held).
         mass: ``[B]`` mass estimate in kg (``None`` without ``estimate_mass``).
     """
 
@@ -187,6 +197,16 @@ class FrictionEstimator:
         new = rows & torch.isnan(self.held)
         self.held.copy_(torch.where(new, self.applied, self.held))
         self.peak.copy_(torch.where(new, self.mu, self.peak))
+
+    def absorb_rises(self, rows: torch.Tensor) -> None:
+        """The estimate and its highest value of the held ``rows [B]`` (bool) lowered to
+        their held friction where above it, the controller's recomputed
+        (``absorb_rises_at_refit``: their GP has just learned the grip above it, so the
+        estimate with its mean starts from there); other rows are untouched."""
+        held = rows & ~torch.isnan(self.held)
+        for t in (self.mu, self.peak):
+            t.copy_(torch.where(held, torch.minimum(t, self.held), t))
+        self.applied.copy_(self._controller_friction(self.mu))
 
     def _follow(self) -> None:
         """The controller's friction after an update of :attr:`mu` (the peaks first)."""

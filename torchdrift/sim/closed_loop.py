@@ -608,6 +608,18 @@ class ClosedLoop:
             self.friction.update(self.nominal, x, u, x_next - gp_mean, active=with_gp,
                                  coupled=False, mass_active=frozen_mass)
 
+    def _absorb_friction_rises(self, refit: torch.Tensor) -> None:
+        """``friction.absorb_rises_at_refit``: the learning arms of the scenarios ``refit
+        [B]`` (bool) no longer count their estimate's excursions above the held friction
+        (their GP has just learned that grip)."""
+        settings = self.config.friction
+        if self.friction is None or not (settings.follow_drop_with_gp
+                                         and settings.absorb_rises_at_refit):
+            return
+        B = len(self.batch)
+        self.friction.absorb_rises(torch.cat((refit, torch.zeros(self.rows - B,
+                                                                 dtype=torch.bool))))
+
     def _shared_draw(self, generator: torch.Generator, *shape: int) -> torch.Tensor:
         """``[*shape[:-1], rows, shape[-1]]`` standard normal: one draw per scenario, shared
         by its arms (common random numbers: the twins see the same draw, so the comparison
@@ -900,6 +912,7 @@ class ClosedLoop:
                 report = self.trainer.update(a["x"][:B], a["u"][:B], a["x_next"][:B],
                                              a["valid"][:B], scenarios=learners)
                 if report.accepted:
+                    self._absorb_friction_rises(learners & ~report.rejected)
                     if number + 1 >= cfg.protocol.gp_from_lap:
                         now = learners & ~report.rejected & ~self.gp_enabled
                         on = torch.cat((now, torch.zeros(self.rows - B, dtype=torch.bool)))
