@@ -420,7 +420,11 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
     # (... and the frozen friction followed down by the estimate of the nominal model plus
     # the GP mean, as far as it falls below its highest value: a frozen estimate lost the
     # GP arm in a friction step, and the heavy cars' GP arms; thirty-fourth session)
+    # (... where a refit has learned a rise above the held friction, that rise not read as
+    # a fall: a road grippier by 15 % lowered the GP arms' controllers below it lap after
+    # lap; thirty-fifth session)
     "friction": {"enabled": True, "adapt_with_gp": True, "follow_drop_with_gp": True,
+                 "absorb_rises_at_refit": True,
                  "rear_ellipse_ratio": 2.0, "initial_std": 0.2, "process_std": 0.0021,
                  "measurement_std": (0.025, 0.005, 0.05), "dead_band": 0.1,
                  "estimate_mass": True},
