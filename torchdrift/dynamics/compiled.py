@@ -248,15 +248,14 @@ def _curvature(table, spacing, origin, s):
 def _gp_residual(V, beta, r, delta, F_xr, gp, p, work, out):
     """Mean ``out[:3]`` and variance ``out[3:]`` of posterior ``p`` of ``gp`` (a
     :class:`GPTable`) at one point: :meth:`~torchdrift.gp.GPPosterior.forward`
-    (``work``: ``[7 M + 5]`` scratch)."""
+    (``work``: ``[2 M + 5]`` scratch)."""
     M = gp.Z.shape[2]
-    k, zn, R = work[:M], work[M:M + 5], work[M + 5:6 * M + 5].reshape(M, 5)
-    Kk = work[6 * M + 5:7 * M + 5]
+    k, zn, Kk = work[:M], work[M:M + 5], work[M + 5:2 * M + 5]
     point = (V, beta, r, delta, F_xr)
     for j in range(5):
         zn[j] = (point[j] - gp.offset[p, j]) / gp.scale[p, j]
     for d in range(3):
-        mean = _kernel_row(zn, gp, p, d, k, R)
+        mean = _kernel_values(zn, gp, p, d, k)
         np.dot(gp.K_inv[p, d], k, Kk)                  # BLAS, into the scratch
         latent = gp.outputscale[p, d] - np.dot(k, Kk)
         out[d], out[3 + d] = _gp_output(mean, latent, gp, p, d)
@@ -272,6 +271,22 @@ def _gp_output(mean, latent, gp, p, d):
     if not math.isnan(gp.floor):
         var = prior * (max(share - gp.floor, 0.0) / (1.0 - gp.floor)) ** 2
     return mean * ys * (1.0 - share if gp.guard else 1.0), var
+
+
+def _kernel_values(zn, gp, p, d, k):
+    """:func:`_kernel_row` without ``R`` (the posterior's value, no derivatives): ``k [M]``
+    filled, the normalized mean ``k . alpha`` returned."""
+    sf2, mean, M = gp.outputscale[p, d], 0.0, k.shape[0]
+    k[:] = 0.0
+    for j in range(5):
+        il2, zj = 1.0 / gp.lengthscale[p, d, j] ** 2, zn[j]
+        for m in range(M):
+            e = zj - gp.Z[p, d, m, j]
+            k[m] += e * e * il2
+    for m in range(M):
+        k[m] = sf2 * math.exp(-0.5 * k[m])
+        mean += k[m] * gp.alpha[p, d, m]
+    return mean
 
 
 def _kernel_row(zn, gp, p, d, k, R):
@@ -335,7 +350,7 @@ def _model_row(model, b):
     """Row ``b`` of a :class:`CompiledModel`, as :func:`belief_step` reads it (with its
     scratch space)."""
     gp = model.gp
-    work = np.empty(7 * gp.Z.shape[2] + 11)
+    work = np.empty(2 * gp.Z.shape[2] + 11)
     return (model.theta[b], model.dt, model.curvature[b], model.spacing[b], model.origin[b],
             gp, gp.source[b], gp.weight[b], work)
 
@@ -450,7 +465,7 @@ def _gp_forward(z, gp):
     output the ``P`` quadratic forms ``k K_inv k`` from one matrix product)."""
     B, P, M = z.shape[0], z.shape[1], gp.Z.shape[2]
     out, zn, k = np.empty((B, P, 6)), np.empty((P, 5)), np.empty((P, M))
-    means, R = np.empty(P), np.empty((M, 5))
+    means = np.empty(P)
     for b in range(B):
         p = gp.source[b]
         for t in range(P):
@@ -458,7 +473,7 @@ def _gp_forward(z, gp):
                 zn[t, j] = (z[b, t, j] - gp.offset[p, j]) / gp.scale[p, j]
         for d in range(3):
             for t in range(P):
-                means[t] = _kernel_row(zn[t], gp, p, d, k[t], R)
+                means[t] = _kernel_values(zn[t], gp, p, d, k[t])
             Kk = np.dot(k, gp.K_inv[p, d])             # BLAS: [P, M] (K_inv symmetric)
             for t in range(P):
                 out[b, t, d], out[b, t, 3 + d] = _gp_output(
@@ -807,6 +822,7 @@ if numba is not None:
     _jit = numba.njit(cache=True, error_model="numpy")   # IEEE division and NaNs, as NumPy
     _rates, _curvature, _kernel_row, _gp_output, _gp_residual = (
         _jit(f) for f in (_rates, _curvature, _kernel_row, _gp_output, _gp_residual))
+    _kernel_values = _jit(_kernel_values)
     _curvature_jet, _gp_hessians = _jit(_curvature_jet), _jit(_gp_hessians)
     belief_step, model_row = _jit(_belief_step), _jit(_model_row)
     _open_loop_kernel, _derivatives_kernel = _jit(_open_loop), _jit(_derivatives)
