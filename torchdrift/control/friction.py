@@ -151,7 +151,8 @@ class FrictionEstimator:
         mu, variance: ``[B]`` friction estimate and its variance.
         applied: ``[B]`` the controller's friction (see ``dead_band``).
         held, peak: ``[B]`` the controller's friction at :meth:`hold` and the highest
-            estimate since (both lowered by :meth:`absorb_rises`; ``nan`` where not held).
+            estimate since (``nan`` where not held; :meth:`absorb_rises` lowers the
+            estimate and its highest value to the held friction).
         mass: ``[B]`` mass estimate in kg (``None`` without ``estimate_mass``).
     """
 
