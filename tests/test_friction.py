@@ -217,6 +217,23 @@ def test_a_rise_the_gp_absorbed_is_not_read_as_a_fall():
     assert abs(est.applied[0] - 0.6) < 1e-2 and est.held[0] > 0.69
 
 
+def test_online_observations_absorb_rises_like_a_refit(monkeypatch):
+    # With protocol.gp_online_every the GP's posterior changes between refits too; every
+    # change calls absorb_rises for the scenarios that drive with their GP.
+    cfg = small_config(mu=[1.0], protocol={"laps": 2, "max_steps": 170, "nominal_arm": False,
+                                           "gp_in_mpc": "off", "gp_online_every": 10},
+                       friction={"enabled": True, "adapt_with_gp": True,
+                                 "follow_drop_with_gp": True})
+    absorbed = []
+    real = FrictionEstimator.absorb_rises
+    monkeypatch.setattr(FrictionEstimator, "absorb_rises",
+                        lambda self, rows: (absorbed.append(rows.tolist()), real(self, rows)))
+    loop = ClosedLoop(cfg, progress=False)
+    loop.run()
+    assert loop.gp_enabled.all() and len(absorbed) > 2       # lap 1's refit, then online
+    assert all(rows == [True] for rows in absorbed)
+
+
 def test_the_estimate_stays_within_its_bounds_relative_to_the_model():
     # bounds are multiples of each row's nominal friction; by default never above it
     est = FrictionEstimator(FrictionEstimatorSettings(enabled=True, bounds=(0.9, 1.1)),

@@ -47,14 +47,15 @@ class FrictionEstimatorSettings:
             road of 1.0, the nominal model's 0.86-0.93), so its falls are the road's, not
             the drift's.
         absorb_rises_at_refit: With ``follow_drop_with_gp``: each accepted refit of a held
-            row's GP lowers its estimate and the estimate's highest value to the held
-            friction where above it (:meth:`FrictionEstimator.absorb_rises`): the refit GP
-            has learned the grip the road had above it, so the estimate with the new GP
-            mean would fall back, and that is not a fall of the road (without it, a road
-            grippier by 15 % from lap 3 on put a GP arm's controller at 0.63 on a road of
-            0.805; resetting the hold to the controller's friction at every refit instead
-            let the estimate's noise lower it lap after lap; docs/results.md,
-            thirty-fourth and thirty-fifth sessions).
+            row's GP (and each change of its posterior by online observations,
+            ``protocol.gp_online_every``) lowers its estimate and the estimate's highest
+            value to the held friction where above it
+            (:meth:`FrictionEstimator.absorb_rises`): the GP has learned the grip the road
+            had above it, so the estimate with the new GP mean would fall back, and that is
+            not a fall of the road (without it, a road grippier by 15 % from lap 3 on put a
+            GP arm's controller at 0.63 on a road of 0.805; resetting the hold to the
+            controller's friction at every refit instead let the estimate's noise lower it
+            lap after lap; docs/results.md, thirty-fourth and thirty-fifth sessions).
         initial_std: Prior standard deviation of ``mu`` about the nominal model's value.
         process_std: Random-walk standard deviation of ``mu`` per control step (how fast
             a change of the road, e.g. a friction step, is followed).

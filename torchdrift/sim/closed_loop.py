@@ -610,8 +610,8 @@ class ClosedLoop:
 
     def _absorb_friction_rises(self, refit: torch.Tensor) -> None:
         """``friction.absorb_rises_at_refit``: the learning arms of the scenarios ``refit
-        [B]`` (bool) no longer count their estimate's excursions above the held friction
-        (their GP has just learned that grip)."""
+        [B]`` (bool), whose GP has just learned new data (a refit, or online observations),
+        no longer count their estimate's excursions above the held friction."""
         settings = self.config.friction
         if self.friction is None or not (settings.follow_drop_with_gp
                                          and settings.absorb_rises_at_refit):
@@ -897,6 +897,7 @@ class ClosedLoop:
         drove = window["alive"] & (window["lap"] <= self.laps[:B, None])
         if self.trainer.observe(window["x"], window["u"], window["x_next"], drove,
                                 scenarios=on):
+            self._absorb_friction_rises(on)
             self._new_gp()
 
     def _end_laps(self, done: torch.Tensor, lap: torch.Tensor, rec) -> None:
