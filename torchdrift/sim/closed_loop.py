@@ -616,9 +616,13 @@ class ClosedLoop:
         if self.friction is None or not (settings.follow_drop_with_gp
                                          and settings.absorb_rises_at_refit):
             return
-        B = len(self.batch)
-        self.friction.absorb_rises(torch.cat((refit, torch.zeros(self.rows - B,
-                                                                 dtype=torch.bool))))
+        self.friction.absorb_rises(self._learning_arm(refit))
+
+    def _learning_arm(self, scenarios: torch.Tensor) -> torch.Tensor:
+        """``[rows]`` bool: the learning-arm rows of the ``scenarios [B]`` (bool), no
+        nominal-arm row."""
+        return torch.cat((scenarios, torch.zeros(self.rows - len(self.batch),
+                                                 dtype=torch.bool)))
 
     def _shared_draw(self, generator: torch.Generator, *shape: int) -> torch.Tensor:
         """``[*shape[:-1], rows, shape[-1]]`` standard normal: one draw per scenario, shared
@@ -916,8 +920,8 @@ class ClosedLoop:
                     self._absorb_friction_rises(learners & ~report.rejected)
                     if number + 1 >= cfg.protocol.gp_from_lap:
                         now = learners & ~report.rejected & ~self.gp_enabled
-                        on = torch.cat((now, torch.zeros(self.rows - B, dtype=torch.bool)))
-                        self._gp_on_at = torch.where(on, number * self.track.length,
+                        self._gp_on_at = torch.where(self._learning_arm(now),
+                                                     number * self.track.length,
                                                      self._gp_on_at)
                     self._new_gp()
                     if self.out is not None:
