@@ -761,6 +761,25 @@ def test_mpc_cold_restart_keeps_the_cheaper_of_the_warm_and_the_cold_solution():
     torch.testing.assert_close(restarting._warm.u, torch.where(
         take[:, None, None], cold.warm_start.shifted().u, from_warm.warm_start.shifted().u))
 
+def test_the_compiled_kernels_exp_is_within_two_ulp_of_numpys():
+    # The GP kernels' vectorized exp over the exponents they meet (<= 0, down to the
+    # clamp at -700), at 0 and -0, and NaN kept.
+    from torchdrift.dynamics import compiled
+
+    g = np.random.default_rng(3)
+    x = -np.concatenate([g.uniform(0, 1, 20_000) * s for s in (1e-9, 1e-2, 1, 30, 700)]
+                        + [np.array([0.0, -0.0, 1e-300, np.nan])])
+    y = x.copy()
+    compiled._exp(y, np.empty(len(y), dtype=np.int64))
+    ref = np.exp(x)
+    finite = ~np.isnan(x)
+    assert np.isnan(y[~finite]).all()
+    assert (np.abs(y - ref)[finite] <= 2 * np.spacing(ref[finite])).all()
+    y = np.array([-705.0, -1e4])
+    compiled._exp(y, np.empty(2, dtype=np.int64))
+    assert (y == np.exp(-700.0)).all()              # the clamp: a weight of 1e-304
+
+
 @pytest.mark.parametrize("path", ["compiled", "torch"])
 @pytest.mark.parametrize("variant", ["plain", "variance_guard", "guard_and_floor"])
 def test_gp_jacobians_and_hessians_in_closed_form_match_autograd(variant, path):

@@ -245,72 +245,126 @@ def _curvature(table, spacing, origin, s):
     return table[j] + (pos - i) * (table[j + 1] - table[j])
 
 
-def _gp_residual(V, beta, r, delta, F_xr, gp, p, work, out):
+def _gp_residual(V, beta, r, delta, F_xr, gp, p, work, bits, out):
     """Mean ``out[:3]`` and variance ``out[3:]`` of posterior ``p`` of ``gp`` (a
     :class:`GPTable`) at one point: :meth:`~torchdrift.gp.GPPosterior.forward`
-    (``work``: ``[2 M + 5]`` scratch)."""
+    (``work``: ``[M + 5]`` scratch, ``bits``: ``[M]`` int64 scratch of :func:`_exp`)."""
     M = gp.Z.shape[2]
-    k, zn, Kk = work[:M], work[M:M + 5], work[M + 5:2 * M + 5]
+    k, zn = work[:M], work[M:M + 5]
     point = (V, beta, r, delta, F_xr)
     for j in range(5):
         zn[j] = (point[j] - gp.offset[p, j]) / gp.scale[p, j]
     for d in range(3):
-        mean = _kernel_values(zn, gp, p, d, k)
-        np.dot(gp.K_inv[p, d], k, Kk)                  # BLAS, into the scratch
-        latent = gp.outputscale[p, d] - np.dot(k, Kk)
-        out[d], out[3 + d] = _gp_output(mean, latent, gp, p, d)
+        sf2 = gp.outputscale[p, d]
+        mean = _kernel_values(zn, gp.Z[p, d], gp.lengthscale[p, d], sf2, gp.alpha[p, d], k,
+                              bits)
+        latent = sf2 - _quadratic_form(gp.K_inv[p, d], k)
+        out[d], out[3 + d] = _gp_output(mean, latent, sf2, gp.y_scale[p, d], gp.guard,
+                                        gp.floor)
 
 
-def _gp_output(mean, latent, gp, p, d):
-    """Output ``d`` of posterior ``p`` in physical units from its normalized mean and
-    latent variance: ``(mean, variance)``, the guard and the floor applied."""
-    sf2, ys = gp.outputscale[p, d], gp.y_scale[p, d]
+# exp's argument reduction (Cody and Waite: ``x = n ln 2 + r``, ``ln 2`` in two parts whose
+# first has trailing zeros, so that ``n * _LN2_HI`` is exact; ``n`` rounded by adding
+# 1.5 * 2^52, whose low mantissa bits then hold it) and the Taylor coefficients of ``exp(r)``,
+# ``|r| <= ln(2) / 2``, to degree 12 (truncation ~2e-16 relative)
+_LOG2E, _LN2_HI, _LN2_LO = 1.4426950408889634, 0.6931471803691238, 1.9082149292705877e-10
+_ROUND = 6755399441055744.0
+_ROUND_BITS = int(np.array(_ROUND).view(np.int64))
+_C2, _C3, _C4, _C5, _C6, _C7, _C8, _C9, _C10, _C11, _C12 = (
+    1.0 / math.factorial(i) for i in range(2, 13))
+
+
+def _exp(a, bits):
+    """``a[m] <- exp(a[m])`` in place for ``a [M] <= 0`` (the kernel's exponents), as
+    loops the compiler vectorizes (no float-to-integer conversion: ``math.exp`` is a scalar
+    call of ~4 ns, this ~1.3 ns, within 1.5 ulp of it); below ``-700`` the value of ``-700``
+    (``1e-304``: a kernel value that weighs nothing), NaN kept. ``bits``: ``[M]`` int64
+    scratch (the powers of two ``2^n``)."""
+    power = bits.view(np.float64)
+    for m in range(a.shape[0]):
+        x = max(a[m], -700.0)
+        rounded = x * _LOG2E + _ROUND
+        n = rounded - _ROUND
+        r = (x - n * _LN2_HI) - n * _LN2_LO
+        a[m] = 1.0 + r * (1.0 + r * (_C2 + r * (_C3 + r * (_C4 + r * (_C5 + r * (
+            _C6 + r * (_C7 + r * (_C8 + r * (_C9 + r * (_C10 + r * (_C11 + r * _C12)))))))))))
+        power[m] = rounded
+    for m in range(a.shape[0]):
+        bits[m] = (bits[m] - _ROUND_BITS + 1023) << 52            # the float 2^n
+    for m in range(a.shape[0]):
+        a[m] *= power[m]
+
+
+def _dot(a, b):
+    """``a . b`` of two ``[M]`` vectors (a reduction the compiler may reorder)."""
+    s = 0.0
+    for m in range(a.shape[0]):
+        s += a[m] * b[m]
+    return s
+
+
+def _quadratic_form(A, k):
+    """``k^T A k`` of ``A [M, M]``, ``k [M]`` (fused, reordered: no BLAS call for one
+    vector, ~2 x faster at ``M = 50``)."""
+    s = 0.0
+    for i in range(k.shape[0]):
+        s += _dot(A[i], k) * k[i]
+    return s
+
+
+def _gp_output(mean, latent, sf2, ys, guard, floor):
+    """One output in physical units from its normalized mean and latent variance (``sf2``:
+    its outputscale, ``ys``: its scale, ``guard`` and ``floor`` the table's):
+    ``(mean, variance)``, the guard and the floor applied."""
     var = max(latent, 0.0) * ys * ys
     prior = sf2 * ys * ys
     share = min(var / prior, 1.0)                      # of the prior: 1 - the guard's weight
-    if not math.isnan(gp.floor):
-        var = prior * (max(share - gp.floor, 0.0) / (1.0 - gp.floor)) ** 2
-    return mean * ys * (1.0 - share if gp.guard else 1.0), var
+    if not math.isnan(floor):
+        var = prior * (max(share - floor, 0.0) / (1.0 - floor)) ** 2
+    return mean * ys * (1.0 - share if guard else 1.0), var
 
 
-def _kernel_values(zn, gp, p, d, k):
+def _kernel_values(zn, Z, lengthscale, sf2, alpha, k, bits):
     """:func:`_kernel_row` without ``R`` (the posterior's value, no derivatives): ``k [M]``
-    filled, the normalized mean ``k . alpha`` returned."""
-    sf2, mean, M = gp.outputscale[p, d], 0.0, k.shape[0]
+    filled, the normalized mean ``k . alpha`` returned (``bits``: :func:`_exp`'s
+    scratch)."""
+    M = k.shape[0]
     k[:] = 0.0
     for j in range(5):
-        il2, zj = 1.0 / gp.lengthscale[p, d, j] ** 2, zn[j]
+        il2, zj = 1.0 / lengthscale[j] ** 2, zn[j]
         for m in range(M):
-            e = zj - gp.Z[p, d, m, j]
-            k[m] += e * e * il2
+            e = zj - Z[m, j]
+            k[m] -= 0.5 * e * e * il2
+    _exp(k, bits)
     for m in range(M):
-        k[m] = sf2 * math.exp(-0.5 * k[m])
-        mean += k[m] * gp.alpha[p, d, m]
-    return mean
+        k[m] *= sf2
+    return _dot(k, alpha)
 
 
-def _kernel_row(zn, gp, p, d, k, R):
-    """Output ``d`` of posterior ``p`` at the normalized point ``zn [5]``: ``k [M]``
-    (``k_m = sigma_f^2 exp(-|zn - Z_m|^2_(1/l^2) / 2)``) and ``R [M, 5]``
-    (``r_m = (zn - Z_m) / l^2``) filled; returns the normalized mean ``k . alpha``."""
-    sf2, mean, M = gp.outputscale[p, d], 0.0, k.shape[0]
-    k[:] = 0.0                                         # the squared distances first
+def _kernel_row(zn, Z, lengthscale, sf2, alpha, k, R, bits):
+    """One output at the normalized point ``zn [5]`` (its dictionary ``Z [M, 5]``,
+    ``lengthscale [5]``, outputscale ``sf2``, weights ``alpha [M]``): ``k [M]``
+    (``k_m = sigma_f^2 exp(-|zn - Z_m|^2_(1/l^2) / 2)``) and ``R [5, M]``
+    (column ``m``: ``r_m = (zn - Z_m) / l^2``) filled; returns the normalized mean ``k . alpha``
+    (``bits``: :func:`_exp`'s scratch)."""
+    M = k.shape[0]
+    k[:] = 0.0                                         # the exponents first
     for j in range(5):
-        il2, zj = 1.0 / gp.lengthscale[p, d, j] ** 2, zn[j]
+        il2, zj = 1.0 / lengthscale[j] ** 2, zn[j]
         for m in range(M):
-            e = zj - gp.Z[p, d, m, j]
-            k[m] += e * e * il2
-            R[m, j] = e * il2
+            e = zj - Z[m, j]
+            k[m] -= 0.5 * e * e * il2
+            R[j, m] = e * il2
+    _exp(k, bits)
     for m in range(M):
-        k[m] = sf2 * math.exp(-0.5 * k[m])
-        mean += k[m] * gp.alpha[p, d, m]
-    return mean
+        k[m] *= sf2
+    return _dot(k, alpha)
 
 
 def _belief_step(xbar, u, model_row, out):
     """``out [n] = F(xbar [n], u [2])`` of one row (``n = 6``: ``[mean; var]``, ``9``: with
     the path errors); ``model_row``: :func:`model_row`'s."""
-    th, dt, table, spacing, origin, gp, p, weight, work = model_row
+    th, dt, table, spacing, origin, gp, p, weight, work, bits = model_row
     V, beta, r = xbar[0], xbar[1], xbar[2]
     dV, dbeta, dr = _rates(V, beta, r, u[0], u[1], th, dt)
     V1, beta1, r1 = V + dt * dV, beta + dt * dbeta, r + dt * dr
@@ -318,7 +372,7 @@ def _belief_step(xbar, u, model_row, out):
         out[j] = xbar[j]
     if p >= 0:
         residual = work[-6:]
-        _gp_residual(V, beta, r, u[0], u[1], gp, p, work, residual)
+        _gp_residual(V, beta, r, u[0], u[1], gp, p, work, bits, residual)
         V1, beta1, r1 = (V1 + weight * residual[0], beta1 + weight * residual[1],
                          r1 + weight * residual[2])
         for j in range(3, 6):
@@ -350,9 +404,10 @@ def _model_row(model, b):
     """Row ``b`` of a :class:`CompiledModel`, as :func:`belief_step` reads it (with its
     scratch space)."""
     gp = model.gp
-    work = np.empty(2 * gp.Z.shape[2] + 11)
+    M = gp.Z.shape[2]
+    work, bits = np.empty(M + 11), np.empty(M, dtype=np.int64)
     return (model.theta[b], model.dt, model.curvature[b], model.spacing[b], model.origin[b],
-            gp, gp.source[b], gp.weight[b], work)
+            gp, gp.source[b], gp.weight[b], work, bits)
 
 
 def _open_loop(x0, u, model):
@@ -465,19 +520,21 @@ def _gp_forward(z, gp):
     output the ``P`` quadratic forms ``k K_inv k`` from one matrix product)."""
     B, P, M = z.shape[0], z.shape[1], gp.Z.shape[2]
     out, zn, k = np.empty((B, P, 6)), np.empty((P, 5)), np.empty((P, M))
-    means = np.empty(P)
+    means, bits = np.empty(P), np.empty(M, dtype=np.int64)
     for b in range(B):
         p = gp.source[b]
         for t in range(P):
             for j in range(5):
                 zn[t, j] = (z[b, t, j] - gp.offset[p, j]) / gp.scale[p, j]
         for d in range(3):
+            sf2, ys = gp.outputscale[p, d], gp.y_scale[p, d]
             for t in range(P):
-                means[t] = _kernel_values(zn[t], gp, p, d, k[t])
+                means[t] = _kernel_values(zn[t], gp.Z[p, d], gp.lengthscale[p, d], sf2,
+                                          gp.alpha[p, d], k[t], bits)
             Kk = np.dot(k, gp.K_inv[p, d])             # BLAS: [P, M] (K_inv symmetric)
             for t in range(P):
                 out[b, t, d], out[b, t, 3 + d] = _gp_output(
-                    means[t], gp.outputscale[p, d] - np.dot(Kk[t], k[t]), gp, p, d)
+                    means[t], sf2 - _dot(Kk[t], k[t]), sf2, ys, gp.guard, gp.floor)
     return out
 
 
@@ -509,16 +566,17 @@ def _gp_derivatives(z, gp, second_order, wanted):
     on posterior ``gp.source[b]``; the Hessians empty without ``second_order``, zero on
     the rows not ``wanted [B]``. Per row and output the ``P`` points' products with
     ``K_inv`` are two matrix products (``K_inv [k_1 .. k_P]`` and, for the Hessians,
-    ``K_inv [G_1 .. G_P]``, ``G_t = [k_tm r_tm] [M, 5]``): one BLAS call each instead of
-    ``P`` small ones."""
+    ``[G_1 .. G_P]^T K_inv``, ``G_t = [k_tm r_tm] [M, 5]``): one BLAS call each instead of
+    ``P`` small ones; the sums over the dictionary run along contiguous rows (``R``, ``G``
+    and ``K_inv G`` stored transposed)."""
     B, P, M = z.shape[0], z.shape[1], gp.Z.shape[2]
     E = P if second_order else 0
     mean, var = np.empty((B, P, 3)), np.empty((B, P, 3))
     d_mean, d_var = np.empty((B, P, 3, 5)), np.empty((B, P, 3, 5))
     H_mean, H_var = np.empty((B, E, 3, 5, 5)), np.empty((B, E, 3, 5, 5))
     zn, il2, g_mean, g_var = np.empty((P, 5)), np.empty(5), np.empty(5), np.empty(5)
-    c, vk, means = np.empty(M), np.empty(M), np.empty(P)
-    k, R, G = np.empty((P, M)), np.empty((P, M, 5)), np.empty((M, 5 * E))
+    c, vk, means, bits = np.empty(M), np.empty(M), np.empty(P), np.empty(M, dtype=np.int64)
+    k, R, GT = np.empty((P, M)), np.empty((P, 5, M)), np.empty((5 * E, M))
     h_mean, h_var = np.empty((5, 5)), np.empty((5, 5))
     for b in range(B):
         p = gp.source[b]
@@ -533,14 +591,15 @@ def _gp_derivatives(z, gp, second_order, wanted):
             for j in range(5):
                 il2[j] = 1.0 / gp.lengthscale[p, d, j] ** 2
             for t in range(P):
-                means[t] = _kernel_row(zn[t], gp, p, d, k[t], R[t])
+                means[t] = _kernel_row(zn[t], gp.Z[p, d], gp.lengthscale[p, d], sf2,
+                                       gp.alpha[p, d], k[t], R[t], bits)
             Kk = np.dot(k, K_inv)                      # BLAS: [P, M] (K_inv symmetric)
             if hess:
                 for t in range(P):
-                    for m in range(M):
-                        for j in range(5):
-                            G[m, 5 * t + j] = k[t, m] * R[t, m, j]
-                KG = np.dot(K_inv, G)                  # BLAS: [M, 5 P]
+                    for j in range(5):
+                        for m in range(M):
+                            GT[5 * t + j, m] = k[t, m] * R[t, j, m]
+                KGT = np.dot(GT, K_inv)                # BLAS: [5 P, M] = (K_inv G)^T
             for t in range(P):
                 for m in range(M):
                     c[m] = k[t, m] * gp.alpha[p, d, m]
@@ -548,18 +607,15 @@ def _gp_derivatives(z, gp, second_order, wanted):
                 latent = sf2 - vk.sum()
                 positive = latent > 0.0
                 for j in range(5):                     # -sum c r, 2 sum vk r
-                    gm, gv = 0.0, 0.0
-                    for m in range(M):
-                        gm -= c[m] * R[t, m, j]
-                        gv += vk[m] * R[t, m, j]
+                    gm, gv = -_dot(c, R[t, j]), _dot(vk, R[t, j])
                     g_mean[j] = ys * gm / gp.scale[p, j]
                     g_var[j] = ys * ys * 2.0 * gv / gp.scale[p, j] if positive else 0.0
                 mu, sigma2 = ys * means[t], ys * ys * max(latent, 0.0)
                 prior = sf2 * ys * ys
                 w = min(max(1.0 - sigma2 / prior, 0.0), 1.0)
                 if hess:
-                    _gp_hessians(c, vk, R[t], il2, G[:, 5 * t:5 * t + 5],
-                                 KG[:, 5 * t:5 * t + 5], gp.scale[p], ys, positive,
+                    _gp_hessians(c, vk, R[t], il2, GT[5 * t:5 * t + 5],
+                                 KGT[5 * t:5 * t + 5], gp.scale[p], ys, positive,
                                  h_mean, h_var)
                     if gp.guard:                       # H(w mean), from the unguarded terms
                         for i in range(5):
@@ -590,26 +646,33 @@ def _gp_derivatives(z, gp, second_order, wanted):
     return mean, var, d_mean, d_var, H_mean, H_var
 
 
-def _gp_hessians(c, vk, R, il2, G, KG, scale, ys, positive, h_mean, h_var):
+def _gp_hessians(c, vk, R, il2, GT, KGT, scale, ys, positive, h_mean, h_var):
     """One output's Hessians at one point into ``h_mean, h_var [5, 5]`` (physical units):
     ``sum c_m (r_m r_m^T - diag(1/l^2))`` and ``-2 (G^T K_inv G + sum vk_m (r_m r_m^T -
-    diag(1/l^2)))``, ``G = [k_m r_m] [M, 5]``, ``KG = K_inv G``."""
-    M = c.shape[0]
+    diag(1/l^2)))``, ``G = [k_m r_m] [M, 5]``; ``R``, ``GT = G^T`` and ``KGT = (K_inv
+    G)^T`` are ``[5, M]``."""
     c_sum, vk_sum = c.sum(), vk.sum()
     for i in range(5):
         for j in range(i, 5):
-            hm, hv, gkg = 0.0, 0.0, 0.0
-            for m in range(M):
-                rr = R[m, i] * R[m, j]
-                hm += c[m] * rr
-                hv += vk[m] * rr
-                gkg += G[m, i] * KG[m, j]
+            hm, hv, gkg = _hessian_sums(c, vk, R[i], R[j], GT[i], KGT[j])
             if i == j:
                 hm -= c_sum * il2[i]
                 hv -= vk_sum * il2[i]
             s2 = scale[i] * scale[j]
             h_mean[i, j] = h_mean[j, i] = ys * hm / s2
             h_var[i, j] = h_var[j, i] = -2.0 * ys * ys * (gkg + hv) / s2 if positive else 0.0
+
+
+def _hessian_sums(c, vk, ri, rj, gi, kgj):
+    """``(sum c r_i r_j, sum vk r_i r_j, sum g_i kg_j)`` over the dictionary (``[M]``
+    rows; a reduction the compiler may reorder)."""
+    hm, hv, gkg = 0.0, 0.0, 0.0
+    for m in range(c.shape[0]):
+        rr = ri[m] * rj[m]
+        hm += c[m] * rr
+        hv += vk[m] * rr
+        gkg += gi[m] * kgj[m]
+    return hm, hv, gkg
 
 
 def path_jets(preview, dt: float, q: torch.Tensor, second_order: bool):
@@ -823,6 +886,14 @@ if numba is not None:
     _rates, _curvature, _kernel_row, _gp_output, _gp_residual = (
         _jit(f) for f in (_rates, _curvature, _kernel_row, _gp_output, _gp_residual))
     _kernel_values = _jit(_kernel_values)
+    # the vectorized exp keeps its order of operations (no reassociation: within 1.5 ulp);
+    # the reductions may be reordered (SIMD), NaNs and infinities kept
+    _exp = numba.njit(cache=True, error_model="numpy", fastmath={"contract"})(_exp)
+    _dot, _quadratic_form = (numba.njit(cache=True, error_model="numpy",
+                                        fastmath={"reassoc", "contract"})(f)
+                             for f in (_dot, _quadratic_form))
+    _hessian_sums = numba.njit(cache=True, error_model="numpy",
+                               fastmath={"reassoc", "contract"})(_hessian_sums)
     _curvature_jet, _gp_hessians = _jit(_curvature_jet), _jit(_gp_hessians)
     belief_step, model_row = _jit(_belief_step), _jit(_model_row)
     _open_loop_kernel, _derivatives_kernel = _jit(_open_loop), _jit(_derivatives)
