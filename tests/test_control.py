@@ -780,6 +780,22 @@ def test_the_compiled_kernels_exp_is_within_two_ulp_of_numpys():
     assert (y == np.exp(-700.0)).all()              # the clamp: a weight of 1e-304
 
 
+def test_the_compiled_table_follows_an_in_place_change_of_the_dictionary():
+    # The compiled table holds a transposed copy of the dictionary: a change of the
+    # posterior's Z in place must reach the compiled call as it reaches torch's.
+    from torchdrift.dynamics import compiled
+
+    gp = AnalyticGP(2)
+    x0, _, u_ref = scenarios((22.0, 38.0))
+    x, u = x0[:, None].expand(2, 3, 3).contiguous(), u_ref[:, None].expand(2, 3, 2).contiguous()
+    before = compiled.gp_forward(gp, x, u)
+    gp.Z.add_(0.3)
+    after = compiled.gp_forward(gp, x, u)
+    assert not torch.equal(before[0], after[0])
+    torch.testing.assert_close(after, gp(x.clone().requires_grad_(True), u), rtol=1e-12,
+                               atol=1e-15)
+
+
 @pytest.mark.parametrize("path", ["compiled", "torch"])
 @pytest.mark.parametrize("variant", ["plain", "variance_guard", "guard_and_floor"])
 def test_gp_jacobians_and_hessians_in_closed_form_match_autograd(variant, path):

@@ -84,8 +84,9 @@ class GPTable(NamedTuple):
     the one it uses.
 
     Attributes:
-        Z, alpha, K_inv: ``[P, 3, M, 5]``, ``[P, 3, M]``, ``[P, 3, M, M]`` dictionaries
-            (normalized inputs), weights and inverse Gram matrices.
+        Z, alpha, K_inv: ``[P, 3, 5, M]``, ``[P, 3, M]``, ``[P, 3, M, M]`` dictionaries
+            (normalized inputs, one row an input: the kernels' sums run along it),
+            weights and inverse Gram matrices.
         lengthscale, outputscale: ``[P, 3, 5]``, ``[P, 3]``.
         offset, scale, y_scale: ``[P, 5]``, ``[P, 5]``, ``[P, 3]`` normalization.
         source: ``[B]`` int64 posterior of each row, ``-1``: no residual on that row.
@@ -111,7 +112,7 @@ class GPTable(NamedTuple):
     def none(cls, batch: int) -> GPTable:
         """No residual on any of ``batch`` rows."""
         z = np.zeros
-        return cls(z((0, 3, 1, 5)), z((0, 3, 1)), z((0, 3, 1, 1)), z((0, 3, 5)), z((0, 3)),
+        return cls(z((0, 3, 5, 1)), z((0, 3, 1)), z((0, 3, 1, 1)), z((0, 3, 5)), z((0, 3)),
                    z((0, 5)), z((0, 5)), z((0, 3)), np.full(batch, -1, dtype=np.int64),
                    np.ones(batch), False, math.nan)
 
@@ -249,7 +250,7 @@ def _gp_residual(V, beta, r, delta, F_xr, gp, p, work, bits, out):
     """Mean ``out[:3]`` and variance ``out[3:]`` of posterior ``p`` of ``gp`` (a
     :class:`GPTable`) at one point: :meth:`~torchdrift.gp.GPPosterior.forward`
     (``work``: ``[M + 5]`` scratch, ``bits``: ``[M]`` int64 scratch of :func:`_exp`)."""
-    M = gp.Z.shape[2]
+    M = gp.Z.shape[3]
     k, zn = work[:M], work[M:M + 5]
     point = (V, beta, r, delta, F_xr)
     for j in range(5):
@@ -333,7 +334,7 @@ def _kernel_values(zn, Z, lengthscale, sf2, alpha, k, bits):
     for j in range(5):
         il2, zj = 1.0 / lengthscale[j] ** 2, zn[j]
         for m in range(M):
-            e = zj - Z[m, j]
+            e = zj - Z[j, m]
             k[m] -= 0.5 * e * e * il2
     _exp(k, bits)
     for m in range(M):
@@ -342,7 +343,7 @@ def _kernel_values(zn, Z, lengthscale, sf2, alpha, k, bits):
 
 
 def _kernel_row(zn, Z, lengthscale, sf2, alpha, k, R, bits):
-    """One output at the normalized point ``zn [5]`` (its dictionary ``Z [M, 5]``,
+    """One output at the normalized point ``zn [5]`` (its dictionary ``Z [5, M]``,
     ``lengthscale [5]``, outputscale ``sf2``, weights ``alpha [M]``): ``k [M]``
     (``k_m = sigma_f^2 exp(-|zn - Z_m|^2_(1/l^2) / 2)``) and ``R [5, M]``
     (column ``m``: ``r_m = (zn - Z_m) / l^2``) filled; returns the normalized mean ``k . alpha``
@@ -352,7 +353,7 @@ def _kernel_row(zn, Z, lengthscale, sf2, alpha, k, R, bits):
     for j in range(5):
         il2, zj = 1.0 / lengthscale[j] ** 2, zn[j]
         for m in range(M):
-            e = zj - Z[m, j]
+            e = zj - Z[j, m]
             k[m] -= 0.5 * e * e * il2
             R[j, m] = e * il2
     _exp(k, bits)
@@ -404,7 +405,7 @@ def _model_row(model, b):
     """Row ``b`` of a :class:`CompiledModel`, as :func:`belief_step` reads it (with its
     scratch space)."""
     gp = model.gp
-    M = gp.Z.shape[2]
+    M = gp.Z.shape[3]
     work, bits = np.empty(M + 11), np.empty(M, dtype=np.int64)
     return (model.theta[b], model.dt, model.curvature[b], model.spacing[b], model.origin[b],
             gp, gp.source[b], gp.weight[b], work, bits)
@@ -518,7 +519,7 @@ def _gp_forward(z, gp):
     """The kernel of :func:`gp_forward`: ``[B, P, 6]`` mean and variance at the physical
     ``[x; u]`` points ``z [B, P, 5]``, row ``b`` on posterior ``gp.source[b]`` (per row and
     output the ``P`` quadratic forms ``k K_inv k`` from one matrix product)."""
-    B, P, M = z.shape[0], z.shape[1], gp.Z.shape[2]
+    B, P, M = z.shape[0], z.shape[1], gp.Z.shape[3]
     out, zn, k = np.empty((B, P, 6)), np.empty((P, 5)), np.empty((P, M))
     means, bits = np.empty(P), np.empty(M, dtype=np.int64)
     for b in range(B):
@@ -569,7 +570,7 @@ def _gp_derivatives(z, gp, second_order, wanted):
     ``[G_1 .. G_P]^T K_inv``, ``G_t = [k_tm r_tm] [M, 5]``): one BLAS call each instead of
     ``P`` small ones; the sums over the dictionary run along contiguous rows (``R``, ``G``
     and ``K_inv G`` stored transposed)."""
-    B, P, M = z.shape[0], z.shape[1], gp.Z.shape[2]
+    B, P, M = z.shape[0], z.shape[1], gp.Z.shape[3]
     E = P if second_order else 0
     mean, var = np.empty((B, P, 3)), np.empty((B, P, 3))
     d_mean, d_var = np.empty((B, P, 3, 5)), np.empty((B, P, 3, 5))
@@ -650,29 +651,23 @@ def _gp_hessians(c, vk, R, il2, GT, KGT, scale, ys, positive, h_mean, h_var):
     """One output's Hessians at one point into ``h_mean, h_var [5, 5]`` (physical units):
     ``sum c_m (r_m r_m^T - diag(1/l^2))`` and ``-2 (G^T K_inv G + sum vk_m (r_m r_m^T -
     diag(1/l^2)))``, ``G = [k_m r_m] [M, 5]``; ``R``, ``GT = G^T`` and ``KGT = (K_inv
-    G)^T`` are ``[5, M]``."""
+    G)^T`` are ``[5, M]`` (the sums over the dictionary along their rows, reordered)."""
+    M = c.shape[0]
     c_sum, vk_sum = c.sum(), vk.sum()
     for i in range(5):
         for j in range(i, 5):
-            hm, hv, gkg = _hessian_sums(c, vk, R[i], R[j], GT[i], KGT[j])
+            hm, hv, gkg = 0.0, 0.0, 0.0
+            for m in range(M):
+                rr = R[i, m] * R[j, m]
+                hm += c[m] * rr
+                hv += vk[m] * rr
+                gkg += GT[i, m] * KGT[j, m]
             if i == j:
                 hm -= c_sum * il2[i]
                 hv -= vk_sum * il2[i]
             s2 = scale[i] * scale[j]
             h_mean[i, j] = h_mean[j, i] = ys * hm / s2
             h_var[i, j] = h_var[j, i] = -2.0 * ys * ys * (gkg + hv) / s2 if positive else 0.0
-
-
-def _hessian_sums(c, vk, ri, rj, gi, kgj):
-    """``(sum c r_i r_j, sum vk r_i r_j, sum g_i kg_j)`` over the dictionary (``[M]``
-    rows; a reduction the compiler may reorder)."""
-    hm, hv, gkg = 0.0, 0.0, 0.0
-    for m in range(c.shape[0]):
-        rr = ri[m] * rj[m]
-        hm += c[m] * rr
-        hv += vk[m] * rr
-        gkg += gi[m] * kgj[m]
-    return hm, hv, gkg
 
 
 def path_jets(preview, dt: float, q: torch.Tensor, second_order: bool):
@@ -892,9 +887,9 @@ if numba is not None:
     _dot, _quadratic_form = (numba.njit(cache=True, error_model="numpy",
                                         fastmath={"reassoc", "contract"})(f)
                              for f in (_dot, _quadratic_form))
-    _hessian_sums = numba.njit(cache=True, error_model="numpy",
-                               fastmath={"reassoc", "contract"})(_hessian_sums)
-    _curvature_jet, _gp_hessians = _jit(_curvature_jet), _jit(_gp_hessians)
+    _gp_hessians = numba.njit(cache=True, error_model="numpy",
+                              fastmath={"reassoc", "contract"})(_gp_hessians)
+    _curvature_jet = _jit(_curvature_jet)
     belief_step, model_row = _jit(_belief_step), _jit(_model_row)
     _open_loop_kernel, _derivatives_kernel = _jit(_open_loop), _jit(_derivatives)
     _path_jets_kernel, _gp_derivatives_kernel = _jit(_path_jets), _jit(_gp_derivatives)

@@ -59,7 +59,7 @@ class GPPosterior(torch.nn.Module):
             # calls read them in place (``cholesky_inverse`` returns a transposed layout)
             self.register_buffer(name, value.detach().clone(memory_format=torch.contiguous_format))
         self._numpy_views = None                     # (key, arrays) of :meth:`_arrays`
-        self._table = None                           # (views, table) of :meth:`compiled_gp`
+        self._table = None                 # (views, Z's version, table) of :meth:`compiled_gp`
 
     @classmethod
     def from_model(cls, model: BatchResidualGP, normalization: Normalization,
@@ -160,15 +160,17 @@ class GPPosterior(torch.nn.Module):
         if self.Z.dtype != torch.float64 or not numpy_ready(*self.tensors):
             return None
         views = self._arrays(np.empty(0))
-        if self._table is not None and self._table[0] is views:
-            return self._table[1]
+        version = self.Z._version                # the dictionary's transpose is a copy
+        if self._table is not None and self._table[0] is views and self._table[1] == version:
+            return self._table[2]
         B = self.num_scenarios
         floor = np.nan if self.variance_floor is None else float(self.variance_floor)
         arrays = [np.ascontiguousarray(views[n]) for n in _BUFFERS]
-        table = GPTable(*arrays, source=np.arange(B, dtype=np.int64), weight=np.ones(B),
-                        guard=bool(self.variance_guard), floor=floor)
+        transposed = np.ascontiguousarray(arrays[0].swapaxes(-1, -2))      # [B, 3, 5, M]
+        table = GPTable(transposed, *arrays[1:], source=np.arange(B, dtype=np.int64),
+                        weight=np.ones(B), guard=bool(self.variance_guard), floor=floor)
         if all(a is views[n] for a, n in zip(arrays, _BUFFERS, strict=True)):
-            self._table = (views, table)        # views of the buffers: kept with them
+            self._table = (views, version, table)     # views of the buffers: kept
         return table
 
     def input_support(self, margin: float) -> tuple[torch.Tensor, torch.Tensor]:
