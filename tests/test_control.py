@@ -501,6 +501,29 @@ def test_a_binding_box_converges_along_a_warm_started_sequence():
     assert int(ours.iterations) <= 5     # the warm active set: few ADMM iterations
 
 
+def test_a_polished_solution_hands_its_active_set_to_the_next_solve():
+    # carry_active_set: an accepted polish sets the duals to its KKT multipliers, outward
+    # on the inputs held on the bound, zero elsewhere; a solve warm-started from it holds
+    # the same inputs in its first polish (without them, it first solves the unconstrained
+    # problem, then refines the set: 12-17 iLQR iterations a step of the benchmark's
+    # binding box, 4-10 with them).
+    settings = OCPSettings(u_min=(-0.30, -6000.0), u_max=(0.6, 8000.0))
+    ocp = DriftOCP(settings=settings)
+    x0, x_ref, u_ref = scenarios((20.0,))
+    solver = ADMMiLQR(ocp, ADMMSettings(carry_active_set=True))
+    first = solver.solve(x0, x_ref, u_ref)
+    assert first.statuses() == [SolverStatus.CONVERGED]
+    on_bound = (first.u[..., 0] + 0.30).abs() < 1e-9
+    y = first.warm_start.y
+    assert bool(on_bound.any()) and (y[..., 0][on_bound] < 0).all()
+    assert (y[..., 0][~on_bound] == 0).all() and (y[..., 1] == 0).all()
+    again = solver.solve(x0, x_ref, u_ref, warm_start=first.warm_start)
+    assert again.statuses() == [SolverStatus.CONVERGED]
+    assert int(again.ilqr_iterations) < int(first.ilqr_iterations)
+    assert int(again.ilqr_iterations) <= 2
+    torch.testing.assert_close(again.u, first.u, rtol=0, atol=1e-8)
+
+
 def test_an_ilqr_budget_stops_the_slow_scenario_and_leaves_the_others():
     # The force bound binds for 20 m only; the budget falls between the scenarios' needs.
     x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0))

@@ -7,6 +7,8 @@ All figures come from one run on one machine:
   references; each solver is warm-started from its own previous solution along it;
 * two models: the nominal OCP and the OCP with a GP residual of ``capacity`` points per
   output (trained on a second synthetic lap);
+* ADMM-iLQR in its default, with the paper's split and with ``carry_active_set`` (the
+  warm start's active set held in the first polish);
 * per solver and model: median / p95 wall time per MPC step (``time.perf_counter`` around
   the solve call), the optimality gap ``(J - J_ipopt) / J_ipopt`` with both costs
   evaluated by the same torch rollout, and the largest bound violation;
@@ -212,7 +214,8 @@ def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
     gp = trainer.posterior()
     settings = ADMMSettings()
     variants = {"admm_ilqr": settings,
-                "admm_ilqr_paper_split": replace(settings, split="paper")}
+                "admm_ilqr_paper_split": replace(settings, split="paper"),
+                "admm_ilqr_carried_set": replace(settings, carry_active_set=True)}
     if compile:
         variants["admm_ilqr_compiled"] = replace(settings,
                                                  ilqr=replace(settings.ilqr, compile=True))
@@ -323,6 +326,7 @@ def format_table(results: dict) -> str:
              f"{'ADMM it':>8s} {'conv':>5s} {'gap max':>10s}"]
     for name, e in results["models"].items():
         for key, label in (("admm_ilqr", "ADMM-iLQR"), ("admm_ilqr_paper_split", "ADMM paper"),
+                           ("admm_ilqr_carried_set", "ADMM carried set"),
                            ("admm_ilqr_compiled", "ADMM compiled"),
                            ("admm_ilqr_budget", "ADMM budget")):
             if key not in e:

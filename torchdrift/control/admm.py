@@ -26,7 +26,9 @@ pull it back toward its last iterate by their penalty (a GP scenario with no bou
 active spent 24 ADMM iterations and 214 iLQR ones instead of 53). The first w-step is
 such a polish with the warm start's active set (empty without active duals: the
 unconstrained problem, so a step whose optimum lies inside the box is solved before any
-ADMM iteration), and ADMM polishes every
+ADMM iteration; ``carry_active_set`` keeps an accepted polish's KKT multipliers as the
+duals, so that the next step's first polish holds the inputs its plan held), and ADMM
+polishes every
 ``polish_every`` iterations when its active set changed (or the last polish stopped at its
 iteration limit), so a binding box costs a few ADMM iterations to find the active set, not
 the many that the consensus needs to reach it.
@@ -100,6 +102,15 @@ class ADMMSettings:
             again from the cold start (the references with LQR gains), and the cheaper
             solution kept: the shifted plan of an unstable drift can hold the solver in a
             poorer local optimum than the references lead to.
+        carry_active_set: An accepted polish leaves its KKT multipliers as the duals
+            (outward on the held inputs, zero elsewhere), and the first w-step of a
+            warm-started solve holds the inputs the last plan held (shifted): a binding
+            box's warm steps then cost 4-10 iLQR iterations instead of 12-17 (the
+            benchmark's binding box 0.59 x IPOPT instead of 1.09 x, the same optima).
+            Off by default: in the closed loop the held counter-steer bound carried through
+            a drift's saddle lost 6 of the 64-grid's scenarios in lap 1 (both arms; none
+            without), where the unconstrained first solve found the plan that keeps the
+            car (docs/results.md, thirty-sixth session).
         ilqr: Settings of the inner iLQR.
     """
 
@@ -122,6 +133,7 @@ class ADMMSettings:
     ilqr_budget: int | None = None
     qp_solver: str = "proxsuite"
     cold_restart: bool = False
+    carry_active_set: bool = False
     ilqr: ILQRSettings = field(default_factory=ILQRSettings)
 
     def __post_init__(self):
@@ -283,9 +295,13 @@ class ADMMiLQR:
         tried = torch.zeros_like(y, dtype=torch.int8)
         unsettled = torch.zeros_like(done)
         if not bool(skipped.all()):
+            # carried: the warm start's active set, whose held inputs were on the bound in
+            # the plan it was shifted from (the rollout above moves them by the gains)
+            carried = self._active_set(box.clamp(warm.u), y, box) if st.carry_active_set \
+                else None
             self._polish((~skipped).nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u, y, mu,
                          K, done, (tried, unsettled), box, ilqr_iterations, prof,
-                         st.first_iterations)
+                         st.first_iterations, s / rho[:, None, None], carried)
         qp = None if exact else self._smoothing_qp(ocp.weights(x0))
         for _ in range(st.max_iterations):
             active = ~(done | failed | self._spent(ilqr_iterations))
@@ -341,7 +357,7 @@ class ADMMiLQR:
             if bool(todo.any()):
                 self._polish(todo.nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u, y, mu,
                              K, done, (tried, unsettled), box, ilqr_iterations, prof,
-                             st.polish_iterations)
+                             st.polish_iterations, s / rho[:, None, None])
 
         with prof("rollout"):
             x, u, J = self._cheaper(xbar0, u, w, x_w, done & (u == w).all(-1).all(-1),
@@ -382,7 +398,8 @@ class ADMMiLQR:
         return upper.to(torch.int8) - lower.to(torch.int8)
 
     def _polish(self, idx, xbar0, cost, w, x_w, u, y, mu, K, done, memory, box: InputBox,
-                ilqr_iterations, prof, iterations: int) -> None:
+                ilqr_iterations, prof, iterations: int, duals: torch.Tensor,
+                active: torch.Tensor | None = None) -> None:
         """Solve the scenarios ``idx`` with the active set of ``y`` held; updates in place.
 
         Accepted (``done``) where the iLQR converged inside the box with the cost gradient
@@ -393,11 +410,20 @@ class ADMMiLQR:
         The others keep the polished ``w`` when it is finite (a better ADMM iterate).
         ``memory = (tried, unsettled)``: the active set polished last per scenario, and
         whether that iLQR stopped at its iteration limit (updated in place).
+        ``duals [B, 1 or N, 2]``: ``s / rho``; with ``carry_active_set`` an accepted polish
+        sets ``y`` to its KKT multipliers in ADMM's scaled units (``-s Q_u / rho`` on the
+        held inputs, zero on the others), so that a warm start from it holds the same
+        inputs (shifted).
+        ``active``: ``[B, N, 2]`` (-1 / 0 / +1) set to start from instead of the one of
+        ``u`` and ``y`` (see :meth:`_active_set`).
         """
         ocp = self.ocp
         box = box.select(idx)
         whole = len(idx) == len(w)          # the whole batch: no gathers, no scatters
-        active = self._active_set(_rows(u, idx, whole), _rows(y, idx, whole), box)
+        if active is None:
+            active = self._active_set(_rows(u, idx, whole), _rows(y, idx, whole), box)
+        else:
+            active = _rows(active, idx, whole)
         lower, upper = active < 0, active > 0
         tried, unsettled = memory
         _put(tried, idx, whole, active)
@@ -423,6 +449,11 @@ class ADMMiLQR:
                                                res.u, res.cost, res.warm_start.mu,
                                                res.warm_start.K, res.status, *olds)
             retry, lower_next, upper_next, still_unsettled = flags
+            if self.settings.carry_active_set:
+                accepted = (news[5] & ~olds[5])[:, None, None]
+                multipliers = torch.where(lower | upper, -res.gradient, 0.0) * _rows(
+                    duals.expand(len(w), -1, -1), idx, whole)
+                _put(y, idx, whole, torch.where(accepted, multipliers, _rows(y, idx, whole)))
             for t, new in zip((w, x_w, u, mu, K, done, unsettled), (*news, still_unsettled)):
                 _put(t, idx, whole, new)
             retry = retry & ~self._spent(ilqr_iterations[idx])
