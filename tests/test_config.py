@@ -323,7 +323,8 @@ def test_every_grid_in_configs_grids_builds_its_scenarios():
     from torchdrift.sim.scenario_set import ScenarioSet
 
     grids = sorted((Path(__file__).parents[1] / "configs" / "grids").glob("*.toml"))
-    assert [g.stem for g in grids] == ["g1", "g2", "g3", "g3_step", "g4", "g5", "g6", "g64"]
+    assert [g.stem for g in grids] == ["g1", "g2", "g3", "g3_step", "g4", "g5", "g6", "g64",
+                                       "g7"]
     for grid in grids:
         values = read_toml(grid)
         expected = math.prod(len(v) for v in values.values())
