@@ -278,8 +278,11 @@ def _newton(equations: _FixedPoint, z: torch.Tensor, tol: float, max_iterations:
     that is no root (no equilibrium nearby), left where it is, unconverged.
     """
     iterations, stalled = 0, torch.zeros(z.shape[0], dtype=torch.bool, device=z.device)
+    norm = None                   # the norms at z, once a step's trials have given them
     for _ in range(max_iterations):
         iterations += 1
+        if norm is not None and not (~(norm < tol) & ~stalled).any():
+            return z, norm, iterations              # converged: no Jacobian needed
         F, J = equations.with_jacobian(z)
         norm = F.norm(dim=-1)
         active = ~(norm < tol) & ~stalled
@@ -292,12 +295,15 @@ def _newton(equations: _FixedPoint, z: torch.Tensor, tol: float, max_iterations:
         for _ in range(10):
             trial = z + alpha.unsqueeze(-1) * step
             with torch.no_grad():
-                better = (equations(trial).norm(dim=-1) < norm) | ~active
+                trial_norm = equations(trial).norm(dim=-1)
+            better = (trial_norm < norm) | ~active
             if better.all():
                 break
             alpha = torch.where(better, alpha, 0.5 * alpha)
         stalled = stalled | ~better
-        z = torch.where((active & better).unsqueeze(-1), z + alpha.unsqueeze(-1) * step, z)
+        moved = active & better          # its last trial is its step: its norm the new one
+        z = torch.where(moved.unsqueeze(-1), z + alpha.unsqueeze(-1) * step, z)
+        norm = torch.where(moved, trial_norm, norm)
     with torch.no_grad():
         norm = equations(z).norm(dim=-1)
     return z, norm, iterations
