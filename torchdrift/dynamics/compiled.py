@@ -348,18 +348,11 @@ def _kernel_row(zn, Z, lengthscale, sf2, alpha, k, R, bits):
     (``k_m = sigma_f^2 exp(-|zn - Z_m|^2_(1/l^2) / 2)``) and ``R [5, M]``
     (column ``m``: ``r_m = (zn - Z_m) / l^2``) filled; returns the normalized mean ``k . alpha``
     (``bits``: :func:`_exp`'s scratch)."""
-    M = k.shape[0]
-    k[:] = 0.0                                         # the exponents first
     for j in range(5):
         il2, zj = 1.0 / lengthscale[j] ** 2, zn[j]
-        for m in range(M):
-            e = zj - Z[j, m]
-            k[m] -= 0.5 * e * e * il2
-            R[j, m] = e * il2
-    _exp(k, bits)
-    for m in range(M):
-        k[m] *= sf2
-    return _dot(k, alpha)
+        for m in range(k.shape[0]):
+            R[j, m] = (zj - Z[j, m]) * il2
+    return _kernel_values(zn, Z, lengthscale, sf2, alpha, k, bits)
 
 
 def _belief_step(xbar, u, model_row, out):
