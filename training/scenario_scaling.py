@@ -5,7 +5,10 @@
 
 Every measurement runs in a fresh process (wall time, CPU time, peak RSS of that
 process), on the first ``--steps`` control steps of the protocol (lap 1, both arms), so
-the figures compare the same work:
+the figures compare the same work; an unmeasured first run (``kernel_warm_up``, up to
+1,000 steps of the 64-grid's first scenario: its laps' GP kernels included) leaves numba's
+compiled kernels in its disk cache, so that the first measured process does not compile
+them:
 
 * ``single``: ``--singles`` scenarios of the 64-grid (evenly spaced; 64: all), one
   process each; their mean, times 64, is what 64 single runs cost;
@@ -130,6 +133,9 @@ def main() -> int:
     figures: dict = {"steps": steps, "compile": args.compile, "config": config}
     run = lambda spec: measure({**spec, "compile": args.compile, "config": config})  # noqa: E731
     ratios: dict = {}
+    # a first, unmeasured run: numba compiles the kernels for this tree and caches them on
+    # disk (a minute on a fresh copy), so that no measured process pays for it
+    figures["kernel_warm_up"] = run({"grid": GRID64, "only": [0], "steps": min(steps, 1000)})
     if "single" in parts:
         picks = sorted({round(i * 63 / max(args.singles - 1, 1)) for i in range(args.singles)})
         figures["single"] = [run({"grid": GRID64, "only": [i], "steps": steps}) for i in picks]
