@@ -410,7 +410,7 @@ class ADMMiLQR:
         The others keep the polished ``w`` when it is finite (a better ADMM iterate).
         ``memory = (tried, unsettled)``: the active set polished last per scenario, and
         whether that iLQR stopped at its iteration limit (updated in place).
-        ``duals [B, 1 or N, 2]``: ``s / rho``; with ``carry_active_set`` an accepted polish
+        ``duals [B, 1, 2]``: ``s / rho``; with ``carry_active_set`` an accepted polish
         sets ``y`` to its KKT multipliers in ADMM's scaled units (``-s Q_u / rho`` on the
         held inputs, zero on the others), so that a warm start from it holds the same
         inputs (shifted).
@@ -452,7 +452,7 @@ class ADMMiLQR:
             if self.settings.carry_active_set:
                 accepted = (news[5] & ~olds[5])[:, None, None]
                 multipliers = torch.where(lower | upper, -res.gradient, 0.0) * _rows(
-                    duals.expand(len(w), -1, -1), idx, whole)
+                    duals, idx, whole)
                 _put(y, idx, whole, torch.where(accepted, multipliers, _rows(y, idx, whole)))
             for t, new in zip((w, x_w, u, mu, K, done, unsettled), (*news, still_unsettled)):
                 _put(t, idx, whole, new)
