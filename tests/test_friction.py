@@ -185,6 +185,44 @@ def test_a_held_controller_friction_follows_the_estimates_falls_only():
         FrictionEstimatorSettings(follow_drop_with_gp=True)
 
 
+def test_a_gp_that_replaces_the_band_learns_the_estimates_model_and_holds_the_estimate():
+    # gp_replaces_band: before the hold a GP's targets come from the model at the estimate
+    # (learned) while the controller keeps the band; a held row's controller is the
+    # estimate, then follows its falls; a row not held keeps the band. Without the option
+    # the GP's model reads the controller's friction tensor itself.
+    settings = FrictionEstimatorSettings(enabled=True, dead_band=0.1, adapt_with_gp=True,
+                                         follow_drop_with_gp=True, gp_replaces_band=True)
+    est = FrictionEstimator(settings, torch.ones(2, dtype=torch.float64))
+    learner = NominalModel(est.shared_params(NominalParams(), learned=True))
+    model = NominalModel()
+
+    def drive(road, seed):
+        for x, u, x_next in zip(*_transitions(torch.full((2,), road, dtype=torch.float64),
+                                              100, seed=seed)):
+            est.update(model, x, u, x_next)
+            est.hold(torch.tensor([held, False]))
+
+    held = False
+    drive(0.8, 0)
+    torch.testing.assert_close(est.mu, torch.full((2,), 0.8, dtype=torch.float64), rtol=0,
+                               atol=1e-3)
+    torch.testing.assert_close(est.applied, est.mu + 0.1, rtol=0, atol=1e-15)   # the band
+    assert (learner.params.mu == est.mu).all()              # the GP: the estimate's model
+    held = True
+    est.hold(torch.tensor([True, False]))
+    assert est.applied[0] == est.mu[0] == est.learned[0]    # held: the estimate itself
+    drive(0.7, 1)                                            # then a fall of 0.1
+    torch.testing.assert_close(est.applied[0], est.mu[0], rtol=0, atol=1e-12)  # no band
+    assert abs(est.applied[0] - 0.7) < 1e-2 and est.learned[0] == est.applied[0]
+    torch.testing.assert_close(est.applied[1], est.mu[1] + 0.1, rtol=0, atol=1e-15)
+    assert est.learned[1] == est.mu[1]
+    plain = FrictionEstimator(dataclasses.replace(settings, gp_replaces_band=False),
+                              torch.ones(2, dtype=torch.float64))
+    assert plain.learned is plain.applied
+    with pytest.raises(ConfigError, match="gp_replaces_band"):
+        FrictionEstimatorSettings(gp_replaces_band=True)
+
+
 def test_a_rise_the_gp_absorbed_is_not_read_as_a_fall():
     # A held row on a road that gets grippier (0.7 -> 0.8) whose GP then learns the rise:
     # the measurement with the new GP mean is the road of the held friction (0.7) again.

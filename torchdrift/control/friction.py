@@ -56,6 +56,15 @@ class FrictionEstimatorSettings:
             GP arm's controller at 0.63 on a road of 0.805; resetting the hold to the
             controller's friction at every refit instead let the estimate's noise lower it
             lap after lap; docs/results.md, thirty-fourth and thirty-fifth sessions).
+        gp_replaces_band: With ``follow_drop_with_gp``: the ``dead_band`` stands in for the
+            nominal model's error in a drift until a GP learns that error: a learning arm's
+            GP learns the residual of the model at the estimate itself
+            (:attr:`FrictionEstimator.learned`), and when it switches on, its arm holds the
+            estimate, not the estimate plus the band; its nominal twin keeps the band.
+            Off by default: on the default car its GP arms track 0.39-0.88 m at every
+            friction of 0.55-1.10 (the default 0.39-1.21), but on cars heavier than the
+            model (1450-1500 kg) 1.4-2.6 m where the default's do 1.0-2.0 (docs/results.md,
+            thirty-seventh session).
         initial_std: Prior standard deviation of ``mu`` about the nominal model's value.
         process_std: Random-walk standard deviation of ``mu`` per control step (how fast
             a change of the road, e.g. a friction step, is followed).
@@ -101,6 +110,7 @@ class FrictionEstimatorSettings:
     adapt_with_gp: bool = False
     follow_drop_with_gp: bool = False
     absorb_rises_at_refit: bool = True
+    gp_replaces_band: bool = False
     initial_std: float = 0.5
     process_std: float = 0.003
     measurement_std: tuple[float, float, float] = (0.05, 0.01, 0.1)
@@ -137,6 +147,9 @@ class FrictionEstimatorSettings:
         if self.follow_drop_with_gp and not self.adapt_with_gp:
             raise ConfigError("friction.follow_drop_with_gp follows the estimate of "
                               "friction.adapt_with_gp: set both")
+        if self.gp_replaces_band and not self.follow_drop_with_gp:
+            raise ConfigError("friction.gp_replaces_band is what a GP arm holds under "
+                              "friction.follow_drop_with_gp: set both")
 
 
 class FrictionEstimator:
@@ -151,6 +164,9 @@ class FrictionEstimator:
     Attributes:
         mu, variance: ``[B]`` friction estimate and its variance.
         applied: ``[B]`` the controller's friction (see ``dead_band``).
+        learned: ``[B]`` the friction of the model whose residual a learning arm's GP
+            learns: :attr:`applied` itself (the same tensor), or with ``gp_replaces_band``
+            the estimate until the row is held, then :attr:`applied`.
         held, peak: ``[B]`` the controller's friction at :meth:`hold` and the highest
             estimate since (``nan`` where not held; :meth:`absorb_rises` lowers the
             estimate and its highest value to the held friction).
@@ -169,6 +185,7 @@ class FrictionEstimator:
         self.peak = torch.full_like(self.mu, math.nan)
         self.held = torch.full_like(self.mu, math.nan)
         self.applied = self._controller_friction(self.mu)
+        self.learned = self.mu.clone() if settings.gp_replaces_band else self.applied
         self.variance = torch.full_like(self.mu, settings.initial_std ** 2)
         self._noise_precision = torch.tensor(settings.measurement_std,
                                              dtype=torch.float64) ** -2
@@ -194,11 +211,14 @@ class FrictionEstimator:
 
     def hold(self, rows: torch.Tensor) -> None:
         """From now on the controller's friction of the ``rows [B]`` (bool) is its present
-        value less the estimate's fall below its highest value since
-        (``follow_drop_with_gp``; rows already held keep their hold)."""
+        value (``gp_replaces_band``: the estimate) less the estimate's fall below its
+        highest value since (``follow_drop_with_gp``; rows already held keep their hold)."""
         new = rows & torch.isnan(self.held)
-        self.held.copy_(torch.where(new, self.applied, self.held))
+        start = self.mu if self.settings.gp_replaces_band else self.applied
+        self.held.copy_(torch.where(new, start, self.held))
         self.peak.copy_(torch.where(new, self.mu, self.peak))
+        if self.settings.gp_replaces_band:
+            self._follow()
 
     def absorb_rises(self, rows: torch.Tensor) -> None:
         """The estimate and its highest value of the held ``rows [B]`` (bool) lowered to
@@ -208,12 +228,18 @@ class FrictionEstimator:
         held = rows & ~torch.isnan(self.held)
         for t in (self.mu, self.peak):
             t.copy_(torch.where(held, torch.minimum(t, self.held), t))
-        self.applied.copy_(self._controller_friction(self.mu))
+        self._set_controller_friction()
 
     def _follow(self) -> None:
         """The controller's friction after an update of :attr:`mu` (the peaks first)."""
         self.peak.copy_(torch.maximum(self.peak, self.mu))        # nan stays nan
+        self._set_controller_friction()
+
+    def _set_controller_friction(self) -> None:
+        """:attr:`applied` (and :attr:`learned`) from the estimate and the holds."""
         self.applied.copy_(self._controller_friction(self.mu))
+        if self.settings.gp_replaces_band:
+            self.learned.copy_(torch.where(torch.isnan(self.held), self.mu, self.applied))
 
     def share_with(self, model: NominalModel) -> NominalModel:
         """``model`` (``B`` rows, or one car for all) whose friction is the controller's,
@@ -221,11 +247,13 @@ class FrictionEstimator:
         model reads it at every call, updates included."""
         return NominalModel(self.shared_params(model.params))
 
-    def shared_params(self, params, rows: slice = slice(None)):
+    def shared_params(self, params, rows: slice = slice(None), learned: bool = False):
         """``params`` (of the scenarios ``rows`` of this estimator) with their friction the
-        controller's and, with ``estimate_mass``, their mass the estimate: views of the
-        estimator's tensors, so every update is seen."""
-        params = replace_tensor_fields(params, mu=self.applied[rows])
+        controller's (``learned``: :attr:`learned`, for a GP's targets) and, with
+        ``estimate_mass``, their mass the estimate: views of the estimator's tensors, so
+        every update is seen."""
+        params = replace_tensor_fields(params, mu=(self.learned if learned else
+                                                   self.applied)[rows])
         if self.mass is not None:
             params = replace_fields(params, {"vehicle": replace_tensor_fields(
                 params.vehicle, m=self.mass[rows])})

@@ -289,7 +289,8 @@ class ClosedLoop:
         learns = cfg.protocol.learn
         learner_params = stack_params([c.nominal for c in self.batch.scenarios])
         if self.friction is not None:   # the GP learns the residual of its arm's model
-            learner_params = self.friction.shared_params(learner_params, slice(0, B))
+            learner_params = self.friction.shared_params(learner_params, slice(0, B),
+                                                         learned=True)
         learner_model = NominalModel(learner_params)
         if self.gp_checkpoint is not None:
             self.trainer = load_checkpoint(self.gp_checkpoint, num_scenarios=B)
