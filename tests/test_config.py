@@ -154,7 +154,8 @@ def test_the_default_design_is_torchdrift_toml_and_paper_toml_the_papers():
     assert fast == replace(default, protocol=replace(default.protocol, gp_force_margin=None,
                                                      gp_drift_gate=None, gp_slip_guard=None,
                                                      gp_equilibrium_fallback=False,
-                                                     gp_reference_rate=None),
+                                                     gp_reference_rate=None,
+                                                     start_within_grip=False),
                            admm=replace(default.admm, ilqr_budget=60, cold_restart=False),
                            nominal=NominalParams(dt=0.05), friction=FrictionEstimatorSettings())
     paper = ExperimentConfig.from_toml(configs / "paper.toml")
@@ -212,13 +213,15 @@ def test_the_uncoupled_config_is_the_default_before_the_coupled_rear_tire():
     changed, base, _ = _settings_changed(None, "uncoupled")
     assert changed == {"nominal.cg_height": None, "nominal.friction_ellipse_ratio": None,
                        "admm.cold_restart": False, "friction.estimate_mass": False,
-                       "friction.adapt_with_gp": False, "friction.follow_drop_with_gp": False}
+                       "friction.adapt_with_gp": False, "friction.follow_drop_with_gp": False,
+                       "protocol.start_within_grip": False}
     assert base["nominal.cg_height"] == 0.5 and base["nominal.friction_ellipse_ratio"] == 1.0
 
 
 def test_the_frozen_estimate_config_is_the_default_with_a_gp_arms_estimate_frozen():
     changed, base, _ = _settings_changed(None, "frozen_estimate")
-    assert changed == {"friction.adapt_with_gp": False, "friction.follow_drop_with_gp": False}
+    assert changed == {"friction.adapt_with_gp": False, "friction.follow_drop_with_gp": False,
+                       "protocol.start_within_grip": False}     # ... and its time's start
     assert base["friction.enabled"] and base["friction.estimate_mass"]
 
 
@@ -243,7 +246,8 @@ def test_the_nearness_config_is_the_default_with_the_nearness_weight_for_the_for
                        "protocol.gp_reference_rate": None,
                        # ... and the uncoupled model of its time
                        "nominal.cg_height": None, "nominal.friction_ellipse_ratio": None,
-                       "admm.cold_restart": False, "friction.estimate_mass": False}
+                       "admm.cold_restart": False, "friction.estimate_mass": False,
+                       "protocol.start_within_grip": False}     # ... and its time's start
     # ... and the default's variance guard, drift gate and friction estimate
     assert base["protocol.gp_variance_guard"] and base["friction.enabled"]
     assert base["protocol.gp_drift_gate"] == 5.0

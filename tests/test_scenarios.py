@@ -220,6 +220,33 @@ def test_a_scenario_can_start_at_its_own_drift_equilibrium():
     torch.testing.assert_close(x0[1], eq.x[0], rtol=0, atol=1e-3)
 
 
+def test_a_start_within_grip_is_the_plants_own_drift_where_12_m_s_is_too_fast():
+    # protocol.start_within_grip: a slippery road starts in the drift equilibrium of the
+    # nominal model with the plant's car and the road's friction (its V, beta, r), a plant
+    # car with another axle split in its own; where that drift is faster than the start,
+    # 12 m/s as before.
+    from dataclasses import replace
+
+    from torchdrift.equilibrium import solve_drift_equilibrium
+
+    within = {"max_steps": 1, "start_within_grip": True}
+    slippery = small_config(mu=[0.5], protocol=within)
+    other = small_config(mu=[0.5], protocol=within,
+                         force_plant={"vehicle": {"a": 1.0, "b": 1.33}})
+    grippy = small_config(protocol=within, track={"r_min": 25.0, "r_max": 25.0})
+    result = ClosedLoop(ScenarioBatch((slippery, other, grippy), ({}, {}, {})),
+                        progress=False).run()
+    x0 = result.records["x"][0]
+    for row, cfg in enumerate((slippery, other)):
+        road = replace(cfg.nominal, vehicle=cfg.force_plant.vehicle)
+        eq = solve_drift_equilibrium(torch.tensor([1 / 15.0]), math.radians(-20.0), road,
+                                     mu=torch.tensor([0.5], dtype=torch.float64))
+        torch.testing.assert_close(x0[row], eq.x[0], rtol=0, atol=1e-3)
+        assert float(x0[row, 0]) < 10.0
+    assert abs(float(x0[0, 1] - x0[1, 1])) > 1e-2                  # their own drifts
+    assert float(x0[2, 0]) == pytest.approx(12.0)
+
+
 def test_a_grid_over_designs_runs_each_in_its_own_batch():
     # design is a key like any other: a grid over it compares the paper's design with
     # torchdrift's (their periods differ, so they cannot share a batch).

@@ -36,7 +36,7 @@ import json
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -409,10 +409,22 @@ class ClosedLoop:
         v0 = torch.tensor([p.initial_speed for p in protocols], dtype=torch.float64)
         at_equilibrium = torch.tensor([p.start_at_equilibrium for p in protocols])
         v0 = torch.where(at_equilibrium & eq0.converged, eq0.x[:, 0], v0)
-        beta0 = eq0.x[:, 1]
-        x0 = torch.stack((v0, beta0, eq0.x[:, 2]), -1)
-        pose0 = torch.cat((xy0, (phi0 - beta0)[:, None]), -1)
-        return self.plant.initial_state(x0, pose0, u0=eq0.u), eq0
+        x0, u0 = torch.stack((v0, eq0.x[:, 1], eq0.x[:, 2]), -1), eq0.u
+        within = torch.tensor([p.start_within_grip for p in protocols])
+        if within.any():
+            road = self._road_equilibrium(k0)
+            slower = (within & road.converged & (road.x[:, 0] < x0[:, 0]))[:, None]
+            x0, u0 = torch.where(slower, road.x, x0), torch.where(slower, road.u, u0)
+        pose0 = torch.cat((xy0, (phi0 - x0[:, 1])[:, None]), -1)
+        return self.plant.initial_state(x0, pose0, u0=u0), eq0
+
+    def _road_equilibrium(self, curvature: torch.Tensor):
+        """The drift equilibria of ``curvature [rows]`` (1/m) of the nominal model with
+        each row's plant car and road friction (``protocol.start_within_grip``: the
+        simulator's start, which the controller does not see)."""
+        params = stack_params([replace(c.nominal, vehicle=c.plant_params().vehicle)
+                               for c in self._row_scenarios])
+        return solve_drift_equilibrium(curvature, self.steering, params, mu=self.plant.mu)
 
     # --- the loop -----------------------------------------------------------------------
     def run(self) -> RunResult:

@@ -92,6 +92,14 @@ class ProtocolSettings:
         start_at_equilibrium: Start at the whole drift equilibrium of the start curvature
             (its speed instead of ``initial_speed``), so a scenario whose track or car
             needs another speed does not start in a transient (``False``: the paper).
+        start_within_grip: Start no faster than the car can drift there: where the drift
+            equilibrium of the start curvature of the nominal model with the plant's car
+            and the road's friction (the simulator's knowledge, not the controller's) is
+            slower than the start, the plant starts in that equilibrium (its speed, body
+            slip, yaw rate and drive force). ``False`` (the paper): 12 m/s on any road,
+            which in the tightest corner of a slippery road (0.73 g at mu 0.5 in the
+            default track's 20 m) spun both arms out in lap 1 (docs/results.md,
+            thirty-seventh session).
         start_s: Start position along the track in m; ``None``: the middle of the
             tightest arc, where the equilibrium speed (13.7 m/s at R = 20 m) is closest
             to the initial speed.
@@ -207,6 +215,7 @@ class ProtocolSettings:
     laps: int = 6
     initial_speed: float = 12.0
     start_at_equilibrium: bool = False
+    start_within_grip: bool = False
     start_s: float | None = None
     steering_deg: float = -20.0
     dt: float = 0.1
@@ -376,6 +385,11 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
     # (thirty-third session)
     "nominal": {"dt": 0.05, "cg_height": 0.5, "friction_ellipse_ratio": 1.0},
     "protocol": {"dt": 0.05,
+                 # the car starts no faster than it can drift in the start's corner on its
+                 # road (12 m/s in the tightest corner of a slippery road spun both arms
+                 # out in lap 1 at mu <= 0.5, and light cars on tight tracks at 0.7;
+                 # thirty-seventh session)
+                 "start_within_grip": True,
                  # the GP corrects the drift references, weighed by its variance; in the
                  # MPC's prediction it spun the GP arms where their twins drove on
                  "gp_in_mpc": "off", "gp_variance_guard": True,
@@ -536,7 +550,8 @@ class ExperimentConfig:
 # Settings that may differ between the scenarios of one batch (dotted names; a section
 # name covers all its keys). Any other setting is shared by a batch.
 SCENARIO_KEYS = ("mu", "nominal", "force_plant", "wheel_plant", "track", "protocol.laps",
-                 "protocol.initial_speed", "protocol.start_at_equilibrium", "protocol.start_s",
+                 "protocol.initial_speed", "protocol.start_at_equilibrium",
+                 "protocol.start_within_grip", "protocol.start_s",
                  "protocol.steering_deg")
 
 
