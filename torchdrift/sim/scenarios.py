@@ -368,8 +368,8 @@ CLOSED_LOOP_ADMM_ITERATIONS = 40
 
 # Where the closed loop's default design departs from the paper's (every settings
 # dataclass defaults to the paper's values; ``design = "paper"`` keeps them; spelled out in
-# configs/torchdrift.toml). Measured in docs/results.md (twelfth to thirty-fifth
-# sessions): on the default track (two draws of mu 0.55-1.1) no arm of 44 lost, every lap
+# configs/torchdrift.toml). Measured in docs/results.md (twelfth to thirty-seventh
+# sessions): on the default track (two draws of mu 0.45-1.1) no arm of 52 lost, every lap
 # from lap 2 drifting, the GP arm 0.81-0.83 x its twin at mu 1.0; on the 64-scenario grid
 # no arm of 128 lost; on two draws of six constructed grids of other cars, tracks and
 # frictions 3 GP arms of 132 lost where their twins drove on (a GP arm's estimate frozen,
