@@ -5,8 +5,8 @@ The NumPy recursion of :func:`~torchdrift.control.ilqr.riccati` pays ~2-4 us of 
 each of its ~35 array ops per stage; compiled, a stage of the drift OCP's size (``nz = 8``
 or ``11``, two inputs) is a few hundred floating-point operations. Same algorithm and
 outputs as :func:`~torchdrift.control.ilqr._riccati` (the closed-form ``2 x 2`` solve, the
-free-input mask, the DDP term, ``nan_to_num`` of the gains), over ``F``'s nonzeros and
-without the inert states (:func:`_inert`: the belief's variances under a model with no
+free-input mask, the DDP term, ``nan_to_num`` of the gains), over dense blocks of the
+states that are not inert (:func:`_inert`: the belief's variances under a model with no
 residual); used for ``float64`` arrays where numba imports (:data:`AVAILABLE`), else the
 NumPy recursion runs. Compiled on first use and cached on disk (numba's ``cache=True``).
 :func:`lq_backward` assembles the cost's expansion and the augmented Jacobians in the same
@@ -92,13 +92,12 @@ def _buffers(B: int, N: int, nz: int, nj: int):
     n = nz - 2
     out = (np.zeros((B, N, 2, 1 + nz)), np.empty((B, N, 2)), np.empty((B, N, 2, 2)),
            np.empty((B, N, n)), np.zeros(B, dtype=np.bool_))
-    work = (np.empty(nj), np.empty((nj, nj)), np.empty((nz, nj)), np.empty((2, 1 + nz)),
-            np.empty((2, 1 + nz)), np.empty((nz, 1 + nz)),
-            # F's nonzeros, row-major (the belief and input-memory blocks are mostly zero:
-            # 3/4 of a nominal stage's F), and the states that are not inert (alone, and
-            # with the inputs)
-            np.empty(nz * nj, dtype=np.int64), np.empty(nz * nj, dtype=np.int64),
-            np.empty(nz * nj), np.empty(nz, dtype=np.int64), np.empty(nj, dtype=np.int64))
+    # the dense blocks over the states that are not inert (and the inputs): F, V F, Q_zz,
+    # T, W, V_zz; Q_z, V_z; the active states' indices alone and with the inputs
+    work = (np.empty((nz, nj)), np.empty((nz, nj)), np.empty((nj, nj)),
+            np.empty((2, 1 + nz)), np.empty((nz, 1 + nz)), np.empty((nz, nz)),
+            np.empty(nj), np.empty(nz), np.empty(nz, dtype=np.int64),
+            np.empty(nj, dtype=np.int64))
     return out, work
 
 
@@ -113,10 +112,12 @@ def _recursion(F, lj, ljj, vx, vxx, mu, free, Czz):
 def _row(F, lj, ljj, vx, vxx, mu, free, Czz, src, b, out, work, ddp):
     """The recursion of one row: row ``src`` of ``F, lj, ljj, vx, vxx`` (an array of the
     whole batch, or of one row assembled for it), row ``b`` of ``mu, free, Czz`` (the DDP
-    term, added where ``ddp``) and of the outputs ``out`` (:func:`_buffers`)."""
+    term, added where ``ddp``) and of the outputs ``out`` (:func:`_buffers`), over the
+    states that are not inert, gathered into dense blocks (``F``'s zeros among them add
+    exact zeros: each sum keeps its terms' order, q ascending, and its bits)."""
     G, Qu, Quu, costates, bad = out
-    Qj, Qjj, VF, H, T, W, rows, cols, vals, az, aj = work
-    N, nz, nj = F.shape[1], F.shape[2], F.shape[3]
+    Fc, VF, Qjj, T, W, Vxxc, Qj, Vxc, az, aj = work
+    N, nz = F.shape[1], F.shape[2]
     n = nz - 2
     inert = _inert(F, ljj, Czz, vxx, src, b, n, ddp)
     na = 0
@@ -127,89 +128,88 @@ def _row(F, lj, ljj, vx, vxx, mu, free, Czz, src, b, out, work, ddp):
             na += 1
     aj[na], aj[na + 1] = nz, nz + 1
     nja = na + 2
-    Vx = vx[src].copy()
-    Vxx = vxx[src].copy()
+    Vx = vx[src].copy()                     # every state's (the inert ones' summed)
+    for ra in range(na):
+        Vxc[ra] = Vx[az[ra]]
+        for ca in range(na):
+            Vxxc[ra, ca] = vxx[src, az[ra], az[ca]]
+    u0, u1 = na, na + 1                     # the inputs in the dense blocks
     for i in range(N - 1, -1, -1):
-        Fi = F[src, i]
-        nnz = 0
-        for q in range(nz):
-            if inert[q]:
-                continue
-            for c in range(nj):
-                if Fi[q, c] != 0.0:
-                    rows[nnz], cols[nnz], vals[nnz] = q, c, Fi[q, c]
-                    nnz += 1
-        # Q = l + F^T V, F^T V F over the nonzeros; each sum adds its terms in the
-        # order of the dense loop (q ascending), the zero ones left out
-        for c in range(nj):
-            Qj[c] = lj[src, i, c]
+        for qa in range(na):
+            q = az[qa]
+            for ca in range(nja):
+                Fc[qa, ca] = F[src, i, q, aj[ca]]
+        # Q = l + F^T V, F^T V F (dense over the active states, q ascending)
+        for ca in range(nja):
+            s = lj[src, i, aj[ca]]
+            for qa in range(na):
+                s += Fc[qa, ca] * Vxc[qa]
+            Qj[ca] = s
         for ra in range(na):
             for ca in range(nja):
-                VF[az[ra], aj[ca]] = 0.0
-        for k in range(nnz):
-            q, c, f = rows[k], cols[k], vals[k]
-            Qj[c] += f * Vx[q]
-            for ra in range(na):
-                r = az[ra]
-                VF[r, c] += Vxx[r, q] * f
+                s = 0.0
+                for qa in range(na):
+                    s += Vxxc[ra, qa] * Fc[qa, ca]
+                VF[ra, ca] = s
         for ra in range(nja):
             r = aj[ra]
             for ca in range(nja):
                 c = aj[ca]
-                Qjj[r, c] = ljj[src, i, r, c] + Czz[b, i, r, c] if ddp else ljj[src, i, r, c]
-        for k in range(nnz):
-            q, r, f = rows[k], cols[k], vals[k]
-            for ca in range(nja):
-                c = aj[ca]
-                Qjj[r, c] += f * VF[q, c]
+                s = ljj[src, i, r, c] + Czz[b, i, r, c] if ddp else ljj[src, i, r, c]
+                for qa in range(na):
+                    s += Fc[qa, ra] * VF[qa, ca]
+                Qjj[ra, ca] = s
         for r in range(n):
             costates[b, i, r] = Vx[r]
-        for r in range(2):                                 # H = [Q_u Q_uz]
-            H[r, 0] = Qj[nz + r]
-            for ca in range(na):
-                c = az[ca]
-                H[r, 1 + c] = Qjj[nz + r, c]
         f0, f1 = free[b, i, 0], free[b, i, 1]
-        a = (Qjj[nz, nz] + mu[b]) * f0 * f0 + (1 - f0)
-        o = Qjj[nz, nz + 1] * f0 * f1
-        d = (Qjj[nz + 1, nz + 1] + mu[b]) * f1 * f1 + (1 - f1)
+        a = (Qjj[u0, u0] + mu[b]) * f0 * f0 + (1 - f0)
+        o = Qjj[u0, u1] * f0 * f1
+        d = (Qjj[u1, u1] + mu[b]) * f1 * f1 + (1 - f1)
         det = a * d - o * o
         if a <= 0 or det <= 0:
             bad[b] = True
-        for ca in range(na + 1):                           # G = -M^-1 (free * H)
-            c = 0 if ca == 0 else 1 + az[ca - 1]
-            h0, h1 = f0 * H[0, c], f1 * H[1, c]
+        # G = -M^-1 (free * H), H = [Q_u Q_uz]; column 0 the feedforward, 1 + ca state az[ca]
+        for ca in range(na + 1):
+            if ca == 0:
+                h0, h1 = f0 * Qj[u0], f1 * Qj[u1]
+                c = 0
+            else:
+                h0, h1 = f0 * Qjj[u0, ca - 1], f1 * Qjj[u1, ca - 1]
+                c = 1 + az[ca - 1]
             G[b, i, 0, c] = -(d * h0 - o * h1) / det
             G[b, i, 1, c] = -(a * h1 - o * h0) / det
         # W = K^T T + Q_uz^T G, T = Q_uu G + H
         for p in range(2):
+            up = na + p
             for ca in range(na + 1):
                 c = 0 if ca == 0 else 1 + az[ca - 1]
-                t = H[p, c]
+                t = Qj[up] if ca == 0 else Qjj[up, ca - 1]
                 for q in range(2):
-                    t += Qjj[nz + p, nz + q] * G[b, i, q, c]
-                T[p, c] = t
+                    t += Qjj[up, na + q] * G[b, i, q, c]
+                T[p, ca] = t
         for ra in range(na):
             r = az[ra]
             for ca in range(na + 1):
                 c = 0 if ca == 0 else 1 + az[ca - 1]
                 s = 0.0
                 for p in range(2):
-                    s += G[b, i, p, 1 + r] * T[p, c] + Qjj[nz + p, r] * G[b, i, p, c]
-                W[r, c] = s
-        for r in range(nz):                # an inert state's: its gradient added
-            Vx[r] = Qj[r] + (Vx[r] if inert[r] else W[r, 0])
+                    s += G[b, i, p, 1 + r] * T[p, ca] + Qjj[na + p, ra] * G[b, i, p, c]
+                W[ra, ca] = s
+        for r in range(nz):                 # an inert state's: its gradient added
+            if inert[r]:
+                Vx[r] = lj[src, i, r] + Vx[r]
         for ra in range(na):
-            r = az[ra]
+            Vx[az[ra]] = Qj[ra] + W[ra, 0]
+            Vxc[ra] = Vx[az[ra]]
+        for ra in range(na):
             for ca in range(ra, na):
-                c = az[ca]
-                v = 0.5 * (Qjj[r, c] + W[r, 1 + c] + Qjj[c, r] + W[c, 1 + r])
-                Vxx[r, c] = v
-                Vxx[c, r] = v
+                v = 0.5 * (Qjj[ra, ca] + W[ra, 1 + ca] + Qjj[ca, ra] + W[ca, 1 + ra])
+                Vxxc[ra, ca] = v
+                Vxxc[ca, ra] = v
         for p in range(2):
-            Qu[b, i, p] = Qj[nz + p]
+            Qu[b, i, p] = Qj[na + p]
             for q in range(2):
-                Quu[b, i, p, q] = Qjj[nz + p, nz + q]
+                Quu[b, i, p, q] = Qjj[na + p, na + q]
 
 
 def _gains(out):
