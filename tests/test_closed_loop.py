@@ -804,3 +804,41 @@ def test_curvature_learning_probes_after_lap_two_and_reports_the_gain_per_lap():
                                **SAME_X)
     third = res.records["x_ref"][earlier:earlier + 20]
     assert not torch.allclose(third, plain.records["x_ref"][earlier:earlier + 20])
+
+
+def test_a_car_out_of_its_drift_gets_a_grip_turn_until_it_is_back():
+    # path.recovery_slip: a row over-rotating beyond the reference's slip by more than the
+    # setting, or yawing against the path, tracks the grip turn of the path's curvature
+    # (grip_turn) until its slip is within 5 deg with the yaw rate turning with the path;
+    # the other rows keep their drift references; the records say when.
+    from torchdrift.path.tracking import grip_turn
+
+    cfg = small_config(mu=[1.0, 1.0, 1.0], path={"recovery_slip": 15.0},
+                       protocol={"max_steps": 2})
+    loop = ClosedLoop(cfg, progress=False)
+    result = loop.run()
+    assert result.records["recovering"].shape == (2, 3)
+    k = torch.full((3, 1), 1 / 15.0, dtype=torch.float64)
+    x_refs = torch.tensor([[[10.0, -0.5, 0.67]]] * 3, dtype=torch.float64)
+    u_refs = torch.tensor([[[-0.35, 3000.0]]] * 3, dtype=torch.float64)
+    driving = torch.ones(3, dtype=torch.bool)
+    x = torch.tensor([[9.0, -0.5 - math.radians(20.0), 0.7],       # over-rotating
+                      [10.0, -0.5, 0.67],                           # drifting
+                      [12.0, 0.05, -0.5]], dtype=torch.float64)     # yawing against
+    xr, ur = loop._recovery(x, k, x_refs, u_refs, driving)
+    assert loop._recovering.tolist() == [True, False, True]
+    x_grip, u_grip = grip_turn(k, x[:, 0], loop.nominal.params.mu * torch.ones(3),
+                               loop.nominal.params.vehicle.a, loop.nominal.params.vehicle.b)
+    for row in (0, 2):
+        torch.testing.assert_close(xr[row], x_grip[row])
+        torch.testing.assert_close(ur[row], u_grip[row])
+    assert torch.equal(xr[1], x_refs[1]) and torch.equal(ur[1], u_refs[1])
+    # back: row 0 within 5 deg and turning with the path; row 2 still against; row 1
+    # over-rotating by less than the setting stays in its drift
+    x = torch.tensor([[9.0, -0.03, 0.6], [10.0, -0.5 - math.radians(10.0), 0.67],
+                      [12.0, 0.03, -0.4]], dtype=torch.float64)
+    xr, _ = loop._recovery(x, k, x_refs, u_refs, driving)
+    assert loop._recovering.tolist() == [False, False, True]
+    assert torch.equal(xr[0], x_refs[0])
+    loop._recovery(x, k, x_refs, u_refs, torch.tensor([True, True, False]))
+    assert not loop._recovering.any()                           # a row that stopped

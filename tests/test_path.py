@@ -17,6 +17,7 @@ from torchdrift.path.tracking import (
     braking_curvature,
     curvature_ahead,
     curvature_bounds,
+    grip_turn,
     look_ahead_error,
     path_preview,
     reference_curvature,
@@ -412,3 +413,24 @@ def test_curvature_learning_drives_the_laps_error_slope_on_the_curvature_to_zero
         bounded.record(torch.tensor([0.01]), torch.tensor([10.0]), torch.tensor([True]))
         bounded.end_lap(torch.tensor([True]), torch.tensor([3]))
         assert float(bounded.theta[0]) == pytest.approx(expected)
+
+
+def test_grip_turn_is_the_kinematic_turn_within_the_tires_grip():
+    # path.recovery_slip's references: V the car's speed, at most sqrt(0.8 mu g / |k|);
+    # beta = atan(b k), r = V k, delta = atan((a + b) k), no drive force; per row and stage.
+    k = torch.tensor([[1 / 20.0, -1 / 40.0], [1 / 20.0, 1 / 20.0]], dtype=torch.float64)
+    speed = torch.tensor([20.0, 8.0], dtype=torch.float64)
+    mu = torch.tensor([1.0, 0.5], dtype=torch.float64)
+    x, u = grip_turn(k, speed, mu, a=1.2, b=torch.tensor([1.1, 1.3], dtype=torch.float64))
+    assert x.shape == (2, 2, 3) and u.shape == (2, 2, 2)
+    cap = math.sqrt(0.8 * 9.81 * 20.0)                        # 12.5 m/s at R = 20 m, mu 1
+    assert float(x[0, 0, 0]) == pytest.approx(cap)
+    assert float(x[0, 1, 0]) == pytest.approx(math.sqrt(0.8 * 9.81 * 40.0))
+    assert float(x[1, 0, 0]) == pytest.approx(8.0)            # below 0.8 * 0.5 g: its own
+    torch.testing.assert_close(x[..., 2], x[..., 0] * k)
+    assert float(x[1, 0, 1]) == pytest.approx(math.atan(1.3 / 20.0))
+    assert float(x[0, 1, 1]) == pytest.approx(math.atan(-1.1 / 40.0))
+    assert float(u[0, 0, 0]) == pytest.approx(math.atan(2.3 / 20.0))
+    assert (u[..., 1] == 0).all()
+    with pytest.raises(ParameterError, match="recovery_slip"):
+        PathTrackingParams(recovery_slip=-5.0)

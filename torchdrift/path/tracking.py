@@ -72,6 +72,15 @@ class PathTrackingParams:
             (:mod:`torchdrift.path.lap_learning`).
         curvature_learning_max_step: Bound of one lap's change of ``theta``.
         curvature_learning_max: Bound of ``|theta|``.
+        recovery_slip: A car out of its drift (not in the paper; 0: off) is given a grip
+            turn to recover instead of the drift references: from where its counter-
+            steered body slip exceeds the reference's by more than this many degrees (it
+            over-rotates) or it yaws against the path (``|r| > 0.3`` rad/s opposite to a
+            curvature above ``1/100`` m), the references of the path's curvature are the
+            kinematic grip turn at the speed the car has (at most the speed at 0.8 of the
+            controller's friction), until its body slip is within 5 degrees and its yaw
+            rate turns with the path; then the drift references again (the MPC re-enters
+            the drift as it does after a lap's start).
     """
 
     look_ahead: float = 30.0
@@ -90,18 +99,35 @@ class PathTrackingParams:
     curvature_learning_gain: float = 0.0
     curvature_learning_max_step: float = 0.15
     curvature_learning_max: float = 0.3
+    recovery_slip: float = 0.0
 
     def __post_init__(self):
         for name in ("dk_max", "curvature_learning_max_step", "curvature_learning_max"):
             require_positive(f"PathTrackingParams.{name}", getattr(self, name))
         for name in ("look_ahead", "kp", "ki", "kd", "curvature_preview", "braking_deceleration",
-                     "reference_acceleration", "curvature_learning_gain"):
+                     "reference_acceleration", "curvature_learning_gain", "recovery_slip"):
             require_nonnegative(f"PathTrackingParams.{name}", getattr(self, name))
         if not 0 < self.k_eq_min < self.k_eq_max:
             raise ParameterError("PathTrackingParams needs 0 < k_eq_min < k_eq_max")
         if not (self.correct_equilibrium or self.yaw_rate_from_speed):
             raise ParameterError("PathTrackingParams.correct_equilibrium = False needs "
                                  "yaw_rate_from_speed = True (else dk acts nowhere)")
+
+
+def grip_turn(curvature: torch.Tensor, speed: torch.Tensor, mu: torch.Tensor, a, b,
+              g: float = 9.81) -> tuple[torch.Tensor, torch.Tensor]:
+    """The kinematic grip turn of ``curvature [B, S]`` (1/m) for cars at ``speed [B]``
+    (m/s) on a friction ``mu [B]`` with axle distances ``a``, ``b`` (m, floats or
+    ``[B]``): ``x [B, S, 3] = (V, atan(b k), V k)``, ``u [B, S, 2] = (atan((a + b) k), 0)``,
+    ``V`` the speed, at most ``sqrt(0.8 mu g / |k|)`` (a turn within the tires' grip)."""
+    k = curvature
+    a, b = (torch.as_tensor(v, dtype=k.dtype)[..., None] if torch.is_tensor(v)
+            else torch.as_tensor(v, dtype=k.dtype) for v in (a, b))
+    V = torch.minimum(speed[:, None],
+                      torch.sqrt(0.8 * mu[:, None] * g / k.abs().clamp(min=1e-6)))
+    x = torch.stack((V, torch.atan(b * k), V * k), -1)
+    u = torch.stack((torch.atan((a + b) * k), torch.zeros_like(k)), -1)
+    return x, u
 
 
 def course_error(frenet: FrenetState, psi: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:

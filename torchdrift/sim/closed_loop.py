@@ -63,6 +63,7 @@ from torchdrift.path.tracking import (
     braking_curvature,
     curvature_ahead,
     curvature_bounds,
+    grip_turn,
     look_ahead_error,
     path_preview,
     reference_curvature,
@@ -81,7 +82,7 @@ def _counter_slip(x: torch.Tensor) -> torch.Tensor:
 
 _RECORDED = ("x", "u", "x_next", "pose", "x_ref", "u_ref", "e", "pred_err", "model_error",
              "solve_time", "solver_status", "ipopt_time", "gp_mean", "gp_var", "mu",
-             "mu_estimate", "lap", "alive")
+             "mu_estimate", "recovering", "lap", "alive")
 
 
 @dataclass
@@ -483,6 +484,7 @@ class ClosedLoop:
             alive=torch.ones(rows, dtype=torch.bool), stepped=torch.zeros(rows, dtype=torch.bool),
             failure=[None] * rows, rec={k: [] for k in _RECORDED})
         s.meas = self._measure(state)
+        self._recovering = torch.zeros(rows, dtype=torch.bool)   # path.recovery_slip
         return s
 
     def _measure(self, state: torch.Tensor) -> Measurement:
@@ -531,6 +533,8 @@ class ClosedLoop:
             x_refs, u_refs = self._reachable_equilibria(k_equilibrium, x[:, 0], x_refs, u_refs)
         if cfg.path.yaw_rate_from_speed:        # r_ref = V k_eq: the path's yaw rate at V
             x_refs = torch.cat((x_refs[..., :2], (x[:, 0, None] * k_eq)[..., None]), -1)
+        if cfg.path.recovery_slip > 0:          # a car out of its drift: a grip turn
+            x_refs, u_refs = self._recovery(x, k_equilibrium, x_refs, u_refs, s.driving(self.laps))
         x_ref, u_ref = x_refs[:, 0], u_refs[:, 0]
         if self._offset is not None:            # the GP mean at the reference (gp_in_mpc)
             self._offset.offset = self._gp(x_ref, u_ref)[0]
@@ -572,6 +576,7 @@ class ClosedLoop:
                            ("mu", self.plant.mu.clone()),
                            ("mu_estimate", torch.full((B,), math.nan) if self.friction is None
                             else self.friction.mu.clone()),
+                           ("recovering", self._recovering.clone()),
                            ("lap", s.lap.clone()), ("alive", s.alive.clone())):
             s.rec[key].append(value.detach())
         self._check_failures(s, truth, fr.e, driving)
@@ -587,6 +592,26 @@ class ClosedLoop:
             s.lap_start = torch.where(done, torch.full_like(s.lap_start, s.step + 1), s.lap_start)
             s.lap = s.lap + done.long()
         self._write_finished_laps(s)
+
+    def _recovery(self, x, curvature, x_refs, u_refs, driving):
+        """``path.recovery_slip``: the references ``x_refs [rows, S, 3]``, ``u_refs [rows,
+        S, 2]`` with the rows out of their drift (:attr:`_recovering`, updated here from
+        the state ``x [rows, 3]`` of the ``driving [rows]`` rows) given the grip turn of
+        ``curvature [rows, S]`` (:func:`~torchdrift.path.tracking.grip_turn`)."""
+        beta, r, k = x[:, 1], x[:, 2], curvature[:, 0]
+        over = _counter_slip(x) > x_refs[:, 0, 1].abs() + math.radians(
+            self.config.path.recovery_slip)
+        against = (torch.sign(r) == -torch.sign(k)) & (r.abs() > 0.3) & (k.abs() > 0.01)
+        back = (beta.abs() < math.radians(5.0)) & (torch.sign(r) == torch.sign(k))
+        self._recovering.copy_(driving & ((self._recovering & ~back) | over | against))
+        if not bool(self._recovering.any()):
+            return x_refs, u_refs
+        mu = (self.friction.applied if self.friction is not None
+              else torch.as_tensor(self.nominal.params.mu, dtype=x.dtype).expand(len(x)))
+        vehicle = self.nominal.params.vehicle
+        x_grip, u_grip = grip_turn(curvature, x[:, 0], mu, vehicle.a, vehicle.b)
+        on = self._recovering[:, None, None]
+        return torch.where(on, x_grip, x_refs), torch.where(on, u_grip, u_refs)
 
     def _solver_twins(self) -> torch.Tensor | None:
         """``[rows]`` for :meth:`MPC.step`'s ``twins``: a nominal twin's learning arm where
@@ -950,6 +975,8 @@ class ClosedLoop:
                         a["u_ref"][b][v], a["pred_err"][b][v], a["solve_time"][b][v],
                         Q=self.config.ocp.Q, R=self.config.ocp.R,
                         drift_beta_min=math.radians(p.drift_beta_min_deg))
+        if self.config.path.recovery_slip > 0:
+            m["recovery_fraction"] = float(a["recovering"][b][v].double().mean())
         m["solver_converged_fraction"] = float(
             (a["solver_status"][b][v] == int(SolverStatus.CONVERGED)).double().mean())
         if self.friction is not None and v.any():
