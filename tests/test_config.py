@@ -157,7 +157,8 @@ def test_the_default_design_is_torchdrift_toml_and_paper_toml_the_papers():
                                                      gp_reference_rate=None,
                                                      start_within_grip=False),
                            admm=replace(default.admm, ilqr_budget=60, cold_restart=False),
-                           nominal=NominalParams(dt=0.05), friction=FrictionEstimatorSettings())
+                           nominal=NominalParams(dt=0.05), friction=FrictionEstimatorSettings(),
+                           path=replace(default.path, recovery_slip=0.0))
     paper = ExperimentConfig.from_toml(configs / "paper.toml")
     assert paper == ExperimentConfig.paper() != ExperimentConfig()
     # the paper's design: every section at its dataclass's defaults (the paper's values)
@@ -214,14 +215,16 @@ def test_the_uncoupled_config_is_the_default_before_the_coupled_rear_tire():
     assert changed == {"nominal.cg_height": None, "nominal.friction_ellipse_ratio": None,
                        "admm.cold_restart": False, "friction.estimate_mass": False,
                        "friction.adapt_with_gp": False, "friction.follow_drop_with_gp": False,
-                       "protocol.start_within_grip": False}
+                       "protocol.start_within_grip": False,
+                       "path.recovery_slip": 0.0}
     assert base["nominal.cg_height"] == 0.5 and base["nominal.friction_ellipse_ratio"] == 1.0
 
 
 def test_the_frozen_estimate_config_is_the_default_with_a_gp_arms_estimate_frozen():
     changed, base, _ = _settings_changed(None, "frozen_estimate")
     assert changed == {"friction.adapt_with_gp": False, "friction.follow_drop_with_gp": False,
-                       "protocol.start_within_grip": False}     # ... and its time's start
+                       "protocol.start_within_grip": False,
+                       "path.recovery_slip": 0.0}       # ... and its time's start and drive
     assert base["friction.enabled"] and base["friction.estimate_mass"]
 
 
@@ -247,7 +250,8 @@ def test_the_nearness_config_is_the_default_with_the_nearness_weight_for_the_for
                        # ... and the uncoupled model of its time
                        "nominal.cg_height": None, "nominal.friction_ellipse_ratio": None,
                        "admm.cold_restart": False, "friction.estimate_mass": False,
-                       "protocol.start_within_grip": False}     # ... and its time's start
+                       "protocol.start_within_grip": False,
+                       "path.recovery_slip": 0.0}       # ... and its time's start and drive
     # ... and the default's variance guard, drift gate and friction estimate
     assert base["protocol.gp_variance_guard"] and base["friction.enabled"]
     assert base["protocol.gp_drift_gate"] == 5.0
@@ -333,3 +337,7 @@ def test_every_grid_in_configs_grids_builds_its_scenarios():
         values = read_toml(grid)
         expected = math.prod(len(v) for v in values.values())
         assert len(ScenarioSet.from_grid_file(grid).configs()) == expected
+    # ... and the table of the grids' edge scenarios (configs/grids/edge.csv)
+    edge = ScenarioSet.from_csv(grids[0].parent / "edge.csv")
+    assert [c.force_plant.vehicle.m for c in edge.configs()] == [1650.0, 1600.0, 1450.0,
+                                                                1450.0, 1500.0, 1450.0]

@@ -412,7 +412,11 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
     # smoothing from the applied input, the belief cost tr(Q Sigma) made to count
     "ocp": {"horizon": 40, "path_states": True, "smooth_from_applied": True,
             "variance_weight": 100.0},
-    "path": {"kp": 0.001, "ki": 0.0001},       # half the look-ahead PID: the MPC steers too
+    # half the look-ahead PID: the MPC steers too; a car out of its drift (over-rotating
+    # 15 deg beyond the reference, or yawing against the path) recovers in a grip turn
+    # (heavy cars at the edge left the track where they chased the drift; thirty-eighth
+    # session)
+    "path": {"kp": 0.001, "ki": 0.0001, "recovery_slip": 15.0},
     # lengthscales within 0.5-2 data standard deviations: no linear extrapolation of one
     # lap, no sensor noise read as structure
     "gp": {"max_lengthscale": 2.0, "min_lengthscale": 0.5},
@@ -461,7 +465,8 @@ class ExperimentConfig:
     The defaults are torchdrift's closed-loop design (:data:`TORCHDRIFT_DESIGN`: 20 Hz,
     path-error states in the MPC, whose model couples the rear tire to the drive force,
     the GP in the drift references weighed by its variance, capped at the nominal drive
-    force, while the car drifts, an online estimate of the friction and the mass);
+    force, while the car drifts, an online estimate of the friction and the mass, a grip
+    turn for a car out of its drift);
     :meth:`paper` (a config's ``design = "paper"``) is the paper's hierarchy at its values.
 
     Attributes:
