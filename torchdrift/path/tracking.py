@@ -121,8 +121,7 @@ def grip_turn(curvature: torch.Tensor, speed: torch.Tensor, mu: torch.Tensor, a,
     ``[B]``): ``x [B, S, 3] = (V, atan(b k), V k)``, ``u [B, S, 2] = (atan((a + b) k), 0)``,
     ``V`` the speed, at most ``sqrt(0.8 mu g / |k|)`` (a turn within the tires' grip)."""
     k = curvature
-    a, b = (torch.as_tensor(v, dtype=k.dtype)[..., None] if torch.is_tensor(v)
-            else torch.as_tensor(v, dtype=k.dtype) for v in (a, b))
+    a, b = (torch.as_tensor(v, dtype=k.dtype).reshape(-1, 1) for v in (a, b))
     V = torch.minimum(speed[:, None],
                       torch.sqrt(0.8 * mu[:, None] * g / k.abs().clamp(min=1e-6)))
     x = torch.stack((V, torch.atan(b * k), V * k), -1)

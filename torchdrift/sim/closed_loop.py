@@ -606,8 +606,8 @@ class ClosedLoop:
         self._recovering.copy_(driving & ((self._recovering & ~back) | over | against))
         if not bool(self._recovering.any()):
             return x_refs, u_refs
-        mu = (self.friction.applied if self.friction is not None
-              else torch.as_tensor(self.nominal.params.mu, dtype=x.dtype).expand(len(x)))
+        # the controller's friction (with an estimate, its shared view of FrictionEstimator.applied)
+        mu = torch.as_tensor(self.nominal.params.mu, dtype=x.dtype).expand(len(x))
         vehicle = self.nominal.params.vehicle
         x_grip, u_grip = grip_turn(curvature, x[:, 0], mu, vehicle.a, vehicle.b)
         on = self._recovering[:, None, None]

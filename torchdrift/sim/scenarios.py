@@ -368,14 +368,14 @@ CLOSED_LOOP_ADMM_ITERATIONS = 40
 
 # Where the closed loop's default design departs from the paper's (every settings
 # dataclass defaults to the paper's values; ``design = "paper"`` keeps them; spelled out in
-# configs/torchdrift.toml). Measured in docs/results.md (twelfth to thirty-seventh
+# configs/torchdrift.toml). Measured in docs/results.md (twelfth to thirty-eighth
 # sessions): on the default track (two draws of mu 0.45-1.1) no arm of 52 lost, every lap
 # from lap 2 drifting, the GP arm 0.81-0.83 x its twin at mu 1.0; on the 64-scenario grid
-# no arm of 128 lost; on two draws of six constructed grids of other cars, tracks and
-# frictions 3 GP arms of 132 lost where their twins drove on (a GP arm's estimate frozen,
-# configs/frozen_estimate.toml: 6); a friction step of -15 % loses 1 GP arm of 67 (frozen:
-# 42), one of +15 % none (0.95 x the twins); the paper's design loses 12 of 15 GP arms
-# first on the default track.
+# no arm of 128 lost; on two draws of seven constructed grids of other cars, tracks and
+# frictions no GP arm of 164 lost where its twin drove on (without the grip-turn recovery
+# 5; a GP arm's estimate frozen, configs/frozen_estimate.toml: 6 of 132 on six of them); a
+# friction step of -15 % loses 1 GP arm of 67 (frozen: 42), one of +15 % none (0.95 x the
+# twins); the paper's design loses 12 of 15 GP arms first on the default track.
 TORCHDRIFT_DESIGN: dict[str, dict] = {
     # twice the paper's control rate, the same 2 s horizon: the drift equilibrium is
     # unstable, and at 10 Hz it is lost after lap 1 on roads of mu >= 1.0; the rear tire's
