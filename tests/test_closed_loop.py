@@ -825,7 +825,7 @@ def test_a_car_out_of_its_drift_gets_a_grip_turn_until_it_is_back():
     x = torch.tensor([[9.0, -0.5 - math.radians(20.0), 0.7],       # over-rotating
                       [10.0, -0.5, 0.67],                           # drifting
                       [12.0, 0.05, -0.5]], dtype=torch.float64)     # yawing against
-    xr, ur = loop._recovery(x, k, x_refs, u_refs, driving)
+    xr, ur = loop._grip_turns(x, None, k[:, 0], k, x_refs, u_refs, driving)
     assert loop._recovering.tolist() == [True, False, True]
     x_grip, u_grip = grip_turn(k, x[:, 0], loop.nominal.params.mu * torch.ones(3),
                                loop.nominal.params.vehicle.a, loop.nominal.params.vehicle.b)
@@ -837,8 +837,69 @@ def test_a_car_out_of_its_drift_gets_a_grip_turn_until_it_is_back():
     # over-rotating by less than the setting stays in its drift
     x = torch.tensor([[9.0, -0.03, 0.6], [10.0, -0.5 - math.radians(10.0), 0.67],
                       [12.0, 0.03, -0.4]], dtype=torch.float64)
-    xr, _ = loop._recovery(x, k, x_refs, u_refs, driving)
+    xr, _ = loop._grip_turns(x, None, k[:, 0], k, x_refs, u_refs, driving)
     assert loop._recovering.tolist() == [False, False, True]
     assert torch.equal(xr[0], x_refs[0])
-    loop._recovery(x, k, x_refs, u_refs, torch.tensor([True, True, False]))
+    loop._grip_turns(x, None, k[:, 0], k, x_refs, u_refs, torch.tensor([True, True, False]))
     assert not loop._recovering.any()                           # a row that stopped
+
+
+def test_a_path_too_straight_to_drift_is_driven_in_grip_at_a_speed_it_can_brake_from():
+    # path.grip_curvature: where the path's curvature at the preview point is below the
+    # setting (rising above 1.15 x it to leave), the references are the grip turn of the
+    # path's curvature (a bend the other way included) at the car's speed, at most the
+    # speed from which it brakes at grip_braking mu g to the drift speed ahead; the other
+    # rows keep their drift references; the records and lap metrics say where.
+    from torchdrift.path.frenet import project
+    from torchdrift.path.tracking import braking_curvature, grip_turn
+
+    cfg = small_config(mu=[1.0] * 4, path={"grip_curvature": 0.02, "grip_braking": 0.3},
+                       protocol={"max_steps": 2})
+    loop = ClosedLoop(cfg, progress=False)
+    result = loop.run()
+    assert result.records["grip_section"].shape == (2, 4)
+    assert not result.records["grip_section"].any()        # R = 15 m: a drift all the way
+    # a stadium (two R = 15 m half circles, 30 m straights): from the start (the tightest
+    # point, at the end of a half circle) into a grip section once the preview is on the
+    # straight
+    half = torch.linspace(-math.pi / 2, math.pi / 2, 7)[:-1].tolist()
+    stadium = ([(x, -15.0) for x in (-15.0, -5.0, 5.0)]
+               + [(15 + 15 * math.cos(t), 15 * math.sin(t)) for t in half]
+               + [(x, 15.0) for x in (15.0, 5.0, -5.0)]
+               + [(-15 - 15 * math.cos(t), -15 * math.sin(t)) for t in half])
+    straight = ClosedLoop(small_config(track={"waypoints": stadium},
+                                       path={"grip_curvature": 0.02},
+                                       protocol={"max_steps": 3}), progress=False).run()
+    grip = straight.records["grip_section"][:, 0]
+    assert not grip[0] and grip[-1] and straight.failure == [None]
+    track = loop.scenario_track(0)
+    fr = project(track, track.at(torch.zeros(4, dtype=torch.float64))[0])
+    k_track = torch.tensor([0.01, 0.03, 0.022, -0.01], dtype=torch.float64)
+    k = k_track[:, None] + 0.001                                   # with the PID's dk
+    x_refs = torch.tensor([[[13.0, -0.5, 0.7]]] * 4, dtype=torch.float64)
+    u_refs = torch.tensor([[[-0.35, 3000.0]]] * 4, dtype=torch.float64)
+    x = torch.tensor([[25.0, -0.1, 0.2], [13.0, -0.5, 0.7], [20.0, -0.1, 0.3],
+                      [10.0, 0.02, -0.1]], dtype=torch.float64)
+    driving = torch.ones(4, dtype=torch.bool)
+    loop._in_grip_section[2] = True                                # already in one
+    xr, ur = loop._grip_turns(x, fr, k_track, k, x_refs, u_refs, driving)
+    assert loop._in_grip_section.tolist() == [True, False, True, True]
+    mu = loop.nominal.params.mu * torch.ones(4, dtype=torch.float64)
+    vehicle = loop.nominal.params.vehicle
+    a_y = torch.full((4,), 13.0 * 0.7, dtype=torch.float64)
+    k_brake = braking_curvature(track, fr, x[:, 0], a_y, 0.3 * mu * vehicle.g)
+    speed = torch.minimum(x[:, 0], torch.sqrt(a_y / k_brake))
+    assert float(speed[0]) < 25.0 and float(speed[3]) == 10.0   # braking for R = 15 m ahead
+    x_grip, u_grip = grip_turn(k, speed, mu, vehicle.a, vehicle.b)
+    for row in (0, 2, 3):
+        torch.testing.assert_close(xr[row], x_grip[row])
+        torch.testing.assert_close(ur[row], u_grip[row])
+    assert float(xr[3, 0, 2]) < 0 and float(ur[3, 0, 0]) < 0     # the other way, in grip
+    assert torch.equal(xr[1], x_refs[1]) and torch.equal(ur[1], u_refs[1])
+    # leaving: row 2 above 1.15 x the setting, row 0 above it but not by 1.15
+    k_track = torch.tensor([0.021, 0.03, 0.0235, -0.01], dtype=torch.float64)
+    loop._grip_turns(x, fr, k_track, k_track[:, None], x_refs, u_refs, driving)
+    assert loop._in_grip_section.tolist() == [True, False, False, True]
+    loop._grip_turns(x, fr, k_track, k_track[:, None], x_refs, u_refs,
+                     torch.tensor([False, True, True, True]))
+    assert loop._in_grip_section.tolist() == [False, False, False, True]   # a row that stopped

@@ -158,7 +158,7 @@ def test_the_default_design_is_torchdrift_toml_and_paper_toml_the_papers():
                                                      start_within_grip=False),
                            admm=replace(default.admm, ilqr_budget=60, cold_restart=False),
                            nominal=NominalParams(dt=0.05), friction=FrictionEstimatorSettings(),
-                           path=replace(default.path, recovery_slip=0.0))
+                           path=replace(default.path, recovery_slip=0.0, grip_curvature=0.0))
     paper = ExperimentConfig.from_toml(configs / "paper.toml")
     assert paper == ExperimentConfig.paper() != ExperimentConfig()
     # the paper's design: every section at its dataclass's defaults (the paper's values)
@@ -216,7 +216,7 @@ def test_the_uncoupled_config_is_the_default_before_the_coupled_rear_tire():
                        "admm.cold_restart": False, "friction.estimate_mass": False,
                        "friction.adapt_with_gp": False, "friction.follow_drop_with_gp": False,
                        "protocol.start_within_grip": False,
-                       "path.recovery_slip": 0.0}
+                       "path.recovery_slip": 0.0, "path.grip_curvature": 0.0}
     assert base["nominal.cg_height"] == 0.5 and base["nominal.friction_ellipse_ratio"] == 1.0
 
 
@@ -224,7 +224,8 @@ def test_the_frozen_estimate_config_is_the_default_with_a_gp_arms_estimate_froze
     changed, base, _ = _settings_changed(None, "frozen_estimate")
     assert changed == {"friction.adapt_with_gp": False, "friction.follow_drop_with_gp": False,
                        "protocol.start_within_grip": False,
-                       "path.recovery_slip": 0.0}       # ... and its time's start and drive
+                       "path.recovery_slip": 0.0,       # ... and its time's start and drive
+                       "path.grip_curvature": 0.0}
     assert base["friction.enabled"] and base["friction.estimate_mass"]
 
 
@@ -251,7 +252,8 @@ def test_the_nearness_config_is_the_default_with_the_nearness_weight_for_the_for
                        "nominal.cg_height": None, "nominal.friction_ellipse_ratio": None,
                        "admm.cold_restart": False, "friction.estimate_mass": False,
                        "protocol.start_within_grip": False,
-                       "path.recovery_slip": 0.0}       # ... and its time's start and drive
+                       "path.recovery_slip": 0.0,       # ... and its time's start and drive
+                       "path.grip_curvature": 0.0}
     # ... and the default's variance guard, drift gate and friction estimate
     assert base["protocol.gp_variance_guard"] and base["friction.enabled"]
     assert base["protocol.gp_drift_gate"] == 5.0
@@ -341,3 +343,22 @@ def test_every_grid_in_configs_grids_builds_its_scenarios():
     edge = ScenarioSet.from_csv(grids[0].parent / "edge.csv")
     assert [c.force_plant.vehicle.m for c in edge.configs()] == [1650.0, 1600.0, 1450.0,
                                                                 1450.0, 1500.0, 1450.0]
+
+
+def test_every_track_in_configs_tracks_is_a_closed_counter_clockwise_path():
+    # The general paths the docs measure on (configs/tracks/*.toml): waypoint tracks that
+    # load as configs, close and turn left once around, each with what it is named for.
+    import math
+    from pathlib import Path
+
+    from torchdrift.sim.scenarios import ExperimentConfig
+
+    tracks = {p.stem: ExperimentConfig.from_toml(p).track.build() for p in
+              sorted((Path(__file__).parents[1] / "configs" / "tracks").glob("*.toml"))}
+    assert sorted(tracks) == ["ellipse", "peanut", "stadium"]
+    for track in tracks.values():
+        assert track.total_turn == pytest.approx(2 * math.pi, abs=1e-6)
+        assert max(abs(c) for c in track.closure_error()) < 1e-6
+    assert float(tracks["peanut"].k.min()) < -0.02          # a right-hand bend
+    assert float(tracks["stadium"].k.abs().min()) < 1e-3    # a straight
+    assert 0.01 < float(tracks["ellipse"].k.min()) < 0.02 < 0.05 < float(tracks["ellipse"].k.max())

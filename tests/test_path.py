@@ -358,6 +358,14 @@ def test_braking_curvature_slows_the_reference_in_time_for_a_tight_arc():
         v_cap2 = (a_y / k_d + 2 * 2.0 * d).min()
         assert k == pytest.approx(float(a_y / v_cap2), rel=2e-3)
         assert float(fr.k_p) - 1e-9 <= k <= 1 / 20.0
+    # one deceleration per row: each row as alone
+    fr = project(track, track.at(torch.tensor([s_tight - 30.0]))[0])
+    two = project(track, track.at(torch.tensor([s_tight - 30.0] * 2))[0])
+    per_row = braking_curvature(track, two, V.expand(2), a_y.expand(2), torch.tensor([0.5, 4.0]))
+    for row, a in enumerate((0.5, 4.0)):
+        alone = braking_curvature(track, fr, V, a_y, a)
+        assert float(per_row[row]) == pytest.approx(float(alone[0]), rel=1e-12)
+    assert float(per_row[0]) > float(per_row[1])
     # no need to brake at all: the foot point's own curvature
     fr = project(track, track.at(torch.tensor([s_tight - 30.0]))[0])
     k = braking_curvature(track, fr, V, a_y, 1e6)
@@ -434,3 +442,7 @@ def test_grip_turn_is_the_kinematic_turn_within_the_tires_grip():
     assert (u[..., 1] == 0).all()
     with pytest.raises(ParameterError, match="recovery_slip"):
         PathTrackingParams(recovery_slip=-5.0)
+    with pytest.raises(ParameterError, match="grip_curvature"):
+        PathTrackingParams(grip_curvature=-0.02)
+    with pytest.raises(ParameterError, match="grip_braking"):
+        PathTrackingParams(grip_braking=0.0)

@@ -81,6 +81,19 @@ class PathTrackingParams:
             controller's friction), until its body slip is within 5 degrees and its yaw
             rate turns with the path; then the drift references again (the MPC re-enters
             the drift as it does after a lap's start).
+        grip_curvature: Drift only where the path turns at least this tightly (1/m, not
+            in the paper; 0: everywhere): where the path's curvature at the preview point
+            is below it (a straight, a wide arc, a bend the other way), the references
+            are the grip turn of the path's curvature (as in a recovery) until it rises
+            above ``GRIP_HYSTERESIS`` times this, then the drift references (the MPC enters
+            the drift). A drift runs at the friction limit, ``V^2 k`` nearly the same
+            along the family of equilibria, so a wide arc's drift is fast (26 m/s at R =
+            72 m, mu = 1) and, using all the grip sideways, cannot shed that speed before
+            a tight corner; a straight has no drift equilibrium at all.
+        grip_braking: A grip section's speed is at most the one from which the car
+            brakes at ``grip_braking * mu g`` (``mu`` the controller's friction) to the
+            drift speed of every tighter point ahead (:func:`braking_curvature`), so it
+            arrives at the next drift no faster than that drift runs.
     """
 
     look_ahead: float = 30.0
@@ -100,18 +113,25 @@ class PathTrackingParams:
     curvature_learning_max_step: float = 0.15
     curvature_learning_max: float = 0.3
     recovery_slip: float = 0.0
+    grip_curvature: float = 0.0
+    grip_braking: float = 0.3
 
     def __post_init__(self):
-        for name in ("dk_max", "curvature_learning_max_step", "curvature_learning_max"):
+        for name in ("dk_max", "curvature_learning_max_step", "curvature_learning_max",
+                     "grip_braking"):
             require_positive(f"PathTrackingParams.{name}", getattr(self, name))
         for name in ("look_ahead", "kp", "ki", "kd", "curvature_preview", "braking_deceleration",
-                     "reference_acceleration", "curvature_learning_gain", "recovery_slip"):
+                     "reference_acceleration", "curvature_learning_gain", "recovery_slip",
+                     "grip_curvature"):
             require_nonnegative(f"PathTrackingParams.{name}", getattr(self, name))
         if not 0 < self.k_eq_min < self.k_eq_max:
             raise ParameterError("PathTrackingParams needs 0 < k_eq_min < k_eq_max")
         if not (self.correct_equilibrium or self.yaw_rate_from_speed):
             raise ParameterError("PathTrackingParams.correct_equilibrium = False needs "
                                  "yaw_rate_from_speed = True (else dk acts nowhere)")
+
+
+GRIP_HYSTERESIS = 1.15    # a grip section ends where the curvature ahead rises above this x
 
 
 def grip_turn(curvature: torch.Tensor, speed: torch.Tensor, mu: torch.Tensor, a, b,
@@ -154,7 +174,7 @@ def curvature_ahead(track: Track, frenet: FrenetState, speed: torch.Tensor,
 
 
 def braking_curvature(track: Track, frenet: FrenetState, speed: torch.Tensor,
-                      lateral_acceleration: torch.Tensor, deceleration: float,
+                      lateral_acceleration: torch.Tensor, deceleration: float | torch.Tensor,
                       points: int = 40) -> torch.Tensor:
     """The curvature ``[B]`` (1/m) whose drift speed lets the car brake in time for the
     path ahead.
@@ -171,14 +191,15 @@ def braking_curvature(track: Track, frenet: FrenetState, speed: torch.Tensor,
         frenet: The projection of the cars now.
         speed: ``[B]`` speed now (m/s).
         lateral_acceleration: ``[B]`` ``a_y = V_eq r_eq`` of the drift reference (m/s^2).
-        deceleration: ``a`` in m/s^2 (> 0).
+        deceleration: ``a`` in m/s^2 (> 0), a float or ``[B]``.
         points: Samples ahead.
     """
-    reach = speed.clamp(min=1.0) ** 2 / (2 * deceleration)
-    d = reach[:, None] * torch.linspace(0.0, 1.0, points).to(speed)        # [B, points]
+    a = torch.as_tensor(deceleration, dtype=speed.dtype).expand_as(speed)[:, None]
+    reach = speed.clamp(min=1.0)[:, None] ** 2 / (2 * a)
+    d = reach * torch.linspace(0.0, 1.0, points).to(speed)                 # [B, points]
     k = track.at(frenet.s[:, None] + d)[2].to(speed).clamp(min=0.0)
     a_y = lateral_acceleration.abs().clamp(min=1e-3)[:, None]
-    return (k / (1 + 2 * deceleration * d * k / a_y)).amax(-1)
+    return (k / (1 + 2 * a * d * k / a_y)).amax(-1)
 
 
 def path_preview(track: Track, frenet: FrenetState, distance: torch.Tensor,

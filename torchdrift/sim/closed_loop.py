@@ -59,6 +59,7 @@ from torchdrift.path.frenet import FrenetTracker
 from torchdrift.path.lap_learning import CurvatureGainLearner
 from torchdrift.path.track import Track, TrackSet
 from torchdrift.path.tracking import (
+    GRIP_HYSTERESIS,
     LookAheadPID,
     braking_curvature,
     curvature_ahead,
@@ -82,7 +83,7 @@ def _counter_slip(x: torch.Tensor) -> torch.Tensor:
 
 _RECORDED = ("x", "u", "x_next", "pose", "x_ref", "u_ref", "e", "pred_err", "model_error",
              "solve_time", "solver_status", "ipopt_time", "gp_mean", "gp_var", "mu",
-             "mu_estimate", "recovering", "lap", "alive")
+             "mu_estimate", "recovering", "grip_section", "lap", "alive")
 
 
 @dataclass
@@ -485,6 +486,7 @@ class ClosedLoop:
             failure=[None] * rows, rec={k: [] for k in _RECORDED})
         s.meas = self._measure(state)
         self._recovering = torch.zeros(rows, dtype=torch.bool)   # path.recovery_slip
+        self._in_grip_section = torch.zeros(rows, dtype=torch.bool)   # path.grip_curvature
         return s
 
     def _measure(self, state: torch.Tensor) -> Measurement:
@@ -523,7 +525,8 @@ class ClosedLoop:
             k_p = torch.maximum(k_p, braking_curvature(
                 self.track, fr, x[:, 0], s.x_refs[:, 0, 0] * s.x_refs[:, 0, 2],
                 cfg.path.braking_deceleration)[:, None])
-        k_eq = reference_curvature(k_p, self.pid(e_la, dt)[:, None], *self._k_bounds)
+        dk = self.pid(e_la, dt)[:, None]
+        k_eq = reference_curvature(k_p, dk, *self._k_bounds)
         # the curvature whose drift equilibrium is the reference (the PID's dk in it or not)
         k_equilibrium = k_eq if cfg.path.correct_equilibrium else reference_curvature(
             k_p, 0.0, *self._k_bounds)
@@ -533,8 +536,10 @@ class ClosedLoop:
             x_refs, u_refs = self._reachable_equilibria(k_equilibrium, x[:, 0], x_refs, u_refs)
         if cfg.path.yaw_rate_from_speed:        # r_ref = V k_eq: the path's yaw rate at V
             x_refs = torch.cat((x_refs[..., :2], (x[:, 0, None] * k_eq)[..., None]), -1)
-        if cfg.path.recovery_slip > 0:          # a car out of its drift: a grip turn
-            x_refs, u_refs = self._recovery(x, k_equilibrium, x_refs, u_refs, s.driving(self.laps))
+        if cfg.path.recovery_slip > 0 or cfg.path.grip_curvature > 0:
+            # a car out of its drift, or a path too straight to drift: a grip turn
+            x_refs, u_refs = self._grip_turns(x, fr, k_p[:, 0], k_p + dk, x_refs, u_refs,
+                                              s.driving(self.laps))
         x_ref, u_ref = x_refs[:, 0], u_refs[:, 0]
         if self._offset is not None:            # the GP mean at the reference (gp_in_mpc)
             self._offset.offset = self._gp(x_ref, u_ref)[0]
@@ -577,6 +582,7 @@ class ClosedLoop:
                            ("mu_estimate", torch.full((B,), math.nan) if self.friction is None
                             else self.friction.mu.clone()),
                            ("recovering", self._recovering.clone()),
+                           ("grip_section", self._in_grip_section.clone()),
                            ("lap", s.lap.clone()), ("alive", s.alive.clone())):
             s.rec[key].append(value.detach())
         self._check_failures(s, truth, fr.e, driving)
@@ -593,25 +599,50 @@ class ClosedLoop:
             s.lap = s.lap + done.long()
         self._write_finished_laps(s)
 
-    def _recovery(self, x, curvature, x_refs, u_refs, driving):
-        """``path.recovery_slip``: the references ``x_refs [rows, S, 3]``, ``u_refs [rows,
-        S, 2]`` with the rows out of their drift (:attr:`_recovering`, updated here from
-        the state ``x [rows, 3]`` of the ``driving [rows]`` rows) given the grip turn of
-        ``curvature [rows, S]`` (:func:`~torchdrift.path.tracking.grip_turn`)."""
-        beta, r, k = x[:, 1], x[:, 2], curvature[:, 0]
-        over = _counter_slip(x) > x_refs[:, 0, 1].abs() + math.radians(
-            self.config.path.recovery_slip)
-        against = (torch.sign(r) == -torch.sign(k)) & (r.abs() > 0.3) & (k.abs() > 0.01)
-        back = (beta.abs() < math.radians(5.0)) & (torch.sign(r) == torch.sign(k))
-        self._recovering.copy_(driving & ((self._recovering & ~back) | over | against))
-        if not bool(self._recovering.any()):
+    def _grip_turns(self, x, fr, k_track, curvature, x_refs, u_refs, driving):
+        """The references ``x_refs [rows, S, 3]``, ``u_refs [rows, S, 2]`` with the grip
+        turn of ``curvature [rows, S]`` (the path's, with the PID's correction;
+        :func:`~torchdrift.path.tracking.grip_turn`) for the ``driving [rows]`` rows out
+        of their drift (``path.recovery_slip``, :attr:`_recovering`, from the state ``x
+        [rows, 3]``) or in a grip section (``path.grip_curvature``,
+        :attr:`_in_grip_section`, from the path's curvature ``k_track [rows]`` at the
+        preview point; its speed held to ``path.grip_braking`` for the path ahead of the
+        foot points ``fr``)."""
+        p = self.config.path
+        if p.recovery_slip > 0:
+            self._update_recovering(x, x_refs[:, 0, 1], curvature[:, 0], driving)
+        if p.grip_curvature > 0:
+            threshold = torch.where(self._in_grip_section, GRIP_HYSTERESIS * p.grip_curvature,
+                                    p.grip_curvature)
+            self._in_grip_section.copy_(driving & (k_track < threshold))
+        on = self._recovering | self._in_grip_section
+        if not bool(on.any()):
             return x_refs, u_refs
         # the controller's friction (with an estimate, its shared view of FrictionEstimator.applied)
         mu = torch.as_tensor(self.nominal.params.mu, dtype=x.dtype).expand(len(x))
         vehicle = self.nominal.params.vehicle
-        x_grip, u_grip = grip_turn(curvature, x[:, 0], mu, vehicle.a, vehicle.b)
-        on = self._recovering[:, None, None]
+        speed = x[:, 0]
+        if p.grip_curvature > 0:        # no faster than it can brake from for the drift ahead
+            a_y = (x_refs[:, 0, 0] * x_refs[:, 0, 2]).abs().clamp(min=1e-3)
+            k_brake = braking_curvature(self.track, fr, speed, a_y,
+                                        p.grip_braking * mu * vehicle.g)
+            speed = torch.where(self._in_grip_section,
+                                torch.minimum(speed, torch.sqrt(a_y / k_brake.clamp(min=1e-6))),
+                                speed)
+        x_grip, u_grip = grip_turn(curvature, speed, mu, vehicle.a, vehicle.b)
+        on = on[:, None, None]
         return torch.where(on, x_grip, x_refs), torch.where(on, u_grip, u_refs)
+
+    def _update_recovering(self, x, beta_ref, k, driving) -> None:
+        """``path.recovery_slip``: :attr:`_recovering` of the ``driving [rows]`` rows from
+        their state ``x [rows, 3]``, their drift reference's slip ``beta_ref [rows]`` and
+        the path's curvature ``k [rows]``: on where the car over-rotates or yaws against
+        the path, off where it is back (slip within 5 deg, turning with the path)."""
+        beta, r = x[:, 1], x[:, 2]
+        over = _counter_slip(x) > beta_ref.abs() + math.radians(self.config.path.recovery_slip)
+        against = (torch.sign(r) == -torch.sign(k)) & (r.abs() > 0.3) & (k.abs() > 0.01)
+        back = (beta.abs() < math.radians(5.0)) & (torch.sign(r) == torch.sign(k))
+        self._recovering.copy_(driving & ((self._recovering & ~back) | over | against))
 
     def _solver_twins(self) -> torch.Tensor | None:
         """``[rows]`` for :meth:`MPC.step`'s ``twins``: a nominal twin's learning arm where
@@ -977,6 +1008,8 @@ class ClosedLoop:
                         drift_beta_min=math.radians(p.drift_beta_min_deg))
         if self.config.path.recovery_slip > 0:
             m["recovery_fraction"] = float(a["recovering"][b][v].double().mean())
+        if self.config.path.grip_curvature > 0:
+            m["grip_fraction"] = float(a["grip_section"][b][v].double().mean())
         m["solver_converged_fraction"] = float(
             (a["solver_status"][b][v] == int(SolverStatus.CONVERGED)).double().mean())
         if self.friction is not None and v.any():

@@ -22,8 +22,9 @@ TABLE_METRICS = (("rmse_lateral_m", "RMSE lateral error (m)"),
 
 METRIC_FIELDS = ("steps", "rmse_lateral_m", "max_lateral_m", "avg_cost", "avg_prediction_error",
                  "solve_time_median_ms", "solve_time_p95_ms", "solve_time_max_ms",
-                 "solver_converged_fraction", "drifting_fraction", "drifting", "mu_estimate",
-                 "mass_estimate", "curvature_gain")
+                 "solver_converged_fraction", "drifting_fraction", "drifting",
+                 "recovery_fraction", "grip_fraction", "mu_estimate", "mass_estimate",
+                 "curvature_gain")
 
 
 def arms(result: RunResult) -> list[tuple[str, list[list[dict]], list[str | None]]]:
@@ -37,13 +38,9 @@ def arms(result: RunResult) -> list[tuple[str, list[list[dict]], list[str | None
 
 def _metric_cells(m: dict) -> dict:
     t = m.get("solve_time_ms", {})
-    return {**{k: m.get(k) for k, _ in TABLE_METRICS}, "steps": m["steps"],
-            "solve_time_median_ms": t.get("median"), "solve_time_p95_ms": t.get("p95"),
-            "solve_time_max_ms": t.get("max"),
-            "solver_converged_fraction": m.get("solver_converged_fraction"),
-            "drifting_fraction": m.get("drifting_fraction"), "drifting": m.get("drifting"),
-            "mu_estimate": m.get("mu_estimate"), "mass_estimate": m.get("mass_estimate"),
-            "curvature_gain": m.get("curvature_gain")}
+    times = {"solve_time_median_ms": t.get("median"), "solve_time_p95_ms": t.get("p95"),
+             "solve_time_max_ms": t.get("max")}
+    return {k: times[k] if k in times else m.get(k) for k in METRIC_FIELDS}
 
 
 def tidy_rows(result: RunResult, scenarios=None, keys=("mu",)) -> list[dict]:

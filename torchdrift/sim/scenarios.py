@@ -415,8 +415,10 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
     # half the look-ahead PID: the MPC steers too; a car out of its drift (over-rotating
     # 15 deg beyond the reference, or yawing against the path) recovers in a grip turn
     # (heavy cars at the edge left the track where they chased the drift; thirty-eighth
-    # session)
-    "path": {"kp": 0.001, "ki": 0.0001, "recovery_slip": 15.0},
+    # session); a path wider than R = 50 m (a straight, a bend the other way) is driven
+    # in grip at a speed it can brake from for the next drift (tracks with them drifted
+    # 2-3.5 m off the path; thirty-ninth session)
+    "path": {"kp": 0.001, "ki": 0.0001, "recovery_slip": 15.0, "grip_curvature": 0.02},
     # lengthscales within 0.5-2 data standard deviations: no linear extrapolation of one
     # lap, no sensor noise read as structure
     "gp": {"max_lengthscale": 2.0, "min_lengthscale": 0.5},
