@@ -158,6 +158,14 @@ def test_lap_metrics_on_a_trajectory_with_known_answers():
     assert m["avg_prediction_error"] == pytest.approx(0.02)
     assert m["solve_time_ms"]["median"] == pytest.approx(10.0)
     assert m["drifting_fraction"] == pytest.approx(0.95) and m["drifting"]
+    assert "grip_fraction" not in m
+    # grip sections: the first 10 steps (5 of them without drift) and none else
+    grip = torch.arange(T) < 10
+    m = lap_metrics(e, x, u, x_ref, u_ref, torch.full((T,), 0.02), torch.full((T,), 0.01),
+                    grip=grip)
+    assert m["grip_fraction"] == pytest.approx(0.1)
+    assert m["corner_drifting_fraction"] == pytest.approx(1.0)
+    assert m["drifting_fraction"] == pytest.approx(0.95)
 
 
 def test_config_errors_name_the_key(tmp_path, capsys):

@@ -1005,11 +1005,11 @@ class ClosedLoop:
         m = lap_metrics(a["e"][b][v], a["x"][b][v], a["u"][b][v], a["x_ref"][b][v],
                         a["u_ref"][b][v], a["pred_err"][b][v], a["solve_time"][b][v],
                         Q=self.config.ocp.Q, R=self.config.ocp.R,
-                        drift_beta_min=math.radians(p.drift_beta_min_deg))
+                        drift_beta_min=math.radians(p.drift_beta_min_deg),
+                        grip=a["grip_section"][b][v] if self.config.path.grip_curvature > 0
+                        else None)
         if self.config.path.recovery_slip > 0:
             m["recovery_fraction"] = float(a["recovering"][b][v].double().mean())
-        if self.config.path.grip_curvature > 0:
-            m["grip_fraction"] = float(a["grip_section"][b][v].double().mean())
         m["solver_converged_fraction"] = float(
             (a["solver_status"][b][v] == int(SolverStatus.CONVERGED)).double().mean())
         if self.friction is not None and v.any():

@@ -10,7 +10,10 @@ For one lap of one scenario (the steps where it was running):
 * ``drifting``: the lap counts as a drift when ``|beta| >= drift_beta_min`` (10 deg by
   default) with the sign opposite to the yaw rate (the counter-steered drift of
   ``delta_eq < 0`` in a left turn has ``beta < 0 < r``) on at least ``drift_fraction``
-  (90 %) of its steps.
+  (90 %) of its steps;
+* with grip sections (``path.grip_curvature``): ``grip_fraction``, the share of the steps
+  in one, and ``corner_drifting_fraction``, the drifting share of the other steps (where
+  the path asks for a drift).
 
 :func:`arm_comparison` sets a learning arm's laps against its nominal twin's.
 """
@@ -35,7 +38,7 @@ def lap_metrics(e: torch.Tensor, x: torch.Tensor, u: torch.Tensor, x_ref: torch.
                 u_ref: torch.Tensor, prediction_error: torch.Tensor,
                 solve_time: torch.Tensor, Q=OCPSettings.Q, R=OCPSettings.R,
                 drift_beta_min: float = math.radians(10.0),
-                drift_fraction: float = 0.9) -> dict:
+                drift_fraction: float = 0.9, grip: torch.Tensor | None = None) -> dict:
     """Metrics of one lap of one scenario.
 
     Args:
@@ -47,6 +50,7 @@ def lap_metrics(e: torch.Tensor, x: torch.Tensor, u: torch.Tensor, x_ref: torch.
         Q, R: Diagonal weights of the tracking cost.
         drift_beta_min: Smallest drift body slip in rad.
         drift_fraction: Fraction of drifting steps for a drifting lap.
+        grip: Optional ``[T]`` bool, the steps in a grip section.
     """
     if e.numel() == 0:
         return {"steps": 0}
@@ -54,7 +58,13 @@ def lap_metrics(e: torch.Tensor, x: torch.Tensor, u: torch.Tensor, x_ref: torch.
     beta, r = x[:, 1], x[:, 2]
     drifting_steps = (beta.abs() >= drift_beta_min) & (torch.sign(beta) == -torch.sign(r))
     t_ms = solve_time.double().numpy() * 1e3
-    return {
+    sections = {}
+    if grip is not None:
+        corners = drifting_steps[~grip]
+        sections = {"grip_fraction": float(grip.double().mean()),
+                    "corner_drifting_fraction": float(corners.double().mean())
+                    if corners.numel() else None}
+    return {**sections,
         "steps": int(e.numel()),
         "rmse_lateral_m": float(e.pow(2).mean().sqrt()),
         "max_lateral_m": float(e.abs().max()),

@@ -23,7 +23,8 @@ TABLE_METRICS = (("rmse_lateral_m", "RMSE lateral error (m)"),
 METRIC_FIELDS = ("steps", "rmse_lateral_m", "max_lateral_m", "avg_cost", "avg_prediction_error",
                  "solve_time_median_ms", "solve_time_p95_ms", "solve_time_max_ms",
                  "solver_converged_fraction", "drifting_fraction", "drifting",
-                 "recovery_fraction", "grip_fraction", "mu_estimate", "mass_estimate",
+                 "recovery_fraction", "grip_fraction", "corner_drifting_fraction",
+                 "mu_estimate", "mass_estimate",
                  "curvature_gain")
 
 
