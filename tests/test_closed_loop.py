@@ -880,6 +880,16 @@ def test_a_path_too_straight_to_drift_is_driven_in_grip_at_a_speed_it_can_brake_
                                        protocol={"max_steps": 3}), progress=False).run()
     grip = straight.records["grip_section"][:, 0]
     assert not grip[0] and grip[-1] and straight.failure == [None]
+    # the same stadium listed clockwise (its mirror image) is driven as the mirror of
+    # that: the same records, in the mirror's frame
+    clockwise = ClosedLoop(small_config(track={"waypoints": [(x, -y) for x, y in stadium]},
+                                        path={"grip_curvature": 0.02},
+                                        protocol={"max_steps": 3}), progress=False)
+    mirrored = clockwise.run()
+    assert clockwise.scenario_track(0).mirrored
+    for name in ("x", "u", "pose", "e", "x_ref", "u_ref", "grip_section"):
+        torch.testing.assert_close(mirrored.records[name], straight.records[name],
+                                   rtol=1e-9, atol=1e-9)
     track = loop.scenario_track(0)
     fr = project(track, track.at(torch.zeros(4, dtype=torch.float64))[0])
     k_track = torch.tensor([0.01, 0.03, 0.022, -0.01], dtype=torch.float64)

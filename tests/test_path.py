@@ -51,6 +51,14 @@ def test_waypoint_track_recovers_circle_curvature():
     assert track.length == pytest.approx(2 * math.pi * 30, rel=1e-4)
     torch.testing.assert_close(track.k, torch.full_like(track.k, 1 / 30), rtol=2e-3, atol=0)
     assert track.closure_error()[0] < 0.01
+    # clockwise, the same circle upside down: its mirror image is the circle again
+    clockwise = Track.from_waypoints(np.stack((30 * np.cos(th), -30 * np.sin(th)), 1))
+    assert clockwise.total_turn == pytest.approx(-2 * math.pi) and not clockwise.mirrored
+    mirror = clockwise.mirror()
+    assert mirror.mirrored and mirror.total_turn == pytest.approx(2 * math.pi)
+    for name in ("s", "xy", "phi", "k", "end_xy"):
+        torch.testing.assert_close(getattr(mirror, name), getattr(track, name))
+    assert not mirror.mirror().mirrored
 
 
 def test_frenet_projection_round_trip():

@@ -155,9 +155,13 @@ def test_a_scenario_csv_gives_one_scenario_per_row(tmp_path):
     assert (first.mu, first.track.r_min, first.protocol.initial_speed) == ((1.0,), 20, 12.5)
     assert second.track.r_min == 20.0 and second.track.waypoints[2] == (40.0, 30.0)
     assert second.protocol.laps == 3
-    clockwise = [[0.0, 0.0], [0.0, 30.0], [40.0, 30.0], [40.0, 0.0]]
-    with pytest.raises(ConfigError, match="clockwise"):
-        replace(second.track, waypoints=clockwise).build()
+    # listed clockwise, the same rectangle upside down: built as its mirror image
+    clockwise = replace(second.track, waypoints=[(x, -y) for x, y in second.track.waypoints])
+    track, mirror = second.track.build(), clockwise.build()
+    assert mirror.mirrored and not track.mirrored
+    assert mirror.total_turn == pytest.approx(2 * math.pi)
+    for name in ("s", "xy", "phi", "k"):
+        torch.testing.assert_close(getattr(mirror, name), getattr(track, name))
     (tmp_path / "empty.csv").write_text("mu\n")
     with pytest.raises(ConfigError, match="has no rows"):
         ScenarioSet.from_csv(tmp_path / "empty.csv")

@@ -36,11 +36,14 @@ class Track:
         phi: Path angle in rad (unwrapped, so it grows by ``2 pi`` per lap on a loop).
         k: Curvature in 1/m.
         length: Total length ``L`` in m (the point ``s = L`` is the start again).
+        mirrored: The track is the mirror image (``Y -> -Y``) of the one it was built from
+            (:meth:`mirror`).
     """
 
-    def __init__(self, s, xy, phi, k, length: float):
+    def __init__(self, s, xy, phi, k, length: float, mirrored: bool = False):
         self.s, self.xy, self.phi, self.k = s, xy, phi, k
         self.length = float(length)
+        self.mirrored = mirrored
         self._as_set: TrackSet | None = None
 
     @property
@@ -128,6 +131,17 @@ class Track:
     def _with_end(self, end_xy, end_phi):
         self.end_xy, self.end_phi = end_xy, float(end_phi)
         return self
+
+    def mirror(self) -> Track:
+        """The mirror image ``Y -> -Y``: the same arclengths, angle and curvature negated.
+
+        A clockwise loop's mirror runs counter-clockwise. A car symmetric about its
+        centre line (the nominal model and both plants) drives the mirror image with its
+        states ``beta, r`` and steering ``delta`` negated, the same lateral error magnitude.
+        """
+        flip = torch.tensor([1.0, -1.0], dtype=self.xy.dtype)
+        return Track(self.s, self.xy * flip, -self.phi, -self.k, self.length,
+                     not self.mirrored)._with_end(self.end_xy * flip, -self.end_phi)
 
     @property
     def total_turn(self) -> float:

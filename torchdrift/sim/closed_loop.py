@@ -216,7 +216,8 @@ class RunResult:
         failure: Per scenario ``None`` or the reason its learning arm was stopped.
         wall_time: Seconds of the run.
         records: The recorded per-step tensors ``{name: [steps, rows, ...]}``: rows
-            ``0..B-1`` the learning arm, ``B..2B-1`` the nominal arm (if it ran).
+            ``0..B-1`` the learning arm, ``B..2B-1`` the nominal arm (if it ran); a
+            clockwise track's in its mirror image's frame (``Track.mirrored``).
         nominal_laps, nominal_failure: The same for the nominal arm (``None``: not run).
         learning: The first arm learned (``protocol.learn``); ``False``: it is nominal too.
         parameters: Per scenario, the settings that set it apart (dotted names).

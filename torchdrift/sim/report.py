@@ -150,24 +150,27 @@ def write_figures(result: RunResult, track, out: Path, scenario: int = 0) -> lis
     first, last = done[0], done[-1]
     sel = lambda n: ((lap_ids == n) & valid).nonzero().flatten()  # noqa: E731
     xy = R["pose"][:, scenario, :2]
-    files = [plots.trajectory_figure(track.xy.numpy(), xy[sel(first)].numpy(),
-                                     xy[sel(last)].numpy(), first, last,
+    side = -1.0 if track.mirrored else 1.0   # shown in the track's frame, not its mirror's
+    shown = torch.tensor([1.0, side], dtype=xy.dtype)
+    files = [plots.trajectory_figure((track.xy * shown).numpy(), (xy[sel(first)] * shown).numpy(),
+                                     (xy[sel(last)] * shown).numpy(), first, last,
                                      out / "trajectory.png")]
     err, cost = [], []
     for n in done:
         idx = sel(n)
         s = project(track, xy[idx]).s.numpy()
-        err.append((n, s, R["e"][idx, scenario].numpy()))
+        err.append((n, s, (R["e"][idx, scenario] * side).numpy()))
         c = tracking_cost(R["x"][idx, scenario], R["u"][idx, scenario],
                           R["x_ref"][idx, scenario], R["u_ref"][idx, scenario])
         cost.append((n, (idx - idx[0]).numpy() * dt, c.numpy()))
     files.append(plots.lateral_error_figure(err, out / "lateral_error.png"))
     files.append(plots.cost_figure(cost, out / "cost.png"))
     idx = sel(last)
+    states = torch.tensor([1.0, side, side], dtype=xy.dtype)   # V, beta, r
     if bool((R["gp_var"][idx, scenario] > 0).any()):     # the last lap ran with a GP
         files.append(plots.compensation_figure(
-            (idx - idx[0]).numpy() * dt, R["model_error"][idx, scenario].numpy(),
-            R["gp_mean"][idx, scenario].numpy(),
+            (idx - idx[0]).numpy() * dt, (R["model_error"][idx, scenario] * states).numpy(),
+            (R["gp_mean"][idx, scenario] * states).numpy(),
             R["gp_var"][idx, scenario].clamp(min=0).sqrt().numpy(), last,
             out / "gp_compensation.png"))
     admm = [m["solve_time_ms"]["median"] for m in result.laps[scenario]]

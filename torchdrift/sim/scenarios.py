@@ -46,8 +46,12 @@ class TrackSettings:
         transition: Clothoid length between them in m; ``None``: 40 m where the radii
             leave room for it, else the longest that fits (tighter radius ranges).
         tight_arc: Length of the ``r_min`` arc in m.
-        waypoints: ``[[X, Y], ...]`` in m of a closed track driven counter-clockwise
-            (the drift direction of a negative ``delta_eq``); replaces the clothoid track.
+        waypoints: ``[[X, Y], ...]`` in m of a closed track, driven in the order listed;
+            replaces the clothoid track. The drift controller turns left (a negative
+            ``delta_eq``): a clockwise track is driven as its mirror image
+            (:meth:`Track.mirror`, ``Track.mirrored``), which for the car, symmetric about
+            its centre line, is the same drive with ``beta, r, delta`` negated; the run's
+            records are in the mirror image's frame, the figures in the track's.
     """
 
     r_min: float = 20.0
@@ -64,18 +68,11 @@ class TrackSettings:
             object.__setattr__(self, "waypoints", points)
 
     def build(self) -> Track:
-        """The track.
-
-        Raises:
-            ConfigError: Waypoints that run clockwise (the drift controller turns left).
-        """
+        """The track, counter-clockwise: a clockwise one's mirror image."""
         if self.waypoints is None:
             return clothoid_track(self.r_min, self.r_max, self.transition, self.tight_arc)
         track = Track.from_waypoints(self.waypoints)
-        if track.total_turn < 0:
-            raise ConfigError("track.waypoints run clockwise; list them counter-clockwise "
-                              "(the drift controller turns left, delta_eq < 0)")
-        return track
+        return track.mirror() if track.total_turn < -math.pi else track
 
 
 GP_IN_MPC = ("model", "offset", "off")   # protocol.gp_in_mpc
