@@ -331,6 +331,7 @@ def test_every_grid_in_configs_grids_builds_its_scenarios():
 
     from torchdrift.config import read_toml
     from torchdrift.sim.scenario_set import ScenarioSet
+    from torchdrift.sim.scenarios import ExperimentConfig
 
     grids = sorted((Path(__file__).parents[1] / "configs" / "grids").glob("*.toml"))
     assert [g.stem for g in grids] == ["g1", "g2", "g3", "g3_step", "g4", "g5", "g6", "g64",
@@ -343,6 +344,11 @@ def test_every_grid_in_configs_grids_builds_its_scenarios():
     edge = ScenarioSet.from_csv(grids[0].parent / "edge.csv")
     assert [c.force_plant.vehicle.m for c in edge.configs()] == [1650.0, 1600.0, 1450.0,
                                                                 1450.0, 1500.0, 1450.0]
+    # ... and the general paths of configs/tracks as scenario rows (configs/grids/shapes.csv)
+    shapes = ScenarioSet.from_csv(grids[0].parent / "shapes.csv").configs()
+    assert [c.track.waypoints for c in shapes] == [
+        ExperimentConfig.from_toml(grids[0].parents[1] / "tracks" / f"{name}.toml").track.waypoints
+        for name in ("stadium", "ellipse", "peanut")]
 
 
 def test_every_track_in_configs_tracks_is_a_closed_counter_clockwise_path():
