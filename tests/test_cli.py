@@ -192,6 +192,24 @@ def test_an_arm_lost_after_a_finished_lap_is_a_result_not_an_error(tmp_path, cap
     assert (out / "lap_01.npz").exists() and (out / "metrics.json").exists()
 
 
+def test_configs_given_again_merge_in_order(tmp_path, capsys):
+    # --config twice: the later file's keys replace the earlier's, tables merged key by key
+    # (the track of one file and the protocol of another, as in the docs' commands)
+    from torchdrift.config import read_tomls
+
+    small = _small_toml(tmp_path)
+    tweak = tmp_path / "tweak.toml"
+    tweak.write_text("mu = [0.9]\n[protocol]\nmax_steps = 3\n")
+    merged = read_tomls([small, tweak])
+    assert merged["mu"] == [0.9] and merged["protocol"]["max_steps"] == 3
+    assert {k: v for k, v in merged["protocol"].items() if k != "max_steps"} == {
+        k: v for k, v in read_tomls([small])["protocol"].items() if k != "max_steps"}
+    out = tmp_path / "run"
+    assert main(["laps", "--config", str(small), "--config", str(tweak), "--out", str(out)]) == 1
+    assert "no lap finished" in _message(capsys.readouterr().err)     # 3 steps: tweak's
+    assert json.loads((out / "config.json").read_text())["scenarios"] == [{"mu": 0.9}]
+
+
 def test_a_run_folder_is_never_mixed_with_an_earlier_run(tmp_path, capsys):
     small = _small_toml(tmp_path, "max_steps = 3\n")          # in [protocol]
     out = tmp_path / "run"

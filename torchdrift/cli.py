@@ -91,10 +91,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def _scenario_set(args: argparse.Namespace, mu: list[float] | None):
     """The run's scenarios: ``--config`` (with ``--laps``, ``--plant``) as the base, one
     scenario per friction, or the ``--grid`` / ``--scenarios`` file's."""
-    from torchdrift.config import read_toml
+    from torchdrift.config import read_tomls
     from torchdrift.sim.scenario_set import ScenarioSet
 
-    data = read_toml(args.config) if args.config else {}
+    data = read_tomls(args.config or [])
     if mu is not None:
         data["mu"] = mu
     if args.laps is not None:
@@ -357,9 +357,11 @@ def build_parser() -> argparse.ArgumentParser:
     be.set_defaults(func=cmd_bench)
 
     def experiment_options(p, default_out):
-        p.add_argument("--config", help="TOML file with any ExperimentConfig settings "
-                                        "(design = \"paper\": on the paper's design instead "
-                                        "of torchdrift's, e.g. configs/paper.toml)")
+        p.add_argument("--config", action="append",
+                       help="TOML file with any ExperimentConfig settings (design = "
+                            "\"paper\": on the paper's design instead of torchdrift's, e.g. "
+                            "configs/paper.toml); given again, the files merge in order, a "
+                            "later one's keys replacing an earlier one's")
         p.add_argument("--laps", type=int, help="laps per scenario (default 6)")
         p.add_argument("--plant", choices=("force", "wheel"), help="plant model (default force)")
         p.add_argument("--gp", help="start from this GP checkpoint instead of a nominal lap 1")

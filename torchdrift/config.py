@@ -140,6 +140,27 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"config file {path} is not valid TOML: {exc}") from exc
 
 
+def read_tomls(paths) -> dict[str, Any]:
+    """The TOML files at ``paths`` merged in order: a later file's keys replace an earlier
+    one's, tables merged key by key (``--config base.toml --config tweak.toml``).
+
+    Raises:
+        ConfigError: A file is missing or is not valid TOML.
+    """
+    merged: dict[str, Any] = {}
+    for path in paths:
+        _merge_into(merged, read_toml(path))
+    return merged
+
+
+def _merge_into(data: dict, update: Mapping) -> None:
+    for key, value in update.items():
+        if isinstance(value, Mapping) and isinstance(data.get(key), dict):
+            _merge_into(data[key], value)
+        else:
+            data[key] = value
+
+
 def load_toml(cls: type[T], path: str | Path) -> T:
     """Load the dataclass ``cls`` from the TOML file at ``path``.
 
