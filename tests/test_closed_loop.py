@@ -856,7 +856,8 @@ def test_a_path_too_straight_to_drift_is_driven_in_grip_at_a_speed_it_can_brake_
     # path.grip_curvature: where the path's curvature at the preview point is below the
     # setting (rising above 1.15 x it to leave), the references are the grip turn of the
     # path's curvature (a bend the other way included) at the car's speed, at most the
-    # speed from which it brakes at grip_braking mu g to the drift speed ahead; the other
+    # speed from which it brakes at grip_braking mu g to the drift speed ahead and at
+    # least the tightest drift's in range (no ratchet down with the drag); the other
     # rows keep their drift references; the records and lap metrics say where.
     from torchdrift.path.frenet import project
     from torchdrift.path.tracking import braking_curvature, grip_turn
@@ -906,8 +907,10 @@ def test_a_path_too_straight_to_drift_is_driven_in_grip_at_a_speed_it_can_brake_
     vehicle = loop.nominal.params.vehicle
     a_y = torch.full((4,), 13.0 * 0.7, dtype=torch.float64)
     k_brake = braking_curvature(track, fr, x[:, 0], a_y, 0.3 * mu * vehicle.g)
-    speed = torch.minimum(x[:, 0], torch.sqrt(a_y / k_brake))
-    assert float(speed[0]) < 25.0 and float(speed[3]) == 10.0   # braking for R = 15 m ahead
+    slowest = torch.sqrt(a_y / loop._k_bounds[1][:, 0])     # the tightest drift in range
+    speed = torch.minimum(torch.maximum(x[:, 0], slowest), torch.sqrt(a_y / k_brake))
+    assert float(speed[0]) < 25.0                                # braking for R = 15 m ahead
+    assert 10.0 < float(speed[3]) == float(slowest[3])           # not slower than that drift
     x_grip, u_grip = grip_turn(k, speed, mu, vehicle.a, vehicle.b)
     for row in (0, 2, 3):
         torch.testing.assert_close(xr[row], x_grip[row])

@@ -172,6 +172,21 @@ def test_the_default_design_is_torchdrift_toml_and_paper_toml_the_papers():
     assert ExperimentConfig.from_dict({"ocp": {"horizon": 30}}).nominal.dt == 0.05
 
 
+def test_the_lap_time_limit_grows_with_the_track():
+    # without protocol.max_lap_time: 40 s, or the track's length at 5 m/s on longer tracks
+    # (a 565 m circle driven in grip at 12 m/s takes 47 s); with it, that
+    import torch
+
+    from torchdrift.errors import ConfigError
+    from torchdrift.sim.scenarios import ProtocolSettings
+
+    length = torch.tensor([173.0, 565.0], dtype=torch.float64)
+    assert ProtocolSettings().lap_time_limit(length).tolist() == [40.0, 113.0]
+    assert ProtocolSettings(max_lap_time=30.0).lap_time_limit(length).tolist() == [30.0, 30.0]
+    with pytest.raises(ConfigError, match="max_lap_time must be a finite number > 0"):
+        ProtocolSettings(max_lap_time=0.0)
+
+
 def test_an_unknown_design_is_a_named_error():
     from torchdrift.errors import ConfigError
     from torchdrift.sim.scenarios import ExperimentConfig

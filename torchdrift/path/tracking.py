@@ -90,10 +90,13 @@ class PathTrackingParams:
             along the family of equilibria, so a wide arc's drift is fast (26 m/s at R =
             72 m, mu = 1) and, using all the grip sideways, cannot shed that speed before
             a tight corner; a straight has no drift equilibrium at all.
-        grip_braking: A grip section's speed is at most the one from which the car
+        grip_braking: A grip section's speed is the car's, at most the one from which it
             brakes at ``grip_braking * mu g`` (``mu`` the controller's friction) to the
             drift speed of every tighter point ahead (:func:`braking_curvature`), so it
-            arrives at the next drift no faster than that drift runs.
+            arrives at the next drift no faster than that drift runs, and no slower than
+            the drift of the tightest curvature in range (the car's own speed, step by
+            step, would ratchet down with the drag where no drift is ahead, e.g. a track
+            too wide to drift anywhere).
     """
 
     look_ahead: float = 30.0

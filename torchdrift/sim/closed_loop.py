@@ -441,7 +441,8 @@ class ClosedLoop:
         self._build()
         proto = self.config.protocol
         s = self._start()
-        max_steps = math.ceil(int(self.laps.max()) * proto.max_lap_time / proto.dt)
+        self._lap_time_limit = proto.lap_time_limit(self.track.length)     # [rows] s
+        max_steps = math.ceil(float((self.laps * self._lap_time_limit).max()) / proto.dt)
         if proto.max_steps is not None:
             max_steps = min(max_steps, proto.max_steps)
         bar = tqdm(range(max_steps), desc="closed loop", disable=not self.progress, unit="step")
@@ -608,7 +609,8 @@ class ClosedLoop:
         [rows, 3]``) or in a grip section (``path.grip_curvature``,
         :attr:`_in_grip_section`, from the path's curvature ``k_track [rows]`` at the
         preview point; its speed held to ``path.grip_braking`` for the path ahead of the
-        foot points ``fr``)."""
+        foot points ``fr``, and no slower than the tightest drift in range: the car's own
+        speed, step by step, ratchets down with the drag where no drift is ahead)."""
         p = self.config.path
         if p.recovery_slip > 0:
             self._update_recovering(x, x_refs[:, 0, 1], curvature[:, 0], driving)
@@ -627,8 +629,10 @@ class ClosedLoop:
             a_y = (x_refs[:, 0, 0] * x_refs[:, 0, 2]).abs().clamp(min=1e-3)
             k_brake = braking_curvature(self.track, fr, speed, a_y,
                                         p.grip_braking * mu * vehicle.g)
+            slowest = torch.sqrt(a_y / self._k_bounds[1][:, 0])     # the tightest drift's
             speed = torch.where(self._in_grip_section,
-                                torch.minimum(speed, torch.sqrt(a_y / k_brake.clamp(min=1e-6))),
+                                torch.minimum(torch.maximum(speed, slowest),
+                                              torch.sqrt(a_y / k_brake.clamp(min=1e-6))),
                                 speed)
         x_grip, u_grip = grip_turn(curvature, speed, mu, vehicle.a, vehicle.b)
         on = on[:, None, None]
@@ -804,7 +808,7 @@ class ClosedLoop:
             (V < proto.min_speed, "stopped (speed below min_speed)"),
             (beta.abs() > proto.max_abs_beta, "spun out (|beta| > max_abs_beta)"),
             (e.abs() > proto.max_lateral_error, "left the track"),
-            ((s.step + 1 - s.lap_start) * proto.dt > proto.max_lap_time, "lap took too long"),
+            ((s.step + 1 - s.lap_start) * proto.dt > self._lap_time_limit, "lap took too long"),
         )
         for mask, why in reasons:
             mask = mask & driving

@@ -21,6 +21,8 @@ import dataclasses
 import math
 from dataclasses import dataclass, field, replace
 
+import torch
+
 from torchdrift.config import from_mapping, read_toml
 from torchdrift.control.admm import ADMMSettings
 from torchdrift.control.friction import FrictionEstimatorSettings
@@ -76,6 +78,7 @@ class TrackSettings:
 
 
 GP_IN_MPC = ("model", "offset", "off")   # protocol.gp_in_mpc
+SLOWEST_LAP_SPEED = 5.0   # m/s: without protocol.max_lap_time, a lap slower on average fails
 
 
 @dataclass(frozen=True)
@@ -109,7 +112,9 @@ class ProtocolSettings:
             constant offset over the horizon (the reference is a fixed point of the MPC's
             model, whose derivatives and belief stay nominal); ``"off"`` the nominal model
             (the GP corrects only the references, with ``gp_in_equilibrium``).
-        max_lap_time: A lap longer than this (s) marks the scenario failed (stopped).
+        max_lap_time: A lap longer than this (s) marks the scenario failed (stopped);
+            ``None``: the longer of 40 s and the track's length at 5 m/s, far below any
+            drift speed (:meth:`lap_time_limit`: a long track driven in grip takes longer).
         max_lateral_error: Leaving the track by more (m) marks it failed.
         min_speed: Slower (m/s) marks it failed (stopped).
         max_abs_beta: Larger body slip (rad) marks it failed (spun out).
@@ -218,7 +223,7 @@ class ProtocolSettings:
     dt: float = 0.1
     gp_in_equilibrium: bool = True
     gp_in_mpc: str = "model"
-    max_lap_time: float = 40.0
+    max_lap_time: float | None = None
     max_lateral_error: float = 10.0
     min_speed: float = 3.0
     max_abs_beta: float = 1.3
@@ -248,8 +253,7 @@ class ProtocolSettings:
     def __post_init__(self):
         if not (isinstance(self.laps, int) and self.laps >= 1):
             raise ConfigError(f"protocol.laps must be an int >= 1, got {self.laps!r}")
-        for name in ("initial_speed", "dt", "max_lap_time", "max_lateral_error", "min_speed",
-                     "max_abs_beta"):
+        for name in ("initial_speed", "dt", "max_lateral_error", "min_speed", "max_abs_beta"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"protocol.{name} must be a finite number > 0, got {value!r}")
@@ -269,7 +273,7 @@ class ProtocolSettings:
             raise ConfigError(f"protocol.gp_trust_steps must be an int >= 0, "
                               f"got {self.gp_trust_steps!r}")
         for name, strict in (("gp_input_support", False), ("gp_force_margin", False),
-                             ("gp_reference_rate", True)):
+                             ("gp_reference_rate", True), ("max_lap_time", True)):
             value = getattr(self, name)
             if value is not None and not (isinstance(value, int | float)
                                           and math.isfinite(value)
@@ -308,6 +312,13 @@ class ProtocolSettings:
     def excitation(self) -> tuple[float, float]:
         """Standard deviations ``(rad, N)`` of the input excitation."""
         return math.radians(self.excitation_steering_deg), float(self.excitation_force)
+
+    def lap_time_limit(self, length: torch.Tensor) -> torch.Tensor:
+        """The longest lap in s on tracks of ``length [*]`` m: ``max_lap_time``, or without
+        it the longer of 40 s and the length at ``SLOWEST_LAP_SPEED``."""
+        if self.max_lap_time is not None:
+            return torch.full_like(length, self.max_lap_time)
+        return (length / SLOWEST_LAP_SPEED).clamp(min=40.0)
 
 
 @dataclass(frozen=True)
