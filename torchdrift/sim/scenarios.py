@@ -424,8 +424,9 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
     # 15 deg beyond the reference, or yawing against the path) recovers in a grip turn
     # (heavy cars at the edge left the track where they chased the drift; thirty-eighth
     # session); a path wider than R = 50 m (a straight, a bend the other way) is driven
-    # in grip at a speed it can brake from for the next drift (tracks with them drifted
-    # 2-3.5 m off the path; thirty-ninth session)
+    # in grip at a speed it can brake from for the next drift, no slower than the
+    # tightest drift in range (tracks with them drifted 2-3.5 m off the path and lost 13
+    # of 60 arms; thirty-ninth and fortieth sessions)
     "path": {"kp": 0.001, "ki": 0.0001, "recovery_slip": 15.0, "grip_curvature": 0.02},
     # lengthscales within 0.5-2 data standard deviations: no linear extrapolation of one
     # lap, no sensor noise read as structure
