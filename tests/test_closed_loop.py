@@ -852,6 +852,35 @@ def test_a_car_out_of_its_drift_gets_a_grip_turn_until_it_is_back():
     assert not loop._recovering.any()                           # a row that stopped
 
 
+def test_drift_both_ways_asks_for_the_mirrored_drift_in_a_right_hand_corner():
+    # path.drift_both_ways: a right-hand reference curvature gets the mirror image of the
+    # left-hand drift (V and F_xr the same, beta, r and delta negated), from a left-hand
+    # guess; and a right-hand bend tighter than the grip curvature is no grip section
+    from torchdrift.equilibrium import solve_drift_equilibrium
+
+    cfg = small_config(mu=[1.0, 1.0], path={"drift_both_ways": True, "grip_curvature": 0.02},
+                       protocol={"max_steps": 2, "nominal_arm": False})
+    loop = ClosedLoop(cfg, progress=False)
+    loop.run()
+    assert loop.rows == 2
+    left = solve_drift_equilibrium(torch.tensor([0.04, 0.04], dtype=torch.float64),
+                                   cfg.protocol.steering, loop.nominal.params)
+    x, u = loop._equilibria(torch.tensor([[0.04], [-0.04]], dtype=torch.float64),
+                            left.x[:, None], left.u[:, None])
+    flip_x = torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64)
+    flip_u = torch.tensor([-1.0, 1.0], dtype=torch.float64)
+    torch.testing.assert_close(x[1], x[0] * flip_x, rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(u[1], u[0] * flip_u, rtol=1e-9, atol=1e-6)
+    assert float(u[1, 0, 0]) > 0 > float(x[1, 0, 2])
+    track = loop.scenario_track(0)
+    fr = project(track, track.at(torch.zeros(2, dtype=torch.float64))[0])
+    k = torch.tensor([0.04, -0.04], dtype=torch.float64)
+    refs = (x, u)
+    loop._grip_turns(torch.stack((x[0, 0], x[1, 0])), fr, k, k[:, None], *refs,
+                     torch.ones(2, dtype=torch.bool))
+    assert not loop._in_grip_section.any()
+
+
 def test_a_path_too_straight_to_drift_is_driven_in_grip_at_a_speed_it_can_brake_from():
     # path.grip_curvature: where the path's curvature at the preview point is below the
     # setting (rising above 1.15 x it to leave), the references are the grip turn of the

@@ -378,6 +378,14 @@ def test_braking_curvature_slows_the_reference_in_time_for_a_tight_arc():
     fr = project(track, track.at(torch.tensor([s_tight - 30.0]))[0])
     k = braking_curvature(track, fr, V, a_y, 1e6)
     torch.testing.assert_close(k, fr.k_p, atol=1e-9, rtol=0)
+    # the mirror image (a right-hand arc): no braking for it, or the same with both_ways
+    mirror = track.mirror()
+    fr = project(track, track.at(torch.tensor([s_tight - 30.0]))[0])
+    fr_m = project(mirror, mirror.at(torch.tensor([s_tight - 30.0]))[0])
+    left = braking_curvature(track, fr, V, a_y, 2.0)
+    assert float(braking_curvature(mirror, fr_m, V, a_y, 2.0)) == 0.0
+    torch.testing.assert_close(braking_curvature(mirror, fr_m, V, a_y, 2.0, both_ways=True),
+                               left, rtol=1e-9, atol=0)
 
 
 def test_curvature_bounds_cover_the_track_and_keep_the_configured_range_on_the_default():
@@ -389,6 +397,15 @@ def test_curvature_bounds_cover_the_track_and_keep_the_configured_range_on_the_d
     k = reference_curvature(torch.tensor([[0.001, 0.03, 0.2]]), 0.0, torch.tensor([[0.01]]),
                             torch.tensor([[0.1]]))
     torch.testing.assert_close(k, torch.tensor([[0.01, 0.03, 0.1]]))
+    # drift_both_ways: the magnitude limited, with the path's sign (left where k_p = 0)
+    k_p = torch.tensor([[0.001, -0.001, -0.03, -0.2, 0.0]])
+    k = reference_curvature(k_p, 0.0, torch.tensor([[0.01]]), torch.tensor([[0.1]]),
+                            both_ways=True)
+    torch.testing.assert_close(k, torch.tensor([[0.01, -0.01, -0.03, -0.1, 0.01]]))
+    both = PathTrackingParams(drift_both_ways=True)
+    assert curvature_bounds(torch.tensor([0.03, -1 / 12]), both) == pytest.approx(
+        (1 / 50, 1.25 / 12))
+    assert curvature_bounds(torch.tensor([0.03, -1 / 12]), p) == (0.5 / 50, 1 / 16)
 
 
 def test_curvature_learning_drives_the_laps_error_slope_on_the_curvature_to_zero():

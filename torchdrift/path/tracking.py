@@ -97,6 +97,12 @@ class PathTrackingParams:
             the drift of the tightest curvature in range (the car's own speed, step by
             step, would ratchet down with the drag where no drift is ahead, e.g. a track
             too wide to drift anywhere).
+        drift_both_ways: Drift right-hand corners too (not in the paper; off: the
+            controller drifts left, ``delta_eq < 0``, a right-hand bend wider than
+            ``1/k_eq_min`` is a grip section and a tighter one asks for a left drift): the
+            reference curvature's magnitude is limited to ``[k_eq_min, k_eq_max]`` with the
+            path's sign, the equilibria's steering takes the opposite sign
+            (``-sign(k) |delta_eq|``), grip sections and braking read ``|k|``.
     """
 
     look_ahead: float = 30.0
@@ -118,6 +124,7 @@ class PathTrackingParams:
     recovery_slip: float = 0.0
     grip_curvature: float = 0.0
     grip_braking: float = 0.3
+    drift_both_ways: bool = False
 
     def __post_init__(self):
         for name in ("dk_max", "curvature_learning_max_step", "curvature_learning_max",
@@ -178,7 +185,7 @@ def curvature_ahead(track: Track, frenet: FrenetState, speed: torch.Tensor,
 
 def braking_curvature(track: Track, frenet: FrenetState, speed: torch.Tensor,
                       lateral_acceleration: torch.Tensor, deceleration: float | torch.Tensor,
-                      points: int = 40) -> torch.Tensor:
+                      points: int = 40, both_ways: bool = False) -> torch.Tensor:
     """The curvature ``[B]`` (1/m) whose drift speed lets the car brake in time for the
     path ahead.
 
@@ -196,11 +203,13 @@ def braking_curvature(track: Track, frenet: FrenetState, speed: torch.Tensor,
         lateral_acceleration: ``[B]`` ``a_y = V_eq r_eq`` of the drift reference (m/s^2).
         deceleration: ``a`` in m/s^2 (> 0), a float or ``[B]``.
         points: Samples ahead.
+        both_ways: Brake for right-hand bends too (``|k|``; else only ``k > 0``).
     """
     a = torch.as_tensor(deceleration, dtype=speed.dtype).expand_as(speed)[:, None]
     reach = speed.clamp(min=1.0)[:, None] ** 2 / (2 * a)
     d = reach * torch.linspace(0.0, 1.0, points).to(speed)                 # [B, points]
-    k = track.at(frenet.s[:, None] + d)[2].to(speed).clamp(min=0.0)
+    k = track.at(frenet.s[:, None] + d)[2].to(speed)
+    k = k.abs() if both_ways else k.clamp(min=0.0)
     a_y = lateral_acceleration.abs().clamp(min=1e-3)[:, None]
     return (k / (1 + 2 * a * d * k / a_y)).amax(-1)
 
@@ -234,17 +243,24 @@ def curvature_bounds(track_curvature: torch.Tensor,
     """The range of ``k_eq`` (1/m) on a track with the curvatures ``track_curvature``: the
     configured one, widened to ``0.9 x`` the track's smallest curvature (at most to half of
     ``k_eq_min``, so a straight does not ask for an unbounded drift speed) and ``1.25 x`` its
-    largest (on the default track, R = 20-45 m, exactly the configured 1/50 and 1/16)."""
+    largest (on the default track, R = 20-45 m, exactly the configured 1/50 and 1/16); with
+    ``params.drift_both_ways``, of the magnitude."""
+    if params.drift_both_ways:
+        track_curvature = track_curvature.abs()
     lowest, highest = float(track_curvature.min()), float(track_curvature.max())
     lower = min(params.k_eq_min, max(0.9 * lowest, 0.5 * params.k_eq_min))
     return lower, max(params.k_eq_max, 1.25 * highest)
 
 
 def reference_curvature(k_p: torch.Tensor, dk: torch.Tensor, lower: torch.Tensor,
-                        upper: torch.Tensor) -> torch.Tensor:
+                        upper: torch.Tensor, both_ways: bool = False) -> torch.Tensor:
     """``k_eq = k_p + dk`` limited to ``[lower, upper]`` (1/m; e.g. per row ``[B, 1]``
-    from :func:`curvature_bounds`), ``[B, S]``."""
-    return torch.minimum(torch.maximum(k_p + dk, lower), upper)
+    from :func:`curvature_bounds`), ``[B, S]``; ``both_ways``: its magnitude limited,
+    with the sign of ``k_p`` (a left turn where ``k_p = 0``)."""
+    if not both_ways:
+        return torch.minimum(torch.maximum(k_p + dk, lower), upper)
+    side = torch.where(k_p < 0, -1.0, 1.0).to(k_p)
+    return side * torch.minimum(torch.maximum(side * (k_p + dk), lower), upper)
 
 
 class LookAheadPID:

@@ -523,15 +523,17 @@ class ClosedLoop:
         k_p = curvature_ahead(self.track, fr, x[:, 0], s.stage_times)
         if self.curvature_learning is not None:
             k_p = self.curvature_learning.adapted(k_p, self._mean_curvature)
+        both_ways = cfg.path.drift_both_ways
         if cfg.path.braking_deceleration > 0:       # slow down in time for a tight arc
-            k_p = torch.maximum(k_p, braking_curvature(
+            side = torch.where(k_p < 0, -1.0, 1.0).to(k_p) if both_ways else 1.0
+            k_p = side * torch.maximum(side * k_p, braking_curvature(
                 self.track, fr, x[:, 0], s.x_refs[:, 0, 0] * s.x_refs[:, 0, 2],
-                cfg.path.braking_deceleration)[:, None])
+                cfg.path.braking_deceleration, both_ways=both_ways)[:, None])
         dk = self.pid(e_la, dt)[:, None]
-        k_eq = reference_curvature(k_p, dk, *self._k_bounds)
+        k_eq = reference_curvature(k_p, dk, *self._k_bounds, both_ways=both_ways)
         # the curvature whose drift equilibrium is the reference (the PID's dk in it or not)
         k_equilibrium = k_eq if cfg.path.correct_equilibrium else reference_curvature(
-            k_p, 0.0, *self._k_bounds)
+            k_p, 0.0, *self._k_bounds, both_ways=both_ways)
         s.x_refs, s.u_refs = self._equilibria(k_equilibrium, s.x_refs, s.u_refs)
         x_refs, u_refs = s.x_refs, s.u_refs
         if cfg.path.reference_acceleration > 0:     # a speed the horizon can reach
@@ -617,6 +619,7 @@ class ClosedLoop:
         if p.grip_curvature > 0:
             threshold = torch.where(self._in_grip_section, GRIP_HYSTERESIS * p.grip_curvature,
                                     p.grip_curvature)
+            k_track = k_track.abs() if p.drift_both_ways else k_track
             self._in_grip_section.copy_(driving & (k_track < threshold))
         on = self._recovering | self._in_grip_section
         if not bool(on.any()):
@@ -628,7 +631,8 @@ class ClosedLoop:
         if p.grip_curvature > 0:        # no faster than it can brake from for the drift ahead
             a_y = (x_refs[:, 0, 0] * x_refs[:, 0, 2]).abs().clamp(min=1e-3)
             k_brake = braking_curvature(self.track, fr, speed, a_y,
-                                        p.grip_braking * mu * vehicle.g)
+                                        p.grip_braking * mu * vehicle.g,
+                                        both_ways=p.drift_both_ways)
             slowest = torch.sqrt(a_y / self._k_bounds[1][:, 0])     # the tightest drift's
             speed = torch.where(self._in_grip_section,
                                 torch.minimum(torch.maximum(speed, slowest),
@@ -858,10 +862,24 @@ class ClosedLoop:
         """
         B, S = k_eq.shape
         residual, per_row = self._equilibrium_model((B, S))
-        guess = torch.cat((x_refs[..., :2], u_refs[..., 1:]), -1).reshape(-1, 3)
+        guess = torch.cat((x_refs[..., :2], u_refs[..., 1:]), -1)
+        steering = self.steering[per_row]
+        if self.config.path.drift_both_ways:     # a right-hand drift: the mirrored family
+            side = torch.sign(k_eq)
+            turned = side != torch.sign(x_refs[..., 2])       # from the previous references
+            guess = torch.cat((guess[..., :1], torch.where(turned, -1.0, 1.0)[..., None]
+                               * guess[..., 1:2], guess[..., 2:]), -1)
+            steering = steering * side.reshape(-1)
+            last = self._reference_correction
+            if last is not None and last.shape[:2] == turned.shape:   # the GP's, mirrored
+                flip = torch.tensor([1.0, -1.0, -1.0, -1.0, 1.0], dtype=k_eq.dtype)
+                self._reference_correction = torch.where(
+                    turned[..., None], flip * self._reference_correction,
+                    self._reference_correction)
+        guess = guess.reshape(-1, 3)
 
         def solve(residual):
-            eq = solve_drift_equilibrium(k_eq.reshape(-1), self.steering[per_row],
+            eq = solve_drift_equilibrium(k_eq.reshape(-1), steering,
                                          select_params(self.nominal.params, per_row),
                                          residual=residual, initial_guess=guess)
             return eq.x.reshape(B, S, 3), eq.u.reshape(B, S, 2), eq.converged.reshape(B, S, 1)
