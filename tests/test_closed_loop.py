@@ -886,12 +886,15 @@ def test_a_path_too_straight_to_drift_is_driven_in_grip_at_a_speed_it_can_brake_
     # setting (rising above 1.15 x it to leave), the references are the grip turn of the
     # path's curvature (a bend the other way included) at the car's speed, at most the
     # speed from which it brakes at grip_braking mu g to the drift speed ahead and at
-    # least the tightest drift's in range (no ratchet down with the drag); the other
+    # least the tightest drift's in range (no ratchet down with the drag), and out of it
+    # (path.drift_entry_braking) a drift no faster than it can brake from for the corner
+    # ahead; the other
     # rows keep their drift references; the records and lap metrics say where.
     from torchdrift.path.frenet import project
     from torchdrift.path.tracking import braking_curvature, grip_turn
 
-    cfg = small_config(mu=[1.0] * 4, path={"grip_curvature": 0.02, "grip_braking": 0.3},
+    cfg = small_config(mu=[1.0] * 4, path={"grip_curvature": 0.02, "grip_braking": 0.3,
+                                           "drift_entry_braking": True},
                        protocol={"max_steps": 2})
     loop = ClosedLoop(cfg, progress=False)
     result = loop.run()
@@ -950,6 +953,15 @@ def test_a_path_too_straight_to_drift_is_driven_in_grip_at_a_speed_it_can_brake_
     k_track = torch.tensor([0.021, 0.03, 0.0235, -0.01], dtype=torch.float64)
     loop._grip_turns(x, fr, k_track, k_track[:, None], x_refs, u_refs, driving)
     assert loop._in_grip_section.tolist() == [True, False, False, True]
+    # ... row 2, out of its grip section, enters the drift no faster than it can brake
+    # from for the R = 15 m ahead, until nothing ahead needs that (drift_entry_braking)
+    assert loop._entering_drift.tolist() == [False, False, True, False]
+    k_entry = loop._drift_entry(fr, x, x_refs, k_track[:, None])
+    assert float(k_brake[2]) > 0.0235 and loop._entering_drift.tolist()[2]
+    torch.testing.assert_close(k_entry[2, 0], k_brake[2])
+    assert torch.equal(k_entry[[0, 1, 3]], k_track[[0, 1, 3], None])
+    loop._drift_entry(fr, x, x_refs, k_brake[:, None] + 1e-6)
+    assert not loop._entering_drift.any()
     loop._grip_turns(x, fr, k_track, k_track[:, None], x_refs, u_refs,
                      torch.tensor([False, True, True, True]))
     assert loop._in_grip_section.tolist() == [False, False, False, True]   # a row that stopped

@@ -103,6 +103,11 @@ class PathTrackingParams:
             reference curvature's magnitude is limited to ``[k_eq_min, k_eq_max]`` with the
             path's sign, the equilibria's steering takes the opposite sign
             (``-sign(k) |delta_eq|``), grip sections and braking read ``|k|``.
+        drift_entry_braking: Out of a grip section, the drift's reference curvature is
+            raised to the one the car can brake from at ``grip_braking`` for the corner
+            ahead (the curvature just past a grip section is the corner's wide entry,
+            whose drift asks for more speed than the corner's), until nothing ahead needs
+            that (not in the paper; off: the preview curvature's drift at once).
     """
 
     look_ahead: float = 30.0
@@ -125,6 +130,7 @@ class PathTrackingParams:
     grip_curvature: float = 0.0
     grip_braking: float = 0.3
     drift_both_ways: bool = False
+    drift_entry_braking: bool = False
 
     def __post_init__(self):
         for name in ("dk_max", "curvature_learning_max_step", "curvature_learning_max",

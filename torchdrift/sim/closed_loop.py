@@ -489,6 +489,7 @@ class ClosedLoop:
         s.meas = self._measure(state)
         self._recovering = torch.zeros(rows, dtype=torch.bool)   # path.recovery_slip
         self._in_grip_section = torch.zeros(rows, dtype=torch.bool)   # path.grip_curvature
+        self._entering_drift = torch.zeros(rows, dtype=torch.bool)    # ... and out of one
         return s
 
     def _measure(self, state: torch.Tensor) -> Measurement:
@@ -529,6 +530,8 @@ class ClosedLoop:
             k_p = side * torch.maximum(side * k_p, braking_curvature(
                 self.track, fr, x[:, 0], s.x_refs[:, 0, 0] * s.x_refs[:, 0, 2],
                 cfg.path.braking_deceleration, both_ways=both_ways)[:, None])
+        if cfg.path.drift_entry_braking and bool(self._entering_drift.any()):
+            k_p = self._drift_entry(fr, x, s.x_refs, k_p)
         dk = self.pid(e_la, dt)[:, None]
         k_eq = reference_curvature(k_p, dk, *self._k_bounds, both_ways=both_ways)
         # the curvature whose drift equilibrium is the reference (the PID's dk in it or not)
@@ -620,7 +623,10 @@ class ClosedLoop:
             threshold = torch.where(self._in_grip_section, GRIP_HYSTERESIS * p.grip_curvature,
                                     p.grip_curvature)
             k_track = k_track.abs() if p.drift_both_ways else k_track
+            was = self._in_grip_section.clone()
             self._in_grip_section.copy_(driving & (k_track < threshold))
+            if p.drift_entry_braking:
+                self._entering_drift |= was & ~self._in_grip_section & driving
         on = self._recovering | self._in_grip_section
         if not bool(on.any()):
             return x_refs, u_refs
@@ -641,6 +647,25 @@ class ClosedLoop:
         x_grip, u_grip = grip_turn(curvature, speed, mu, vehicle.a, vehicle.b)
         on = on[:, None, None]
         return torch.where(on, x_grip, x_refs), torch.where(on, u_grip, u_refs)
+
+    def _drift_entry(self, fr, x, x_refs, k_p):
+        """``path.drift_entry_braking``: the preview curvature ``k_p [rows, S]`` of the
+        rows just out of a grip section (:attr:`_entering_drift`) raised to the one whose
+        drift the car can brake from, at ``path.grip_braking``, for the corner ahead
+        (:func:`braking_curvature`, as in the grip section, from the foot points ``fr``,
+        the state ``x`` and the drift references ``x_refs``' lateral acceleration). A row
+        leaves the entry once nothing ahead needs that."""
+        p = self.config.path
+        mu = torch.as_tensor(self.nominal.params.mu, dtype=x.dtype).expand(len(x))
+        a_y = (x_refs[:, 0, 0] * x_refs[:, 0, 2]).abs().clamp(min=1e-3)
+        k_brake = braking_curvature(self.track, fr, x[:, 0], a_y,
+                                    p.grip_braking * mu * self.nominal.params.vehicle.g,
+                                    both_ways=p.drift_both_ways)
+        side = (torch.where(k_p[:, :1] < 0, -1.0, 1.0).to(k_p) if p.drift_both_ways
+                else torch.ones_like(k_p[:, :1]))                         # [rows, 1]
+        self._entering_drift &= k_brake > side[:, 0] * k_p[:, 0] + 1e-9
+        raised = side * torch.maximum(side * k_p, k_brake[:, None])
+        return torch.where(self._entering_drift[:, None], raised, k_p)
 
     def _update_recovering(self, x, beta_ref, k, driving) -> None:
         """``path.recovery_slip``: :attr:`_recovering` of the ``driving [rows]`` rows from
