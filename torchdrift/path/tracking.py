@@ -258,6 +258,14 @@ def curvature_bounds(track_curvature: torch.Tensor,
     return lower, max(params.k_eq_max, 1.25 * highest)
 
 
+def turn_side(k: torch.Tensor, both_ways: bool) -> torch.Tensor:
+    """``+1`` where the curvature ``k`` turns left (or is 0), ``-1`` right; all ``+1``
+    unless ``both_ways`` (``path.drift_both_ways``: the controller drifts left only)."""
+    if not both_ways:
+        return torch.ones_like(k)
+    return torch.where(k < 0, -1.0, 1.0).to(k)
+
+
 def reference_curvature(k_p: torch.Tensor, dk: torch.Tensor, lower: torch.Tensor,
                         upper: torch.Tensor, both_ways: bool = False) -> torch.Tensor:
     """``k_eq = k_p + dk`` limited to ``[lower, upper]`` (1/m; e.g. per row ``[B, 1]``
@@ -265,7 +273,7 @@ def reference_curvature(k_p: torch.Tensor, dk: torch.Tensor, lower: torch.Tensor
     with the sign of ``k_p`` (a left turn where ``k_p = 0``)."""
     if not both_ways:
         return torch.minimum(torch.maximum(k_p + dk, lower), upper)
-    side = torch.where(k_p < 0, -1.0, 1.0).to(k_p)
+    side = turn_side(k_p, both_ways)
     return side * torch.minimum(torch.maximum(side * (k_p + dk), lower), upper)
 
 

@@ -68,6 +68,7 @@ from torchdrift.path.tracking import (
     look_ahead_error,
     path_preview,
     reference_curvature,
+    turn_side,
 )
 from torchdrift.sim.metrics import arm_comparison, lap_metrics
 from torchdrift.sim.scenarios import ExperimentConfig, ScenarioBatch
@@ -526,7 +527,7 @@ class ClosedLoop:
             k_p = self.curvature_learning.adapted(k_p, self._mean_curvature)
         both_ways = cfg.path.drift_both_ways
         if cfg.path.braking_deceleration > 0:       # slow down in time for a tight arc
-            side = torch.where(k_p < 0, -1.0, 1.0).to(k_p) if both_ways else 1.0
+            side = turn_side(k_p, both_ways)
             k_p = side * torch.maximum(side * k_p, braking_curvature(
                 self.track, fr, x[:, 0], s.x_refs[:, 0, 0] * s.x_refs[:, 0, 2],
                 cfg.path.braking_deceleration, both_ways=both_ways)[:, None])
@@ -635,10 +636,7 @@ class ClosedLoop:
         vehicle = self.nominal.params.vehicle
         speed = x[:, 0]
         if p.grip_curvature > 0:        # no faster than it can brake from for the drift ahead
-            a_y = (x_refs[:, 0, 0] * x_refs[:, 0, 2]).abs().clamp(min=1e-3)
-            k_brake = braking_curvature(self.track, fr, speed, a_y,
-                                        p.grip_braking * mu * vehicle.g,
-                                        both_ways=p.drift_both_ways)
+            a_y, k_brake = self._grip_braking(fr, speed, x_refs)
             slowest = torch.sqrt(a_y / self._k_bounds[1][:, 0])     # the tightest drift's
             speed = torch.where(self._in_grip_section,
                                 torch.minimum(torch.maximum(speed, slowest),
@@ -655,17 +653,23 @@ class ClosedLoop:
         (:func:`braking_curvature`, as in the grip section, from the foot points ``fr``,
         the state ``x`` and the drift references ``x_refs``' lateral acceleration). A row
         leaves the entry once nothing ahead needs that."""
-        p = self.config.path
-        mu = torch.as_tensor(self.nominal.params.mu, dtype=x.dtype).expand(len(x))
-        a_y = (x_refs[:, 0, 0] * x_refs[:, 0, 2]).abs().clamp(min=1e-3)
-        k_brake = braking_curvature(self.track, fr, x[:, 0], a_y,
-                                    p.grip_braking * mu * self.nominal.params.vehicle.g,
-                                    both_ways=p.drift_both_ways)
-        side = (torch.where(k_p[:, :1] < 0, -1.0, 1.0).to(k_p) if p.drift_both_ways
-                else torch.ones_like(k_p[:, :1]))                         # [rows, 1]
+        k_brake = self._grip_braking(fr, x[:, 0], x_refs)[1]
+        side = turn_side(k_p[:, :1], self.config.path.drift_both_ways)     # [rows, 1]
         self._entering_drift &= k_brake > side[:, 0] * k_p[:, 0] + 1e-9
         raised = side * torch.maximum(side * k_p, k_brake[:, None])
         return torch.where(self._entering_drift[:, None], raised, k_p)
+
+    def _grip_braking(self, fr, speed, x_refs):
+        """``(a_y [rows], k [rows])``: the drift references ``x_refs``' lateral acceleration
+        and the curvature whose drift the cars at ``speed`` can brake from, at
+        ``path.grip_braking`` of the controller's friction, for the path ahead of ``fr``."""
+        p = self.config.path
+        # the controller's friction (with an estimate, its shared view of FrictionEstimator.applied)
+        mu = torch.as_tensor(self.nominal.params.mu, dtype=speed.dtype).expand(len(speed))
+        a_y = (x_refs[:, 0, 0] * x_refs[:, 0, 2]).abs().clamp(min=1e-3)
+        return a_y, braking_curvature(self.track, fr, speed, a_y,
+                                      p.grip_braking * mu * self.nominal.params.vehicle.g,
+                                      both_ways=p.drift_both_ways)
 
     def _update_recovering(self, x, beta_ref, k, driving) -> None:
         """``path.recovery_slip``: :attr:`_recovering` of the ``driving [rows]`` rows from
@@ -898,9 +902,7 @@ class ClosedLoop:
             last = self._reference_correction
             if last is not None and last.shape[:2] == turned.shape:   # the GP's, mirrored
                 flip = torch.tensor([1.0, -1.0, -1.0, -1.0, 1.0], dtype=k_eq.dtype)
-                self._reference_correction = torch.where(
-                    turned[..., None], flip * self._reference_correction,
-                    self._reference_correction)
+                self._reference_correction = torch.where(turned[..., None], flip * last, last)
         guess = guess.reshape(-1, 3)
 
         def solve(residual):
