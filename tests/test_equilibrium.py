@@ -162,3 +162,23 @@ def test_closed_form_newton_finds_the_equilibria_autograd_finds_with_a_gp():
         torch.testing.assert_close(closed.x, reference.x, rtol=0, atol=1e-10)
         torch.testing.assert_close(closed.u, reference.u, rtol=0, atol=1e-7)
         assert (closed.x - solve(k, fixed).x).abs().max() > 1e-4         # the GP moved it
+
+
+def test_newton_step_is_the_same_whatever_memory_it_is_given():
+    """The step is the least-squares solution, bit for bit the same on every call: with
+    torch's default CPU driver ``gelsy`` about one call in four after a freed integer
+    tensor gave other last bits (runs of one scenario then differed between processes)."""
+    from torchdrift.equilibrium import _least_squares_step
+
+    g = torch.Generator().manual_seed(0)
+    J = torch.randn(2, 3, 3, generator=g, dtype=torch.float64)
+    F = torch.randn(2, 3, generator=g, dtype=torch.float64)
+    first = _least_squares_step(J, F)
+    torch.testing.assert_close(J @ first[..., None], -F[..., None], rtol=0, atol=1e-12)
+    for i in range(200):
+        torch.full((6,), i % 3 + 1, dtype=torch.int64)     # freed at once: memory not zero
+        assert torch.equal(_least_squares_step(J, F), first), f"call {i}"
+    singular = J.clone()
+    singular[:, 2] = singular[:, 0]                     # rank 2: the minimum-norm step
+    expected = torch.linalg.pinv(singular) @ -F[..., None]
+    torch.testing.assert_close(_least_squares_step(singular, F), expected[..., 0])

@@ -269,6 +269,21 @@ class _FixedPoint:
         return F, J @ self.D
 
 
+def _least_squares_step(J: torch.Tensor, F: torch.Tensor) -> torch.Tensor:
+    """Newton's step ``[B, 3]``: the minimum-norm least-squares solution of ``J step = -F``
+    (``J [B, 3, 3]``, ``F [B, 3]``), zero where it is not finite.
+
+    On the CPU through the SVD-based driver ``gelsd``: with torch's default there,
+    ``gelsy``, the last bits for the same input depend on what the freed memory it is
+    given held (pytorch/pytorch#71222, #187411; here ~1 call in 4 after freeing a small
+    integer tensor), which made runs of one scenario differ between processes. Elsewhere
+    torch's only driver.
+    """
+    driver = "gelsd" if J.device.type == "cpu" else None
+    step = torch.linalg.lstsq(J, -F.unsqueeze(-1), driver=driver).solution.squeeze(-1)
+    return torch.nan_to_num(step)
+
+
 def _newton(equations: _FixedPoint, z: torch.Tensor, tol: float, max_iterations: int):
     """Batched damped Newton on ``equations(z [B, 3]) -> [B, 3]`` from ``z``.
 
@@ -288,8 +303,7 @@ def _newton(equations: _FixedPoint, z: torch.Tensor, tol: float, max_iterations:
         active = ~(norm < tol) & ~stalled
         if not active.any():
             return z, norm, iterations
-        step = torch.linalg.lstsq(J, -F.unsqueeze(-1)).solution.squeeze(-1)
-        step = torch.nan_to_num(step)
+        step = _least_squares_step(J, F)
         # Damped step: halve until the residual norm falls (per scenario).
         alpha = torch.ones_like(norm)
         for _ in range(10):
