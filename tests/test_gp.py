@@ -437,6 +437,23 @@ def test_normalization_and_model_shapes():
         [0.1, 0.01, 0.01, 0.005, 50.0])))
 
 
+def test_a_scenarios_normalization_alone_and_padded_in_a_batch_is_the_same_to_the_bit():
+    # A batch pads a scenario's lap with invalid samples up to its longest one; torch's sum
+    # over all samples reduces in blocks that depend on their number (16 of 50 lap lengths
+    # measured gave other last bits), so a scenario's GP alone and in a batch parted.
+    g = torch.Generator().manual_seed(0)
+    for T in range(200, 250, 7):
+        z = torch.randn(1, T, 5, generator=g, dtype=torch.float64) * 10.0 + 3.0
+        y = torch.randn(1, T, 3, generator=g, dtype=torch.float64)
+        pad = lambda t: torch.cat((t, t.new_zeros(1, 40, t.shape[-1])), 1)  # noqa: E731
+        valid = torch.cat((torch.ones(1, T), torch.zeros(1, 40)), 1).bool()
+        alone = Normalization.from_data(z, y)
+        padded = Normalization.from_data(pad(z).expand(2, -1, -1), pad(y).expand(2, -1, -1),
+                                         valid.expand(2, -1))
+        for name in ("offset", "scale", "y_scale"):
+            assert torch.equal(getattr(padded, name)[1], getattr(alone, name)[0]), (T, name)
+
+
 def test_shipped_checkpoint_loads_and_replicates():
     from pathlib import Path
 

@@ -25,6 +25,14 @@ OUTPUT_DIM = 3
 MIN_LENGTHSCALE = 1e-3      # lower end of a bounded lengthscale (normalized units)
 
 
+def _sum_over_samples(x: torch.Tensor) -> torch.Tensor:
+    """``x [B, T, D]`` summed over ``T`` in sample order (a running sum), so that samples
+    after a scenario's own (a batch's padding, zero) leave its sum's bits as they are:
+    ``sum`` reduces in blocks that depend on ``T``, and a scenario alone and in a batch
+    got normalizations ~1e-15 apart."""
+    return x.cumsum(1)[:, -1]
+
+
 @dataclass
 class Normalization:
     """Per-scenario affine maps of the GP: ``z_n = (z - offset) / scale``, ``y_n = y / y_scale``.
@@ -47,11 +55,11 @@ class Normalization:
         valid = torch.ones(z.shape[:2], dtype=torch.bool, device=z.device) if valid is None \
             else valid
         w = valid.to(z.dtype).unsqueeze(-1)
-        n = w.sum(1)                                                  # [B, 1]
-        mean = (w * z).sum(1) / n.clamp(min=1)
-        var = (w * (z - mean[:, None]) ** 2).sum(1) / (n - 1).clamp(min=1)
+        n = _sum_over_samples(w)                                      # [B, 1]
+        mean = _sum_over_samples(w * z) / n.clamp(min=1)
+        var = _sum_over_samples(w * (z - mean[:, None]) ** 2) / (n - 1).clamp(min=1)
         floor_z = z.new_tensor([0.1, 0.01, 0.01, 0.005, 50.0])
-        rms = ((w * y**2).sum(1) / n.clamp(min=1)).sqrt()
+        rms = (_sum_over_samples(w * y**2) / n.clamp(min=1)).sqrt()
         return cls(offset=mean, scale=var.sqrt().clamp(min=floor_z),
                    y_scale=rms.clamp(min=1e-4))
 
