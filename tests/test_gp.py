@@ -101,8 +101,9 @@ def test_batch_of_scenario_gps_equals_stacked_single_gps():
                                for k, v in trainer.model.state_dict().items()})
         single.model = model
         m, v = single.posterior()(x[b:b + 1, :5], u[b:b + 1, :5])
-        torch.testing.assert_close(m[0], batched_mean[b], rtol=0, atol=1e-12)
-        torch.testing.assert_close(v[0], batched_var[b], rtol=0, atol=1e-12)
+        # the same bits: each GP's posterior is computed alone (torch's batched sigmoid
+        # and softplus, GPyTorch's constraint transforms, depend on the position)
+        assert torch.equal(m[0], batched_mean[b]) and torch.equal(v[0], batched_var[b]), b
 
 
 def test_batch_refits_of_one_scenario_equal_its_run_alone():
@@ -138,6 +139,18 @@ def test_batch_refits_of_one_scenario_equal_its_run_alone():
     m_alone, v_alone = alone.posterior()(x2[1:, :7], u2[1:, :7])
     torch.testing.assert_close(m_batch[1], m_alone[0], rtol=1e-6, atol=1e-9)
     torch.testing.assert_close(v_batch[1], v_alone[0], rtol=1e-6, atol=1e-9)
+    # The other order: scenario 0 ends its lap first (the batch's first fit fits scenario
+    # 1 on its placeholder point), scenario 1 later: its first fit on its own data starts
+    # where its run alone starts, so the two fits are the same to the bit
+    late = GPTrainer(2, settings)
+    assert late.update(x, u, x_next, scenarios=torch.tensor([True, False])).accepted
+    report = late.update(x, u, x_next, scenarios=torch.tensor([False, True]))
+    assert report.accepted and not report.kept_previous[1]
+    first = GPTrainer(1, settings)
+    assert first.update(x[1:], u[1:], x_next[1:]).accepted
+    for key, value in late.model.state_dict().items():
+        if value.ndim and value.shape[0] == 2:
+            assert torch.equal(value[1], first.model.state_dict()[key][0]), key
 
 
 def test_dictionary_invariants():

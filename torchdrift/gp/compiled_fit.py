@@ -55,6 +55,53 @@ def compiled_fit(model, iterations: int, learning_rate: float,
         Whether it ran; ``False`` (nothing changed) where it does not apply, see the
         module docstring.
     """
+    packed = _packed(model)
+    if packed is None:
+        return False
+    raw, x, y, theta, bounds = packed
+    ok = run_kernel(_fit_kernel, x, y, theta, bounds, int(iterations), float(learning_rate),
+                    float(betas[0]), float(betas[1]), float(eps))
+    if ok is None or not ok:
+        return False
+    fitted = torch.from_numpy(theta)
+    D = theta.shape[-1] - 2
+    with torch.no_grad():
+        raw[0].copy_(fitted[..., :D].reshape(raw[0].shape))
+        raw[1].copy_(fitted[..., D].reshape(raw[1].shape))
+        raw[2].copy_(fitted[..., D + 1].reshape(raw[2].shape))
+    return True
+
+
+def compiled_posterior(model) -> dict[str, torch.Tensor] | None:
+    """Per GP of ``model`` at its current hyperparameters, by the fit's own arithmetic:
+    ``lengthscale [S, P, D]``, ``outputscale [S, P]``, ``alpha = K^-1 y [S, P, M]``,
+    ``K_inv [S, P, M, M]`` and the loss ``neg_mll [S, P]`` (GPyTorch's ``-mll / M``).
+
+    Each GP is computed alone, so a scenario's values are the same bits in a batch of any
+    size as alone: torch's batched ``sigmoid`` and ``softplus`` (GPyTorch's constraint
+    transforms) give other last bits at other positions in a tensor (SIMD body and
+    scalar tail), which made a scenario's GP arm in a sweep part from its single run.
+    ``None`` where :func:`compiled_fit` does not apply or a factorization fails.
+    """
+    packed = _packed(model)
+    if packed is None:
+        return None
+    _, x, y, theta, bounds = packed
+    S, P, M = y.shape
+    D = theta.shape[-1] - 2
+    out = {"lengthscale": np.empty((S, P, D)), "outputscale": np.empty((S, P)),
+           "alpha": np.empty((S, P, M)), "K_inv": np.empty((S, P, M, M)),
+           "neg_mll": np.empty((S, P))}
+    ok = run_kernel(_posterior_kernel, x, y, theta, bounds, out["lengthscale"],
+                    out["outputscale"], out["alpha"], out["K_inv"], out["neg_mll"])
+    if ok is None or not ok:
+        return None
+    return {k: torch.from_numpy(v) for k, v in out.items()}
+
+
+def _packed(model):
+    """``(raw parameters, x [S, M, D], y [S, P, M], theta [S, P, D + 2], bounds [3, 2])``
+    of ``model`` for the kernels, or ``None`` where they do not apply."""
     kernel = model.covar_module.base_kernel
     raw = (kernel.raw_lengthscale, model.covar_module.raw_outputscale,
            model.likelihood.noise_covar.raw_noise)
@@ -66,24 +113,14 @@ def compiled_fit(model, iterations: int, learning_rate: float,
     if (_fit_kernel is None or None in bounds
             or any(t.dtype != torch.float64 for t in tensors)
             or not numpy_ready(*(t.detach() for t in tensors))):
-        return False
+        return None
     S, P = targets.shape[:2]
     theta = np.ascontiguousarray(np.concatenate(
         [raw[0].detach().numpy().reshape(S, P, -1), raw[1].detach().numpy().reshape(S, P, 1),
          raw[2].detach().numpy().reshape(S, P, 1)], -1))                 # [S, P, D + 2]
-    ok = run_kernel(_fit_kernel, np.ascontiguousarray(inputs.detach().numpy()[:, 0]),
-                    np.ascontiguousarray(targets.detach().numpy()), theta,
-                    np.array(bounds, dtype=np.float64), int(iterations), float(learning_rate),
-                    float(betas[0]), float(betas[1]), float(eps))
-    if ok is None or not ok:
-        return False
-    fitted = torch.from_numpy(theta)
-    D = theta.shape[-1] - 2
-    with torch.no_grad():
-        raw[0].copy_(fitted[..., :D].reshape(raw[0].shape))
-        raw[1].copy_(fitted[..., D].reshape(raw[1].shape))
-        raw[2].copy_(fitted[..., D + 1].reshape(raw[2].shape))
-    return True
+    return (raw, np.ascontiguousarray(inputs.detach().numpy()[:, 0]),
+            np.ascontiguousarray(targets.detach().numpy()), theta,
+            np.array(bounds, dtype=np.float64))
 
 
 def _bounds(constraint) -> tuple[float, float] | None:
@@ -114,11 +151,12 @@ def _constrained(r, lower, upper):
     return lower + (upper - lower) * s, (upper - lower) * s * (1.0 - s)
 
 
-def _neg_mll_gradient(x, y, theta, bounds, grad, work):
+def _neg_mll_gradient(x, y, theta, bounds, grad, work, alpha):
     """The loss ``-log N(y | 0, K) / M`` of one GP (inputs ``x [M, D]``, targets ``y [M]``,
     raw parameters ``theta [D + 2]``) and its gradient in ``theta`` (into ``grad``); ``work``
-    holds four ``[M, M]`` scratch matrices (of ``Kinv`` only the lower triangle is used).
-    Returns ``nan`` where ``K`` is not positive definite."""
+    holds four ``[M, M]`` scratch matrices (``work[2]``: the lower triangle of ``K^-1``
+    after the call), ``alpha [M]`` gets ``K^-1 y``. Returns ``nan`` where ``K`` is not
+    positive definite."""
     M, D = x.shape
     E, L, Kinv, U = work[0], work[1], work[2], work[3]
     ls, dls = np.empty(D), np.empty(D)
@@ -161,7 +199,6 @@ def _neg_mll_gradient(x, y, theta, bounds, grad, work):
         for k in range(i):
             s -= L[i, k] * w[k]
         w[i] = s / L[i, i]
-    alpha = np.empty(M)
     for i in range(M):                               # alpha = L^-T w, Kinv = L^-T L^-1
         s = 0.0
         for k in range(i, M):
@@ -200,14 +237,15 @@ def _fit_stream(x, y, theta, bounds, iterations, lr, beta1, beta2, eps):
     Cholesky factorization fails."""
     S, P, M = y.shape
     n = theta.shape[-1]
-    work = np.empty((4, M, M))
+    work, alpha = np.empty((4, M, M)), np.empty(M)
     grad, m1, m2 = np.empty(n), np.empty(n), np.empty(n)
     for s in range(S):
         for p in range(P):
             m1[:] = 0.0
             m2[:] = 0.0
             for t in range(1, iterations + 1):
-                loss = _neg_mll_gradient(x[s], y[s, p], theta[s, p], bounds, grad, work)
+                loss = _neg_mll_gradient(x[s], y[s, p], theta[s, p], bounds, grad, work,
+                                         alpha)
                 if not math.isfinite(loss):
                     return False
                 step_size = lr / (1.0 - beta1 ** t)
@@ -219,10 +257,34 @@ def _fit_stream(x, y, theta, bounds, iterations, lr, beta1, beta2, eps):
     return True
 
 
+def _posterior_stream(x, y, theta, bounds, lengthscale, outputscale, alpha, K_inv, loss):
+    """The kernel of :func:`compiled_posterior` (shapes there; outputs written in place).
+    Returns False where a Cholesky factorization fails."""
+    S, P, M = y.shape
+    D = x.shape[-1]
+    work = np.empty((4, M, M))
+    grad = np.empty(D + 2)
+    for s in range(S):
+        for p in range(P):
+            loss[s, p] = _neg_mll_gradient(x[s], y[s, p], theta[s, p], bounds, grad, work,
+                                           alpha[s, p])
+            if not math.isfinite(loss[s, p]):
+                return False
+            for d in range(D):
+                lengthscale[s, p, d] = _constrained(theta[s, p, d], bounds[0, 0],
+                                                    bounds[0, 1])[0]
+            outputscale[s, p] = _constrained(theta[s, p, D], bounds[1, 0], bounds[1, 1])[0]
+            for i in range(M):                       # K^-1 from its lower triangle
+                for j in range(i + 1):
+                    K_inv[s, p, i, j] = K_inv[s, p, j, i] = work[2, i, j]
+    return True
+
+
 if numba is not None:
     _jit = numba.njit(cache=True, error_model="numpy")
     _constrained = _jit(_constrained)
     _neg_mll_gradient = _jit(_neg_mll_gradient)
     _fit_kernel = _jit(_fit_stream)
+    _posterior_kernel = _jit(_posterior_stream)
 else:                                                  # pragma: no cover
-    _fit_kernel = None
+    _fit_kernel = _posterior_kernel = None

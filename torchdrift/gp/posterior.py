@@ -28,6 +28,7 @@ import torch
 from torchdrift.dynamics.backends import numpy_math, numpy_ready
 from torchdrift.dynamics.compiled import GPTable, gp_derivatives, gp_forward
 from torchdrift.errors import ParameterError, ShapeError
+from torchdrift.gp.compiled_fit import compiled_posterior
 from torchdrift.gp.residual import BatchResidualGP, Normalization
 
 _BUFFERS = ("Z", "alpha", "K_inv", "lengthscale", "outputscale", "offset", "scale", "y_scale")
@@ -64,9 +65,16 @@ class GPPosterior(torch.nn.Module):
     @classmethod
     def from_model(cls, model: BatchResidualGP, normalization: Normalization,
                    step_dt: float | None = None) -> GPPosterior:
-        """Cache the posterior of a fitted model (in the model's dtype)."""
-        hp = model.hyperparameters()
+        """Cache the posterior of a fitted model (in the model's dtype): each GP alone in
+        the fit's compiled arithmetic where it applies (a scenario's bits the same in a
+        batch as alone, :func:`~torchdrift.gp.compiled_fit.compiled_posterior`), else
+        through GPyTorch."""
         Z = model.train_inputs[0].detach()                        # [B, 3, M, 5]
+        compiled = compiled_posterior(model)
+        if compiled is not None:
+            return cls(Z, compiled["alpha"], compiled["K_inv"], compiled["lengthscale"],
+                       compiled["outputscale"], normalization, step_dt=step_dt)
+        hp = model.hyperparameters()
         y = model.train_targets.detach()                          # [B, 3, M]
         with torch.no_grad():
             K = model.covar_module(Z).to_dense()

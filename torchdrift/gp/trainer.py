@@ -30,7 +30,7 @@ from linear_operator.utils.errors import NotPSDError
 from torchdrift._checks import require_positive
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.errors import DataError, ParameterError, ShapeError
-from torchdrift.gp.compiled_fit import compiled_fit
+from torchdrift.gp.compiled_fit import compiled_fit, compiled_posterior
 from torchdrift.gp.dictionary import DistanceDictionary
 from torchdrift.gp.posterior import GPPosterior
 from torchdrift.gp.residual import MIN_LENGTHSCALE, BatchResidualGP, Normalization
@@ -292,7 +292,12 @@ class GPTrainer:
                                max_lengthscale=self.settings.max_lengthscale)
 
     def _neg_mll(self, model: BatchResidualGP) -> torch.Tensor:
-        """``[B]`` negative exact marginal log likelihood, summed over the 3 outputs."""
+        """``[B]`` negative exact marginal log likelihood, summed over the 3 outputs (per GP
+        in the fit's compiled arithmetic where it applies, so that which start or fit a
+        scenario keeps does not depend on its batch)."""
+        compiled = compiled_posterior(model)
+        if compiled is not None:
+            return compiled["neg_mll"].sum(-1)
         model.train()
         mll = gpytorch.mlls.ExactMarginalLogLikelihood(model.likelihood, model)
         with torch.no_grad():
@@ -325,9 +330,13 @@ class GPTrainer:
         # fit, at one batch's cost of GPyTorch's per-iteration overhead
         K, R = len(rows), st.restarts + 1
         starts = self._new_model(rows.repeat(R))
-        if previous is not None:                                  # start 0: the current fit
+        # start 0: the current fit where it was one of the scenario's data; a scenario
+        # whose first lap ends now (the batch's first fit gave it the placeholder point's)
+        # starts where a run of it alone starts, from the initial parameters
+        fitted_before = self.fits[rows] > 0
+        if previous is not None:
             _place_rows(starts, _rows_of(previous.state_dict(), rows, B), torch.arange(K),
-                        torch.ones(K, dtype=torch.bool))
+                        fitted_before)
         raw = starts.covar_module.base_kernel.raw_lengthscale
         for r in range(1, R):                                     # the others: random draws
             draws = [torch.randn(raw.shape[1:], generator=g, dtype=raw.dtype) for g in gens]
@@ -345,7 +354,7 @@ class GPTrainer:
         else:
             model.load_state_dict(previous.state_dict(), strict=False)
             old_loss = self._neg_mll(model)                            # [B], the current data
-            better = neg_mll <= old_loss[rows]
+            better = (neg_mll <= old_loss[rows]) | ~fitted_before
             _place_rows(model, fitted.state_dict(), rows, better)
             kept = torch.ones(B, dtype=torch.bool)
             kept[rows] = ~better
