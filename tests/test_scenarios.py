@@ -86,9 +86,8 @@ def test_a_mixed_batch_equals_its_single_runs():
     mixed = ClosedLoop(ScenarioBatch((a, b), ({"mu": 1.0}, {"mu": 0.9})), progress=False).run()
     for i, config in enumerate((a, b)):
         single = ClosedLoop(config, progress=False).run()
-        for key, atol in (("x", 1e-8), ("pose", 1e-8), ("e", 1e-8), ("u", 1e-4)):
-            torch.testing.assert_close(mixed.records[key][:, i], single.records[key][:, 0],
-                                       rtol=0, atol=atol)
+        for key in ("x", "pose", "e", "u", "x_ref", "u_ref"):     # to the bit
+            assert torch.equal(mixed.records[key][:, i], single.records[key][:, 0]), (i, key)
     assert mixed.parameters == [{"mu": 1.0}, {"mu": 0.9}]
 
 
