@@ -21,7 +21,7 @@ from torchdrift.path.frenet import project
 from torchdrift.path.track import TrackSet
 from torchdrift.sim.closed_loop import ClosedLoop
 from torchdrift.sim.report import rows_match
-from torchdrift.sim.scenario_set import ScenarioSet
+from torchdrift.sim.scenario_set import ScenarioSet, describe
 from torchdrift.sim.scenarios import ScenarioBatch
 from torchdrift.sim.sweep import run_scenario_set
 
@@ -208,6 +208,19 @@ def test_sweep_grid_on_the_command_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("torchdrift: error: scenario 0 (mu = 1, track.rmin = 20): "
                               "unknown config key 'track.rmin'")
+
+
+def test_long_parameter_values_read_short_in_lines_and_figures():
+    # a waypoint track in a line of the sweep's output (and its figure's axis) is its
+    # number of points, two tracks with as many points numbered apart; the tables keep it
+    square = [[0.0, 0.0], [30.0, 0.0], [30.0, 30.0], [0.0, 30.0]]
+    assert describe({"mu": 1.0, "track.waypoints": square}) == "mu = 1, track.waypoints = 4 points"
+    assert describe({"name": "x" * 40}) == "name = '" + "x" * 26 + "..."
+    from torchdrift.plots import _tick_labels
+
+    wide = [[0.0, 0.0], [60.0, 0.0], [60.0, 30.0], [0.0, 30.0]]
+    summaries = [{"parameters": {"track.waypoints": w}} for w in (square, wide, square)]
+    assert _tick_labels(summaries, "track.waypoints") == ["4 points #1", "4 points #2"]
 
 
 def test_a_scenario_can_start_at_its_own_drift_equilibrium():

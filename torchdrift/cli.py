@@ -303,8 +303,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 def _print_set(result) -> None:
     """One line per scenario: its parameters, laps finished and failures of both arms."""
+    from torchdrift.sim.scenario_set import describe
+
     for s in result.summaries():
-        params = ", ".join(f"{k} = {v}" for k, v in s["parameters"].items())
+        params = describe(s["parameters"])
         gp = s["failure"] or f"{s['laps']} laps"
         nominal = s["nominal_failure"] or (f"{s['nominal_laps']} laps"
                                            if s["nominal_laps"] is not None else "-")

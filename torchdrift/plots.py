@@ -152,6 +152,19 @@ def _varying(summaries: list[dict], keys: list[str]) -> list[str]:
     return [k for k in keys if len({repr(s["parameters"].get(k)) for s in summaries}) > 1]
 
 
+def _tick_labels(summaries: list[dict], key: str | None) -> list[str]:
+    """The distinct values of parameter ``key`` in the set, in order, as short labels
+    (:func:`~torchdrift.sim.scenario_set.short_value`: a track's waypoints as their number),
+    numbered where two values would read the same."""
+    from torchdrift.sim.scenario_set import short_value
+
+    values = list({repr(s["parameters"].get(key)): s["parameters"].get(key)
+                   for s in summaries}.values())
+    labels = ["" if v is None else short_value(v) for v in values]
+    return [f"{text} #{i + 1}" if labels.count(text) > 1 else text
+            for i, text in enumerate(labels)]
+
+
 def scenario_map_figure(summaries: list[dict], keys: list[str], path) -> Path:
     """A scenario set at a glance, over its first two varying parameters (cells average
     the scenarios that differ in the other ones): the GP arm's RMSE over its laps >= 2,
@@ -159,9 +172,8 @@ def scenario_map_figure(summaries: list[dict], keys: list[str], path) -> Path:
     whose nominal arm failed. Grey: no finished lap to show."""
     varying = _varying(summaries, keys)
     x_key, y_key, *others = [*varying, None, None][: max(len(varying), 2)]
-    label = lambda v: f"{v:g}" if isinstance(v, float) else "" if v is None else str(v)  # noqa: E731
-    xs = list(dict.fromkeys(label(s["parameters"].get(x_key)) for s in summaries))
-    ys = list(dict.fromkeys(label(s["parameters"].get(y_key)) for s in summaries))
+    xs, ys = (list(dict.fromkeys(repr(s["parameters"].get(k)) for s in summaries))
+              for k in (x_key, y_key))
 
     def grid(value):
         total, count = np.zeros((len(ys), len(xs))), np.zeros((len(ys), len(xs)))
@@ -169,8 +181,8 @@ def scenario_map_figure(summaries: list[dict], keys: list[str], path) -> Path:
             v = value(s)
             if v is None:
                 continue
-            i = ys.index(label(s["parameters"].get(y_key)))
-            j = xs.index(label(s["parameters"].get(x_key)))
+            i = ys.index(repr(s["parameters"].get(y_key)))
+            j = xs.index(repr(s["parameters"].get(x_key)))
             total[i, j] += v
             count[i, j] += 1
         with np.errstate(invalid="ignore"):
@@ -196,8 +208,8 @@ def scenario_map_figure(summaries: list[dict], keys: list[str], path) -> Path:
         for (i, j), v in np.ndenumerate(values):
             if np.isfinite(v):
                 ax.text(j, i, f"{v:.2f}", ha="center", va="center", fontsize=7)
-        ax.set_xticks(range(len(xs)), xs, fontsize=7)
-        ax.set_yticks(range(len(ys)), ys, fontsize=7)
+        ax.set_xticks(range(len(xs)), _tick_labels(summaries, x_key), fontsize=7)
+        ax.set_yticks(range(len(ys)), _tick_labels(summaries, y_key), fontsize=7)
         ax.set_xlabel(x_key or "")
         ax.set_ylabel(y_key or "")
         ax.set_title(title, fontsize=9)

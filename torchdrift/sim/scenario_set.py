@@ -153,7 +153,7 @@ class ScenarioSet:
         try:
             return ExperimentConfig.from_dict(data)
         except ConfigError as exc:
-            raise ConfigError(f"scenario {index} ({_describe(override)}): {exc}") from exc
+            raise ConfigError(f"scenario {index} ({describe(override)}): {exc}") from exc
 
     def configs(self) -> list[ExperimentConfig]:
         return [self.config(i) for i in range(len(self))]
@@ -188,12 +188,20 @@ class ScenarioSet:
         return list(keys)
 
 
-def _describe(override: Mapping[str, Any]) -> str:
-    return ", ".join(f"{k} = {_short(v)}" for k, v in override.items())
+def describe(override: Mapping[str, Any]) -> str:
+    """A scenario's overrides on one line, ``key = value, ...``, long values shortened
+    (:func:`short_value`)."""
+    return ", ".join(f"{k} = {short_value(v)}" for k, v in override.items())
 
 
-def _short(value: Any) -> str:
+def short_value(value: Any) -> str:
+    """A parameter's value for a line or a figure's label: a float as ``%g``, a list of
+    points (a track's waypoints) as their number, anything longer than 30 characters cut
+    (the full value stays in ``laps.csv`` and ``set.json``)."""
     if isinstance(value, float) and math.isfinite(value):
         return f"{value:g}"
+    if isinstance(value, list | tuple) and value and all(
+            isinstance(p, list | tuple) for p in value):
+        return f"{len(value)} points"
     text = repr(value)
     return text if len(text) <= 30 else text[:27] + "..."
