@@ -183,8 +183,8 @@ def test_a_failing_batch_leaves_the_others_and_ray_gives_the_same_table(tmp_path
     finally:
         ray.shutdown()
     assert rows_match(remote.rows(), local.rows())
-    changed = [dict(r) for r in local.rows()]
-    changed[0]["rmse_lateral_m"] *= 1.001
+    changed = [dict(r) for r in local.rows()]                 # one last bit apart
+    changed[0]["rmse_lateral_m"] = math.nextafter(changed[0]["rmse_lateral_m"], math.inf)
     assert not rows_match(remote.rows(), changed)
     assert [i for i, _ in remote.errors] == [[1]]
 

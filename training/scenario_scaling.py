@@ -157,7 +157,7 @@ def main() -> int:
         figures["ray2"] = run({**ray16, "ray_cpus": 2})
         ratios["ray throughput 2 CPUs / 1 CPU"] = (figures["ray1"]["wall_s"]
                                                    / figures["ray2"]["wall_s"])
-        ratios["ray table equals in-process (numbers to 1e-6)"] = (
+        ratios["ray table equals in-process (every number to the bit)"] = (
             rows_match(figures["ray2"]["rows"], figures["in_process16"]["rows"])
             and rows_match(figures["ray1"]["rows"], figures["in_process16"]["rows"]))
     if "memory" in parts:

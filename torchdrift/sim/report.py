@@ -191,11 +191,11 @@ def write_figures(result: RunResult, track, out: Path, scenario: int = 0) -> lis
 
 
 
-def rows_match(a: list[dict], b: list[dict], rel: float = 1e-6,
+def rows_match(a: list[dict], b: list[dict], rel: float = 0.0,
                ignore_prefix: str = "solve_time") -> bool:
     """Whether two tidy tables agree: the same rows and columns, numbers to ``rel``
-    (runs in different processes round differently: allocation-dependent linear algebra,
-    amplified by the solver's stopping tests), timing columns ignored."""
+    (default: exactly, NaN equal to NaN; a scenario's laps are the same bits in any
+    process and batch), timing columns ignored."""
     if len(a) != len(b):
         return False
     for x, y in zip(a, b):
@@ -203,7 +203,8 @@ def rows_match(a: list[dict], b: list[dict], rel: float = 1e-6,
         for k in keys:
             u, v = x.get(k), y.get(k)
             numbers = all(isinstance(t, int | float) and not isinstance(t, bool) for t in (u, v))
-            if numbers and not math.isclose(u, v, rel_tol=rel, abs_tol=rel):
+            if numbers and not (math.isclose(u, v, rel_tol=rel, abs_tol=rel)
+                                or (math.isnan(u) and math.isnan(v))):
                 return False
             if not numbers and u != v:
                 return False
