@@ -274,3 +274,31 @@ def test_a_grid_over_designs_runs_each_in_its_own_batch():
     assert [b.scenarios[0].nominal.dt for _, b in batches] == [0.1, 0.05]
     assert [b.scenarios[0].ocp.path_states for _, b in batches] == [False, True]
     assert sset.parameters(0) == {"mu": 1.0, "design": "paper"}
+
+
+def test_a_run_does_not_depend_on_torchs_default_dtype():
+    # the tests run under float64 (conftest); a user's script may not have set it: the
+    # preview's stage times, the grip threshold and the GP's constraint bounds were made in
+    # the default dtype (float32: another reference from step 1, other GP fits)
+    config = small_config(mu=[1.0], protocol={"max_steps": 12})
+    in_float64 = ClosedLoop(config, progress=False).run().records
+    torch.set_default_dtype(torch.float32)
+    try:
+        in_float32 = ClosedLoop(config, progress=False).run().records
+    finally:
+        torch.set_default_dtype(torch.float64)
+    for key, value in in_float64.items():
+        assert in_float32[key].dtype == value.dtype, key
+        if "time" not in key:                                    # to the bit
+            torch.testing.assert_close(in_float32[key], value, rtol=0, atol=0,
+                                       equal_nan=True, msg=key)
+    from torchdrift.gp.residual import BatchResidualGP
+
+    torch.set_default_dtype(torch.float32)
+    try:
+        gp = BatchResidualGP(torch.zeros(1, 4, 5, dtype=torch.float64),
+                             torch.zeros(1, 4, 3, dtype=torch.float64), 0.5, 2.0)
+    finally:
+        torch.set_default_dtype(torch.float64)
+    noise_bound = gp.likelihood.noise_covar.raw_noise_constraint.lower_bound
+    assert noise_bound.dtype == torch.float64 and float(noise_bound) == 1e-4

@@ -13,6 +13,7 @@ marginal likelihood.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import gpytorch
@@ -23,6 +24,17 @@ from torchdrift.errors import ShapeError
 INPUT_DIM = 5
 OUTPUT_DIM = 3
 MIN_LENGTHSCALE = 1e-3      # lower end of a bounded lengthscale (normalized units)
+
+
+@contextlib.contextmanager
+def _default_dtype(dtype: torch.dtype):
+    """torch's default dtype set to ``dtype`` inside the block (and back after it)."""
+    before = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(before)
 
 
 def _sum_over_samples(x: torch.Tensor) -> torch.Tensor:
@@ -101,20 +113,24 @@ class BatchResidualGP(gpytorch.models.ExactGP):
             raise ShapeError(f"train_y must be [B, M, 3], got {list(train_y.shape)}")
         B = train_z.shape[0]
         batch = torch.Size([B, OUTPUT_DIM])
-        likelihood = gpytorch.likelihoods.GaussianLikelihood(batch_shape=batch)
-        inputs = train_z.unsqueeze(1).expand(B, OUTPUT_DIM, *train_z.shape[1:])
-        super().__init__(inputs, train_y.transpose(1, 2), likelihood)
-        self.mean_module = gpytorch.means.ZeroMean(batch_shape=batch)
-        lower = MIN_LENGTHSCALE if min_lengthscale is None else min_lengthscale
-        if max_lengthscale is not None:
-            bound = gpytorch.constraints.Interval(lower, max_lengthscale)
-        else:
-            bound = None if min_lengthscale is None else \
-                gpytorch.constraints.GreaterThan(min_lengthscale)
-        self.covar_module = gpytorch.kernels.ScaleKernel(
-            gpytorch.kernels.RBFKernel(ard_num_dims=INPUT_DIM, batch_shape=batch,
-                                       lengthscale_constraint=bound),
-            batch_shape=batch)
+        # GPyTorch makes its parameters and constraint bounds in torch's default dtype: in
+        # the data's from the start (a float32 default made the noise bound 1e-4 another
+        # number in float64, and the fits with it)
+        with _default_dtype(train_z.dtype):
+            likelihood = gpytorch.likelihoods.GaussianLikelihood(batch_shape=batch)
+            inputs = train_z.unsqueeze(1).expand(B, OUTPUT_DIM, *train_z.shape[1:])
+            super().__init__(inputs, train_y.transpose(1, 2), likelihood)
+            self.mean_module = gpytorch.means.ZeroMean(batch_shape=batch)
+            lower = MIN_LENGTHSCALE if min_lengthscale is None else min_lengthscale
+            if max_lengthscale is not None:
+                bound = gpytorch.constraints.Interval(lower, max_lengthscale)
+            else:
+                bound = None if min_lengthscale is None else \
+                    gpytorch.constraints.GreaterThan(min_lengthscale)
+            self.covar_module = gpytorch.kernels.ScaleKernel(
+                gpytorch.kernels.RBFKernel(ard_num_dims=INPUT_DIM, batch_shape=batch,
+                                           lengthscale_constraint=bound),
+                batch_shape=batch)
         self.to(train_z.dtype)
 
     def forward(self, z):

@@ -481,7 +481,8 @@ class ClosedLoop:
         s = _LoopState(
             state=state, meas=None,
             tracker=FrenetTracker(self.track, self.plant.measure(state).pose[:, :2]),
-            stage_times=cfg.path.curvature_preview + proto.dt * torch.arange(stages),
+            stage_times=cfg.path.curvature_preview + proto.dt * torch.arange(
+                stages, dtype=state.dtype),
             x_refs=eq0.x[:, None].expand(rows, stages, 3),
             u_refs=eq0.u[:, None].expand(rows, stages, 2),
             lap=torch.ones(rows, dtype=torch.long), lap_start=torch.zeros(rows, dtype=torch.long),
@@ -583,11 +584,11 @@ class ClosedLoop:
                            ("x_ref", x_ref), ("u_ref", u_ref), ("e", fr.e),
                            ("pred_err", (model_error - gm).norm(dim=-1)),
                            ("model_error", model_error), ("gp_mean", gm), ("gp_var", gv),
-                           ("solve_time", torch.full((B,), res.solve_time)),
+                           ("solve_time", x.new_full((B,), res.solve_time)),
                            ("solver_status", res.status),
-                           ("ipopt_time", torch.full((B,), ipopt_time)),
+                           ("ipopt_time", x.new_full((B,), ipopt_time)),
                            ("mu", self.plant.mu.clone()),
-                           ("mu_estimate", torch.full((B,), math.nan) if self.friction is None
+                           ("mu_estimate", x.new_full((B,), math.nan) if self.friction is None
                             else self.friction.mu.clone()),
                            ("recovering", self._recovering.clone()),
                            ("grip_section", self._in_grip_section.clone()),
@@ -621,7 +622,8 @@ class ClosedLoop:
         if p.recovery_slip > 0:
             self._update_recovering(x, x_refs[:, 0, 1], curvature[:, 0], driving)
         if p.grip_curvature > 0:
-            threshold = torch.where(self._in_grip_section, GRIP_HYSTERESIS * p.grip_curvature,
+            threshold = torch.where(self._in_grip_section,
+                                    k_track.new_tensor(GRIP_HYSTERESIS * p.grip_curvature),
                                     p.grip_curvature)
             k_track = k_track.abs() if p.drift_both_ways else k_track
             was = self._in_grip_section.clone()
@@ -841,7 +843,8 @@ class ClosedLoop:
             (V < proto.min_speed, "stopped (speed below min_speed)"),
             (beta.abs() > proto.max_abs_beta, "spun out (|beta| > max_abs_beta)"),
             (e.abs() > proto.max_lateral_error, "left the track"),
-            ((s.step + 1 - s.lap_start) * proto.dt > self._lap_time_limit, "lap took too long"),
+            ((s.step + 1 - s.lap_start).to(V.dtype) * proto.dt > self._lap_time_limit,
+             "lap took too long"),
         )
         for mask, why in reasons:
             mask = mask & driving
