@@ -53,6 +53,7 @@ def lqr_lap(radius: torch.Tensor, steps: int = 150, plant: Plant | None = None,
     data = {k: torch.stack(v, 1) for k, v in rec.items()}
     valid = torch.isfinite(data["x_next"]).all(-1) & (data["x_next"][..., 0] > 1.0)
     valid = valid.cumprod(1).bool()
-    mu = plant.mu if plant.mu is not None else torch.full((B,), plant.params.mu)
+    mu = plant.mu if plant.mu is not None else torch.full((B,), plant.params.mu,
+                                                          dtype=radius.dtype)
     return LapLog(lap=lap, t=torch.arange(steps, dtype=radius.dtype) * dt, valid=valid,
                   mu=mu.to(radius.dtype), **data)
