@@ -21,6 +21,10 @@ The result equals the GPyTorch loop's to roundoff (measured: hyperparameters wit
 (``False``, the model untouched, and the caller runs the GPyTorch loop) without numba, for
 tensors other than ``float64`` on the CPU, for a constraint it does not know, or where a
 Cholesky factorization fails (GPyTorch would add jitter; the torch path does exactly that).
+
+:func:`compiled_posterior` evaluates the same arithmetic once at the fitted parameters, GP
+by GP: the posterior's buffers and the loss that picks a start, the same bits for a
+scenario in a batch of any size as alone.
 """
 
 from __future__ import annotations

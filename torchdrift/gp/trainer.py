@@ -313,11 +313,12 @@ class GPTrainer:
 
     def _refit(self, scenarios: torch.Tensor) -> TrainReport:
         """Fit the hyperparameters of the ``scenarios [B]`` (all of them on the first fit)
-        and keep each one's previous ones where they explain its data better; the other
-        scenarios keep theirs. Only the refit scenarios are fitted, as a sub-batch (Adam and
-        the likelihood act per scenario, so each one's fit is the one a fit of the whole
-        batch gives it, to roundoff): a lap end of one scenario in a batch of 64 costs one
-        scenario's fit, not 64 (measured 13.8 s before)."""
+        and keep each one's previous ones where they explain its data better (a scenario's
+        first fit on its own data is always taken); the other scenarios keep theirs. Only
+        the refit scenarios are fitted, as a sub-batch (Adam and the likelihood act per
+        scenario, GP by GP, so each one's fit is the one its run alone gives it, to the
+        bit): a lap end of one scenario in a batch of 64 costs one scenario's fit, not 64
+        (measured 13.8 s before)."""
         st = self.settings
         B = self.num_scenarios
         previous = self.model
