@@ -118,7 +118,8 @@ def test_grids_expand_to_the_product_and_bad_grids_name_the_problem(tmp_path):
     assert sset.keys() == ["mu", "track.r_min", "force_plant.vehicle.m"]
     [(indices, batch)] = sset.batches()
     assert indices == list(range(8)) and len(batch) == 8
-    assert [i for i, _ in sset.batches(max_batch=3)] == [[0, 1, 2], [3, 4, 5], [6, 7]]
+    # dealt round-robin: each batch a share of every part of the grid
+    assert [i for i, _ in sset.batches(max_batch=3)] == [[0, 3, 6], [1, 4, 7], [2, 5]]
     # a batch-level setting splits the set into batches
     split = ScenarioSet.from_grid({"ocp.horizon": [8, 10], "mu": [1.0, 0.9]})
     assert [i for i, _ in split.batches()] == [[0, 1], [2, 3]]

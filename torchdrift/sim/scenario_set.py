@@ -160,7 +160,12 @@ class ScenarioSet:
 
     def batches(self, max_batch: int | None = None) -> list[tuple[list[int], ScenarioBatch]]:
         """``[(scenario indices, batch)]``: scenarios that share every batch-level setting,
-        in their order, split into batches of at most ``max_batch`` scenarios."""
+        split into as few batches of at most ``max_batch`` scenarios as hold them, dealt
+        round-robin in their order (batch ``j`` of ``n``: members ``j, j + n, ...``): a
+        grid's neighbours differ in one value, so every batch gets a share of each part of
+        the set and batches run by parallel workers cost alike (contiguous slices of a
+        friction-major grid put the slow frictions into one worker). A scenario's laps do
+        not depend on its batch (to the bit)."""
         if max_batch is not None and max_batch < 1:
             raise ConfigError(f"max_batch must be >= 1, got {max_batch}")
         configs = self.configs()
@@ -169,9 +174,9 @@ class ScenarioSet:
             groups.setdefault(shared_settings(c), []).append(i)
         out = []
         for members in groups.values():
-            size = max_batch or len(members)
-            for start in range(0, len(members), size):
-                chunk = members[start:start + size]
+            count = math.ceil(len(members) / (max_batch or len(members)))
+            for j in range(count):
+                chunk = members[j::count]
                 out.append((chunk, ScenarioBatch(tuple(configs[i] for i in chunk),
                                                  tuple(self.parameters(i) for i in chunk))))
         return out
