@@ -147,9 +147,15 @@ def arm_comparison_figure(mu: list[float], laps: list[list[dict]],
     return _save(fig, path)
 
 
+def _distinct(summaries: list[dict], key: str | None) -> dict[str, object]:
+    """The values of parameter ``key`` in the set, each once and in order, keyed by their
+    ``repr`` (lists, a track's waypoints, are not hashable)."""
+    return {repr(s["parameters"].get(key)): s["parameters"].get(key) for s in summaries}
+
+
 def _varying(summaries: list[dict], keys: list[str]) -> list[str]:
     """The parameters that take more than one value in the set."""
-    return [k for k in keys if len({repr(s["parameters"].get(k)) for s in summaries}) > 1]
+    return [k for k in keys if len(_distinct(summaries, k)) > 1]
 
 
 def _tick_labels(summaries: list[dict], key: str | None) -> list[str]:
@@ -158,9 +164,7 @@ def _tick_labels(summaries: list[dict], key: str | None) -> list[str]:
     numbered where two values would read the same."""
     from torchdrift.sim.scenario_set import short_value
 
-    values = list({repr(s["parameters"].get(key)): s["parameters"].get(key)
-                   for s in summaries}.values())
-    labels = ["" if v is None else short_value(v) for v in values]
+    labels = ["" if v is None else short_value(v) for v in _distinct(summaries, key).values()]
     return [f"{text} #{i + 1}" if labels.count(text) > 1 else text
             for i, text in enumerate(labels)]
 
@@ -172,8 +176,7 @@ def scenario_map_figure(summaries: list[dict], keys: list[str], path) -> Path:
     whose nominal arm failed. Grey: no finished lap to show."""
     varying = _varying(summaries, keys)
     x_key, y_key, *others = [*varying, None, None][: max(len(varying), 2)]
-    xs, ys = (list(dict.fromkeys(repr(s["parameters"].get(k)) for s in summaries))
-              for k in (x_key, y_key))
+    xs, ys = (list(_distinct(summaries, k)) for k in (x_key, y_key))
 
     def grid(value):
         total, count = np.zeros((len(ys), len(xs))), np.zeros((len(ys), len(xs)))
