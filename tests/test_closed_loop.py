@@ -881,6 +881,29 @@ def test_drift_both_ways_asks_for_the_mirrored_drift_in_a_right_hand_corner():
     assert not loop._in_grip_section.any()
 
 
+def test_a_car_that_did_not_drift_its_lap_corners_in_grip_from_then_on():
+    # path.min_drift_fraction: a lap that drifted less than that share of its drift
+    # corners (a road grippier than the controller believes: the rear never breaks loose)
+    # puts its row in grip from the next step on, a grip section everywhere; a row that
+    # drifted its lap keeps the drift references
+    cfg = small_config(mu=[1.6, 1.0], path={"grip_curvature": 0.02, "min_drift_fraction": 0.5},
+                       protocol={"laps": 2, "learn": False})
+    loop = ClosedLoop(cfg, progress=False)
+    result = loop.run()
+    assert result.failure == [None, None]
+    grippy, nominal = ([m["corner_drifting_fraction"] for m in laps] for laps in loop._laps)
+    assert grippy[0] < 0.5 and loop._laps[0][1]["grip_fraction"] == 1.0
+    assert nominal[0] >= 0.5 and [m["grip_fraction"] for m in loop._laps[1]] == [0.0, 0.0]
+    lap = result.records["lap"][:, 0]
+    assert not result.records["grip_section"][lap == 1, 0].any()
+    assert result.records["grip_section"][lap == 2, 0].all()
+    # the same road without it: drift references in both laps
+    plain = ClosedLoop(small_config(mu=[1.6], path={"grip_curvature": 0.02},
+                                    protocol={"laps": 2, "learn": False}), progress=False)
+    plain.run()
+    assert [m["grip_fraction"] for m in plain._laps[0]] == [0.0, 0.0]
+
+
 def test_a_path_too_straight_to_drift_is_driven_in_grip_at_a_speed_it_can_brake_from():
     # path.grip_curvature: where the path's curvature at the preview point is below the
     # setting (rising above 1.15 x it to leave), the references are the grip turn of the

@@ -158,7 +158,8 @@ def test_the_default_design_is_torchdrift_toml_and_paper_toml_the_papers():
                                                      start_within_grip=False),
                            admm=replace(default.admm, ilqr_budget=60, cold_restart=False),
                            nominal=NominalParams(dt=0.05), friction=FrictionEstimatorSettings(),
-                           path=replace(default.path, recovery_slip=0.0, grip_curvature=0.0))
+                           path=replace(default.path, recovery_slip=0.0, grip_curvature=0.0,
+                                        min_drift_fraction=0.0))
     paper = ExperimentConfig.from_toml(configs / "paper.toml")
     assert paper == ExperimentConfig.paper() != ExperimentConfig()
     # the paper's design: every section at its dataclass's defaults (the paper's values)
@@ -231,7 +232,8 @@ def test_the_uncoupled_config_is_the_default_before_the_coupled_rear_tire():
                        "admm.cold_restart": False, "friction.estimate_mass": False,
                        "friction.adapt_with_gp": False, "friction.follow_drop_with_gp": False,
                        "protocol.start_within_grip": False,
-                       "path.recovery_slip": 0.0, "path.grip_curvature": 0.0}
+                       "path.recovery_slip": 0.0, "path.grip_curvature": 0.0,
+                       "path.min_drift_fraction": 0.0}
     assert base["nominal.cg_height"] == 0.5 and base["nominal.friction_ellipse_ratio"] == 1.0
 
 
@@ -240,7 +242,7 @@ def test_the_frozen_estimate_config_is_the_default_with_a_gp_arms_estimate_froze
     assert changed == {"friction.adapt_with_gp": False, "friction.follow_drop_with_gp": False,
                        "protocol.start_within_grip": False,
                        "path.recovery_slip": 0.0,       # ... and its time's start and drive
-                       "path.grip_curvature": 0.0}
+                       "path.grip_curvature": 0.0, "path.min_drift_fraction": 0.0}
     assert base["friction.enabled"] and base["friction.estimate_mass"]
 
 
@@ -268,7 +270,7 @@ def test_the_nearness_config_is_the_default_with_the_nearness_weight_for_the_for
                        "admm.cold_restart": False, "friction.estimate_mass": False,
                        "protocol.start_within_grip": False,
                        "path.recovery_slip": 0.0,       # ... and its time's start and drive
-                       "path.grip_curvature": 0.0}
+                       "path.grip_curvature": 0.0, "path.min_drift_fraction": 0.0}
     # ... and the default's variance guard, drift gate and friction estimate
     assert base["protocol.gp_variance_guard"] and base["friction.enabled"]
     assert base["protocol.gp_drift_gate"] == 5.0

@@ -108,6 +108,15 @@ class PathTrackingParams:
             ahead (the curvature just past a grip section is the corner's wide entry,
             whose drift asks for more speed than the corner's), until nothing ahead needs
             that (not in the paper; off: the preview curvature's drift at once).
+        min_drift_fraction: A car that drifted less than this share of a lap's steps where
+            the path asked for a drift corners in grip from the next step on, as in a grip
+            section everywhere (not in the paper; 0: off; needs ``grip_curvature``): on
+            roads grippier than the controller believes (mu 1.3-1.4) or for cars heavier
+            than the model's at mu 1.2, the rear never broke loose under the drift
+            references (5-40 % of a lap drifting), the car cornered 1-3 m off the path and
+            left the track where the MPC counter-steered from grip; in grip it tracks
+            0.1-0.6 m (docs/results.md, forty-second session). A lap that drifted more
+            than this is left as it is.
     """
 
     look_ahead: float = 30.0
@@ -131,6 +140,7 @@ class PathTrackingParams:
     grip_braking: float = 0.3
     drift_both_ways: bool = False
     drift_entry_braking: bool = False
+    min_drift_fraction: float = 0.0
 
     def __post_init__(self):
         for name in ("dk_max", "curvature_learning_max_step", "curvature_learning_max",
@@ -138,8 +148,11 @@ class PathTrackingParams:
             require_positive(f"PathTrackingParams.{name}", getattr(self, name))
         for name in ("look_ahead", "kp", "ki", "kd", "curvature_preview", "braking_deceleration",
                      "reference_acceleration", "curvature_learning_gain", "recovery_slip",
-                     "grip_curvature"):
+                     "grip_curvature", "min_drift_fraction"):
             require_nonnegative(f"PathTrackingParams.{name}", getattr(self, name))
+        if self.min_drift_fraction > 0 and self.grip_curvature == 0:
+            raise ParameterError("PathTrackingParams.min_drift_fraction needs grip_curvature "
+                                 "> 0 (its grip turns are a grip section's)")
         if not 0 < self.k_eq_min < self.k_eq_max:
             raise ParameterError("PathTrackingParams needs 0 < k_eq_min < k_eq_max")
         if not (self.correct_equilibrium or self.yaw_rate_from_speed):

@@ -492,6 +492,7 @@ class ClosedLoop:
         self._recovering = torch.zeros(rows, dtype=torch.bool)   # path.recovery_slip
         self._in_grip_section = torch.zeros(rows, dtype=torch.bool)   # path.grip_curvature
         self._entering_drift = torch.zeros(rows, dtype=torch.bool)    # ... and out of one
+        self._grip_fallback = torch.zeros(rows, dtype=torch.bool)   # path.min_drift_fraction
         return s
 
     def _measure(self, state: torch.Tensor) -> Measurement:
@@ -627,7 +628,7 @@ class ClosedLoop:
                                     p.grip_curvature)
             k_track = k_track.abs() if p.drift_both_ways else k_track
             was = self._in_grip_section.clone()
-            self._in_grip_section.copy_(driving & (k_track < threshold))
+            self._in_grip_section.copy_(driving & ((k_track < threshold) | self._grip_fallback))
             if p.drift_entry_braking:
                 self._entering_drift |= was & ~self._in_grip_section & driving
         on = self._recovering | self._in_grip_section
@@ -1051,6 +1052,17 @@ class ClosedLoop:
                                         config={"mu": self.batch.mu, "lap": number})
             for b in who.nonzero().flatten().tolist():
                 self._laps[b].append(self._metrics(a, b, number))
+            if cfg.path.min_drift_fraction > 0:
+                self._fall_back_to_grip(who)
+
+    def _fall_back_to_grip(self, who: torch.Tensor) -> None:
+        """``path.min_drift_fraction``: the rows ``who [rows]`` whose lap just ended with
+        less than that share of drifting steps where the path asked for a drift corner in
+        grip from now on (:attr:`_grip_fallback`, a grip section everywhere)."""
+        for b in who.nonzero().flatten().tolist():
+            drifted = self._laps[b][-1].get("corner_drifting_fraction")    # None: not asked
+            if drifted is not None and drifted < self.config.path.min_drift_fraction:
+                self._grip_fallback[b] = True
 
     def _metrics(self, a, b: int, number: int) -> dict:
         v = a["valid"][b]

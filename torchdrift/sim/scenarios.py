@@ -426,8 +426,12 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
     # session); a path wider than R = 50 m (a straight, a bend the other way) is driven
     # in grip at a speed it can brake from for the next drift, no slower than the
     # tightest drift in range (tracks with them drifted 2-3.5 m off the path and lost 13
-    # of 60 arms; thirty-ninth and fortieth sessions)
-    "path": {"kp": 0.001, "ki": 0.0001, "recovery_slip": 15.0, "grip_curvature": 0.02},
+    # of 60 arms; thirty-ninth and fortieth sessions); a car that drifted less than half
+    # of a lap's drift corners in grip from then on (roads grippier than believed and
+    # heavy cars at mu 1.2 cornered 1-3 m off under drift references, a GP arm and a
+    # nominal arm lost; in grip 0.1-0.6 m; forty-second session)
+    "path": {"kp": 0.001, "ki": 0.0001, "recovery_slip": 15.0, "grip_curvature": 0.02,
+             "min_drift_fraction": 0.5},
     # lengthscales within 0.5-2 data standard deviations: no linear extrapolation of one
     # lap, no sensor noise read as structure
     "gp": {"max_lengthscale": 2.0, "min_lengthscale": 0.5},
