@@ -233,7 +233,7 @@ def test_the_uncoupled_config_is_the_default_before_the_coupled_rear_tire():
                        "friction.adapt_with_gp": False, "friction.follow_drop_with_gp": False,
                        "protocol.start_within_grip": False,
                        "path.recovery_slip": 0.0, "path.grip_curvature": 0.0,
-                       "path.min_drift_fraction": 0.0}
+                       "path.min_drift_fraction": 0.0, "friction.bounds": (0.3, 1.0)}
     assert base["nominal.cg_height"] == 0.5 and base["nominal.friction_ellipse_ratio"] == 1.0
 
 
@@ -242,7 +242,8 @@ def test_the_frozen_estimate_config_is_the_default_with_a_gp_arms_estimate_froze
     assert changed == {"friction.adapt_with_gp": False, "friction.follow_drop_with_gp": False,
                        "protocol.start_within_grip": False,
                        "path.recovery_slip": 0.0,       # ... and its time's start and drive
-                       "path.grip_curvature": 0.0, "path.min_drift_fraction": 0.0}
+                       "path.grip_curvature": 0.0, "path.min_drift_fraction": 0.0,
+                       "friction.bounds": (0.3, 1.0)}
     assert base["friction.enabled"] and base["friction.estimate_mass"]
 
 
@@ -270,7 +271,8 @@ def test_the_nearness_config_is_the_default_with_the_nearness_weight_for_the_for
                        "admm.cold_restart": False, "friction.estimate_mass": False,
                        "protocol.start_within_grip": False,
                        "path.recovery_slip": 0.0,       # ... and its time's start and drive
-                       "path.grip_curvature": 0.0, "path.min_drift_fraction": 0.0}
+                       "path.grip_curvature": 0.0, "path.min_drift_fraction": 0.0,
+                       "friction.bounds": (0.3, 1.0)}
     # ... and the default's variance guard, drift gate and friction estimate
     assert base["protocol.gp_variance_guard"] and base["friction.enabled"]
     assert base["protocol.gp_drift_gate"] == 5.0

@@ -75,7 +75,8 @@ class FrictionEstimatorSettings:
         bounds: Lowest and highest friction the estimate may take, as multiples of the
             nominal model's (default: never more grip than the model assumes; on a
             grippier road the estimate cost tracking, docs/results.md, seventeenth
-            session).
+            session; torchdrift's design lets it fall to 0.1: a floor of 0.3 held the
+            controller at 0.4 on roads of 0.3 and below, forty-second session).
         rear_ellipse_ratio: The estimator's own model couples the rear tire's lateral force
             to the drive force by a friction ellipse of this longitudinal/lateral semi-axis
             ratio (:attr:`NominalParams.friction_ellipse_ratio`; the controller's model

@@ -461,7 +461,10 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
                  "absorb_rises_at_refit": True,
                  "rear_ellipse_ratio": 2.0, "initial_std": 0.2, "process_std": 0.0021,
                  "measurement_std": (0.025, 0.005, 0.05), "dead_band": 0.1,
-                 "estimate_mass": True},
+                 "estimate_mass": True,
+                 # (an estimate as low as 0.1: at 0.3 the bound held the controller at 0.4
+                 # on roads of 0.3 and below, and both arms spun out; forty-second session)
+                 "bounds": (0.1, 1.0)},
 }
 
 #: The designs a config's top-level ``design`` key chooses between.
