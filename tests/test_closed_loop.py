@@ -904,6 +904,30 @@ def test_a_car_that_did_not_drift_its_lap_corners_in_grip_from_then_on():
     assert [m["grip_fraction"] for m in plain._laps[0]] == [0.0, 0.0]
 
 
+def test_references_that_switch_between_drift_and_grip_restart_the_mpc_cold():
+    # path.cold_start_at_switch: the driving rows whose references switched between a
+    # drift and a grip turn since the last step (a recovery or a grip section begun or
+    # ended) are MPC.step's restart rows; off: none
+    cfg = small_config(mu=[1.0] * 3, path={"grip_curvature": 0.02, "recovery_slip": 15.0,
+                                           "cold_start_at_switch": True},
+                       protocol={"max_steps": 1})
+    loop = ClosedLoop(cfg, progress=False)
+    loop.run()
+    driving = torch.ones(3, dtype=torch.bool)
+    assert not loop._switched_references(driving).any()          # drift references
+    loop._in_grip_section[:] = torch.tensor([True, False, False])
+    loop._recovering[:] = torch.tensor([False, True, False])
+    assert loop._switched_references(driving).tolist() == [True, True, False]
+    assert not loop._switched_references(driving).any()          # still in grip: no switch
+    loop._recovering[1] = False
+    assert loop._switched_references(torch.tensor([True, False, True])).tolist() == [
+        False, False, False]                                      # row 1 not driving
+    off = ClosedLoop(small_config(mu=[1.0], path={"grip_curvature": 0.02},
+                                  protocol={"max_steps": 1}), progress=False)
+    off.run()
+    assert off._switched_references(torch.ones(1, dtype=torch.bool)) is None
+
+
 def test_a_path_too_straight_to_drift_is_driven_in_grip_at_a_speed_it_can_brake_from():
     # path.grip_curvature: where the path's curvature at the preview point is below the
     # setting (rising above 1.15 x it to leave), the references are the grip turn of the

@@ -159,7 +159,7 @@ def test_the_default_design_is_torchdrift_toml_and_paper_toml_the_papers():
                            admm=replace(default.admm, ilqr_budget=60, cold_restart=False),
                            nominal=NominalParams(dt=0.05), friction=FrictionEstimatorSettings(),
                            path=replace(default.path, recovery_slip=0.0, grip_curvature=0.0,
-                                        min_drift_fraction=0.0))
+                                        min_drift_fraction=0.0, cold_start_at_switch=False))
     paper = ExperimentConfig.from_toml(configs / "paper.toml")
     assert paper == ExperimentConfig.paper() != ExperimentConfig()
     # the paper's design: every section at its dataclass's defaults (the paper's values)
@@ -233,7 +233,8 @@ def test_the_uncoupled_config_is_the_default_before_the_coupled_rear_tire():
                        "friction.adapt_with_gp": False, "friction.follow_drop_with_gp": False,
                        "protocol.start_within_grip": False,
                        "path.recovery_slip": 0.0, "path.grip_curvature": 0.0,
-                       "path.min_drift_fraction": 0.0, "friction.bounds": (0.3, 1.0)}
+                       "path.min_drift_fraction": 0.0, "path.cold_start_at_switch": False,
+                       "friction.bounds": (0.3, 1.0)}
     assert base["nominal.cg_height"] == 0.5 and base["nominal.friction_ellipse_ratio"] == 1.0
 
 
@@ -243,6 +244,7 @@ def test_the_frozen_estimate_config_is_the_default_with_a_gp_arms_estimate_froze
                        "protocol.start_within_grip": False,
                        "path.recovery_slip": 0.0,       # ... and its time's start and drive
                        "path.grip_curvature": 0.0, "path.min_drift_fraction": 0.0,
+                       "path.cold_start_at_switch": False,
                        "friction.bounds": (0.3, 1.0)}
     assert base["friction.enabled"] and base["friction.estimate_mass"]
 
@@ -272,6 +274,7 @@ def test_the_nearness_config_is_the_default_with_the_nearness_weight_for_the_for
                        "protocol.start_within_grip": False,
                        "path.recovery_slip": 0.0,       # ... and its time's start and drive
                        "path.grip_curvature": 0.0, "path.min_drift_fraction": 0.0,
+                       "path.cold_start_at_switch": False,
                        "friction.bounds": (0.3, 1.0)}
     # ... and the default's variance guard, drift gate and friction estimate
     assert base["protocol.gp_variance_guard"] and base["friction.enabled"]

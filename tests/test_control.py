@@ -784,6 +784,31 @@ def test_mpc_cold_restart_keeps_the_cheaper_of_the_warm_and_the_cold_solution():
     torch.testing.assert_close(restarting._warm.u, torch.where(
         take[:, None, None], cold.warm_start.shifted().u, from_warm.warm_start.shifted().u))
 
+def test_mpc_restart_rows_also_solve_cold_and_keep_the_cheaper_solution():
+    # MPC.step's restart: the flagged rows are solved again from the references after
+    # their warm-started solve (converged or not, cold_restart off) and each keeps the
+    # cheaper solution; the other rows are their warm-started solve's, bit for bit.
+    from torchdrift.errors import ShapeError
+
+    x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0))
+    other = torch.tensor([2, 1, 0])
+    restarting, plain = MPC(), MPC()
+    for mpc in (restarting, plain):
+        mpc.step(x0[other], x_ref[other], u_ref[other])
+    warm = plain._warm
+    flagged = torch.tensor([True, False, True])
+    result = restarting.step(x0, x_ref, u_ref, restart=flagged)
+    from_warm = plain.solver.solve(x0, x_ref, u_ref, warm_start=warm)
+    cold = plain.solver.solve(x0, x_ref, u_ref, active=flagged)
+    take = flagged & (cold.cost < from_warm.cost)
+    assert bool(take[0])      # the other arc's plan held row 0 at a poorer optimum
+    torch.testing.assert_close(result.u, torch.where(take[:, None, None], cold.u, from_warm.u),
+                               rtol=0, atol=0)
+    assert bool((result.cost <= from_warm.cost).all())
+    with pytest.raises(ShapeError, match="restart must be"):
+        restarting.step(x0, x_ref, u_ref, restart=torch.tensor([True, False]))
+
+
 def test_the_compiled_kernels_exp_is_within_two_ulp_of_numpys():
     # The GP kernels' vectorized exp over the exponents they meet (<= 0, down to the
     # clamp at -700), at 0 and -0, and NaN kept.

@@ -74,7 +74,8 @@ class MPC:
              active: torch.Tensor | None = None,
              path: PathPreview | None = None,
              u_bounds: tuple[torch.Tensor, torch.Tensor] | None = None,
-             twins: torch.Tensor | None = None) -> SolverResult:
+             twins: torch.Tensor | None = None,
+             restart: torch.Tensor | None = None) -> SolverResult:
         """Solve from the measured ``x [B, 3]`` toward ``(x_ref [B, 3], u_ref [B, 2])``.
 
         ``active [B]`` (optional): only these scenarios are solved (e.g. the ones still
@@ -91,6 +92,12 @@ class MPC:
         ``twins[i]``'s solution, the one it would have computed (e.g. a scenario's nominal
         twin while its learning arm still drives without the GP); the result's ``twin``
         says which rows did.
+
+        ``restart [B]`` bool (optional): these rows are also solved from the cold start
+        (the references with LQR gains) after their warm-started solve, and keep the
+        cheaper of the two solutions (e.g. references that switched to another kind of
+        motion this step: the shifted plan of the last one can hold the solver in its
+        local optimum, the counter-steer at its bound through a recovery's grip turn).
 
         Raises:
             ShapeError: ``x`` is not ``[B, 3]``, the references have another ``B``, or the
@@ -123,8 +130,8 @@ class MPC:
         result = self.solver.solve(x, x_ref, u_ref, warm_start=self._warm,
                                    u_applied=self.applied_input, active=active,
                                    u_bounds=u_bounds)
-        if self.solver_settings.cold_restart and self._warm is not None:
-            result = self._cold_restarted(result, x, x_ref, u_ref, active, u_bounds)
+        if (self.solver_settings.cold_restart or restart is not None) and self._warm is not None:
+            result = self._cold_restarted(result, x, x_ref, u_ref, active, u_bounds, restart)
         if twins is not None:
             result = replace(result, twin=torch.full_like(twins, -1))
         if copies is not None:
@@ -135,11 +142,19 @@ class MPC:
         return result
 
     def _cold_restarted(self, result: SolverResult, x, x_ref, u_ref, active,
-                        u_bounds) -> SolverResult:
-        """``ADMMSettings.cold_restart``: the rows of ``result`` that stopped unconverged
-        solved again from the cold start, each keeping the cheaper of its two solutions."""
-        retry = (result.status == SolverStatus.MAX_ITERATIONS) | (
-            result.status == SolverStatus.FAILED)
+                        u_bounds, restart: torch.Tensor | None) -> SolverResult:
+        """The rows of ``result`` that stopped unconverged (``ADMMSettings.cold_restart``)
+        and those of ``restart [B]`` solved again from the cold start, each keeping the
+        cheaper of its two solutions."""
+        retry = torch.zeros_like(result.status, dtype=torch.bool)
+        if self.solver_settings.cold_restart:
+            retry = (result.status == SolverStatus.MAX_ITERATIONS) | (
+                result.status == SolverStatus.FAILED)
+        if restart is not None:
+            if restart.shape != retry.shape:
+                raise ShapeError(f"restart must be [B = {retry.shape[0]}] bool, got "
+                                 f"{list(restart.shape)}")
+            retry = retry | restart
         if active is not None:
             retry &= active
         if not bool(retry.any()):

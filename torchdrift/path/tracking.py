@@ -117,6 +117,13 @@ class PathTrackingParams:
             left the track where the MPC counter-steered from grip; in grip it tracks
             0.1-0.6 m (docs/results.md, forty-second session). A lap that drifted more
             than this is left as it is.
+        cold_start_at_switch: Where a row's references switch between a drift and a grip
+            turn (a recovery or a grip section begun or ended), its MPC step is also
+            solved from the cold start and keeps the cheaper solution (not in the paper;
+            off: the warm start alone): the shifted plan of the drift held the solver at
+            the counter-steer's bound through a recovery's grip turn (a converged local
+            optimum, 0.6 s at the lock while the car yawed out of the corner;
+            docs/results.md, forty-second session).
     """
 
     look_ahead: float = 30.0
@@ -141,6 +148,7 @@ class PathTrackingParams:
     drift_both_ways: bool = False
     drift_entry_braking: bool = False
     min_drift_fraction: float = 0.0
+    cold_start_at_switch: bool = False
 
     def __post_init__(self):
         for name in ("dk_max", "curvature_learning_max_step", "curvature_learning_max",

@@ -493,6 +493,7 @@ class ClosedLoop:
         self._in_grip_section = torch.zeros(rows, dtype=torch.bool)   # path.grip_curvature
         self._entering_drift = torch.zeros(rows, dtype=torch.bool)    # ... and out of one
         self._grip_fallback = torch.zeros(rows, dtype=torch.bool)   # path.min_drift_fraction
+        self._grip_references = torch.zeros(rows, dtype=torch.bool)  # path.cold_start_at_switch
         return s
 
     def _measure(self, state: torch.Tensor) -> Measurement:
@@ -562,7 +563,8 @@ class ClosedLoop:
             preview = path_preview(self.track, fr, s.tracker.distance, pose[:, 2], x[:, 1],
                                    x[:, 0], cfg.ocp.horizon * dt).masked(driving)
         res = self.mpc.step(x_safe, *refs, active=driving, path=preview,
-                            u_bounds=self._u_bounds, twins=self._solver_twins())
+                            u_bounds=self._u_bounds, twins=self._solver_twins(),
+                            restart=self._switched_references(driving))
         u = self._excite(res.u[:, 0], s.lap)
         ipopt_time = float("nan")
         if self.ipopt is not None:
@@ -648,6 +650,17 @@ class ClosedLoop:
         x_grip, u_grip = grip_turn(curvature, speed, mu, vehicle.a, vehicle.b)
         on = on[:, None, None]
         return torch.where(on, x_grip, x_refs), torch.where(on, u_grip, u_refs)
+
+    def _switched_references(self, driving: torch.Tensor) -> torch.Tensor | None:
+        """``path.cold_start_at_switch``: ``[rows]`` the ``driving`` rows whose references
+        switched between a drift and a grip turn this step (a recovery or a grip section
+        begun or ended), for :meth:`MPC.step`'s ``restart``; ``None`` when off."""
+        if not self.config.path.cold_start_at_switch:
+            return None
+        grip = self._recovering | self._in_grip_section
+        switched = driving & (grip != self._grip_references)
+        self._grip_references = grip.clone()
+        return switched
 
     def _drift_entry(self, fr, x, x_refs, k_p):
         """``path.drift_entry_braking``: the preview curvature ``k_p [rows, S]`` of the

@@ -429,9 +429,12 @@ TORCHDRIFT_DESIGN: dict[str, dict] = {
     # of 60 arms; thirty-ninth and fortieth sessions); a car that drifted less than half
     # of a lap's drift corners in grip from then on (roads grippier than believed and
     # heavy cars at mu 1.2 cornered 1-3 m off under drift references, a GP arm and a
-    # nominal arm lost; in grip 0.1-0.6 m; forty-second session)
+    # nominal arm lost; in grip 0.1-0.6 m; forty-second session); where the references
+    # switch between a drift and a grip turn the MPC also starts cold (the drift's plan
+    # held the counter-steer at the lock through a recovery: the last two arms lost on
+    # the grids and the edge cars; forty-second session)
     "path": {"kp": 0.001, "ki": 0.0001, "recovery_slip": 15.0, "grip_curvature": 0.02,
-             "min_drift_fraction": 0.5},
+             "min_drift_fraction": 0.5, "cold_start_at_switch": True},
     # lengthscales within 0.5-2 data standard deviations: no linear extrapolation of one
     # lap, no sensor noise read as structure
     "gp": {"max_lengthscale": 2.0, "min_lengthscale": 0.5},
