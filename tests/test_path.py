@@ -471,5 +471,7 @@ def test_grip_turn_is_the_kinematic_turn_within_the_tires_grip():
         PathTrackingParams(grip_curvature=-0.02)
     with pytest.raises(ParameterError, match="min_drift_fraction needs grip_curvature"):
         PathTrackingParams(min_drift_fraction=0.5)
+    with pytest.raises(ParameterError, match="share of a lap's steps"):
+        PathTrackingParams(min_drift_fraction=1.5, grip_curvature=0.02)
     with pytest.raises(ParameterError, match="grip_braking"):
         PathTrackingParams(grip_braking=0.0)

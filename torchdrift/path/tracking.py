@@ -158,6 +158,9 @@ class PathTrackingParams:
                      "reference_acceleration", "curvature_learning_gain", "recovery_slip",
                      "grip_curvature", "min_drift_fraction"):
             require_nonnegative(f"PathTrackingParams.{name}", getattr(self, name))
+        if self.min_drift_fraction > 1:
+            raise ParameterError("PathTrackingParams.min_drift_fraction is a share of a "
+                                 f"lap's steps (0-1), got {self.min_drift_fraction}")
         if self.min_drift_fraction > 0 and self.grip_curvature == 0:
             raise ParameterError("PathTrackingParams.min_drift_fraction needs grip_curvature "
                                  "> 0 (its grip turns are a grip section's)")
