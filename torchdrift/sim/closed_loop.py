@@ -1065,17 +1065,15 @@ class ClosedLoop:
                                         config={"mu": self.batch.mu, "lap": number})
             for b in who.nonzero().flatten().tolist():
                 self._laps[b].append(self._metrics(a, b, number))
-            if cfg.path.min_drift_fraction > 0:
-                self._fall_back_to_grip(who)
+                if self._drifted_too_little(self._laps[b][-1]):
+                    self._grip_fallback[b] = True
 
-    def _fall_back_to_grip(self, who: torch.Tensor) -> None:
-        """``path.min_drift_fraction``: the rows ``who [rows]`` whose lap just ended with
-        less than that share of drifting steps where the path asked for a drift corner in
-        grip from now on (:attr:`_grip_fallback`, a grip section everywhere)."""
-        for b in who.nonzero().flatten().tolist():
-            drifted = self._laps[b][-1].get("corner_drifting_fraction")    # None: not asked
-            if drifted is not None and drifted < self.config.path.min_drift_fraction:
-                self._grip_fallback[b] = True
+    def _drifted_too_little(self, lap: dict) -> bool:
+        """``path.min_drift_fraction``: whether a lap's metrics ``lap`` drifted less than
+        that share of the steps where the path asked for a drift (its row then corners in
+        grip from now on, :attr:`_grip_fallback`: a grip section everywhere)."""
+        drifted = lap.get("corner_drifting_fraction")                 # None: not asked
+        return drifted is not None and drifted < self.config.path.min_drift_fraction
 
     def _metrics(self, a, b: int, number: int) -> dict:
         v = a["valid"][b]
