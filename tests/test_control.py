@@ -15,6 +15,7 @@ from torchdrift.control import (
     QuadraticCost,
     SolverStatus,
 )
+from torchdrift.control.ilqr import ILQRSettings
 from torchdrift.control.ipopt import IpoptSolver
 from torchdrift.control.qp import SmoothingQP
 from torchdrift.dynamics.belief import BeliefDynamics, belief
@@ -330,19 +331,64 @@ def test_the_compiled_line_search_equals_torchs(path_states):
     dV1[2], dV2[2] = -1e-12 * J[2], 0.0                         # flat: converged, no step
     bad[3], mu[3] = True, 1e10                                  # no step at the LM limit
     flags = (torch.zeros(B, dtype=torch.bool), torch.zeros(B, dtype=torch.bool),
-             torch.tensor([False, True, False, False, False]))
+             torch.tensor([False, True, False, False, True]))  # row 4: near, the fit's stop
+    gain = torch.tensor([torch.inf, 1.0, 1.0, 1.0, 1e-2]) * J  # ... and the gains' tail
     args = (ocp.dynamics.step, cost, ilqr.settings, x, u, J, k, K, dV1, dV2, bad, mu,
-            torch.ones(B), flags)
+            torch.ones(B), gain, flags)
     fast = native.line_search(*args)
     assert fast is not None
     slow = line_search(*args[:3], x.clone().requires_grad_(True), *args[4:])
-    for a, b in zip((*fast[:5], *fast[5], fast[6]), (*slow[:5], *slow[5], slow[6]),
+    for a, b in zip((*fast[:6], *fast[6], fast[7]), (*slow[:6], *slow[6], slow[7]),
                     strict=True):
         torch.testing.assert_close(a, b.detach(), rtol=1e-12, atol=1e-12)
-    converged, failed, _ = fast[5]
+    converged, failed, _ = fast[6]
     assert bool(converged[2]) and not bool(converged[1] | failed[1]) and bool(failed[3])
     assert (fast[2][[0, 4]] < J[[0, 4]]).all()                  # the others took a step
     assert native.line_search(*args[:3], x.float(), *args[4:]) is None
+
+
+def test_the_line_search_fit_picks_the_lower_end_of_an_exact_quadratic():
+    # Along a line whose cost is exactly J + g a + c a^2, the fit through J, the slope g and
+    # the cost at a is that quadratic: it prefers a to a' exactly where a' costs more.
+    from torchdrift.control import native
+    from torchdrift.control.native import fit_prefers
+
+    g = torch.Generator().manual_seed(3)
+    slope = -torch.rand(200, generator=g) - 0.1
+    curvature = torch.randn(200, generator=g)
+    a, a_next = torch.rand(200, generator=g) * 0.9 + 0.1, torch.rand(200, generator=g)
+
+    def cost(t):
+        return slope * t + curvature * t * t                      # J = 0
+
+    prefers = fit_prefers(a, a_next, -cost(a), slope)
+    assert torch.equal(prefers, cost(a_next) >= cost(a))
+    assert 0 < int(prefers.sum()) < 200                          # both outcomes drawn
+    # the kernel's (numba's where it runs) on floats
+    assert [bool(native._fit_prefers(float(a[i]), float(a_next[i]), float(-cost(a)[i]),
+                                     float(slope[i]))) for i in range(200)] == prefers.tolist()
+
+
+def test_ilqr_stopped_by_the_tail_of_its_gains_is_within_tol_of_the_optimum():
+    # The geometric tail of the gains stops a converging scenario one confirming iteration
+    # early: its cost within tol |J| of the one a far tighter tolerance reaches.
+    x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0, 25.0), seed=2)
+    ocp = DriftOCP()
+    cost = ocp.quadratic_cost(x_ref, u_ref)
+    u0 = u_ref[:, None].expand(-1, ocp.settings.horizon, -1)
+    start = ocp.initial_belief(x0)
+    solver = ILQR(ocp.dynamics)
+    ours = solver.solve(start, u0, cost)
+    tight = ILQR(ocp.dynamics, ILQRSettings(tol=1e-14, max_iterations=200)).solve(
+        start, u0, cost)
+    assert ours.statuses() == [SolverStatus.CONVERGED] * 4
+    tol = solver.settings.tol
+    assert ((ours.cost - tight.cost).abs() <= tol * tight.cost.abs()).all()
+    # the last step gained more than tol |J| where the tail stopped it (one row at least)
+    before = torch.stack([solver.solve(start[b:b + 1], u0[b:b + 1], cost.select(
+        torch.tensor([b])), max_iterations=int(ours.iterations[b]) - 1).cost[0]
+        for b in range(4)])
+    assert ((before - ours.cost) > tol * ours.cost.abs()).any()
 
 
 def test_a_kernel_that_does_not_compile_leaves_its_numpy_path(monkeypatch):

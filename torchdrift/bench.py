@@ -87,11 +87,11 @@ def admm_sequence(ocp, seq, settings):
 
 def _warm_up(ocp, seq, settings) -> float:
     """Wall time of an untimed pass along ``seq`` (compiles the kernels of a compiled
-    variant, so that its timed pass measures the solver, not the compiler); 0 if eager."""
-    if not settings.ilqr.compile:
-        return 0.0
+    variant, so that its timed pass measures the solver, not the compiler), or along its
+    first step where eager (numba's kernels: compiled at their first call where the disk
+    cache lacks them, e.g. on a fresh clone, ~1 s a step measured otherwise)."""
     t0 = time.perf_counter()
-    admm_sequence(ocp, seq, settings)
+    admm_sequence(ocp, seq if settings.ilqr.compile else seq[:1], settings)
     return time.perf_counter() - t0
 
 

@@ -149,9 +149,12 @@ class ILQRSettings:
             and shrinks while they succeed, so a run of failures escalates quickly).
         step_sizes: Line-search candidates, in the order they are tried: the search takes
             the cheapest accepted one up to the first that does not improve on an accepted
-            one (the compiled search rolls no more out: 2-2.4 instead of 6 a row measured
-            on warm-started B = 256 steps, the same choice where the cost is unimodal
-            along the candidates).
+            one, or, near a minimum (``near``: the DDP phase), up to an improving one where
+            the quadratic through the cost, its slope ``dV1`` and that candidate's cost is
+            higher at the next candidate (the compiled search rolls no more out: the same
+            choice where the cost is unimodal, or quadratic, along the candidates; far
+            from a minimum it is not: a binding-box step's full step fit the quadratic
+            model to 1 % and 0.8 still gained a third more).
         accept_ratio: Minimal actual/expected decrease for a step to be accepted.
         second_order: Keep the dynamics' second derivatives in the backward pass (DDP, with
             the costates of the previous pass) where the dynamics offer
@@ -461,22 +464,28 @@ def predicts_no_decrease(dV1: torch.Tensor, dV2: torch.Tensor, bad: torch.Tensor
 
 
 def line_search(step, cost: QuadraticCost, settings: ILQRSettings, x, u, J, k, K, dV1, dV2,
-                bad, mu, delta, flags):
+                bad, mu, delta, gain, flags):
     """The line search of one iteration and its bookkeeping (one kernel when compiled).
 
     Rolls out every candidate of ``settings.step_sizes`` (:func:`line_search_candidates`),
     takes the cheapest accepted one before the first that does not improve on an accepted
-    one (see :class:`ILQRSettings`), tests convergence and updates the LM schedule.
+    one or after one the line's quadratic fit prefers (see :class:`ILQRSettings`), tests
+    convergence and updates the LM schedule. Converged: no decrease predicted, an accepted
+    step that gains at most ``tol |J|``, or one whose gain ``g`` over the previous one's
+    (ratio ``rho < 1``) puts the geometric tail ``g rho / (1 - rho)`` of the gains to come
+    within ``tol |J|`` (saves the last, confirming iteration of a converging row).
 
     Args:
         x, u, J: ``[B, N+1, n]``, ``[B, N, m]``, ``[B]`` current iterate and its cost.
         k, K, dV1, dV2, bad: from :func:`riccati` (``bad [B]``: ``Q_uu`` not positive
             definite).
         mu, delta: ``[B]`` LM regularization and its factor.
+        gain: ``[B]`` the cost decrease of the last accepted step (``inf`` before one).
         flags: ``[B]`` bool ``(converged, failed, near)`` of the iterations so far.
 
     Returns:
-        ``x, u, J, mu, delta`` updated (unchanged where no step was accepted), the ``flags``
+        ``x, u, J, mu, delta, gain`` updated (unchanged where no step was accepted), the
+        ``flags``
         with this iteration's or-ed in (``near``: a step gained little, switch to DDP) and
         ``active [B]`` (neither converged nor failed).
     """
@@ -496,12 +505,25 @@ def line_search(step, cost: QuadraticCost, settings: ILQRSettings, x, u, J, k, K
     accepted = torch.where(ok, Jn, torch.full_like(Jn, float("inf")))
     best_before = torch.cat((torch.full_like(Jn[:, :1], float("inf")),
                              accepted.cummin(1).values[:, :-1]), 1)
-    past = torch.isfinite(best_before) & ~(accepted < best_before)
+    improves = accepted < best_before
+    # also past, near a minimum: those after an improving one whose quadratic fit prefers
+    # it to the next
+    fit_stop = (improves[:, :-1] & flags[2][:, None]
+                & native.fit_prefers(alphas[:-1], alphas[1:], J[:, None] - Jn[:, :-1],
+                                     dV1[:, None]))
+    past = ((torch.isfinite(best_before) & ~improves)
+            | torch.cat((torch.zeros_like(fit_stop[:, :1]), fit_stop), 1))
     sel = torch.where(past.cumsum(1) > 0, torch.full_like(accepted, float("inf")),
                       accepted).argmin(1)
     rows = torch.arange(x.shape[0], device=x.device)
     x_new, u_new, J_new = xn[rows, sel], un[rows, sel], Jn[rows, sel]
-    converged = flat | (any_ok & (J - J_new <= st.tol * J.abs().clamp(min=1e-12)))
+    gain_new = J - J_new
+    rate = gain_new / gain
+    tail = torch.where(torch.isfinite(gain) & (rate < 1), gain_new * rate / (1 - rate),
+                       torch.full_like(rate, torch.inf))
+    converged = flat | (any_ok & (torch.minimum(gain_new, tail)
+                                  <= st.tol * J.abs().clamp(min=1e-12)))
+    gain = torch.where(any_ok, gain_new, gain)
     x = torch.where(any_ok[:, None, None], x_new, x)
     u = torch.where(any_ok[:, None, None], u_new, u)
     J_prev, J = J, torch.where(any_ok, J_new, J)
@@ -515,7 +537,7 @@ def line_search(step, cost: QuadraticCost, settings: ILQRSettings, x, u, J, k, K
     # start fell into a far worse minimum on a drift OCP whose box binds).
     near = any_ok & (J_prev - J <= st.second_order_switch * J.abs())
     converged, failed, near = flags[0] | converged, flags[1] | failed, flags[2] | near
-    return x, u, J, mu, delta, (converged, failed, near), ~(converged | failed)
+    return x, u, J, mu, delta, gain, (converged, failed, near), ~(converged | failed)
 
 
 class SubBatch:
@@ -612,7 +634,8 @@ class ILQR:
                     Czz, retry)
         return self._lq_backward(A, Bm, cost, x, u, mu, free, Czz, retry)
 
-    def _iterate(self, dynamics, cost, x, u, J, mu, delta, profile, free, flags, costates):
+    def _iterate(self, dynamics, cost, x, u, J, mu, delta, gain, profile, free, flags,
+                 costates):
         """One iteration for the scenarios in the batch; returns the new iterate, the
         ``flags = (converged, failed, near)`` updated and the ``active`` mask."""
         k, K, dV1, dV2, bad, grad, costates = self.backward(
@@ -620,15 +643,15 @@ class ILQR:
             flags[2] if self.settings.second_order else None, costates)
         if bool(predicts_no_decrease(dV1, dV2, bad, J, self.settings.tol).all()):
             converged = torch.ones_like(flags[0])        # all converged: nothing to roll out
-            return (x, u, J, mu, delta, K, grad, (converged, flags[1], flags[2]),
+            return (x, u, J, mu, delta, gain, K, grad, (converged, flags[1], flags[2]),
                     torch.zeros_like(converged), costates)
         with profile("rollout"):
             args = (dynamics.step, cost, self.settings, x, u, J, k, K, dV1, dV2, bad, mu,
-                    delta, flags)
+                    delta, gain, flags)
             compiled = None if self.settings.compile else native.line_search(*args)
-            x, u, J, mu, delta, flags, active = (self._line_search(*args) if compiled is None
-                                                 else compiled)
-        return x, u, J, mu, delta, K, grad, flags, active, costates
+            x, u, J, mu, delta, gain, flags, active = (
+                self._line_search(*args) if compiled is None else compiled)
+        return x, u, J, mu, delta, gain, K, grad, flags, active, costates
 
     def solve(self, x0: torch.Tensor, u_init: torch.Tensor, cost: QuadraticCost,
               max_iterations: int | None = None, mu: torch.Tensor | None = None,
@@ -662,6 +685,7 @@ class ILQR:
         n = x0.shape[-1]
         mu = x0.new_full((B,), st.mu_init) if mu is None else mu.clone()
         delta = torch.ones_like(mu)
+        gain = torch.full_like(mu, torch.inf)
         near = torch.zeros_like(mu, dtype=torch.bool)
         costates = x0.new_zeros(B, N, n)
         u = u_init.clone()
@@ -686,8 +710,8 @@ class ILQR:
             if left == 0:
                 break
             if left == B:                 # nobody has left yet: no gather, no scatter
-                x, u, J, mu, delta, K, grad, flags, active, costates = self._iterate(
-                    dynamics, cost, x, u, J, mu, delta, profile, free,
+                x, u, J, mu, delta, gain, K, grad, flags, active, costates = self._iterate(
+                    dynamics, cost, x, u, J, mu, delta, gain, profile, free,
                     (converged, failed, near), costates)
                 converged, failed, near = flags
                 whole_batch_iterations += 1
@@ -695,9 +719,9 @@ class ILQR:
             sub_dyn = batch.dynamics(active.nonzero().squeeze(1))
             idx = batch.index                       # every scenario where none can leave
             sub_cost = cost if len(idx) == B else cost.select(idx)
-            xs, us, Js, mus, deltas, Ks, grads, flags, _, lams = self._iterate(
-                sub_dyn, sub_cost, x[idx], u[idx], J[idx], mu[idx], delta[idx], profile,
-                None if free is None else free[idx],
+            xs, us, Js, mus, deltas, gains, Ks, grads, flags, _, lams = self._iterate(
+                sub_dyn, sub_cost, x[idx], u[idx], J[idx], mu[idx], delta[idx], gain[idx],
+                profile, None if free is None else free[idx],
                 (converged[idx], failed[idx], near[idx]), costates[idx])
             keep = active[idx]                               # scenarios frozen in place
             w3 = keep[:, None, None]
@@ -706,6 +730,7 @@ class ILQR:
             J[idx] = torch.where(keep, Js, J[idx])
             mu[idx] = torch.where(keep, mus, mu[idx])
             delta[idx] = torch.where(keep, deltas, delta[idx])
+            gain[idx] = torch.where(keep, gains, gain[idx])
             costates[idx] = torch.where(w3, lams, costates[idx])
             K[idx] = torch.where(keep[:, None, None, None], Ks, K[idx])
             grad[idx] = torch.where(w3, grads, grad[idx])

@@ -328,14 +328,14 @@ _rollout_kernel = numba.njit(cache=True, error_model="numpy")(_rollout) if AVAIL
 
 
 def line_search(step, cost, settings, x: torch.Tensor, u: torch.Tensor, J, k, K, dV1, dV2,
-                bad, mu, delta, flags):
+                bad, mu, delta, gain, flags):
     """:func:`~torchdrift.control.ilqr.line_search` compiled (same arguments and returns),
     where the dynamics of ``step`` have a compiled twin, two inputs and a cost whose weights
     are ``[n]`` vectors; ``None`` otherwise (the torch line search runs)."""
     if not AVAILABLE or u.shape[-1] != 2 or torch.compiler.is_compiling():
         return None
     model = compiled_model(getattr(step, "__self__", None), x.shape[0], x, u, J, k, K, dV1,
-                           dV2, mu, delta, *_cost_tensors(cost))
+                           dV2, mu, delta, gain, *_cost_tensors(cost))
     packed = None if model is None else _cost_arrays(cost, x, u)
     if packed is None:
         return None
@@ -343,14 +343,14 @@ def line_search(step, cost, settings, x: torch.Tensor, u: torch.Tensor, J, k, K,
     out = run_kernel(
         _line_search_kernel,
         _f64(x), _f64(u), _f64(J), _f64(k), _f64(K), _f64(dV1), _f64(dV2), bad.numpy(),
-        _f64(mu), _f64(delta), *(f.numpy() for f in flags),
+        _f64(mu), _f64(delta), _f64(gain), *(f.numpy() for f in flags),
         np.asarray(st.step_sizes, dtype=np.float64),
         (st.tol, st.accept_ratio, st.mu_factor, st.mu_min, st.mu_max, st.second_order_switch),
         packed, model)
     if out is None:
         return None
-    x, u, J, mu, delta, converged, failed, near = (torch.from_numpy(a) for a in out)
-    return x, u, J, mu, delta, (converged, failed, near), ~(converged | failed)
+    x, u, J, mu, delta, gain, converged, failed, near = (torch.from_numpy(a) for a in out)
+    return x, u, J, mu, delta, gain, (converged, failed, near), ~(converged | failed)
 
 
 def lq_backward(A: torch.Tensor, Bm: torch.Tensor, cost, x: torch.Tensor, u: torch.Tensor,
@@ -540,14 +540,31 @@ def _at_least(v, floor):
     return v if math.isnan(v) or v >= floor else floor
 
 
-def _line_search(x, u, J, k, K, dV1, dV2, bad, mu, delta, converged, failed, near, alphas,
-                 st, cost, model):
+def fit_prefers(a, a_next, decrease, slope):
+    """Whether the quadratic along the search line through the cost ``J`` at 0 (slope
+    ``dV1``) and ``J - decrease`` at step ``a`` is higher at ``a_next`` than at ``a``:
+    the line search then rolls ``a_next`` out no more (floats or tensors)."""
+    curvature = (-decrease - a * slope) / (a * a)
+    return a_next * slope + a_next * a_next * curvature >= -decrease
+
+
+def _gains_converged(gain, previous, limit):
+    """An accepted step's ``gain`` within ``limit``, or the geometric tail of the gains to
+    come (their ratio to the ``previous`` one's, where that is below 1) within it."""
+    rate = gain / previous
+    return gain <= limit or (math.isfinite(previous) and rate < 1.0
+                             and gain * rate / (1.0 - rate) <= limit)
+
+
+def _line_search(x, u, J, k, K, dV1, dV2, bad, mu, delta, gain, converged, failed, near,
+                 alphas, st, cost, model):
     """The kernel of :func:`line_search`: ``st = (tol, accept_ratio, mu_factor, mu_min,
-    mu_max, second_order_switch)``; returns ``x, u, J, mu, delta`` and the three flags."""
+    mu_max, second_order_switch)``; returns ``x, u, J, mu, delta, gain`` and the three
+    flags."""
     tol, accept, f, mu_min, mu_max, switch = st
     B, N, n = x.shape[0], u.shape[1], x.shape[2]
     x_out, u_out = x.copy(), u.copy()
-    J_out, mu_out, delta_out = J.copy(), mu.copy(), delta.copy()
+    J_out, mu_out, delta_out, gain_out = J.copy(), mu.copy(), delta.copy(), gain.copy()
     conv_out, failed_out, near_out = converged.copy(), failed.copy(), near.copy()
     xs, us = np.empty((N + 1, n)), np.empty((N, 2))
     base, dz = np.empty((N, 2)), np.empty(n + 2)
@@ -569,12 +586,15 @@ def _line_search(x, u, J, k, K, dV1, dV2, bad, mu, delta, converged, failed, nea
             if ok and Jn < best_J:
                 best, best_J = s, Jn
                 x_out[b], u_out[b] = xs, us
+                if near[b] and s + 1 < alphas.shape[0] and _fit_prefers(
+                        a, alphas[s + 1], J[b] - Jn, dV1[b]):
+                    break                 # near a minimum the line's quadratic fit decides
             elif best >= 0:               # past the best accepted one: the rest not rolled out
                 break
         any_ok = best >= 0
-        done = flat or (any_ok and J[b] - best_J <= tol * scale)
         if any_ok:
-            J_out[b] = best_J
+            J_out[b], gain_out[b] = best_J, J[b] - best_J
+        done = flat or (any_ok and _gains_converged(gain_out[b], gain[b], tol * scale))
         if not flat:
             delta_out[b] = min(delta[b] / f, 1 / f) if any_ok else max(delta[b] * f, f)
             mu_out[b] = min(max(mu[b] * delta_out[b], mu_min), mu_max)
@@ -583,12 +603,14 @@ def _line_search(x, u, J, k, K, dV1, dV2, bad, mu, delta, converged, failed, nea
         conv_out[b] |= done
         failed_out[b] |= lost
         near_out[b] |= close
-    return x_out, u_out, J_out, mu_out, delta_out, conv_out, failed_out, near_out
+    return x_out, u_out, J_out, mu_out, delta_out, gain_out, conv_out, failed_out, near_out
 
 
 if AVAILABLE:
     _trajectory_cost = numba.njit(cache=True, error_model="numpy")(_trajectory_cost)
     _at_least = numba.njit(cache=True)(_at_least)
+    _fit_prefers = numba.njit(cache=True)(fit_prefers)
+    _gains_converged = numba.njit(cache=True)(_gains_converged)
     _line_search_kernel = numba.njit(cache=True, error_model="numpy")(_line_search)
     _lq_parts = numba.njit(cache=True)(_lq_parts)
     _lq_kernel = numba.njit(cache=True)(_lq)

@@ -305,11 +305,15 @@ def _dot(a, b):
 
 
 def _quadratic_form(A, k):
-    """``k^T A k`` of ``A [M, M]``, ``k [M]`` (fused, reordered: no BLAS call for one
-    vector, ~2 x faster at ``M = 50``)."""
+    """``k^T A k`` of a symmetric ``A [M, M]``, ``k [M]`` from its lower triangle (fused,
+    reordered: no BLAS call for one vector, ~2 x faster at ``M = 50``; the triangle a
+    third faster again)."""
     s = 0.0
     for i in range(k.shape[0]):
-        s += _dot(A[i], k) * k[i]
+        row, below = A[i], 0.0
+        for j in range(i):
+            below += row[j] * k[j]
+        s += k[i] * (2.0 * below + row[i] * k[i])
     return s
 
 
