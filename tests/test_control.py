@@ -391,6 +391,35 @@ def test_ilqr_stopped_by_the_tail_of_its_gains_is_within_tol_of_the_optimum():
     assert ((before - ours.cost) > tol * ours.cost.abs()).any()
 
 
+def test_a_converged_plan_starts_its_shifted_successor_in_the_second_order_phase():
+    # The warm start of a converged solve flags its rows; from the shifted plan, a solve
+    # that starts second order reaches the Gauss-Newton start's optimum in fewer
+    # iterations (Gauss-Newton's first steps overshoot a curved model: a GP residual).
+    from torchdrift.gp import GPTrainer, TrainerSettings
+    from torchdrift.sim.synthetic import lqr_lap
+
+    lap = lqr_lap(torch.tensor([30.0]), steps=200, seed=1)      # the benchmark's GP
+    trainer = GPTrainer(1, TrainerSettings(capacity=50))
+    trainer.update(lap.x, lap.u, lap.x_next, lap.valid)
+    x0, x_ref, u_ref = scenarios((22.0, 30.0, 38.0, 26.0), seed=3)
+    ocp = DriftOCP(BeliefDynamics(residual=trainer.posterior().expand(4)))
+    first = ADMMiLQR(ocp).solve(x0, x_ref, u_ref)
+    assert torch.equal(first.warm_start.second_order,
+                       first.status == int(SolverStatus.CONVERGED))
+    assert bool(first.warm_start.second_order.all())
+    warm = first.warm_start.shifted()
+    x1 = ocp.dynamics.step(belief(x0), first.u[:, 0]) + torch.tensor(
+        [0.3, 0.02, 0.02, 0.0, 0.0, 0.0])                          # a disturbance
+    cost = ocp.quadratic_cost(x_ref, u_ref)
+    solver = ILQR(ocp.dynamics)
+    runs = [solver.solve(x1, warm.u, cost, mu=warm.mu, second_order=flags)
+            for flags in (None, warm.second_order)]
+    gn, ddp = runs
+    assert gn.statuses() == ddp.statuses() == [SolverStatus.CONVERGED] * 4
+    torch.testing.assert_close(ddp.cost, gn.cost, rtol=1e-8, atol=0)
+    assert int(ddp.iterations.sum()) < int(gn.iterations.sum())
+
+
 def test_a_kernel_that_does_not_compile_leaves_its_numpy_path(monkeypatch):
     # A numba release that types a kernel differently must not lose a run: one warning,
     # and the NumPy/torch paths give the same solution.

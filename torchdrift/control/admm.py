@@ -301,7 +301,8 @@ class ADMMiLQR:
                 else None
             self._polish((~skipped).nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u, y, mu,
                          K, done, (tried, unsettled), box, ilqr_iterations, prof,
-                         st.first_iterations, s / rho[:, None, None], carried)
+                         st.first_iterations, s / rho[:, None, None], carried,
+                         warm.second_order)
         qp = None if exact else self._smoothing_qp(ocp.weights(x0))
         for _ in range(st.max_iterations):
             active = ~(done | failed | self._spent(ilqr_iterations))
@@ -371,7 +372,9 @@ class ADMMiLQR:
         return SolverResult(x=x, u=u, cost=J, status=status, iterations=iterations,
                             primal_residual=r_prim, dual_residual=r_dual,
                             solve_time=time.perf_counter() - t0,
-                            warm_start=WarmStart(x, u, y, K, rho, mu), profile=prof,
+                            warm_start=WarmStart(x, u, y, K, rho, mu,
+                                                 second_order=status == SolverStatus.CONVERGED),
+                            profile=prof,
                             ilqr_iterations=ilqr_iterations)
 
     def _left(self, ilqr_iterations: torch.Tensor) -> torch.Tensor | None:
@@ -399,7 +402,8 @@ class ADMMiLQR:
 
     def _polish(self, idx, xbar0, cost, w, x_w, u, y, mu, K, done, memory, box: InputBox,
                 ilqr_iterations, prof, iterations: int, duals: torch.Tensor,
-                active: torch.Tensor | None = None) -> None:
+                active: torch.Tensor | None = None,
+                second_order: torch.Tensor | None = None) -> None:
         """Solve the scenarios ``idx`` with the active set of ``y`` held; updates in place.
 
         Accepted (``done``) where the iLQR converged inside the box with the cost gradient
@@ -415,7 +419,9 @@ class ADMMiLQR:
         held inputs, zero on the others), so that a warm start from it holds the same
         inputs (shifted).
         ``active``: ``[B, N, 2]`` (-1 / 0 / +1) set to start from instead of the one of
-        ``u`` and ``y`` (see :meth:`_active_set`).
+        ``u`` and ``y`` (see :meth:`_active_set`). ``second_order [B]``: the scenarios
+        whose first iLQR starts in its second-order phase (a converged warm start's);
+        a refinement continues with Gauss-Newton.
         """
         ocp = self.ocp
         box = box.select(idx)
@@ -442,7 +448,10 @@ class ADMMiLQR:
                                   mu=_rows(mu, idx, whole), max_iterations=iterations,
                                   dynamics=dyn, x_init=x_init, profile=prof,
                                   free=~(lower | upper),
-                                  limits=self._left(_rows(ilqr_iterations, idx, whole)))
+                                  limits=self._left(_rows(ilqr_iterations, idx, whole)),
+                                  second_order=None if second_order is None
+                                  else _rows(second_order, idx, whole))
+            second_order = None                  # a refinement: Gauss-Newton first
             ilqr_iterations[idx] += res.iterations
             olds = tuple(_rows(t, idx, whole) for t in (w, x_w, u, mu, K, done))
             flags, news = self._polish_verdict(lower, upper, lo, hi, res.gradient, res.x,

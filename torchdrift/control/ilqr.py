@@ -149,7 +149,8 @@ class ILQRSettings:
             and shrinks while they succeed, so a run of failures escalates quickly).
         step_sizes: Line-search candidates, in the order they are tried: the search takes
             the cheapest accepted one up to the first that does not improve on an accepted
-            one, or, near a minimum (``near``: the DDP phase), up to an improving one where
+            one, or, near a minimum (the DDP phase, or a step predicted to gain at most
+            ``second_order_switch`` of the cost), up to an improving one where
             the quadratic through the cost, its slope ``dV1`` and that candidate's cost is
             higher at the next candidate (the compiled search rolls no more out: the same
             choice where the cost is unimodal, or quadratic, along the candidates; far
@@ -161,7 +162,14 @@ class ILQRSettings:
             ``weighted_hessian``; iLQR's Gauss-Newton model converges only linearly where
             the model is strongly curved (the GP residual).
         second_order_switch: Relative cost decrease of an accepted step below which a
-            scenario switches from Gauss-Newton to second order (and stays there).
+            scenario switches from Gauss-Newton to second order (and stays there); a
+            solve from the shifted plan of a converged one starts there
+            (:meth:`ILQR.solve`'s ``second_order``; measured on the benchmark's
+            warm-started B = 256 GP steps: Gauss-Newton's first steps overshot, 3.3
+            line-search rollouts a row against 1.1 in the second-order phase; starting
+            there 12 % fewer iterations, a fifth less time). A cold start, or a solve
+            continued from one stopped unconverged, begins with Gauss-Newton, which keeps
+            to the basin of its initial guess.
         compile: Run the rollouts, the line search, the linearization and the LQ backward
             pass as ``torch.compile`` kernels (:mod:`torchdrift.control.kernels`: a one-off
             compile of minutes, cached on disk; then ~5 x faster MPC steps; eager where
@@ -471,9 +479,11 @@ def line_search(step, cost: QuadraticCost, settings: ILQRSettings, x, u, J, k, K
     takes the cheapest accepted one before the first that does not improve on an accepted
     one or after one the line's quadratic fit prefers (see :class:`ILQRSettings`), tests
     convergence and updates the LM schedule. Converged: no decrease predicted, an accepted
-    step that gains at most ``tol |J|``, or one whose gain ``g`` over the previous one's
-    (ratio ``rho < 1``) puts the geometric tail ``g rho / (1 - rho)`` of the gains to come
-    within ``tol |J|`` (saves the last, confirming iteration of a converging row).
+    step that gains at most ``tol |J|``, or a second-order one whose gain ``g`` over the
+    previous one's (ratio ``rho < 1``) puts the geometric tail ``g rho / (1 - rho)`` of the
+    gains to come within ``tol |J|`` (saves the last, confirming iteration of a converging
+    row; not after Gauss-Newton steps, whose rate varies: measured 0.85, 0.04, 4e-4 on one
+    row, whose next gain was 30 x that tail).
 
     Args:
         x, u, J: ``[B, N+1, n]``, ``[B, N, m]``, ``[B]`` current iterate and its cost.
@@ -506,9 +516,10 @@ def line_search(step, cost: QuadraticCost, settings: ILQRSettings, x, u, J, k, K
     best_before = torch.cat((torch.full_like(Jn[:, :1], float("inf")),
                              accepted.cummin(1).values[:, :-1]), 1)
     improves = accepted < best_before
-    # also past, near a minimum: those after an improving one whose quadratic fit prefers
-    # it to the next
-    fit_stop = (improves[:, :-1] & flags[2][:, None]
+    # also past, near a minimum (DDP, or a small predicted step): those after an improving
+    # one whose quadratic fit prefers it to the next
+    local = flags[2] | ((dV1 + dV2).abs() <= st.second_order_switch * J.abs().clamp(min=1e-12))
+    fit_stop = (improves[:, :-1] & local[:, None]
                 & native.fit_prefers(alphas[:-1], alphas[1:], J[:, None] - Jn[:, :-1],
                                      dV1[:, None]))
     past = ((torch.isfinite(best_before) & ~improves)
@@ -518,8 +529,9 @@ def line_search(step, cost: QuadraticCost, settings: ILQRSettings, x, u, J, k, K
     rows = torch.arange(x.shape[0], device=x.device)
     x_new, u_new, J_new = xn[rows, sel], un[rows, sel], Jn[rows, sel]
     gain_new = J - J_new
-    rate = gain_new / gain
-    tail = torch.where(torch.isfinite(gain) & (rate < 1), gain_new * rate / (1 - rate),
+    previous = torch.where(flags[2], gain, torch.full_like(gain, torch.inf))   # DDP steps
+    rate = gain_new / previous
+    tail = torch.where(torch.isfinite(previous) & (rate < 1), gain_new * rate / (1 - rate),
                        torch.full_like(rate, torch.inf))
     converged = flat | (any_ok & (torch.minimum(gain_new, tail)
                                   <= st.tol * J.abs().clamp(min=1e-12)))
@@ -657,13 +669,16 @@ class ILQR:
               max_iterations: int | None = None, mu: torch.Tensor | None = None,
               x_init: torch.Tensor | None = None, dynamics=None,
               profile: Profile | None = None, free: torch.Tensor | None = None,
-              limits: torch.Tensor | None = None) -> SolverResult:
+              limits: torch.Tensor | None = None,
+              second_order: torch.Tensor | None = None) -> SolverResult:
         """Minimize ``cost`` from ``x0 [B, n]``, starting at ``u_init [B, N, m]``.
 
         Args:
             x_init: ``[B, N+1, n]``, if given, the rollout of ``u_init`` from ``x0`` (saves
                 that rollout when the caller has it, e.g. between ADMM iterations).
             mu: ``[B]`` initial regularization (to continue a warm solve).
+            second_order: ``[B]`` bool, scenarios that start in the second-order phase
+                (e.g. from the shifted plan of a converged solve; default: none).
             dynamics: Overrides the solver's dynamics (e.g. a sub-batch of scenarios).
             profile: Accumulates the component times.
             free: Optional ``[B, N, m]`` bool mask of the inputs that may move (the others
@@ -686,7 +701,8 @@ class ILQR:
         mu = x0.new_full((B,), st.mu_init) if mu is None else mu.clone()
         delta = torch.ones_like(mu)
         gain = torch.full_like(mu, torch.inf)
-        near = torch.zeros_like(mu, dtype=torch.bool)
+        near = torch.zeros_like(mu, dtype=torch.bool) if second_order is None else \
+            second_order.clone()
         costates = x0.new_zeros(B, N, n)
         u = u_init.clone()
         if x_init is None:
@@ -747,5 +763,6 @@ class ILQR:
         return SolverResult(x=x, u=u, cost=J, status=status, iterations=iterations,
                             primal_residual=zeros, dual_residual=zeros,
                             solve_time=time.perf_counter() - t0,
-                            warm_start=WarmStart(x, u, torch.zeros_like(u), K, mu=mu),
+                            warm_start=WarmStart(x, u, torch.zeros_like(u), K, mu=mu,
+                                                 second_order=converged.clone()),
                             profile=profile, ilqr_iterations=iterations, gradient=grad)

@@ -573,6 +573,7 @@ def _line_search(x, u, J, k, K, dV1, dV2, bad, mu, delta, gain, converged, faile
         row = model_row(model, b)
         scale = _at_least(abs(J[b]), 1e-12)
         flat = not bad[b] and abs(dV1[b] + dV2[b]) <= tol * scale
+        local = near[b] or abs(dV1[b] + dV2[b]) <= switch * scale
         best, best_J = -1, np.inf
         for s in range(0 if bad[b] or flat else alphas.shape[0]):   # no step: no rollout
             a = alphas[s]
@@ -586,7 +587,7 @@ def _line_search(x, u, J, k, K, dV1, dV2, bad, mu, delta, gain, converged, faile
             if ok and Jn < best_J:
                 best, best_J = s, Jn
                 x_out[b], u_out[b] = xs, us
-                if near[b] and s + 1 < alphas.shape[0] and _fit_prefers(
+                if local and s + 1 < alphas.shape[0] and _fit_prefers(
                         a, alphas[s + 1], J[b] - Jn, dV1[b]):
                     break                 # near a minimum the line's quadratic fit decides
             elif best >= 0:               # past the best accepted one: the rest not rolled out
@@ -594,7 +595,8 @@ def _line_search(x, u, J, k, K, dV1, dV2, bad, mu, delta, gain, converged, faile
         any_ok = best >= 0
         if any_ok:
             J_out[b], gain_out[b] = best_J, J[b] - best_J
-        done = flat or (any_ok and _gains_converged(gain_out[b], gain[b], tol * scale))
+        done = flat or (any_ok and _gains_converged(gain_out[b], gain[b] if near[b] else np.inf,
+                                                    tol * scale))
         if not flat:
             delta_out[b] = min(delta[b] / f, 1 / f) if any_ok else max(delta[b] * f, f)
             mu_out[b] = min(max(mu[b] * delta_out[b], mu_min), mu_max)

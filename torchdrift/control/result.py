@@ -32,6 +32,8 @@ class WarmStart:
             backward pass (the new initial guess tracks ``x`` with them), or ``None``.
         rho: ``[B]`` ADMM penalties, or ``None``.
         mu: ``[B]`` Levenberg-Marquardt regularization of the iLQR, or ``None``.
+        second_order: ``[B]`` bool, the scenarios whose plan converged (their next solve,
+            from it shifted, starts the iLQR in its second-order phase), or ``None``.
     """
 
     x: torch.Tensor
@@ -40,11 +42,13 @@ class WarmStart:
     K: torch.Tensor | None = None
     rho: torch.Tensor | None = None
     mu: torch.Tensor | None = None
+    second_order: torch.Tensor | None = None
 
     def shifted(self) -> WarmStart:
         """Shift the trajectories by one step, repeating the last (the MPC warm start)."""
         sh = lambda t: None if t is None else torch.cat((t[:, 1:], t[:, -1:]), 1)  # noqa: E731
-        return WarmStart(sh(self.x), sh(self.u), sh(self.y), sh(self.K), self.rho, self.mu)
+        return WarmStart(sh(self.x), sh(self.u), sh(self.y), sh(self.K), self.rho, self.mu,
+                         self.second_order)
 
     def select(self, index: torch.Tensor) -> WarmStart:
         """The warm start of the scenarios ``index``."""
