@@ -190,6 +190,23 @@ BATCHED_VARIANTS = (("admm_ilqr", "_admm"), ("admm_ilqr_compiled", "_compiled"),
                     ("admm_ilqr_budget", "_budget"))
 
 
+def benchmark_gp(capacity: int = 50, seed: int = 0) -> GPTrainer:
+    """The benchmark's GP: ``capacity`` points per output, trained on a synthetic 200-step
+    plant lap at R = 30 m (``seed + 1``)."""
+    train = lqr_lap(torch.tensor([30.0]), steps=200, seed=seed + 1)
+    trainer = GPTrainer(1, TrainerSettings(capacity=capacity))
+    trainer.update(train.x, train.u, train.x_next, train.valid)
+    return trainer
+
+
+def batched_sequence(B: int, steps: int, seed: int = 0):
+    """The benchmark's batched sequence: ``B`` scenarios of radii 22-42 m (30 m alone),
+    ``steps`` ``(x, x_ref, u_ref)`` states with their references."""
+    radii = torch.linspace(22.0, 42.0, B) if B > 1 else torch.tensor([30.0])
+    lap = lqr_lap(radii, steps=steps, seed=seed + 2)
+    return [(lap.x[:, k], lap.x_ref[:, k], lap.u_ref[:, k]) for k in range(steps)]
+
+
 def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
                   batch_steps: int = 8, capacity: int = 50, seed: int = 0,
                   compile: bool = False, budget: int | None = None) -> dict:
@@ -208,9 +225,7 @@ def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
     radius = torch.tensor([30.0])
     lap = lqr_lap(radius, steps=steps, seed=seed)
     seq = [(lap.x[:, k], lap.x_ref[:, k], lap.u_ref[:, k]) for k in range(steps)]
-    train = lqr_lap(torch.tensor([30.0]), steps=200, seed=seed + 1)
-    trainer = GPTrainer(1, TrainerSettings(capacity=capacity))
-    trainer.update(train.x, train.u, train.x_next, train.valid)
+    trainer = benchmark_gp(capacity, seed)
     gp = trainer.posterior()
     settings = ADMMSettings()
     variants = {"admm_ilqr": settings,
@@ -260,10 +275,7 @@ def run_benchmark(out: str | Path, steps: int = 30, batch_sizes=(1, 16, 256),
                 continue
             batched = {}
             for B in batch_sizes:
-                radii = torch.linspace(22.0, 42.0, B) if B > 1 else radius
-                blap = lqr_lap(radii, steps=batch_steps, seed=seed + 2)
-                bseq = [(blap.x[:, k], blap.x_ref[:, k], blap.u_ref[:, k])
-                        for k in range(batch_steps)]
+                bseq = batched_sequence(B, batch_steps, seed)
                 bres = None if residual is None else gp.expand(B)
                 bocp = DriftOCP(BeliefDynamics(residual=bres), OCPSettings())
                 warm_up_s = _warm_up(bocp, bseq, variants[key])

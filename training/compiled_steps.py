@@ -23,11 +23,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchdrift.bench import admm_sequence, ipopt_sequence
+from torchdrift.bench import admm_sequence, benchmark_gp, ipopt_sequence
 from torchdrift.control import DriftOCP, OCPSettings
 from torchdrift.control.admm import ADMMSettings
 from torchdrift.dynamics.belief import BeliefDynamics
-from torchdrift.gp import GPTrainer, TrainerSettings
 from torchdrift.sim.synthetic import lqr_lap
 
 
@@ -41,9 +40,7 @@ def main() -> None:
     torch.set_default_dtype(torch.float64)
     lap = lqr_lap(torch.tensor([30.0]), steps=args.steps, seed=0)
     seq = [(lap.x[:, k], lap.x_ref[:, k], lap.u_ref[:, k]) for k in range(args.steps)]
-    train = lqr_lap(torch.tensor([30.0]), steps=200, seed=1)
-    trainer = GPTrainer(1, TrainerSettings(capacity=50))
-    trainer.update(train.x, train.u, train.x_next, train.valid)
+    trainer = benchmark_gp()
     eager = ADMMSettings()
     compiled = replace(eager, ilqr=replace(eager.ilqr, compile=True))
     figures = {}
