@@ -395,12 +395,9 @@ def test_a_converged_plan_starts_its_shifted_successor_in_the_second_order_phase
     # The warm start of a converged solve flags its rows; from the shifted plan, a solve
     # that starts second order reaches the Gauss-Newton start's optimum in fewer
     # iterations (Gauss-Newton's first steps overshoot a curved model: a GP residual).
-    from torchdrift.gp import GPTrainer, TrainerSettings
-    from torchdrift.sim.synthetic import lqr_lap
+    from torchdrift.bench import benchmark_gp
 
-    lap = lqr_lap(torch.tensor([30.0]), steps=200, seed=1)      # the benchmark's GP
-    trainer = GPTrainer(1, TrainerSettings(capacity=50))
-    trainer.update(lap.x, lap.u, lap.x_next, lap.valid)
+    trainer = benchmark_gp()
     x0, x_ref, u_ref = scenarios((22.0, 30.0, 38.0, 26.0), seed=3)
     ocp = DriftOCP(BeliefDynamics(residual=trainer.posterior().expand(4)))
     first = ADMMiLQR(ocp).solve(x0, x_ref, u_ref)
