@@ -764,5 +764,5 @@ class ILQR:
                             primal_residual=zeros, dual_residual=zeros,
                             solve_time=time.perf_counter() - t0,
                             warm_start=WarmStart(x, u, torch.zeros_like(u), K, mu=mu,
-                                                 second_order=converged.clone()),
+                                                 second_order=converged),
                             profile=profile, ilqr_iterations=iterations, gradient=grad)
