@@ -1077,6 +1077,37 @@ def test_inactive_scenarios_are_skipped_and_the_others_solved_as_alone():
         torch.testing.assert_close(res.u[b], alone.u[0], rtol=0, atol=1e-10)
 
 
+def test_skipped_rows_cost_no_work_and_keep_their_warm_start(monkeypatch):
+    # A solve with most rows inactive (e.g. a cold restart of the few rows that need one)
+    # linearizes and rolls out the active rows only: the same bits as those rows alone,
+    # the skipped rows their warm start's plan as it is.
+    from torchdrift.control import native
+
+    x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0, 25.0))
+    solver = ADMMiLQR(DriftOCP())
+    warm = solver.solve(x0, x_ref, u_ref).warm_start.shifted()
+    rows, real = [], native.lq_backward
+
+    def counted(A, *args, **kwargs):
+        rows.append(A.shape[0])
+        return real(A, *args, **kwargs)
+
+    monkeypatch.setattr(native, "lq_backward", counted)
+    active = torch.tensor([False, True, False, True])
+    for start in (None, warm):
+        rows.clear()
+        res = solver.solve(x0, x_ref, u_ref, warm_start=start, active=active)
+        assert rows and max(rows) <= 2
+        pick = torch.tensor([1, 3])
+        alone = solver.solve(x0[pick], x_ref[pick], u_ref[pick],
+                             warm_start=None if start is None else start.select(pick))
+        assert torch.equal(res.u[pick], alone.u) and torch.equal(res.cost[pick], alone.cost)
+        assert res.statuses()[0] == SolverStatus.SKIPPED and torch.isnan(res.cost[0])
+        if start is not None:
+            assert torch.equal(res.x[0], start.x[0]) and torch.equal(res.warm_start.K[2],
+                                                                     start.K[2])
+
+
 def test_a_twin_with_the_same_inputs_gets_its_rows_solution_without_a_solve(monkeypatch):
     x0, x_ref, u_ref = scenarios((25.0, 35.0))
     # rows 2 and 3 are twins of 0 and 1; row 2 differs in the last bits (as two rows of a

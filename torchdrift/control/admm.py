@@ -47,6 +47,7 @@ Warm starts carry the shifted controls, trajectory, feedback gains, duals and ``
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 
@@ -181,14 +182,14 @@ class ADMMiLQR:
                                    w["u_max"] / s, solver=self.settings.qp_solver)
         return self._qp
 
-    def _cold_start(self, cost, x_ref, u_ref, box: InputBox) -> WarmStart:
+    def _cold_start(self, ocp: DriftOCP, cost, x_ref, u_ref, box: InputBox) -> WarmStart:
         """The references with the LQR gains of the OCP linearized along them.
 
         The drift equilibrium is a saddle: an open-loop rollout of ``u_ref`` from a new
         ``x0`` can leave the drift; the gains keep the initial guess near the references.
         """
-        xbar_ref, u0 = self.ocp.target_belief(x_ref), box.clamp(u_ref)
-        A, Bm = self.ocp.dynamics.linearize(xbar_ref[:, :-1], u0)
+        xbar_ref, u0 = ocp.target_belief(x_ref), box.clamp(u_ref)
+        A, Bm = ocp.dynamics.linearize(xbar_ref[:, :-1], u0)
         mu = xbar_ref.new_full((xbar_ref.shape[0],), self.settings.ilqr.mu_init)
         K = self.ilqr.lq_backward(A, Bm, cost, xbar_ref, u0, mu)[1]
         return WarmStart(xbar_ref, u0, torch.zeros_like(u0), K)
@@ -261,7 +262,56 @@ class ADMMiLQR:
                 raise StateError("u_applied must be a finite [B, 2] input like u_ref")
         if u_bounds is not None and self.settings.split != "exact":
             raise ParameterError("u_bounds needs ADMMSettings.split = 'exact'")
-        ocp, st, prof = self.ocp, self.settings, Profile()
+        B = x0.shape[0]
+        rows = None if active is None or bool(active.all()) else active.nonzero().squeeze(1)
+        ocp = self.ocp if rows is None or len(rows) == 0 else self.ocp.restricted(rows)
+        if rows is None or ocp is None:     # every row solved, or dynamics that cannot select
+            return self._solve(self.ocp, torch.arange(B, device=x0.device), x0, x_ref, u_ref,
+                               warm_start, sigma0, u_applied, active, u_bounds, t0)
+        skipped = self._skipped(x_ref, u_ref, warm_start, self.ocp.box(x0, u_bounds))
+        if len(rows) == 0:
+            return replace(skipped, solve_time=time.perf_counter() - t0)
+        pick = lambda t: None if t is None else t[rows]  # noqa: E731
+        part = self._solve(ocp, rows, x0[rows], x_ref[rows], u_ref[rows],
+                           None if warm_start is None else warm_start.select(rows),
+                           pick(sigma0), pick(u_applied), None,
+                           None if u_bounds is None else (u_bounds[0][rows], u_bounds[1][rows]),
+                           t0)
+        solved = torch.arange(len(rows), device=x0.device)
+        return replace(skipped.with_rows_of(part, rows, solved), profile=part.profile)
+
+    def _skipped(self, x_ref, u_ref, warm: WarmStart | None, box: InputBox) -> SolverResult:
+        """The result of a solve that skipped every row: the warm start's plan as it is
+        (without one, the references with zero gains), its controls in the box, cost NaN,
+        status ``SKIPPED``, no iterations."""
+        N, st = self.ocp.horizon, self.settings
+        x_ref, u_ref = stage_references(x_ref, u_ref, N)
+        B = x_ref.shape[0]
+        if warm is None:
+            x = self.ocp.target_belief(x_ref)
+            u = u_ref
+            warm = WarmStart(x, u, torch.zeros_like(u),
+                             u.new_zeros(B, N, 2, x.shape[-1] + 2))
+        zeros = x_ref.new_zeros(B)
+        count = torch.zeros(B, dtype=torch.long, device=x_ref.device)
+        u = box.clamp(warm.u)
+        full = lambda t, v: x_ref.new_full((B,), v) if t is None else t  # noqa: E731
+        return SolverResult(
+            x=warm.x, u=u, cost=x_ref.new_full((B,), math.nan),
+            status=torch.full((B,), int(SolverStatus.SKIPPED), dtype=torch.long,
+                              device=x_ref.device),
+            iterations=count, primal_residual=zeros, dual_residual=zeros, solve_time=0.0,
+            warm_start=WarmStart(warm.x, u, warm.y, warm.K, full(warm.rho, st.rho),
+                                 full(warm.mu, st.ilqr.mu_init),
+                                 torch.zeros(B, dtype=torch.bool, device=x_ref.device)),
+            ilqr_iterations=count)
+
+    def _solve(self, ocp: DriftOCP, ids: torch.Tensor, x0, x_ref, u_ref, warm_start, sigma0,
+               u_applied, active, u_bounds, t0: float) -> SolverResult:
+        """:meth:`solve` of the OCP ``ocp`` (this solver's, or the one of the rows it
+        solves), whose rows are the scenarios ``ids`` (the paper split's QPs are kept per
+        scenario); ``active``: ``None`` or the rows to solve where ``ocp`` cannot select."""
+        st, prof = self.settings, Profile()
         N, B, dev = ocp.horizon, x0.shape[0], x0.device
         exact = st.split == "exact"
         x_ref, u_ref = stage_references(x_ref, u_ref, N)
@@ -270,7 +320,8 @@ class ADMMiLQR:
         xbar0 = ocp.initial_belief(x0, sigma0)
         cost = ocp.quadratic_cost(x_ref, u_ref, smoothing=exact, u_applied=u_applied)
         with prof("guess"):
-            warm = self._cold_start(cost, x_ref, u_ref, box) if warm_start is None else warm_start
+            warm = self._cold_start(ocp, cost, x_ref, u_ref, box) if warm_start is None \
+                else warm_start
             x_w, w = self.ilqr.closed_loop_rollout(ocp.dynamics.step, xbar0, warm.x, warm.u,
                                                    warm.u, warm.K, box=box)
         # A model that breaks down along the guess: fall back to the open-loop warm start.
@@ -299,8 +350,8 @@ class ADMMiLQR:
             # the plan it was shifted from (the rollout above moves them by the gains)
             carried = self._active_set(box.clamp(warm.u), y, box) if st.carry_active_set \
                 else None
-            self._polish((~skipped).nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u, y, mu,
-                         K, done, (tried, unsettled), box, ilqr_iterations, prof,
+            self._polish(ocp, (~skipped).nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u,
+                         y, mu, K, done, (tried, unsettled), box, ilqr_iterations, prof,
                          st.first_iterations, s / rho[:, None, None], carried,
                          warm.second_order)
         qp = None if exact else self._smoothing_qp(ocp.weights(x0))
@@ -325,7 +376,7 @@ class ADMMiLQR:
                 if exact:
                     u_new = box.select(idx).clamp(w_hat + ys * s)
                 else:
-                    u_new = qp.solve(w_hat / s + ys, rhos, idx) * s
+                    u_new = qp.solve(w_hat / s + ys, rhos, ids[idx]) * s
             ok = torch.isfinite(u_new).all(-1).all(-1) & ~broke
             take = (keep & ok)[:, None, None]
             u_next = torch.where(take, u_new, us)
@@ -356,12 +407,12 @@ class ADMMiLQR:
                 iterations % st.polish_every == 0) & (
                 iterations > 0) & (unsettled | changed)
             if bool(todo.any()):
-                self._polish(todo.nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u, y, mu,
-                             K, done, (tried, unsettled), box, ilqr_iterations, prof,
+                self._polish(ocp, todo.nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u,
+                             y, mu, K, done, (tried, unsettled), box, ilqr_iterations, prof,
                              st.polish_iterations, s / rho[:, None, None])
 
         with prof("rollout"):
-            x, u, J = self._cheaper(xbar0, u, w, x_w, done & (u == w).all(-1).all(-1),
+            x, u, J = self._cheaper(ocp, xbar0, u, w, x_w, done & (u == w).all(-1).all(-1),
                                     x_ref, u_ref, u_applied, box)
         status = torch.full((B,), int(SolverStatus.MAX_ITERATIONS), dtype=torch.long,
                             device=dev)
@@ -400,8 +451,8 @@ class ADMMiLQR:
         upper = (y > 0) & (u >= hi - tol)
         return upper.to(torch.int8) - lower.to(torch.int8)
 
-    def _polish(self, idx, xbar0, cost, w, x_w, u, y, mu, K, done, memory, box: InputBox,
-                ilqr_iterations, prof, iterations: int, duals: torch.Tensor,
+    def _polish(self, ocp: DriftOCP, idx, xbar0, cost, w, x_w, u, y, mu, K, done, memory,
+                box: InputBox, ilqr_iterations, prof, iterations: int, duals: torch.Tensor,
                 active: torch.Tensor | None = None,
                 second_order: torch.Tensor | None = None) -> None:
         """Solve the scenarios ``idx`` with the active set of ``y`` held; updates in place.
@@ -423,7 +474,6 @@ class ADMMiLQR:
         whose first iLQR starts in its second-order phase (a converged warm start's);
         a refinement continues with Gauss-Newton.
         """
-        ocp = self.ocp
         box = box.select(idx)
         whole = len(idx) == len(w)          # the whole batch: no gathers, no scatters
         if active is None:
@@ -471,13 +521,13 @@ class ADMMiLQR:
             idx, box, whole = idx[retry], box.select(retry), False
             lower, upper = lower_next[retry], upper_next[retry]
 
-    def _cheaper(self, xbar0, u, w, x_w, exact_w, x_ref, u_ref, u_applied, box: InputBox):
+    def _cheaper(self, ocp: DriftOCP, xbar0, u, w, x_w, exact_w, x_ref, u_ref, u_applied,
+                 box: InputBox):
         """Per scenario the cheaper feasible candidate of ``u`` and ``clamp(w)``, rolled out.
 
         ``exact_w [B]``: scenarios whose ``w`` is feasible with its rollout ``x_w`` (solved by
         the first w-step); when that is every scenario, no rollout is needed.
         """
-        ocp = self.ocp
         cost = ocp.quadratic_cost(x_ref, u_ref, u_applied=u_applied)
         if bool(exact_w.all()):
             return x_w, w, self.ilqr.total(cost, x_w, w)

@@ -191,6 +191,17 @@ class DriftOCP:
         """The same OCP on other dynamics (e.g. a sub-batch of scenarios)."""
         return DriftOCP(dynamics, self.settings)
 
+    def restricted(self, index: torch.Tensor) -> DriftOCP | None:
+        """The OCP of the scenarios ``index`` (``None`` where the dynamics cannot select
+        scenarios)."""
+        select = getattr(self.dynamics, "select", None)
+        dynamics = None if select is None else select(index)
+        if dynamics is None:
+            return None
+        ocp = self.with_dynamics(dynamics)
+        ocp._weights = self._weights                  # the settings' tensors, shared
+        return ocp
+
     def box(self, like: torch.Tensor,
             bounds: tuple[torch.Tensor, torch.Tensor] | None = None) -> InputBox:
         """The input box of the ``B = like.shape[0]`` scenarios: the settings' box (``[2]``),

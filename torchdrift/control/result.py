@@ -125,12 +125,15 @@ class SolverResult:
         return out if self.warm_start is None else replace(
             out, warm_start=self.warm_start.with_rows(rows, source))
 
-    def with_rows_of(self, other: SolverResult, rows: torch.Tensor) -> SolverResult:
-        """A copy with the scenarios ``rows [k]`` taken from ``other`` (a solve of the same
-        batch; every per-scenario tensor, the warm start's too), its solve time added."""
-        out = _with_rows(self, rows, rows, other)
+    def with_rows_of(self, other: SolverResult, rows: torch.Tensor,
+                     source: torch.Tensor | None = None) -> SolverResult:
+        """A copy with the scenarios ``rows [k]`` taken from the scenarios ``source [k]`` of
+        ``other`` (default: the same rows, ``other`` a solve of the same batch; every
+        per-scenario tensor, the warm start's too), its solve time added."""
+        source = rows if source is None else source
+        out = _with_rows(self, rows, source, other)
         if self.warm_start is not None:
-            out = replace(out, warm_start=_with_rows(self.warm_start, rows, rows,
+            out = replace(out, warm_start=_with_rows(self.warm_start, rows, source,
                                                      other.warm_start))
         return replace(out, solve_time=self.solve_time + other.solve_time)
 
