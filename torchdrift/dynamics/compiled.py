@@ -28,19 +28,20 @@ from torchdrift.dynamics.backends import numpy_ready, run_kernel
 from torchdrift.dynamics.belief import BeliefDynamics, ZeroResidual
 from torchdrift.dynamics.nominal import NominalParams, VehicleParams, nominal_rates
 from torchdrift.dynamics.path_errors import (
-    Z_IN_XBAR_U,
     PathErrorDynamics,
+    midpoint_distance,
+    path_error_advance,
     path_error_update,
     path_midpoint,
+    step_speed,
+    step_turn,
 )
 from torchdrift.dynamics.scalar_jets import (
     NOMINAL,
     NOMINAL_FIRST,
     PATH,
-    PATH_Z,
-    PATH_Z_FIRST,
     chain,
-    embedding,
+    seeds_like,
 )
 
 try:
@@ -71,11 +72,8 @@ SEEDS = 5
 _nominal_seeds, _path_seeds = NOMINAL.seeds, PATH.seeds
 _NOMINAL_I, _NOMINAL_J, _PATH_I, _PATH_J = (NOMINAL.upper_i, NOMINAL.upper_j, PATH.upper_i,
                                             PATH.upper_j)
-_z_seeds, _Z_I, _Z_J = PATH_Z.seeds, PATH_Z.upper_i, PATH_Z.upper_j
-_nominal_seeds_first, _z_seeds_first = NOMINAL_FIRST.seeds, PATH_Z_FIRST.seeds
-_X_U_IN_Z = (0, 1, 2, 6, 7)                  # [x; u] in z
-_NOMINAL_IN_Z = {NOMINAL.jet: embedding(NOMINAL, PATH_Z, _X_U_IN_Z),
-                 NOMINAL_FIRST.jet: embedding(NOMINAL_FIRST, PATH_Z_FIRST, _X_U_IN_Z)}
+_nominal_seeds_first = NOMINAL_FIRST.seeds
+_X_U_IN_XBAR_U = (0, 1, 2, 9, 10)            # [x; u] in [xbar; u] with the path states
 
 
 class GPTable(NamedTuple):
@@ -728,9 +726,7 @@ def path_linearization(dynamics, xbar: torch.Tensor, u: torch.Tensor,
                        weights: torch.Tensor | None):
     """:meth:`~torchdrift.dynamics.path_errors.PathErrorDynamics.linearize` (``weights``
     ``None``) or its ``linearize_with_hessian`` (``weights [B, T, 9]``) of the nominal model
-    with no learned residual, compiled in one pass: the nominal step's jets carried into
-    the path step's over ``z = [mu; e, chi, s; u]`` (:data:`PATH_Z`), so that its chain rule
-    and its second-order terms come out of the jets, no ``dq/dz`` products. ``xbar [B, T,
+    with no learned residual, compiled in one pass (:func:`_path_point`). ``xbar [B, T,
     9]``, ``u [B, T, 2]`` -> ``A [B, T, 9, 9]``, ``B [B, T, 9, 2]`` and ``H [B, T, 11, 11]``
     over ``[xbar; u]`` (or ``None``); ``None`` where it does not apply (another residual,
     not ``float64`` CPU tensors, see :func:`compiled_model`)."""
@@ -758,7 +754,7 @@ def _path_linearization(xbar, u, w, theta, dt, curvature, spacing, origin, secon
     """The kernel of :func:`path_linearization`: ``A [B, T, 9, 9]``, ``B [B, T, 9, 2]`` and
     (else empty) ``H [B, T, 11, 11]``, ``H = sum_k w_k d2F_k`` (the variances' rows are
     constant: no residual); first-order jets where no Hessian is wanted (also on the rows
-    whose weights are all zero: their ``H`` is zero)."""
+    whose weights are all zero: their ``H`` is zero; the same Jacobians to the bit)."""
     B, T = xbar.shape[0], xbar.shape[1]
     A, Bm = np.zeros((B, T, 9, 9)), np.zeros((B, T, 9, 2))
     H = np.zeros((B, T, 11, 11) if second_order else (0, 0, 11, 11))
@@ -768,59 +764,88 @@ def _path_linearization(xbar, u, w, theta, dt, curvature, spacing, origin, secon
         for t in range(T):
             x, ub = xbar[b, t], u[b, t]
             if not weighted:
-                outputs = _path_point(
-                    _nominal_seeds_first(x[0], x[1], x[2], ub[0], ub[1]),
-                    _z_seeds_first(x[0], x[1], x[2], x[6], x[7], x[8], ub[0], ub[1]), row)
-                _path_jacobians(outputs, A[b, t], Bm[b, t])
+                point = _path_point(_nominal_seeds_first(x[0], x[1], x[2], ub[0], ub[1]), x,
+                                    row)
+                _path_jacobians(point, A[b, t], Bm[b, t])
                 continue
-            outputs = _path_point(_nominal_seeds(x[0], x[1], x[2], ub[0], ub[1]),
-                                  _z_seeds(x[0], x[1], x[2], x[6], x[7], x[8], ub[0], ub[1]),
-                                  row)
-            _path_jacobians(outputs, A[b, t], Bm[b, t])
-            wb = w[b, t]
-            for e in range(len(_Z_I)):
-                h = (wb[0] * outputs[0].h[e] + wb[1] * outputs[1].h[e]
-                     + wb[2] * outputs[2].h[e] + wb[6] * outputs[3].h[e]
-                     + wb[7] * outputs[4].h[e] + wb[8] * outputs[5].h[e])
-                r, c = Z_IN_XBAR_U[_Z_I[e]], Z_IN_XBAR_U[_Z_J[e]]
-                H[b, t, r, c] = h
-                H[b, t, c, r] = h
+            point = _path_point(_nominal_seeds(x[0], x[1], x[2], ub[0], ub[1]), x, row)
+            _path_jacobians(point, A[b, t], Bm[b, t])
+            _path_hessian(point, w[b, t], H[b, t])
     return A, Bm, H
 
 
-def _path_point(zn, z, row):
-    """The jets of ``[mu+; e+, chi+, s+]`` over ``z`` at one point from the seeds ``zn``
-    (over ``[x; u]``) and ``z`` of one family's order; ``row``: the scenario's ``(theta,
-    dt, curvature, spacing, origin)``."""
+def _path_point(zn, x, row):
+    """One point's jets: ``mu+`` and the step's speed and turn over ``[x; u]`` from the
+    nominal seeds ``zn``, and ``[e+, chi+, s+]`` over ``p = [speed, turn, e, chi, s]`` (the
+    path step depends on the car's motion through those two alone:
+    :func:`~torchdrift.dynamics.path_errors.path_error_advance`), of ``zn``'s order;
+    ``x``: the point's belief, ``row``: its scenario's ``(theta, dt,
+    curvature, spacing, origin)``. Five seeds each instead of the eight of ``[mu; e, chi,
+    s; u]``: the chain rule (:func:`_path_jacobians`, :func:`_path_hessian`) costs less than
+    the three seeds more in every operation."""
     th, dt, table, spacing, origin = row
     rates = _rates(zn[0], zn[1], zn[2], zn[3], zn[4], th, dt)
-    after = (nominal_in_z(zn[0] + dt * rates[0]), nominal_in_z(zn[1] + dt * rates[1]),
-             nominal_in_z(zn[2] + dt * rates[2]))
-    now, errors = (z[0], z[1], z[2]), (z[3], z[4], z[5])
-    k = _curvature_jet(table, spacing, origin, path_midpoint(now, after, errors, dt))
-    path = path_error_update(now, after, errors, k, dt, math)
-    return after[0], after[1], after[2], path[0], path[1], path[2]
+    now = (zn[0], zn[1], zn[2])
+    after = (zn[0] + dt * rates[0], zn[1] + dt * rates[1], zn[2] + dt * rates[2])
+    speed, turn = step_speed(now, after), step_turn(now, after, dt)
+    p = seeds_like(zn[0], (speed.v, turn.v, x[6], x[7], x[8]))
+    k = _curvature_jet(table, spacing, origin, midpoint_distance(p[4], p[0], dt))
+    return after, speed, turn, path_error_advance(p[0], p[1], (p[2], p[3], p[4]), k, dt, math)
 
 
-def _path_jacobians(outputs, A, Bm):
-    """Rows of ``A [9, 9]`` and ``B [9, 2]`` from the six output jets of :func:`_path_point`
-    (the variances' rows: the identity)."""
-    for o in range(6):
-        r = o if o < 3 else o + 3                  # [mu+; e+, chi+, s+] in xbar+
-        g = outputs[o].g
+def _path_jacobians(point, A, Bm):
+    """Rows of ``A [9, 9]`` and ``B [9, 2]`` from :func:`_path_point`'s jets (the path
+    errors' chained through the speed and turn; the variances' rows: the identity)."""
+    after, speed, turn, path = point
+    for o in range(3):
+        g = after[o].g
         for i in range(3):
-            A[r, i] = g[i]
-            if o >= 3:
-                A[r, 6 + i] = g[3 + i]
-        Bm[r, 0], Bm[r, 1] = g[6], g[7]
+            A[o, i] = g[i]
+        Bm[o, 0], Bm[o, 1] = g[3], g[4]
+        g = path[o].g
+        for i in range(3):
+            A[6 + o, i] = g[0] * speed.g[i] + g[1] * turn.g[i]
+            A[6 + o, 6 + i] = g[2 + i]
+        Bm[6 + o, 0] = g[0] * speed.g[3] + g[1] * turn.g[3]
+        Bm[6 + o, 1] = g[0] * speed.g[4] + g[1] * turn.g[4]
     for j in range(3, 6):
         A[j, j] = 1.0
 
 
-def nominal_in_z(a):
-    """A nominal jet (over ``[x; u]``) as one over ``z`` of the same order (compiled code
-    only)."""
-    raise NotImplementedError("compiled.nominal_in_z runs in numba-compiled code only")
+def _path_hessian(point, wb, H):
+    """``H [11, 11] = sum_k wb_k d2F_k`` over ``[xbar; u]`` from :func:`_path_point`'s
+    second-order jets, ``wb [9]``: the ``mu+`` weights and the path step's gradient in the
+    speed and turn weigh the Hessians over ``[x; u]``, and the path step's own Hessian over
+    ``p`` (``W``) comes in as ``J^T W J``, ``J = dp/d[xbar; u]`` (the speed's and turn's
+    gradients, and the unit rows of ``e, chi, s``)."""
+    after, speed, turn, path = point
+    g_speed = wb[6] * path[0].g[0] + wb[7] * path[1].g[0] + wb[8] * path[2].g[0]
+    g_turn = wb[6] * path[0].g[1] + wb[7] * path[1].g[1] + wb[8] * path[2].g[1]
+    W = np.empty((5, 5))
+    for e in range(len(_NOMINAL_I)):
+        i, j = _NOMINAL_I[e], _NOMINAL_J[e]
+        h = (wb[0] * after[0].h[e] + wb[1] * after[1].h[e] + wb[2] * after[2].h[e]
+             + g_speed * speed.h[e] + g_turn * turn.h[e])
+        r, c = _X_U_IN_XBAR_U[i], _X_U_IN_XBAR_U[j]
+        H[r, c] = h
+        H[c, r] = h
+        W[i, j] = W[j, i] = wb[6] * path[0].h[e] + wb[7] * path[1].h[e] + wb[8] * path[2].h[e]
+    WJ = np.empty((5, 5))                   # W J over [x; u]: J's speed and turn rows
+    for j in range(5):
+        for m in range(5):
+            WJ[j, m] = W[j, 0] * speed.g[m] + W[j, 1] * turn.g[m]
+    for m in range(5):
+        r = _X_U_IN_XBAR_U[m]
+        for n in range(m, 5):
+            c = _X_U_IN_XBAR_U[n]
+            h = H[r, c] + speed.g[m] * WJ[0, n] + turn.g[m] * WJ[1, n]
+            H[r, c] = h
+            H[c, r] = h
+        for q in range(3):
+            H[r, 6 + q] = H[6 + q, r] = WJ[2 + q, m]
+    for q in range(3):
+        for q2 in range(3):
+            H[6 + q, 6 + q2] = W[2 + q, 2 + q2]
 
 
 def weighted_belief_hessian(weights: torch.Tensor, H_nominal: torch.Tensor,
@@ -867,13 +892,6 @@ def _weighted_hessian(w, Hn, Hm, Hv, residual):
 
 
 if numba is not None:
-    from numba.extending import overload
-
-    @overload(nominal_in_z)
-    def _nominal_in_z_overload(a):
-        embed = _NOMINAL_IN_Z.get(getattr(a, "instance_class", None))
-        return None if embed is None else (lambda a: embed(a))
-
     _jit = numba.njit(cache=True, error_model="numpy")   # IEEE division and NaNs, as NumPy
     _rates, _curvature, _kernel_row, _gp_output, _gp_residual = (
         _jit(f) for f in (_rates, _curvature, _kernel_row, _gp_output, _gp_residual))
@@ -892,7 +910,8 @@ if numba is not None:
     _path_jets_kernel, _gp_derivatives_kernel = _jit(_path_jets), _jit(_gp_derivatives)
     _gp_forward_kernel = _jit(_gp_forward)
     _weighted_hessian_kernel = _jit(_weighted_hessian)
-    _path_point, _path_jacobians = _jit(_path_point), _jit(_path_jacobians)
+    _path_point, _path_jacobians, _path_hessian = (
+        _jit(f) for f in (_path_point, _path_jacobians, _path_hessian))
     _step_gradients = _jit(_step_gradients)
     _path_linearization_kernel = _jit(_path_linearization)
 else:                                                  # pragma: no cover

@@ -155,16 +155,41 @@ def path_error_step(x, x_next, errors, curvature, dt: float, xp=torch):
 def path_midpoint(x, x_next, errors, dt: float):
     """The distance ``s`` at the step's middle, where :func:`path_error_step` reads the
     curvature."""
-    return errors[2] + 0.5 * dt * (0.5 * (x[0] + x_next[0]))
+    return midpoint_distance(errors[2], step_speed(x, x_next), dt)
+
+
+@jitable
+def midpoint_distance(s, speed, dt: float):
+    """:func:`path_midpoint` from the distance ``s`` now and the :func:`step_speed`."""
+    return s + 0.5 * dt * speed
+
+
+@jitable
+def step_speed(x, x_next):
+    """The step's mean speed (m/s) from ``(V, beta, r)`` now and after it."""
+    return 0.5 * (x[0] + x_next[0])
+
+
+@jitable
+def step_turn(x, x_next, dt: float):
+    """The step's change of the course angle ``psi + beta`` (rad): its mean yaw rate's
+    turn plus the change of ``beta``."""
+    return dt * (0.5 * (x[2] + x_next[2])) + (x_next[1] - x[1])
 
 
 @jitable
 def path_error_update(x, x_next, errors, k, dt: float, xp=torch):
     """:func:`path_error_step` given the curvature ``k`` at :func:`path_midpoint`."""
-    (V, beta, r), (V1, beta1, r1), (e, chi, s) = x, x_next, errors
-    speed, yaw = 0.5 * (V + V1), 0.5 * (r + r1)
+    return path_error_advance(step_speed(x, x_next), step_turn(x, x_next, dt), errors, k, dt,
+                              xp)
+
+
+@jitable
+def path_error_advance(speed, turn, errors, k, dt: float, xp=torch):
+    """:func:`path_error_update` from the step's :func:`step_speed` and :func:`step_turn`
+    (all it takes of the car's motion)."""
+    e, chi, s = errors
     stretch = 1 / (1 - k * e)                      # path distance per distance at offset e
-    turn = dt * yaw + (beta1 - beta)               # change of the course angle psi + beta
     chi_mid = chi + 0.5 * (turn - k * dt * speed * xp.cos(chi) * stretch)
     ds = dt * speed * xp.cos(chi_mid) * stretch
     return e + dt * speed * xp.sin(chi_mid), chi + turn - k * ds, s + ds

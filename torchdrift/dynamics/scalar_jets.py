@@ -6,11 +6,11 @@ gradient and Hessian over ``n`` seed variables, a named tuple of floats (no allo
 numba compiles the same model code with ``xp = math``: the arithmetic operators, ``abs``
 and ``math.sin, cos, atan, sqrt, exp, log`` are overloaded for jets, so a jitable model
 function called with jets returns jets. Three families: :data:`NOMINAL` (``n = 5``: the
-nominal model's ``[V, beta, r, delta, F_xr]``), :data:`PATH` (``n = 9``: the path-error
-step's ``[mu; mu+; e, chi, s]``) and :data:`PATH_Z` (``n = 8``: the path-error state's
-``z = [mu; e, chi, s; u]``, into which :func:`embedding` carries a nominal jet), and the
-first-order twins :data:`NOMINAL_FIRST`, :data:`PATH_Z_FIRST` (no Hessians, the same
-gradients to the bit). A Hessian keeps its upper triangle, row by row (``Family.upper_i``,
+nominal model's ``[V, beta, r, delta, F_xr]``, also any other five seeds, e.g. the
+path-error step's ``[speed, turn, e, chi, s]``) and :data:`PATH` (``n = 9``: the path-error
+step's ``[mu; mu+; e, chi, s]``), and the first-order twin :data:`NOMINAL_FIRST` (no
+Hessians, the same gradients to the bit); :func:`seeds_like` makes seeds of another jet's
+family. A Hessian keeps its upper triangle, row by row (``Family.upper_i``,
 ``Family.upper_j``).
 
 The elementwise tuple expressions are generated once at import (numba has no tuple
@@ -38,8 +38,8 @@ class Family(NamedTuple):
     """The jets of ``n`` seeds: their class (fields ``v``, ``g [n]``, ``h``), the Hessian
     layout, ``seeds(z0, ..., z_{n-1})`` (the ``n`` input jets), ``chain(a, v, d1, d2)``
     (``f(a)`` from ``f``'s value and derivatives at ``a.v``) and ``helpers``: the compiled
-    helpers by name (``Jet, add, mul, scale, shift, chain, reciprocal``), the namespace the
-    operators' implementations are written in."""
+    helpers by name (``Jet, seeds, seeds_of`` (of a tuple), ``add, mul, scale, shift, chain,
+    reciprocal``), the namespace the operators' implementations are written in."""
 
     n: int
     jet: type
@@ -70,6 +70,7 @@ def _family(n: int, name: str, second_order: bool = True) -> Family:
     zeros = _tuple(["0.0"] * len(upper))
     helper("seeds", ", ".join(f"z{i}" for i in range(n)),
            _tuple(f"Jet(z{i}, {unit(i)}, {zeros})" for i in range(n)))
+    helper("seeds_of", "values", "seeds(" + ", ".join(f"values[{i}]" for i in range(n)) + ")")
     helper("add", "a, b", f"Jet(a.v + b.v, {grad('a.g[{i}] + b.g[{i}]')}, "
            f"{hess('a.h[{k}] + b.h[{k}]')})")
     helper("mul", "a, b", f"Jet(a.v * b.v, {grad('a.v * b.g[{i}] + b.v * a.g[{i}]')}, "
@@ -98,16 +99,10 @@ def _function(name: str, args: str, body: str, namespace: dict):
     return namespace.pop(name)
 
 
-def embedding(src: Family, dst: Family, slots: tuple[int, ...]):
-    """The compiled ``embed(a)``: a jet of ``src`` as one of ``dst`` whose seed ``slots[i]``
-    is ``src``'s seed ``i`` (``slots`` increasing; the other seeds' derivatives zero)."""
-    where = {slot: i for i, slot in enumerate(slots)}
-    src_upper = {(i, j): k for k, (i, j) in enumerate(zip(src.upper_i, src.upper_j))}
-    grad = [f"a.g[{where[i]}]" if i in where else "0.0" for i in range(dst.n)]
-    hess = [f"a.h[{src_upper[where[i], where[j]]}]" if i in where and j in where else "0.0"
-            for i, j in zip(dst.upper_i, dst.upper_j)]
-    body = f"Jet(a.v, {_tuple(grad)}, {_tuple(hess)})"
-    return numba.njit(inline="always")(_function("embed", "a", body, dst.helpers))
+def seeds_like(a, values):
+    """The seed jets of the tuple ``values`` in the family of the jet ``a`` (its order:
+    second-order seeds for a second-order jet; compiled code only)."""
+    raise NotImplementedError("scalar_jets.seeds_like runs in numba-compiled code only")
 
 
 def chain(a, v, d1, d2):
@@ -119,10 +114,8 @@ def chain(a, v, d1, d2):
 if numba is not None:
     NOMINAL = _family(5, "ScalarJet")
     PATH = _family(9, "ScalarJet9")
-    PATH_Z = _family(8, "ScalarJet8")
     NOMINAL_FIRST = _family(5, "ScalarJet5First", second_order=False)
-    PATH_Z_FIRST = _family(8, "ScalarJet8First", second_order=False)
-    _FAMILIES = {f.jet: f for f in (NOMINAL, PATH, PATH_Z, NOMINAL_FIRST, PATH_Z_FIRST)}
+    _FAMILIES = {f.jet: f for f in (NOMINAL, PATH, NOMINAL_FIRST)}
 
     def _of(t) -> Family | None:
         """The family of a numba type (``None``: not a jet)."""
@@ -195,6 +188,14 @@ if numba is not None:
         chain_ = f.chain
         return lambda a, p: chain_(a, a.v ** p, p * a.v ** (p - 1), p * (p - 1) * a.v ** (p - 2))
 
+    @overload(seeds_like)
+    def _seeds_like_overload(a, values):
+        f = _of(a)
+        if f is None or len(values) != f.n:
+            return None
+        seeds_of = f.helpers["seeds_of"]
+        return lambda a, values: seeds_of(values)
+
     @overload(chain)
     def _chain_overload(a, v, d1, d2):
         f = _of(a)
@@ -203,4 +204,4 @@ if numba is not None:
         chain_ = f.chain
         return lambda a, v, d1, d2: chain_(a, v, d1, d2)
 else:                                                  # pragma: no cover
-    NOMINAL = PATH = PATH_Z = NOMINAL_FIRST = PATH_Z_FIRST = None
+    NOMINAL = PATH = NOMINAL_FIRST = None
