@@ -238,7 +238,9 @@ class ADMMiLQR:
             u_applied: Optional ``[B, 2]`` input applied before stage 0: the smoothing term
                 then also weighs ``u_0 - u_applied`` (split ``"exact"`` only).
             active: Optional ``[B]`` bool mask; the other scenarios are not solved (status
-                ``SKIPPED``, their controls the warm start's guess), so they cost nothing.
+                ``SKIPPED``, their plan the warm start's as it is, or the references without
+                one, cost NaN), so they cost nothing: the active ones are solved as a batch
+                of their own (where the dynamics can select scenarios), the same bits.
             u_bounds: Optional per-scenario input box ``(lo [B, 2], hi [B, 2])`` inside the
                 settings' box (see :meth:`DriftOCP.box`; split ``"exact"`` only).
 
