@@ -141,27 +141,81 @@ def test_bad_speeds_raise_named_errors():
         solve_drift_equilibrium_at_speed(k, 12.0, initial_guess=torch.zeros(3, 3))
 
 
-def test_closed_form_newton_finds_the_equilibria_autograd_finds_with_a_gp():
-    # The GP posterior's own Jacobians with the nominal model's jets (the default) and
-    # autograd through the same GP (a residual that offers no Jacobians): the same Newton
-    # iterates, for the steering-fixed and the speed-fixed fixed points.
+def _three_scenario_gp(k: torch.Tensor, guarded: bool = False):
     from torchdrift.gp import GPTrainer, TrainerSettings
     from torchdrift.sim.synthetic import lqr_lap
 
-    k = 1 / torch.tensor([22.0, 30.0, 40.0])
     lap = lqr_lap(1 / k, steps=60, seed=3)
-    trainer = GPTrainer(3, TrainerSettings(capacity=15, iterations=20, restarts=0))
+    trainer = GPTrainer(len(k), TrainerSettings(capacity=15, iterations=20, restarts=0))
     trainer.update(lap.x, lap.u, lap.x_next, lap.valid)
     gp = trainer.posterior()
+    return gp.guarded() if guarded else gp
+
+
+def _torch_newton(monkeypatch):
+    """Newton's loop in torch (the path of float32, GPUs, residuals without a compiled
+    table), not the compiled kernel."""
+    from torchdrift.equilibrium import _FixedPoint
+
+    monkeypatch.setattr(_FixedPoint, "compiled_newton", lambda self, z, tol, it: None)
+
+
+def test_compiled_and_closed_form_newton_find_the_equilibria_autograd_finds_with_a_gp(
+        monkeypatch):
+    # The compiled kernel (the default on float64 CPU tensors), the torch loop with the GP
+    # posterior's own Jacobians and the nominal model's jets, and autograd through the same
+    # GP (a residual that offers no Jacobians): the same Newton iterates, for the
+    # steering-fixed and the speed-fixed fixed points.
+    k = 1 / torch.tensor([22.0, 30.0, 40.0])
+    gp = _three_scenario_gp(k)
     opaque = lambda x, u: gp(x, u)  # noqa: E731  (no jacobians: autograd)
     speed = solve_drift_equilibrium(k, DELTA, residual=gp).x[:, 0] + 0.5     # a faster drift
-    for solve, fixed in ((solve_drift_equilibrium, DELTA),
-                         (solve_drift_equilibrium_at_speed, speed)):
+    fixed_points = ((solve_drift_equilibrium, DELTA), (solve_drift_equilibrium_at_speed, speed))
+    compiled = [solve(k, fixed, residual=gp) for solve, fixed in fixed_points]
+    _torch_newton(monkeypatch)
+    for (solve, fixed), fast in zip(fixed_points, compiled):
         closed, reference = (solve(k, fixed, residual=g) for g in (gp, opaque))
-        assert closed.converged.all() and closed.iterations == reference.iterations
-        torch.testing.assert_close(closed.x, reference.x, rtol=0, atol=1e-10)
-        torch.testing.assert_close(closed.u, reference.u, rtol=0, atol=1e-7)
+        for result in (fast, closed):
+            assert result.converged.all() and result.iterations == reference.iterations
+            torch.testing.assert_close(result.x, reference.x, rtol=0, atol=1e-10)
+            torch.testing.assert_close(result.u, reference.u, rtol=0, atol=1e-7)
         assert (closed.x - solve(k, fixed).x).abs().max() > 1e-4         # the GP moved it
+
+
+def test_compiled_newton_equals_the_torch_loop_per_row(monkeypatch):
+    """Rows of other cars and frictions, a guarded GP on some rows only, blended in by
+    per-row weights, the closed loop's per-stage layout of ``[B*S]`` rows, and rows with
+    no equilibrium: the compiled kernel gives the torch loop's equilibria, flags and
+    iteration count."""
+    from torchdrift.dynamics import NominalParams, VehicleParams
+    from torchdrift.params import select_params, stack_params
+    from torchdrift.sim.closed_loop import MaskedResidual, _PerStage
+
+    B, S = 3, 2
+    k_scenario = 1 / torch.tensor([22.0, 30.0, 40.0])
+    gp = _three_scenario_gp(k_scenario, guarded=True)
+    residual = _PerStage(MaskedResidual(gp, torch.tensor([True, False, True]),
+                                        weight=torch.tensor([0.6, 1.0, 1.0])), B, S)
+    per_row = torch.arange(B).repeat_interleave(S)
+    k = torch.tensor([1 / 22.0, 1 / 25.0, 1 / 30.0, 1.0, 1 / 40.0, -1 / 35.0])
+    params = select_params(stack_params([NominalParams(vehicle=VehicleParams(m=m))
+                                         for m in (1140.0, 1300.0, 1500.0)]), per_row)
+    mu = torch.tensor([1.0, 0.9, 0.8])[per_row]
+    steering = torch.full((B * S,), DELTA) * torch.sign(k)
+    speed = solve_drift_equilibrium(k, steering, params, mu=mu).x[:, 0].nan_to_num(12.0) + 0.5
+    for solve, fixed in ((solve_drift_equilibrium, steering),
+                         (solve_drift_equilibrium_at_speed, speed.clamp(5.0, 30.0))):
+        for g in (None, residual):
+            fast = solve(k, fixed, params, residual=g, mu=mu)
+            with monkeypatch.context() as patch:
+                _torch_newton(patch)
+                reference = solve(k, fixed, params, residual=g, mu=mu)
+            assert fast.converged.tolist() == reference.converged.tolist()
+            assert fast.iterations == reference.iterations
+            ok = reference.converged
+            assert ok.sum() >= 3 and not ok.all()       # some rows without an equilibrium
+            torch.testing.assert_close(fast.x[ok], reference.x[ok], rtol=0, atol=1e-10)
+            torch.testing.assert_close(fast.u[ok], reference.u[ok], rtol=0, atol=1e-7)
 
 
 def test_newton_step_is_the_same_whatever_memory_it_is_given():

@@ -43,7 +43,7 @@ class EquilibriumResult:
     Attributes:
         x: ``[B, 3]`` equilibrium state ``[V, beta, r]``.
         u: ``[B, 2]`` equilibrium input ``[delta_eq, F_xr]``.
-        converged: ``[B]`` bool, residual below tolerance with ``V > 0``.
+        converged: ``[B]`` bool, residual below tolerance with ``V > 0`` on a curve (``k != 0``).
         residual_norm: ``[B]`` final residual ``||x_eq - f(x_eq, u_eq)||``.
         iterations: Newton iterations run.
         reason: Per scenario ``""`` (converged) or why there is no drift equilibrium.
@@ -132,7 +132,7 @@ def solve_drift_equilibrium(
     z, norm, iterations = _newton(equations, guess, tol, max_iterations)
     V, beta, F = z.unbind(-1)
     converged = ((norm < tol) & (V > 0) & torch.isfinite(z).all(-1)
-                 & (beta.abs() < math.pi / 2))
+                 & (beta.abs() < math.pi / 2) & (k != 0))   # k = 0: Newton runs off, V -> inf
     x = torch.stack((V, beta, V * k), dim=-1)
     u = torch.stack((delta, F * FORCE_SCALE), dim=-1)
     return EquilibriumResult(x=x, u=u, converged=converged, residual_norm=norm,
@@ -250,6 +250,15 @@ class _FixedPoint:
         out = self.dt * self.model.derivatives(x, u)
         return out if self.residual is None else out + self.residual(x, u)[0]
 
+    def compiled_newton(self, z: torch.Tensor, tol: float, max_iterations: int):
+        """:func:`_newton` compiled (:func:`~torchdrift.dynamics.compiled.drift_fixed_point`:
+        the nominal model with no residual or a GP's), or ``None`` where it does not
+        apply."""
+        from torchdrift.dynamics import compiled
+
+        return compiled.drift_fixed_point(self.model, self.residual, self.D, self.c, z, tol,
+                                          max_iterations)
+
     def with_jacobian(self, z: torch.Tensor):
         """``(F [B, 3], dF/dz [B, 3, 3])`` at ``z``."""
         closed = None if self.residual is None else getattr(self.residual, "jacobians", None)
@@ -290,8 +299,14 @@ def _newton(equations: _FixedPoint, z: torch.Tensor, tol: float, max_iterations:
     Returns ``(z, residual norm [B], iterations)``; each row stops once its norm is below
     ``tol`` (the step is the least-squares one, so a singular row does not stop the rest),
     or where ten halvings of its step do not lower its norm: a local minimum of the norm
-    that is no root (no equilibrium nearby), left where it is, unconverged.
+    that is no root (no equilibrium nearby), left where it is, unconverged. Compiled row
+    by row where :meth:`_FixedPoint.compiled_newton` applies (the same iteration; its
+    steps by Cramer's rule where the Jacobian is well conditioned: the same iterates to
+    roundoff).
     """
+    fast = equations.compiled_newton(z, tol, max_iterations)
+    if fast is not None:
+        return fast
     iterations, stalled = 0, torch.zeros(z.shape[0], dtype=torch.bool, device=z.device)
     norm = None                   # the norms at z, once a step's trials have given them
     for _ in range(max_iterations):

@@ -597,18 +597,9 @@ def _gp_derivatives(z, gp, second_order, wanted):
                             GT[5 * t + j, m] = k[t, m] * R[t, j, m]
                 KGT = np.dot(GT, K_inv)                # BLAS: [5 P, M] = (K_inv G)^T
             for t in range(P):
-                for m in range(M):
-                    c[m] = k[t, m] * gp.alpha[p, d, m]
-                    vk[m] = k[t, m] * Kk[t, m]         # vk = k (K_inv k)
-                latent = sf2 - vk.sum()
-                positive = latent > 0.0
-                for j in range(5):                     # -sum c r, 2 sum vk r
-                    gm, gv = -_dot(c, R[t, j]), _dot(vk, R[t, j])
-                    g_mean[j] = ys * gm / gp.scale[p, j]
-                    g_var[j] = ys * ys * 2.0 * gv / gp.scale[p, j] if positive else 0.0
-                mu, sigma2 = ys * means[t], ys * ys * max(latent, 0.0)
-                prior = sf2 * ys * ys
-                w = min(max(1.0 - sigma2 / prior, 0.0), 1.0)
+                mu, sigma2, prior, w, positive = _output_gradients(
+                    means[t], k[t], Kk[t], R[t], gp.alpha[p, d], sf2, ys, gp.scale[p], c, vk,
+                    g_mean, g_var)
                 if hess:
                     _gp_hessians(c, vk, R[t], il2, GT[5 * t:5 * t + 5],
                                  KGT[5 * t:5 * t + 5], gp.scale[p], ys, positive,
@@ -620,9 +611,7 @@ def _gp_derivatives(z, gp, second_order, wanted):
                                     g_mean[i] * g_var[j] + g_var[i] * g_mean[j]
                                     + mu * h_var[i, j]) / prior
                 if gp.guard:
-                    for j in range(5):
-                        g_mean[j] = w * g_mean[j] - mu / prior * g_var[j]
-                    mu = w * mu
+                    mu = _guarded(mu, w, prior, g_mean, g_var)
                 if not math.isnan(gp.floor):           # prior ((s - tau)+ / (1 - tau))^2
                     tau = gp.floor
                     excess = max(1.0 - w - tau, 0.0) / (1.0 - tau)
@@ -640,6 +629,36 @@ def _gp_derivatives(z, gp, second_order, wanted):
                 if hess:
                     H_mean[b, t, d], H_var[b, t, d] = h_mean, h_var
     return mean, var, d_mean, d_var, H_mean, H_var
+
+
+def _output_gradients(mean, k, Kk, R, alpha, sf2, ys, scale, c, vk, g_mean, g_var):
+    """One output at one point from its kernel row (``mean``: the normalized ``k . alpha``,
+    ``k [M]``, ``Kk = K_inv k [M]``, ``R [5, M]``, its weights ``alpha [M]``, outputscale
+    ``sf2``, scale ``ys``, the inputs' ``scale [5]``): ``(mean, variance, prior, w,
+    positive)`` in physical units before the guard and the floor (``w``: the guard's
+    weight, the share of the prior the data explain; ``positive``: a latent variance > 0),
+    the gradients ``g_mean, g_var [5]`` filled and ``c = k alpha``, ``vk = k Kk [M]``
+    (the Hessians' terms) too."""
+    for m in range(k.shape[0]):
+        c[m] = k[m] * alpha[m]
+        vk[m] = k[m] * Kk[m]                           # vk = k (K_inv k)
+    latent = sf2 - vk.sum()
+    positive = latent > 0.0
+    for j in range(5):                                 # -sum c r, 2 sum vk r
+        gm, gv = -_dot(c, R[j]), _dot(vk, R[j])
+        g_mean[j] = ys * gm / scale[j]
+        g_var[j] = ys * ys * 2.0 * gv / scale[j] if positive else 0.0
+    mu, sigma2 = ys * mean, ys * ys * max(latent, 0.0)
+    prior = sf2 * ys * ys
+    return mu, sigma2, prior, min(max(1.0 - sigma2 / prior, 0.0), 1.0), positive
+
+
+def _guarded(mu, w, prior, g_mean, g_var):
+    """The guarded mean ``w mu`` of :func:`_output_gradients`' outputs, its gradient
+    ``g_mean`` turned into the guarded mean's in place."""
+    for j in range(5):
+        g_mean[j] = w * g_mean[j] - mu / prior * g_var[j]
+    return w * mu
 
 
 def _gp_hessians(c, vk, R, il2, GT, KGT, scale, ys, positive, h_mean, h_var):
@@ -663,6 +682,165 @@ def _gp_hessians(c, vk, R, il2, GT, KGT, scale, ys, positive, h_mean, h_var):
             s2 = scale[i] * scale[j]
             h_mean[i, j] = h_mean[j, i] = ys * hm / s2
             h_var[i, j] = h_var[j, i] = -2.0 * ys * ys * (gkg + hv) / s2 if positive else 0.0
+
+
+def drift_fixed_point(nominal, residual, D: torch.Tensor, c: torch.Tensor, z: torch.Tensor,
+                      tol: float, max_iterations: int):
+    """The damped Newton of :func:`torchdrift.equilibrium._newton` on the drift fixed point
+    ``T_s dx/dt(x, u) + g_mean(x, u) = 0``, ``[x; u] = c [B, 5] + D [B, 5, 3] z``, compiled
+    row by row (the same iteration: a row stops below ``tol`` or where ten halvings of its
+    step do not lower its residual norm) from ``z [B, 3]``; ``nominal``: the
+    :class:`~torchdrift.dynamics.nominal.NominalModel` of the ``B`` rows, ``residual``:
+    ``None`` or one with a ``compiled_gp()`` of ``B`` rows. Returns ``(z [B, 3], norm [B],
+    iterations)``, or ``None`` where it does not apply (not ``float64`` CPU tensors,
+    another residual: the caller's torch loop runs)."""
+    tensors = (D, c, z)
+    if (_fixed_point_kernel is None or torch.compiler.is_compiling()
+            or any(t.dtype != torch.float64 for t in tensors)
+            or not nominal.numpy_ready(*tensors)):
+        return None
+    B = z.shape[0]
+    gp = GPTable.none(B) if residual is None else gp_table(residual, B)
+    theta = _theta(nominal, B)
+    if gp is None or theta is None:
+        return None
+    out = run_kernel(_fixed_point_kernel, _float64(z), _float64(D), _float64(c), theta,
+                     float(nominal.dt), gp, float(tol), int(max_iterations))
+    if out is None:
+        return None
+    z, norm, passes = out
+    return torch.from_numpy(z), torch.from_numpy(norm), int(passes.max()) if B else 1
+
+
+def _fixed_point(z0, D, c, theta, dt, gp, tol, max_iterations):
+    """The kernel of :func:`drift_fixed_point`: ``z [B, 3]``, the residual norms ``[B]``
+    and each row's passes of the batched loop (the loop's iterations: their maximum)."""
+    B, M = z0.shape[0], gp.Z.shape[3]
+    z, norm = z0.copy(), np.full(B, np.nan)
+    passes = np.full(B, max_iterations, dtype=np.int64)
+    F, J, step, trial = np.empty(3), np.empty((3, 3)), np.empty(3), np.empty(3)
+    scratch = (np.empty(5), np.empty((3, 5)), np.empty(M + 11), np.empty(M, dtype=np.int64),
+               np.empty(M), np.empty((5, M)), np.empty(M), np.empty(M), np.empty(5),
+               np.empty(5))
+    for b in range(B):
+        row = (D[b], c[b], theta[b], dt, gp, gp.source[b], gp.weight[b])
+        known, stalled = False, False
+        for it in range(max_iterations):
+            if known and (norm[b] < tol or stalled):
+                passes[b] = it + 1
+                break
+            _fixed_point_jacobian(z[b], row, scratch, F, J)
+            norm[b], known = math.sqrt(F[0] ** 2 + F[1] ** 2 + F[2] ** 2), True
+            if norm[b] < tol:
+                passes[b] = it + 1
+                break
+            _newton_step(J, F, step)
+            alpha, better, trial_norm = 1.0, False, 0.0
+            for _ in range(10):             # damped: halve until the residual norm falls
+                for i in range(3):
+                    trial[i] = z[b, i] + alpha * step[i]
+                _fixed_point_value(trial, row, scratch, F)
+                trial_norm = math.sqrt(F[0] ** 2 + F[1] ** 2 + F[2] ** 2)
+                if trial_norm < norm[b]:
+                    better = True
+                    break
+                alpha *= 0.5
+            if better:
+                z[b], norm[b] = trial, trial_norm
+            else:
+                stalled = True
+    return z, norm, passes
+
+
+def _fixed_point_point(z, row, xu):
+    """``xu [5] = c + D z`` of one row ``(D, c, ...)`` at ``z [3]``."""
+    D, c = row[0], row[1]
+    for i in range(5):
+        xu[i] = c[i] + D[i, 0] * z[0] + D[i, 1] * z[1] + D[i, 2] * z[2]
+
+
+def _fixed_point_value(z, row, scratch, F):
+    """``F [3]``: the fixed point's residual ``T_s dx/dt + weight g_mean`` at ``z``."""
+    _, _, th, dt, gp, p, weight = row
+    xu, work, bits = scratch[0], scratch[2], scratch[3]
+    _fixed_point_point(z, row, xu)
+    rates = _rates(xu[0], xu[1], xu[2], xu[3], xu[4], th, dt)
+    for o in range(3):
+        F[o] = dt * rates[o]
+    if p >= 0:
+        residual = work[-6:]
+        _gp_residual(xu[0], xu[1], xu[2], xu[3], xu[4], gp, p, work, bits, residual)
+        for o in range(3):
+            F[o] += weight * residual[o]
+
+
+def _fixed_point_jacobian(z, row, scratch, F, J):
+    """``F [3]`` (as :func:`_fixed_point_value`) and ``J = dF/dz [3, 3]`` at ``z``: the
+    nominal rates' first-order jets and the GP mean's gradient (:func:`_output_gradients`,
+    guarded as the table says) over ``[x; u]``, times ``D``."""
+    D, _, th, dt, gp, p, weight = row
+    xu, J5, work, bits, Kk, R, c, vk, g_mean, g_var = scratch
+    _fixed_point_point(z, row, xu)
+    s = _nominal_seeds_first(xu[0], xu[1], xu[2], xu[3], xu[4])
+    rates = _rates(s[0], s[1], s[2], s[3], s[4], th, dt)
+    for o in range(3):
+        F[o] = dt * rates[o].v
+        for i in range(SEEDS):
+            J5[o, i] = dt * rates[o].g[i]
+    if p >= 0:
+        M = gp.Z.shape[3]
+        k, zn = work[:M], work[M:M + 5]
+        for j in range(5):
+            zn[j] = (xu[j] - gp.offset[p, j]) / gp.scale[p, j]
+        for d in range(3):
+            sf2, ys, K_inv = gp.outputscale[p, d], gp.y_scale[p, d], gp.K_inv[p, d]
+            mean = _kernel_row(zn, gp.Z[p, d], gp.lengthscale[p, d], sf2, gp.alpha[p, d], k,
+                               R, bits)
+            for m in range(M):
+                Kk[m] = _dot(K_inv[m], k)
+            mu, _, prior, w, _ = _output_gradients(mean, k, Kk, R, gp.alpha[p, d], sf2, ys,
+                                                   gp.scale[p], c, vk, g_mean, g_var)
+            if gp.guard:
+                mu = _guarded(mu, w, prior, g_mean, g_var)
+            F[d] += weight * mu
+            for j in range(5):
+                J5[d, j] += weight * g_mean[j]
+    for o in range(3):
+        for a in range(3):
+            J[o, a] = J5[o, 0] * D[0, a] + J5[o, 1] * D[1, a] + J5[o, 2] * D[2, a] + (
+                J5[o, 3] * D[3, a] + J5[o, 4] * D[4, a])
+
+
+def _newton_step(J, F, step):
+    """``step [3]``: the solution of ``J step = -F`` (``J [3, 3]``), by Cramer's rule where
+    ``J`` is well conditioned (its determinant above ``1e-12`` of the product of its rows'
+    norms, Hadamard's bound), else the minimum-norm least-squares one (LAPACK's ``gelsd``,
+    as the torch loop's); zero where it is not finite."""
+    a, b, c = J[0], J[1], J[2]
+    cof0 = b[1] * c[2] - b[2] * c[1]
+    cof1 = b[2] * c[0] - b[0] * c[2]
+    cof2 = b[0] * c[1] - b[1] * c[0]
+    det = a[0] * cof0 + a[1] * cof1 + a[2] * cof2
+    bound = math.sqrt((a[0] ** 2 + a[1] ** 2 + a[2] ** 2) * (b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
+                      * (c[0] ** 2 + c[1] ** 2 + c[2] ** 2))
+    if abs(det) > 1e-12 * bound:
+        r0, r1, r2 = -F[0], -F[1], -F[2]
+        step[0] = (r0 * cof0 + r1 * (a[2] * c[1] - a[1] * c[2])
+                   + r2 * (a[1] * b[2] - a[2] * b[1])) / det
+        step[1] = (r0 * cof1 + r1 * (a[0] * c[2] - a[2] * c[0])
+                   + r2 * (a[2] * b[0] - a[0] * b[2])) / det
+        step[2] = (r0 * cof2 + r1 * (a[1] * c[0] - a[0] * c[1])
+                   + r2 * (a[0] * b[1] - a[1] * b[0])) / det
+    else:
+        rhs = np.empty((3, 1))
+        for i in range(3):
+            rhs[i, 0] = -F[i]
+        solution = np.linalg.lstsq(np.ascontiguousarray(J), rhs)[0]
+        for i in range(3):
+            step[i] = solution[i, 0]
+    for i in range(3):
+        if not math.isfinite(step[i]):
+            step[i] = 0.0
 
 
 def path_jets(preview, dt: float, q: torch.Tensor, second_order: bool):
@@ -904,6 +1082,11 @@ if numba is not None:
                              for f in (_dot, _quadratic_form))
     _gp_hessians = numba.njit(cache=True, error_model="numpy",
                               fastmath={"reassoc", "contract"})(_gp_hessians)
+    _output_gradients, _guarded = _jit(_output_gradients), _jit(_guarded)
+    _fixed_point_point, _fixed_point_value, _fixed_point_jacobian, _newton_step = (
+        _jit(f) for f in (_fixed_point_point, _fixed_point_value, _fixed_point_jacobian,
+                          _newton_step))
+    _fixed_point_kernel = _jit(_fixed_point)
     _curvature_jet = _jit(_curvature_jet)
     belief_step, model_row = _jit(_belief_step), _jit(_model_row)
     _open_loop_kernel, _derivatives_kernel = _jit(_open_loop), _jit(_derivatives)
@@ -918,4 +1101,4 @@ else:                                                  # pragma: no cover
     belief_step = model_row = _open_loop_kernel = _derivatives_kernel = None
     _gp_derivatives_kernel = _gp_forward_kernel = _path_jets_kernel = None
     _weighted_hessian_kernel = None
-    _path_linearization_kernel = None
+    _path_linearization_kernel = _fixed_point_kernel = None

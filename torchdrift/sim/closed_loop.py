@@ -39,6 +39,7 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -205,6 +206,14 @@ class _PerStage:
 
     def jacobians(self, x, u):
         return self._rows(self.residual.jacobians, x, u)
+
+    def compiled_gp(self):
+        """The residual's :class:`~torchdrift.dynamics.compiled.GPTable` on the ``[B*S]``
+        rows (row ``b S + s``: the residual's row ``b``), or ``None`` where it has none."""
+        compiled_gp = getattr(self.residual, "compiled_gp", None)
+        table = None if compiled_gp is None else compiled_gp()
+        B, S = self.shape
+        return None if table is None else table.rows(np.repeat(np.arange(B), S))
 
 @dataclass
 class RunResult:
