@@ -23,7 +23,7 @@ import torch
 
 from torchdrift.dynamics.nominal import NominalModel
 from torchdrift.errors import ConfigError, ShapeError
-from torchdrift.params import replace_fields, replace_tensor_fields
+from torchdrift.params import batch_size, replace_fields, replace_tensor_fields, select_params
 
 
 @dataclass(frozen=True)
@@ -288,11 +288,9 @@ class FrictionEstimator:
                                    active if mass_active is None else mass_active)
             return
 
-        def predict(mu):
-            return NominalModel(params, mu=mu).step(x, u)
-
-        innovation = x_next - predict(self.mu)
-        jacobian = (predict(self.mu + h) - predict(self.mu - h)) / (2 * h)       # [B, 3]
+        now, up, down = _predictions(params, x, u, (self.mu, self.mu + h, self.mu - h))
+        innovation = x_next - now
+        jacobian = (up - down) / (2 * h)                                          # [B, 3]
         prior = self.variance + self.settings.process_std ** 2
         information = (jacobian ** 2 * self._noise_precision).sum(-1)             # J^T R^-1 J
         variance = 1.0 / (1.0 / prior + information)
@@ -310,15 +308,12 @@ class FrictionEstimator:
         differences."""
         h, hm, st = self._STEP, self._STEP * self._m0, self.settings
 
-        def predict(mu, m):
-            car = replace_fields(params, {"vehicle": replace_fields(params.vehicle, {"m": m})})
-            return NominalModel(car, mu=mu).step(x, u)
-
         mu, m = self.mu, self.mass
-        innovation = x_next - predict(mu, m)                                     # [B, 3]
-        jacobian = torch.stack(((predict(mu + h, m) - predict(mu - h, m)) / (2 * h),
-                                (predict(mu, m + hm) - predict(mu, m - hm)) / (2 * hm)[:, None]),
-                               -1)                                               # [B, 3, 2]
+        now, mu_up, mu_down, m_up, m_down = _predictions(
+            params, x, u, (mu, mu + h, mu - h, mu, mu), (m, m, m, m + hm, m - hm))
+        innovation = x_next - now                                                # [B, 3]
+        jacobian = torch.stack(((mu_up - mu_down) / (2 * h),
+                                (m_up - m_down) / (2 * hm)[:, None]), -1)        # [B, 3, 2]
         walk = torch.stack((torch.full_like(mu, st.process_std ** 2),
                             (st.mass_process_std * self._m0) ** 2), -1)
         prior = self._cov + torch.diag_embed(walk)
@@ -336,3 +331,18 @@ class FrictionEstimator:
         self._follow()
         self._cov.copy_(torch.where(ok[:, None, None], cov, self._cov))
         self.variance.copy_(self._cov[:, 0, 0])
+
+
+def _predictions(params, x: torch.Tensor, u: torch.Tensor, frictions, masses=None):
+    """The nominal model's next states ``[B, 3]`` from ``x [B, 3]``, ``u [B, 2]`` under
+    ``params`` for each friction ``[B]`` of ``frictions`` (and, with ``masses``, each mass
+    ``[B]`` beside it): one model on the variants stacked ``[V B]`` (one call instead of
+    ``V``: the filter's central differences are glue-bound on small batches)."""
+    B, V = x.shape[0], len(frictions)
+    if batch_size(params) is not None:
+        params = select_params(params, torch.arange(B, device=x.device).repeat(V))
+    if masses is not None:
+        params = replace_fields(params, {"vehicle": replace_fields(
+            params.vehicle, {"m": torch.cat(masses)})})
+    step = NominalModel(params, mu=torch.cat(frictions)).step(x.repeat(V, 1), u.repeat(V, 1))
+    return step.reshape(V, B, 3).unbind(0)
