@@ -10,7 +10,9 @@ the mean of an optional differentiable residual (a
 :class:`~torchdrift.dynamics.belief.Residual` such as the GP posterior: ``(mean, var)``). The system
 is solved by a batched damped Newton method with closed-form Jacobians (the nominal model's
 jets and the residual's own, the GP posterior's; autograd for a residual without them);
-each scenario has its own convergence flag.
+each scenario has its own convergence flag. On ``float64`` CPU tensors with no residual or
+a GP's the same iteration runs compiled, row by row
+(:func:`~torchdrift.dynamics.compiled.drift_fixed_point`).
 
 :func:`solve_drift_equilibrium_at_speed` solves the same fixed point at a given speed with
 the steering free, ``z = (delta, beta, F_xr)``. Along the family of drift equilibria of one

@@ -11,7 +11,8 @@ model with no learned residual (:class:`ZeroResidual`) or a GP posterior (a resi
 :class:`~torchdrift.gp.GPPosterior`, and the closed loop's per-row switch of one), with or
 without the path-error states (:class:`PathErrorDynamics`), in ``float64`` on the CPU;
 :func:`compiled_model` says ``None`` for anything else, and the caller keeps its NumPy or
-torch path. Results equal those paths' to roundoff.
+torch path. Results equal those paths' to roundoff. The drift equilibria's damped Newton
+runs here too, row by row (:func:`drift_fixed_point`).
 """
 
 from __future__ import annotations
@@ -695,7 +696,7 @@ def drift_fixed_point(nominal, residual, D: torch.Tensor, c: torch.Tensor, z: to
     iterations)``, or ``None`` where it does not apply (not ``float64`` CPU tensors,
     another residual: the caller's torch loop runs)."""
     tensors = (D, c, z)
-    if (_fixed_point_kernel is None or torch.compiler.is_compiling()
+    if (_fixed_point_kernel is None or torch.compiler.is_compiling() or max_iterations < 1
             or any(t.dtype != torch.float64 for t in tensors)
             or not nominal.numpy_ready(*tensors)):
         return None
