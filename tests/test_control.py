@@ -1279,3 +1279,40 @@ def test_path_states_need_their_preview_and_are_not_in_ipopt():
         MPC().step(x0, x_ref, u_ref, path=_circle_preview((20.0,), 0.0))
     with pytest.raises(ParameterError, match="path-error"):
         IpoptSolver(DriftOCP(settings=OCPSettings(path_states=True)))
+
+
+def test_a_solve_builds_each_compiled_model_once_and_gives_the_same_bits(monkeypatch):
+    # Within a solve the compiled twin of a dynamics object (parameter table, GP rows, path
+    # preview) is built once per batch size and reused by every kernel call: the same bits
+    # as building it at every call, fewer builds; outside a solve nothing is kept.
+    import contextlib
+
+    from torchdrift.control import admm, native
+    from torchdrift.dynamics import compiled
+
+    x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0, 25.0))
+    solver = ADMMiLQR(DriftOCP(BeliefDynamics(residual=AnalyticGP(4))))
+    builds, calls = [], []
+    real_build, real_model = compiled._built_model, compiled.compiled_model
+
+    def counted_model(dynamics, batch, *tensors):
+        calls.append((dynamics, batch))
+        return real_model(dynamics, batch, *tensors)
+
+    monkeypatch.setattr(compiled, "_built_model", lambda *a: builds.append(a[1]) or real_build(*a))
+    for module in (compiled, native):             # the kernels' callers
+        monkeypatch.setattr(module, "compiled_model", counted_model)
+    reused = solver.solve(x0, x_ref, u_ref)
+    distinct = {(id(d), b) for d, b in calls}      # (the dynamics held alive by ``calls``)
+    assert compiled._MODELS is None and len(builds) == len(distinct) < len(calls)
+    builds.clear()
+    calls.clear()
+    monkeypatch.setattr(admm, "models_reused", contextlib.nullcontext)
+    fresh = solver.solve(x0, x_ref, u_ref)
+    assert len(builds) == len(calls) > 0
+    for a, b in ((reused.u, fresh.u), (reused.x, fresh.x), (reused.cost, fresh.cost)):
+        assert torch.equal(a, b)
+    with compiled.models_reused():                # a tensor wanting a gradient: no twin
+        dynamics, x = solver.ocp.dynamics, torch.zeros(4, 3, 6)
+        assert real_model(dynamics, 4, x) is not None
+        assert real_model(dynamics, 4, x.requires_grad_(True)) is None

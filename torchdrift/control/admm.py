@@ -63,6 +63,7 @@ from torchdrift.control.kernels import kernel
 from torchdrift.control.ocp import DriftOCP, InputBox, stage_references
 from torchdrift.control.qp import SmoothingQP
 from torchdrift.control.result import Profile, SolverResult, SolverStatus, WarmStart
+from torchdrift.dynamics.compiled import models_reused
 from torchdrift.errors import ParameterError, StateError
 
 SPLITS = ("exact", "paper")
@@ -264,6 +265,13 @@ class ADMMiLQR:
                 raise StateError("u_applied must be a finite [B, 2] input like u_ref")
         if u_bounds is not None and self.settings.split != "exact":
             raise ParameterError("u_bounds needs ADMMSettings.split = 'exact'")
+        with models_reused():             # the OCP's parameters are fixed during a solve
+            return self._solve_active(x0, x_ref, u_ref, warm_start, sigma0, u_applied, active,
+                                      u_bounds, t0)
+
+    def _solve_active(self, x0, x_ref, u_ref, warm_start, sigma0, u_applied, active, u_bounds,
+                      t0: float) -> SolverResult:
+        """:meth:`solve` after its checks: the ``active`` rows as a batch of their own."""
         B = x0.shape[0]
         rows = None if active is None or bool(active.all()) else active.nonzero().squeeze(1)
         ocp = self.ocp if rows is None or len(rows) == 0 else self.ocp.restricted(rows)

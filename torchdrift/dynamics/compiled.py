@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from collections import namedtuple
+from contextlib import contextmanager
 from dataclasses import fields
 from typing import NamedTuple
 
@@ -144,12 +145,46 @@ class CompiledModel(NamedTuple):
     gp: GPTable
 
 
+_MODELS: dict | None = None
+"""While :func:`models_reused` is on: ``(id(dynamics), batch) -> (dynamics, model)``."""
+
+
+@contextmanager
+def models_reused():
+    """Within it :func:`compiled_model` builds the compiled twin of a dynamics object once
+    per batch size and returns that one again (its parameter table, GP rows and path
+    preview: ~0.1 ms of glue a kernel call otherwise); for a span in which no model
+    parameter changes, e.g. one solve (:meth:`~torchdrift.control.ADMMiLQR.solve`). Nested
+    spans share the outermost one's models."""
+    global _MODELS
+    outermost = _MODELS is None
+    if outermost:
+        _MODELS = {}
+    try:
+        yield
+    finally:
+        if outermost:
+            _MODELS = None
+
+
 def compiled_model(dynamics, batch: int, *tensors: torch.Tensor) -> CompiledModel | None:
     """The compiled twin of ``dynamics`` for ``batch`` scenarios, or ``None`` where there is
     none (another model or residual, numba missing) or ``tensors`` (and the model's) do not
-    allow it (not ``float64``, not :func:`~torchdrift.dynamics.backends.numpy_ready`)."""
+    allow it (not ``float64``, not :func:`~torchdrift.dynamics.backends.numpy_ready`);
+    within :func:`models_reused` built once per dynamics object and batch size."""
     if numba is None or any(t.dtype != torch.float64 for t in tensors):
         return None
+    memo, key = _MODELS, (id(dynamics), batch)
+    if memo is not None and key in memo:
+        return memo[key][1] if numpy_ready(*tensors) else None
+    model = _built_model(dynamics, batch, tensors)
+    if memo is not None and model is not None:
+        memo[key] = (dynamics, model)        # the dynamics held: its id is not reused
+    return model
+
+
+def _built_model(dynamics, batch: int, tensors) -> CompiledModel | None:
+    """:func:`compiled_model` built afresh."""
     preview = None
     if isinstance(dynamics, PathErrorDynamics):
         dynamics, preview = dynamics.base, dynamics.preview
