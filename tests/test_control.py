@@ -394,7 +394,9 @@ def test_ilqr_stopped_by_the_tail_of_its_gains_is_within_tol_of_the_optimum():
 def test_a_converged_plan_starts_its_shifted_successor_in_the_second_order_phase():
     # The warm start of a converged solve flags its rows; from the shifted plan, a solve
     # that starts second order reaches the Gauss-Newton start's optimum in fewer
-    # iterations (Gauss-Newton's first steps overshoot a curved model: a GP residual).
+    # iterations (Gauss-Newton's first steps overshoot a curved model: a GP residual),
+    # and fewer again where its first iteration weighs the Hessians with the plan's
+    # costates (shifted) instead of taking Gauss-Newton's step (measured 54 / 43).
     from torchdrift.bench import benchmark_gp
 
     trainer = benchmark_gp()
@@ -409,12 +411,17 @@ def test_a_converged_plan_starts_its_shifted_successor_in_the_second_order_phase
         [0.3, 0.02, 0.02, 0.0, 0.0, 0.0])                          # a disturbance
     cost = ocp.quadratic_cost(x_ref, u_ref)
     solver = ILQR(ocp.dynamics)
-    runs = [solver.solve(x1, warm.u, cost, mu=warm.mu, second_order=flags)
-            for flags in (None, warm.second_order)]
-    gn, ddp = runs
-    assert gn.statuses() == ddp.statuses() == [SolverStatus.CONVERGED] * 4
-    torch.testing.assert_close(ddp.cost, gn.cost, rtol=1e-8, atol=0)
-    assert int(ddp.iterations.sum()) < int(gn.iterations.sum())
+    assert warm.costates.shape == (4, ocp.horizon, 6)
+    runs = [solver.solve(x1, warm.u, cost, mu=warm.mu, second_order=flags, costates=lam)
+            for flags, lam in ((None, None), (warm.second_order, None),
+                               (warm.second_order, warm.costates))]
+    gn, ddp, carried = runs
+    assert gn.statuses() == ddp.statuses() == carried.statuses() == (
+        [SolverStatus.CONVERGED] * 4)
+    for run in (ddp, carried):
+        torch.testing.assert_close(run.cost, gn.cost, rtol=1e-8, atol=0)
+    assert int(carried.iterations.sum()) < int(ddp.iterations.sum()) < int(
+        gn.iterations.sum())
 
 
 def test_a_kernel_that_does_not_compile_leaves_its_numpy_path(monkeypatch):
@@ -863,17 +870,20 @@ def test_mpc_restart_rows_also_solve_cold_and_keep_the_cheaper_solution():
     from torchdrift.errors import ShapeError
 
     x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0))
-    other = torch.tensor([2, 1, 0])
+    # the step before followed grip references (no sideslip, no steering, a third of the
+    # drive force): a reference switch, whose shifted plan holds the drift at a poorer
+    # optimum
+    grip = (x0, x_ref * torch.tensor([1.0, 0.0, 1.0]), u_ref * torch.tensor([0.0, 0.3]))
     restarting, plain = MPC(), MPC()
     for mpc in (restarting, plain):
-        mpc.step(x0[other], x_ref[other], u_ref[other])
+        mpc.step(*grip)
     warm = plain._warm
     flagged = torch.tensor([True, False, True])
     result = restarting.step(x0, x_ref, u_ref, restart=flagged)
     from_warm = plain.solver.solve(x0, x_ref, u_ref, warm_start=warm)
     cold = plain.solver.solve(x0, x_ref, u_ref, active=flagged)
     take = flagged & (cold.cost < from_warm.cost)
-    assert bool(take[0])      # the other arc's plan held row 0 at a poorer optimum
+    assert bool(take[0])      # the grip turn's plan held row 0 at a poorer optimum
     torch.testing.assert_close(result.u, torch.where(take[:, None, None], cold.u, from_warm.u),
                                rtol=0, atol=0)
     assert bool((result.cost <= from_warm.cost).all())

@@ -313,7 +313,8 @@ class ADMMiLQR:
             iterations=count, primal_residual=zeros, dual_residual=zeros, solve_time=0.0,
             warm_start=WarmStart(warm.x, u, warm.y, warm.K, full(warm.rho, st.rho),
                                  full(warm.mu, st.ilqr.mu_init),
-                                 torch.zeros(B, dtype=torch.bool, device=x_ref.device)),
+                                 torch.zeros(B, dtype=torch.bool, device=x_ref.device),
+                                 warm.x.new_zeros(B, N, warm.x.shape[-1])),
             ilqr_iterations=count)
 
     def _solve(self, ocp: DriftOCP, ids: torch.Tensor, x0, x_ref, u_ref, warm_start, sigma0,
@@ -341,6 +342,8 @@ class ADMMiLQR:
         rho = x0.new_full((B,), st.rho) if warm.rho is None else warm.rho.clone()
         mu = x0.new_full((B,), st.ilqr.mu_init) if warm.mu is None else warm.mu.clone()
         K = warm.K.clone()
+        costates = xbar0.new_zeros(B, N, xbar0.shape[-1]) if warm.costates is None \
+            else warm.costates.clone()
         skipped = torch.zeros(B, dtype=torch.bool, device=dev) if active is None else ~active
         done = skipped.clone()
         failed = torch.zeros_like(done)
@@ -361,8 +364,8 @@ class ADMMiLQR:
             carried = self._active_set(box.clamp(warm.u), y, box) if st.carry_active_set \
                 else None
             self._polish(ocp, (~skipped).nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u,
-                         y, mu, K, done, (tried, unsettled), box, ilqr_iterations, prof,
-                         st.first_iterations, s / rho[:, None, None], carried,
+                         y, mu, (K, costates), done, (tried, unsettled), box, ilqr_iterations,
+                         prof, st.first_iterations, s / rho[:, None, None], carried,
                          warm.second_order)
         qp = None if exact else self._smoothing_qp(ocp.weights(x0))
         for _ in range(st.max_iterations):
@@ -378,7 +381,8 @@ class ADMMiLQR:
                           penalty_target=us - ys * s)
             inner = self.ilqr.solve(xbar0[idx], ws, pen, max_iterations=st.ilqr_iterations,
                                     mu=mu[idx], x_init=x_w[idx], dynamics=dyn, profile=prof,
-                                    limits=self._left(ilqr_iterations[idx]))
+                                    limits=self._left(ilqr_iterations[idx]),
+                                    costates=costates[idx])
             broke = ~torch.isfinite(inner.u).all(-1).all(-1) | ~torch.isfinite(inner.cost)
             ws = torch.where(broke[:, None, None], ws, inner.u)
             w_hat = st.relaxation * ws + (1.0 - st.relaxation) * us
@@ -408,6 +412,7 @@ class ADMMiLQR:
             u[idx], y[idx], rho[idx] = u_next, y_next, new_rho
             mu[idx] = torch.where(keep, inner.warm_start.mu, mu[idx])
             K[idx] = torch.where(k3[..., None], inner.warm_start.K, K[idx])
+            costates[idx] = torch.where(k3, inner.warm_start.costates, costates[idx])
             r_prim[idx] = torch.where(keep, rp, r_prim[idx])
             r_dual[idx] = torch.where(keep, rd, r_dual[idx])
             failed[idx] |= keep & ~ok
@@ -418,8 +423,9 @@ class ADMMiLQR:
                 iterations > 0) & (unsettled | changed)
             if bool(todo.any()):
                 self._polish(ocp, todo.nonzero().squeeze(1), xbar0, polish_cost, w, x_w, u,
-                             y, mu, K, done, (tried, unsettled), box, ilqr_iterations, prof,
-                             st.polish_iterations, s / rho[:, None, None])
+                             y, mu, (K, costates), done, (tried, unsettled), box,
+                             ilqr_iterations, prof, st.polish_iterations,
+                             s / rho[:, None, None])
 
         with prof("rollout"):
             x, u, J = self._cheaper(ocp, xbar0, u, w, x_w, done & (u == w).all(-1).all(-1),
@@ -434,7 +440,8 @@ class ADMMiLQR:
                             primal_residual=r_prim, dual_residual=r_dual,
                             solve_time=time.perf_counter() - t0,
                             warm_start=WarmStart(x, u, y, K, rho, mu,
-                                                 second_order=status == SolverStatus.CONVERGED),
+                                                 second_order=status == SolverStatus.CONVERGED,
+                                                 costates=costates),
                             profile=prof,
                             ilqr_iterations=ilqr_iterations)
 
@@ -461,8 +468,9 @@ class ADMMiLQR:
         upper = (y > 0) & (u >= hi - tol)
         return upper.to(torch.int8) - lower.to(torch.int8)
 
-    def _polish(self, ocp: DriftOCP, idx, xbar0, cost, w, x_w, u, y, mu, K, done, memory,
-                box: InputBox, ilqr_iterations, prof, iterations: int, duals: torch.Tensor,
+    def _polish(self, ocp: DriftOCP, idx, xbar0, cost, w, x_w, u, y, mu, last_pass, done,
+                memory, box: InputBox, ilqr_iterations, prof, iterations: int,
+                duals: torch.Tensor,
                 active: torch.Tensor | None = None,
                 second_order: torch.Tensor | None = None) -> None:
         """Solve the scenarios ``idx`` with the active set of ``y`` held; updates in place.
@@ -474,7 +482,9 @@ class ADMMiLQR:
         limit continued, up to ``polish_refinements`` times.
         The others keep the polished ``w`` when it is finite (a better ADMM iterate).
         ``memory = (tried, unsettled)``: the active set polished last per scenario, and
-        whether that iLQR stopped at its iteration limit (updated in place).
+        whether that iLQR stopped at its iteration limit (updated in place);
+        ``last_pass = (K, costates)``: the gains and costates of each scenario's last
+        backward pass (the costates start its iLQR, see :class:`WarmStart`).
         ``duals [B, 1, 2]``: ``s / rho``; with ``carry_active_set`` an accepted polish
         sets ``y`` to its KKT multipliers in ADMM's scaled units (``-s Q_u / rho`` on the
         held inputs, zero on the others), so that a warm start from it holds the same
@@ -492,6 +502,7 @@ class ADMMiLQR:
             active = _rows(active, idx, whole)
         lower, upper = active < 0, active > 0
         tried, unsettled = memory
+        K, costates = last_pass
         _put(tried, idx, whole, active)
         for _ in range(self.settings.polish_refinements):
             dyn = ocp.dynamics if whole else ocp.dynamics.select(idx)
@@ -510,7 +521,8 @@ class ADMMiLQR:
                                   free=~(lower | upper),
                                   limits=self._left(_rows(ilqr_iterations, idx, whole)),
                                   second_order=None if second_order is None
-                                  else _rows(second_order, idx, whole))
+                                  else _rows(second_order, idx, whole),
+                                  costates=_rows(costates, idx, whole))
             second_order = None                  # a refinement: Gauss-Newton first
             ilqr_iterations[idx] += res.iterations
             olds = tuple(_rows(t, idx, whole) for t in (w, x_w, u, mu, K, done))
@@ -525,6 +537,9 @@ class ADMMiLQR:
                 _put(y, idx, whole, torch.where(accepted, multipliers, _rows(y, idx, whole)))
             for t, new in zip((w, x_w, u, mu, K, done, unsettled), (*news, still_unsettled)):
                 _put(t, idx, whole, new)
+            _put(costates, idx, whole, torch.where(torch.isfinite(res.cost)[:, None, None],
+                                                   res.warm_start.costates,
+                                                   _rows(costates, idx, whole)))
             retry = retry & ~self._spent(ilqr_iterations[idx])
             if not bool(retry.any()):
                 return

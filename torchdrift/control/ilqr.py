@@ -670,7 +670,8 @@ class ILQR:
               x_init: torch.Tensor | None = None, dynamics=None,
               profile: Profile | None = None, free: torch.Tensor | None = None,
               limits: torch.Tensor | None = None,
-              second_order: torch.Tensor | None = None) -> SolverResult:
+              second_order: torch.Tensor | None = None,
+              costates: torch.Tensor | None = None) -> SolverResult:
         """Minimize ``cost`` from ``x0 [B, n]``, starting at ``u_init [B, N, m]``.
 
         Args:
@@ -679,6 +680,9 @@ class ILQR:
             mu: ``[B]`` initial regularization (to continue a warm solve).
             second_order: ``[B]`` bool, scenarios that start in the second-order phase
                 (e.g. from the shifted plan of a converged solve; default: none).
+            costates: ``[B, N, n]`` the costates their first iteration weighs the dynamics'
+                Hessians with (e.g. the converged solve's, shifted: see
+                :class:`WarmStart`); default zeros, a Gauss-Newton first iteration.
             dynamics: Overrides the solver's dynamics (e.g. a sub-batch of scenarios).
             profile: Accumulates the component times.
             free: Optional ``[B, N, m]`` bool mask of the inputs that may move (the others
@@ -688,8 +692,8 @@ class ILQR:
 
         Returns:
             :class:`SolverResult` whose ``warm_start`` holds the trajectory, the last
-            gains ``K [B, N, m, n+m]`` and the final regularization ``mu [B]``, and whose
-            ``gradient`` is ``Q_u`` of the last backward pass.
+            gains ``K [B, N, m, n+m]``, the final regularization ``mu [B]`` and the last
+            pass's costates, and whose ``gradient`` is ``Q_u`` of the last backward pass.
         """
         st = self.settings
         t0 = time.perf_counter()
@@ -703,7 +707,7 @@ class ILQR:
         gain = torch.full_like(mu, torch.inf)
         near = torch.zeros_like(mu, dtype=torch.bool) if second_order is None else \
             second_order.clone()
-        costates = x0.new_zeros(B, N, n)
+        costates = x0.new_zeros(B, N, n) if costates is None else costates.clone()
         u = u_init.clone()
         if x_init is None:
             with profile("rollout"):
@@ -764,5 +768,5 @@ class ILQR:
                             primal_residual=zeros, dual_residual=zeros,
                             solve_time=time.perf_counter() - t0,
                             warm_start=WarmStart(x, u, torch.zeros_like(u), K, mu=mu,
-                                                 second_order=converged),
+                                                 second_order=converged, costates=costates),
                             profile=profile, ilqr_iterations=iterations, gradient=grad)

@@ -34,6 +34,10 @@ class WarmStart:
         mu: ``[B]`` Levenberg-Marquardt regularization of the iLQR, or ``None``.
         second_order: ``[B]`` bool, the scenarios whose plan converged (their next solve,
             from it shifted, starts the iLQR in its second-order phase), or ``None``.
+        costates: ``[B, N, n]`` the cost-to-go gradients ``V_x'`` of the last backward pass
+            (``n``: the belief's size), or ``None``: a second-order start weighs the
+            dynamics' Hessians in its first iteration with them (shifted), where without
+            them that iteration is Gauss-Newton's.
     """
 
     x: torch.Tensor
@@ -43,12 +47,13 @@ class WarmStart:
     rho: torch.Tensor | None = None
     mu: torch.Tensor | None = None
     second_order: torch.Tensor | None = None
+    costates: torch.Tensor | None = None
 
     def shifted(self) -> WarmStart:
         """Shift the trajectories by one step, repeating the last (the MPC warm start)."""
         sh = lambda t: None if t is None else torch.cat((t[:, 1:], t[:, -1:]), 1)  # noqa: E731
         return WarmStart(sh(self.x), sh(self.u), sh(self.y), sh(self.K), self.rho, self.mu,
-                         self.second_order)
+                         self.second_order, sh(self.costates))
 
     def select(self, index: torch.Tensor) -> WarmStart:
         """The warm start of the scenarios ``index``."""
