@@ -106,6 +106,27 @@ def test_batch_of_scenario_gps_equals_stacked_single_gps():
         assert torch.equal(m[0], batched_mean[b]) and torch.equal(v[0], batched_var[b]), b
 
 
+def test_a_posteriors_selected_rows_are_copies_of_its_own():
+    # select() keeps the rows it gathers as they are (no second copy: the iLQR selects the
+    # rows still being solved at every change of its active set); they are copies, not
+    # views, of the parent's buffers, and predict what the parent's rows predict.
+    trainer, _, (x, u, _) = trainer_on_known_residual(3, 60)
+    post = trainer.posterior()
+    rows = torch.tensor([2, 0])
+    sub = post.select(rows)
+    mean, var = post(x[:, :5], u[:, :5])
+    sub_mean, sub_var = sub(x[rows, :5], u[rows, :5])
+    torch.testing.assert_close(sub_mean, mean[rows], rtol=0, atol=1e-12)
+    torch.testing.assert_close(sub_var, var[rows], rtol=0, atol=1e-12)
+    for name in ("Z", "alpha", "K_inv", "y_scale"):
+        parent, picked = getattr(post, name), getattr(sub, name)
+        assert picked.is_contiguous()
+        assert picked.untyped_storage().data_ptr() != parent.untyped_storage().data_ptr()
+    before = sub.K_inv.clone()
+    post.K_inv.add_(1.0)
+    assert torch.equal(sub.K_inv, before)
+
+
 def test_batch_refits_of_one_scenario_equal_its_run_alone():
     # The sweep's situation: scenario 1 finishes its first lap while scenario 0 has no
     # data yet. The refit must be accepted, and equal a run of scenario 1 alone

@@ -155,9 +155,11 @@ def numpy_ready(*tensors: torch.Tensor | None) -> bool:
     requiring a gradient, not while ``torch.compile`` traces."""
     if torch.compiler.is_compiling():
         return False
-    return all(t is None or (t.device.type == "cpu" and not t.requires_grad
-                             and t.dtype in _NUMPY_DTYPES and not _wrapped(t))
-               for t in tensors)
+    for t in tensors:                # a loop, not all(): ~4,000 calls a batched GP step
+        if t is not None and not (t.is_cpu and not t.requires_grad
+                                  and t.dtype in _NUMPY_DTYPES and not _wrapped(t)):
+            return False
+    return True
 
 
 # dtypes NumPy reads (bfloat16 it does not)
@@ -165,10 +167,12 @@ _NUMPY_DTYPES = frozenset((torch.float64, torch.float32, torch.float16, torch.in
                            torch.int32, torch.bool))
 
 
+_IS_WRAPPED = getattr(torch._C._functorch, "is_functorch_wrapped_tensor", None)
+
+
 def _wrapped(t: torch.Tensor) -> bool:
     """A ``torch.func`` (vmap / grad) tensor, which has no storage NumPy could read."""
-    check = getattr(torch._C._functorch, "is_functorch_wrapped_tensor", None)
-    return check is not None and check(t)
+    return _IS_WRAPPED is not None and _IS_WRAPPED(t)
 
 
 def numpy_step(step, *tensors: torch.Tensor | None):

@@ -44,11 +44,13 @@ class GPPosterior(torch.nn.Module):
     ``step_dt``: the length (s) of the nominal step whose residual it is (``None``: not
     known); a model of another step refuses it (see
     :func:`~torchdrift.dynamics.belief.check_residual_step`).
+    ``copy``: keep copies of the tensors (``False``: the tensors themselves, made
+    contiguous; for tensors of its own, e.g. rows gathered from another posterior).
     """
 
     def __init__(self, Z, alpha, K_inv, lengthscale, outputscale, normalization: Normalization,
                  variance_guard: bool = False, variance_floor: float | None = None,
-                 step_dt: float | None = None):
+                 step_dt: float | None = None, copy: bool = True):
         super().__init__()
         if variance_floor is not None and not 0.0 <= variance_floor < 1.0:
             raise ParameterError(f"variance_floor must be in [0, 1), got {variance_floor!r}")
@@ -58,7 +60,9 @@ class GPPosterior(torch.nn.Module):
                   normalization.scale, normalization.y_scale)
         for name, value in zip(_BUFFERS, values, strict=True):   # row-major: the compiled
             # calls read them in place (``cholesky_inverse`` returns a transposed layout)
-            self.register_buffer(name, value.detach().clone(memory_format=torch.contiguous_format))
+            value = value.detach()
+            self.register_buffer(name, value.clone(memory_format=torch.contiguous_format)
+                                 if copy else value.contiguous())
         self._numpy_views = None                     # (key, arrays) of :meth:`_arrays`
         self._table = None                 # (views, Z's version, table) of :meth:`compiled_gp`
 
@@ -97,10 +101,11 @@ class GPPosterior(torch.nn.Module):
         b = lambda name: getattr(self, name)[index]  # noqa: E731
         flags = {"variance_guard": self.variance_guard,
                  "variance_floor": self.variance_floor, "step_dt": self.step_dt, **flags}
+        # rows gathered by a tensor index are copies already (a slice's are views)
         return GPPosterior(b("Z"), b("alpha"), b("K_inv"), b("lengthscale"), b("outputscale"),
                            Normalization(b("offset"), b("scale"),
                                          b("y_scale") if y_scale is None else y_scale),
-                           **flags)
+                           **flags, copy=not isinstance(index, torch.Tensor))
 
     def select(self, index: torch.Tensor) -> GPPosterior:
         """The posterior of the scenarios ``index`` (``[K]`` long or ``[B]`` bool)."""
