@@ -301,7 +301,8 @@ def test_the_compiled_line_search_equals_torchs(path_states):
     # The compiled line search (rollouts, costs, choice, LM schedule in one call) against
     # torch's on a real backward pass of the drift OCP, with the smoothing from the applied
     # input and a per-scenario ADMM penalty; one scenario with an indefinite Q_uu, one
-    # whose backward pass predicts no decrease, one at the LM limit: every output equal.
+    # whose backward pass predicts no decrease, one at the LM limit, one whose step is an
+    # eighth of its Newton step (the extensions take a longer one): every output equal.
     from dataclasses import replace
 
     from torchdrift.control import native
@@ -309,7 +310,7 @@ def test_the_compiled_line_search_equals_torchs(path_states):
     from torchdrift.control.result import Profile
     from torchdrift.dynamics.path_errors import PathErrorDynamics
 
-    x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0, 25.0, 35.0))
+    x0, x_ref, u_ref = scenarios((20.0, 30.0, 45.0, 25.0, 35.0, 28.0))
     B, N = len(x0), 20
     ocp = DriftOCP(settings=OCPSettings(path_states=path_states, smooth_from_applied=True))
     if path_states:
@@ -330,9 +331,10 @@ def test_the_compiled_line_search_equals_torchs(path_states):
     bad[1] = True                                               # indefinite: no step
     dV1[2], dV2[2] = -1e-12 * J[2], 0.0                         # flat: converged, no step
     bad[3], mu[3] = True, 1e10                                  # no step at the LM limit
+    k[5], dV1[5], dV2[5] = k[5] / 8, dV1[5] / 8, dV2[5] / 64    # a short step: extended
     flags = (torch.zeros(B, dtype=torch.bool), torch.zeros(B, dtype=torch.bool),
-             torch.tensor([False, True, False, False, True]))  # row 4: near, the fit's stop
-    gain = torch.tensor([torch.inf, 1.0, 1.0, 1.0, 1e-2]) * J  # ... and the gains' tail
+             torch.tensor([False, True, False, False, True, True]))  # rows 4, 5: near,
+    gain = torch.tensor([torch.inf, 1.0, 1.0, 1.0, 1e-2, 1.0]) * J  # the fit's stop, the tail
     args = (ocp.dynamics.step, cost, ilqr.settings, x, u, J, k, K, dV1, dV2, bad, mu,
             torch.ones(B), gain, flags)
     fast = native.line_search(*args)
@@ -343,7 +345,10 @@ def test_the_compiled_line_search_equals_torchs(path_states):
         torch.testing.assert_close(a, b.detach(), rtol=1e-12, atol=1e-12)
     converged, failed, _ = fast[6]
     assert bool(converged[2]) and not bool(converged[1] | failed[1]) and bool(failed[3])
-    assert (fast[2][[0, 4]] < J[[0, 4]]).all()                  # the others took a step
+    assert (fast[2][[0, 4, 5]] < J[[0, 4, 5]]).all()            # the others took a step
+    step = (fast[1][5, 0] - u[5, 0]) / k[5, 0]                  # the first stage's: a k
+    assert 2.0 <= float(step[0]) <= 64.0
+    torch.testing.assert_close(step[1], step[0], rtol=1e-9, atol=0)
     assert native.line_search(*args[:3], x.float(), *args[4:]) is None
 
 

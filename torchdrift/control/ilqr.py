@@ -156,6 +156,14 @@ class ILQRSettings:
             choice where the cost is unimodal, or quadratic, along the candidates; far
             from a minimum it is not: a binding-box step's full step fit the quadratic
             model to 1 % and 0.8 still gained a third more).
+        step_extensions: Near a minimum, where the first candidate was accepted and the
+            line's quadratic fit (through the cost, ``dV1`` and that candidate's cost) is
+            lower at twice its step: up to this many doublings of it rolled out in order,
+            while each improves on the last (0: none). The curvature that capped the step
+            may be one the cost lacks (the Gauss-Newton one where DDP's ``Q_uu`` is
+            indefinite): measured, a row that crept 26 iterations at 1.4e-7 of its cost
+            each, the cost falling on linearly to 64 x the step; on the benchmark's
+            warm-started B = 256 GP steps -5 % row-iterations, the longest row's 77 -> 52.
         accept_ratio: Minimal actual/expected decrease for a step to be accepted.
         second_order: Keep the dynamics' second derivatives in the backward pass (DDP, with
             the costates of the previous pass) where the dynamics offer
@@ -183,6 +191,7 @@ class ILQRSettings:
     mu_max: float = 1e10
     mu_factor: float = 10.0
     step_sizes: tuple[float, ...] = field(default=(1.0, 0.8, 0.6, 0.4, 0.2, 0.05))
+    step_extensions: int = 6
     accept_ratio: float = 1e-4
     second_order: bool = True
     second_order_switch: float = 1e-3
@@ -200,6 +209,9 @@ class ILQRSettings:
         if not self.step_sizes or not all(0 < a <= 1 for a in self.step_sizes):
             raise ParameterError(f"ILQRSettings.step_sizes must be in (0, 1], "
                                  f"got {self.step_sizes!r}")
+        if not (isinstance(self.step_extensions, int) and self.step_extensions >= 0):
+            raise ParameterError(f"ILQRSettings.step_extensions must be an int >= 0, "
+                                 f"got {self.step_extensions!r}")
 
 
 def augment(A: torch.Tensor, Bm: torch.Tensor) -> torch.Tensor:
@@ -528,6 +540,9 @@ def line_search(step, cost: QuadraticCost, settings: ILQRSettings, x, u, J, k, K
                       accepted).argmin(1)
     rows = torch.arange(x.shape[0], device=x.device)
     x_new, u_new, J_new = xn[rows, sel], un[rows, sel], Jn[rows, sel]
+    if st.step_extensions and len(alphas) > 1:
+        x_new, u_new, J_new = _extended(step, cost, st, x, u, J, k, K, dV1, alphas, Jn,
+                                        fit_stop[:, 0], x_new, u_new, J_new)
     gain_new = J - J_new
     previous = torch.where(flags[2], gain, torch.full_like(gain, torch.inf))   # DDP steps
     rate = gain_new / previous
@@ -550,6 +565,30 @@ def line_search(step, cost: QuadraticCost, settings: ILQRSettings, x, u, J, k, K
     near = any_ok & (J_prev - J <= st.second_order_switch * J.abs())
     converged, failed, near = flags[0] | converged, flags[1] | failed, flags[2] | near
     return x, u, J, mu, delta, gain, (converged, failed, near), ~(converged | failed)
+
+
+def _extended(step, cost, st: ILQRSettings, x, u, J, k, K, dV1, alphas, Jn, stopped, x_new,
+              u_new, J_new):
+    """:func:`line_search`'s iterate after its extensions (``ILQRSettings.step_
+    extensions``): where the fit ``stopped [B]`` the search at the first candidate and is
+    lower at twice its step, the doublings ``2 a, 4 a, ...`` in order while each improves
+    on the last, the last that did."""
+    a = alphas[0]
+    wanted = stopped & ~native.fit_prefers(a, 2 * a, J - Jn[:, 0], dV1)
+    if not torch.compiler.is_compiling() and not bool(wanted.any()):
+        return x_new, u_new, J_new
+    longer = a * 2.0 ** torch.arange(1, st.step_extensions + 1, dtype=x.dtype,
+                                     device=x.device)
+    xe, ue, Je = line_search_candidates(step, cost, x, u, k, K, longer)
+    before = torch.cat((Jn[:, :1], Je[:, :-1]), 1)
+    taken = (wanted[:, None] & torch.isfinite(Je) & (Je < before)).long().cumprod(1)
+    count = taken.sum(1)                                   # doublings taken, in order
+    rows = torch.arange(x.shape[0], device=x.device)
+    last = (count - 1).clamp(min=0)
+    on = count > 0
+    return (torch.where(on[:, None, None], xe[rows, last], x_new),
+            torch.where(on[:, None, None], ue[rows, last], u_new),
+            torch.where(on, Je[rows, last], J_new))
 
 
 class SubBatch:

@@ -345,7 +345,8 @@ def line_search(step, cost, settings, x: torch.Tensor, u: torch.Tensor, J, k, K,
         _f64(x), _f64(u), _f64(J), _f64(k), _f64(K), _f64(dV1), _f64(dV2), bad.numpy(),
         _f64(mu), _f64(delta), _f64(gain), *(f.numpy() for f in flags),
         np.asarray(st.step_sizes, dtype=np.float64),
-        (st.tol, st.accept_ratio, st.mu_factor, st.mu_min, st.mu_max, st.second_order_switch),
+        (st.tol, st.accept_ratio, st.mu_factor, st.mu_min, st.mu_max, st.second_order_switch,
+         float(st.step_extensions)),
         packed, model)
     if out is None:
         return None
@@ -556,12 +557,31 @@ def _gains_converged(gain, previous, limit):
                              and gain * rate / (1.0 - rate) <= limit)
 
 
+def _extend(x, u, k, K, a, extensions, best_J, row, base, dz, xs, us, b, cost, x_out, u_out):
+    """The extensions of one row's line search (``ILQRSettings.step_extensions``): the
+    steps ``2 a, 4 a, ...`` rolled out in order while each improves on the last, the last
+    that did into ``x_out, u_out``; returns its cost (``best_J`` where none did)."""
+    no_box = np.array([np.inf, np.inf])
+    for _ in range(extensions):
+        a = 2.0 * a
+        for i in range(u.shape[0]):
+            for p in range(2):
+                base[i, p] = u[i, p] + a * k[i, p]
+        _closed_loop(x[0], x, u, base, K, -no_box, no_box, row, dz, xs, us)
+        Jn = _trajectory_cost(xs, us, b, cost)
+        if not (math.isfinite(Jn) and Jn < best_J):
+            break
+        best_J = Jn
+        x_out[:], u_out[:] = xs, us
+    return best_J
+
+
 def _line_search(x, u, J, k, K, dV1, dV2, bad, mu, delta, gain, converged, failed, near,
                  alphas, st, cost, model):
     """The kernel of :func:`line_search`: ``st = (tol, accept_ratio, mu_factor, mu_min,
-    mu_max, second_order_switch)``; returns ``x, u, J, mu, delta, gain`` and the three
-    flags."""
-    tol, accept, f, mu_min, mu_max, switch = st
+    mu_max, second_order_switch, step_extensions)``; returns ``x, u, J, mu, delta, gain``
+    and the three flags."""
+    tol, accept, f, mu_min, mu_max, switch, extensions = st
     B, N, n = x.shape[0], u.shape[1], x.shape[2]
     x_out, u_out = x.copy(), u.copy()
     J_out, mu_out, delta_out, gain_out = J.copy(), mu.copy(), delta.copy(), gain.copy()
@@ -589,6 +609,9 @@ def _line_search(x, u, J, k, K, dV1, dV2, bad, mu, delta, gain, converged, faile
                 x_out[b], u_out[b] = xs, us
                 if local and s + 1 < alphas.shape[0] and _fit_prefers(
                         a, alphas[s + 1], J[b] - Jn, dV1[b]):
+                    if s == 0 and not _fit_prefers(a, 2.0 * a, J[b] - Jn, dV1[b]):
+                        best_J = _extend(x[b], u[b], k[b], K[b], a, int(extensions), best_J,
+                                         row, base, dz, xs, us, b, cost, x_out[b], u_out[b])
                     break                 # near a minimum the line's quadratic fit decides
             elif best >= 0:               # past the best accepted one: the rest not rolled out
                 break
@@ -613,6 +636,7 @@ if AVAILABLE:
     _at_least = numba.njit(cache=True)(_at_least)
     _fit_prefers = numba.njit(cache=True)(fit_prefers)
     _gains_converged = numba.njit(cache=True)(_gains_converged)
+    _extend = numba.njit(cache=True, error_model="numpy")(_extend)
     _line_search_kernel = numba.njit(cache=True, error_model="numpy")(_line_search)
     _lq_parts = numba.njit(cache=True)(_lq_parts)
     _lq_kernel = numba.njit(cache=True)(_lq)
