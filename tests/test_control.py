@@ -349,6 +349,12 @@ def test_the_compiled_line_search_equals_torchs(path_states):
     step = (fast[1][5, 0] - u[5, 0]) / k[5, 0]                  # the first stage's: a k
     assert 2.0 <= float(step[0]) <= 64.0
     torch.testing.assert_close(step[1], step[0], rtol=1e-9, atol=0)
+    plain = native.line_search(args[0], args[1], replace(ilqr.settings, step_extensions=0),
+                               *args[3:])                        # off: the full step
+    torch.testing.assert_close((plain[1][5, 0] - u[5, 0]) / k[5, 0], torch.ones(2),
+                               rtol=1e-9, atol=0)
+    with pytest.raises(ParameterError, match="step_extensions"):
+        ILQRSettings(step_extensions=-1)
     assert native.line_search(*args[:3], x.float(), *args[4:]) is None
 
 
