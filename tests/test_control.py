@@ -206,6 +206,26 @@ def test_the_compiled_lq_backward_equals_the_torch_assembly(smoothing):
     for a, b in zip(lq_backward(A, Bm, cost, x, u, traced_mu, free, bent, retry), ref,
                     strict=True):
         torch.testing.assert_close(a.detach(), b, rtol=1e-12, atol=1e-12)
+    # with damping, an indefinite row's term is scaled down before it is dropped: the
+    # first factor of the ladder whose pass is definite (here the third, 1/8), in both
+    # paths; the Gauss-Newton pass where none is
+    softly = Czz * torch.tensor([1.6e-4, 1e-6, 1e-6]).reshape(-1, 1, 1, 1)
+    damping = (0.5, 0.25, 0.125, 0.0625)
+    for term, ladder_of in ((softly, damping), (bent, (0.5,))):
+        indefinite = retry.clone()
+        scale = torch.ones(B, dtype=torch.float64)
+        for factor in (1.0, *ladder_of, 0.0):
+            scale = torch.where(indefinite, factor, scale)
+            ladder = riccati(augment(A, Bm), *cost.expansion(x, u), mu, free,
+                             term * scale.reshape(-1, 1, 1, 1))
+            indefinite = indefinite & ladder[4]
+        fused = native.lq_backward(A, Bm, cost, x, u, mu, free, term, retry, ladder_of)
+        for a, b in zip(fused, ladder, strict=True):
+            np.testing.assert_array_equal(a, b.numpy())
+        for a, b in zip(lq_backward(A, Bm, cost, x, u, traced_mu, free, term, retry,
+                                    ladder_of), ladder, strict=True):
+            torch.testing.assert_close(a.detach(), b, rtol=1e-12, atol=1e-12)
+        assert float(scale[0]) == (0.125 if term is softly else 0.0)
     assert native.lq_backward(A.float(), Bm, cost, x, u, mu, None, None) is None
     per_scenario = replace(cost, Q=cost.Q.expand(B, -1))        # weights not [n]: torch
     assert native.lq_backward(A, Bm, per_scenario, x, u, mu, None, None) is None

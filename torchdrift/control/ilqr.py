@@ -169,6 +169,13 @@ class ILQRSettings:
             the costates of the previous pass) where the dynamics offer
             ``weighted_hessian``; iLQR's Gauss-Newton model converges only linearly where
             the model is strongly curved (the GP residual).
+        ddp_damping: Where the DDP term makes a scenario's ``Q_uu`` indefinite, its pass is
+            run again with the term times these factors in turn, then without it
+            (Gauss-Newton), the first definite one taken. Gauss-Newton's curvature, which
+            the cost may not have, capped such rows' steps (measured on the benchmark's
+            B = 256 GP sequence: a row zig-zagged 22 iterations; with (0.5, 0.25) the
+            longest one-row run 22 -> 9 iterations, a step's row-iterations -3 %, its time
+            -20 %). ``()``: Gauss-Newton at once.
         second_order_switch: Relative cost decrease of an accepted step below which a
             scenario switches from Gauss-Newton to second order (and stays there); a
             solve from the shifted plan of a converged one starts there
@@ -194,6 +201,7 @@ class ILQRSettings:
     step_extensions: int = 6
     accept_ratio: float = 1e-4
     second_order: bool = True
+    ddp_damping: tuple[float, ...] = field(default=(0.5, 0.25))
     second_order_switch: float = 1e-3
     compile: bool = False
 
@@ -209,6 +217,9 @@ class ILQRSettings:
         if not self.step_sizes or not all(0 < a <= 1 for a in self.step_sizes):
             raise ParameterError(f"ILQRSettings.step_sizes must be in (0, 1], "
                                  f"got {self.step_sizes!r}")
+        if not all(0 < f < 1 for f in self.ddp_damping):
+            raise ParameterError(f"ILQRSettings.ddp_damping must be factors in (0, 1), "
+                                 f"got {self.ddp_damping!r}")
         if not (isinstance(self.step_extensions, int) and self.step_extensions >= 0):
             raise ParameterError(f"ILQRSettings.step_extensions must be an int >= 0, "
                                  f"got {self.step_extensions!r}")
@@ -314,20 +325,23 @@ def _solve_spd_2x2(M: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 def lq_backward(A: torch.Tensor, Bm: torch.Tensor, cost: QuadraticCost, x: torch.Tensor,
                 u: torch.Tensor, mu: torch.Tensor, free: torch.Tensor | None = None,
-                Czz: torch.Tensor | None = None, retry: torch.Tensor | None = None):
+                Czz: torch.Tensor | None = None, retry: torch.Tensor | None = None,
+                damping: tuple[float, ...] = ()):
     """:func:`riccati` of the Jacobians ``A [B, N, n, n]``, ``B [B, N, n, m]`` and the
     expansion of ``cost`` along ``x [B, N+1, n]``, ``u [B, N, m]`` (one compiled call where
     :func:`~torchdrift.control.native.lq_backward` applies); the scenarios of ``retry [B]``
-    (bool) whose ``Q_uu`` the DDP term ``Czz`` makes indefinite are solved again without it
+    (bool) whose ``Q_uu`` the DDP term ``Czz`` makes indefinite are solved again with the
+    term times each factor of ``damping`` in turn, then without it
     (:func:`_lq_pass_where_definite`; compiled: those rows alone, in the same call)."""
-    fused = native.lq_backward(A, Bm, cost, x, u, mu, free, Czz, retry)
+    fused = native.lq_backward(A, Bm, cost, x, u, mu, free, Czz, retry, damping)
     if fused is not None:
         return tuple(torch.from_numpy(o) for o in fused)
     expansion = cost.expansion(x, u)
     if retry is None:
         return riccati(augment(A, Bm), *expansion, mu, free, Czz)
     return _lq_pass_where_definite(
-        lambda ddp_term: riccati(augment(A, Bm), *expansion, mu, free, ddp_term), Czz, retry)
+        lambda ddp_term: riccati(augment(A, Bm), *expansion, mu, free, ddp_term), Czz, retry,
+        damping)
 
 
 def embed_hessian(H: torch.Tensor, m: int) -> torch.Tensor:
@@ -398,23 +412,25 @@ def linearize(dynamics, x: torch.Tensor, u: torch.Tensor,
         ``second_order [B]`` (where the dynamics offer ``weighted_hessian``; both from one
         set of jets where they offer ``linearize_with_hessian``), ``Czz``
         (:func:`embed_hessian` of the Hessians weighted by ``costates [B, N, n]``; zero for
-        the other scenarios), else ``None``.
+        the other scenarios; a float ``second_order`` scales each scenario's term), else
+        ``None``.
     """
     weighted = getattr(dynamics, "weighted_hessian", None)
     if second_order is None or weighted is None:
         return (*dynamics.linearize(x[:, :-1], u), None)
     # the unflagged scenarios' second derivatives weighed out (not computed where can be)
     costates = costates * second_order.to(costates).reshape(-1, 1, 1)
+    flagged = second_order != 0                       # (a scale is in the weights already)
     both = getattr(dynamics, "linearize_with_hessian", None)    # one set of jets for both
     if both is not None:
         A, Bm, H = both(x[:, :-1], u, costates)
     else:
         A, Bm = dynamics.linearize(x[:, :-1], u)
         H = weighted(x[:, :-1], u, costates)
-    Czz = native.masked_embedding(H, u.shape[-1], second_order)
+    Czz = native.masked_embedding(H, u.shape[-1], flagged)
     if Czz is None:
         Czz = embed_hessian(H, u.shape[-1])
-        Czz = Czz * second_order.to(Czz).reshape(-1, 1, 1, 1)
+        Czz = Czz * flagged.to(Czz).reshape(-1, 1, 1, 1)
     return A, Bm, Czz
 
 
@@ -432,22 +448,31 @@ def _zero_hessian(A: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     return A.new_zeros(*A.shape[:-2], nj, nj)
 
 
-def _lq_pass_where_definite(lq_pass, Czz: torch.Tensor, flagged: torch.Tensor):
-    """``lq_pass(Czz)`` through :func:`_gauss_newton_where_indefinite`: ``Czz`` carries the
-    DDP terms of the ``flagged [B]`` scenarios; the second pass drops the terms of those
-    it found indefinite."""
-    return _gauss_newton_where_indefinite(
+def _lq_pass_where_definite(lq_pass, Czz: torch.Tensor, flagged: torch.Tensor,
+                            damping: tuple[float, ...] = ()):
+    """``lq_pass(Czz)`` through :func:`_damped_where_indefinite`: ``Czz`` carries the DDP
+    terms of the ``flagged [B]`` scenarios; the later passes scale down (and at last drop)
+    the terms of those found indefinite."""
+    return _damped_where_indefinite(
         lambda ddp: lq_pass(Czz if ddp is flagged else Czz * ddp.to(Czz).reshape(-1, 1, 1, 1)),
-        flagged)
+        flagged, damping)
 
 
-def _gauss_newton_where_indefinite(backward, second_order: torch.Tensor):
+def _damped_where_indefinite(backward, second_order: torch.Tensor,
+                             damping: tuple[float, ...] = ()):
     """``backward(second_order [B])`` (a pass with the DDP term of the flagged scenarios),
-    run again without that term for the scenarios whose ``Q_uu`` it found indefinite."""
+    run again for the scenarios whose ``Q_uu`` it found indefinite with their term times
+    each factor of ``damping`` in turn (``backward`` of a ``[B]`` float scale), then
+    without it (Gauss-Newton), until their pass is definite."""
     out = backward(second_order)
     indefinite = out[4] & second_order
-    if bool(indefinite.any()):
-        out = backward(second_order & ~indefinite)
+    scale = second_order.to(out[0].dtype)
+    for factor in (*damping, 0.0):
+        if not bool(indefinite.any()):
+            break
+        scale = torch.where(indefinite, factor, scale)
+        out = backward(scale)
+        indefinite = out[4] & indefinite
     return out
 
 
@@ -658,9 +683,10 @@ class ILQR:
             residual = getattr(dynamics, "residual", None)
             if residual is None or isinstance(residual, ZeroResidual):
                 with profile("backward"):   # the linearization included
-                    return _gauss_newton_where_indefinite(
+                    return _damped_where_indefinite(
                         lambda ddp: self._backward_pass(dynamics, cost, x, u, mu, free, ddp,
-                                                        costates), second_order)
+                                                        costates), second_order,
+                        self.settings.ddp_damping)
         elif second_order is not None and not bool(second_order.any()):
             second_order = None
         with profile("linearize"):
@@ -676,14 +702,15 @@ class ILQR:
         """:func:`lq_backward`; compiled, every call has a mask and a second-order term
         (ones, zeros), so that one graph serves every call (and a ``retry`` is a second
         call, outside the graph)."""
+        damping = self.settings.ddp_damping
         if self.settings.compile:
             free = torch.ones_like(u) if free is None else free
             Czz = _zero_hessian(A, u) if Czz is None else Czz
             if retry is not None:
                 return _lq_pass_where_definite(
                     lambda ddp_term: self._lq_backward(A, Bm, cost, x, u, mu, free, ddp_term),
-                    Czz, retry)
-        return self._lq_backward(A, Bm, cost, x, u, mu, free, Czz, retry)
+                    Czz, retry, damping)
+        return self._lq_backward(A, Bm, cost, x, u, mu, free, Czz, retry, damping)
 
     def _iterate(self, dynamics, cost, x, u, J, mu, delta, gain, profile, free, flags,
                  costates):

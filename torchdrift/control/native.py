@@ -105,21 +105,23 @@ def _recursion(F, lj, ljj, vx, vxx, mu, free, Czz):
     B, N, nz, nj = F.shape
     out, work = _buffers(B, N, nz, nj)
     for b in range(B):
-        _row(F, lj, ljj, vx, vxx, mu, free, Czz, b, b, out, work, Czz.shape[0] > 0)
+        _row(F, lj, ljj, vx, vxx, mu, free, Czz, b, b, out, work,
+             1.0 if Czz.shape[0] > 0 else 0.0)
     return _gains(out)
 
 
 def _row(F, lj, ljj, vx, vxx, mu, free, Czz, src, b, out, work, ddp):
     """The recursion of one row: row ``src`` of ``F, lj, ljj, vx, vxx`` (an array of the
     whole batch, or of one row assembled for it), row ``b`` of ``mu, free, Czz`` (the DDP
-    term, added where ``ddp``) and of the outputs ``out`` (:func:`_buffers`), over the
+    term, added times ``ddp``: 0 none, 1 all of it) and of the outputs ``out``
+    (:func:`_buffers`), over the
     states that are not inert, gathered into dense blocks (``F``'s zeros among them add
     exact zeros: each sum keeps its terms' order, q ascending, and its bits)."""
     G, Qu, Quu, costates, bad = out
     Fc, VF, Qjj, T, W, Vxxc, Qj, Vxc, az, aj = work
     N, nz = F.shape[1], F.shape[2]
     n = nz - 2
-    inert = _inert(F, ljj, Czz, vxx, src, b, n, ddp)
+    inert = _inert(F, ljj, Czz, vxx, src, b, n, ddp != 0.0)
     na = 0
     for q in range(nz):
         if not inert[q]:
@@ -155,7 +157,8 @@ def _row(F, lj, ljj, vx, vxx, mu, free, Czz, src, b, out, work, ddp):
             r = aj[ra]
             for ca in range(nja):
                 c = aj[ca]
-                s = ljj[src, i, r, c] + Czz[b, i, r, c] if ddp else ljj[src, i, r, c]
+                s = ljj[src, i, r, c] + ddp * Czz[b, i, r, c] if ddp != 0.0 else \
+                    ljj[src, i, r, c]
                 for qa in range(na):
                     s += Fc[qa, ra] * VF[qa, ca]
                 Qjj[ra, ca] = s
@@ -356,13 +359,14 @@ def line_search(step, cost, settings, x: torch.Tensor, u: torch.Tensor, J, k, K,
 
 def lq_backward(A: torch.Tensor, Bm: torch.Tensor, cost, x: torch.Tensor, u: torch.Tensor,
                 mu: torch.Tensor, free: torch.Tensor | None, Czz: torch.Tensor | None,
-                retry: torch.Tensor | None = None):
+                retry: torch.Tensor | None = None, damping: tuple[float, ...] = ()):
     """:func:`~torchdrift.control.ilqr.lq_backward` compiled (same arguments and returns as
     NumPy arrays): the cost's expansion, the augmented Jacobians and the recursion in one
     call, for ``float64`` CPU tensors, two inputs and a cost whose weights are ``[n]``
     vectors; ``None`` otherwise (the torch assembly runs; measured: its ~25 small ops cost
     as much as the recursion itself). A row of ``retry [B]`` (bool) whose ``Q_uu`` the DDP
-    term makes indefinite is run again at once without it (Gauss-Newton), alone."""
+    term makes indefinite is run again at once, alone, with the term times each factor of
+    ``damping`` in turn, then without it (Gauss-Newton), until one is definite."""
     if not AVAILABLE or Bm.shape[-1] != 2:
         return None
     ready = _float64_cpu(A, Bm, x, u, mu, free, Czz) and numpy_ready(retry)
@@ -375,7 +379,7 @@ def lq_backward(A: torch.Tensor, Bm: torch.Tensor, cost, x: torch.Tensor, u: tor
     retry_ = np.zeros(B, dtype=np.bool_) if retry is None else \
         np.ascontiguousarray(retry.numpy(), dtype=np.bool_)
     return run_kernel(_lq_kernel, _f64(A), _f64(Bm), _f64(x), _f64(u), packed, _f64(mu),
-                      free_, Czz_, retry_)
+                      free_, Czz_, retry_, np.array([*damping, 0.0], dtype=np.float64))
 
 
 def masked_embedding(H: torch.Tensor, m: int, mask: torch.Tensor):
@@ -488,12 +492,13 @@ def _lq_parts(A, Bm, x, u, cost, b, F, lj, ljj, vx, vxx):
         vxx[0, j, j] = 2.0 * Qf[j]
 
 
-def _lq(A, Bm, x, u, cost, mu, free, Czz, retry):
+def _lq(A, Bm, x, u, cost, mu, free, Czz, retry, damping):
     """The kernel of :func:`lq_backward`, row by row: each row's expansion assembled into
     one-row arrays that the recursion reads while they are in cache (assembled for the
     whole batch first, at B = 128, N = 40 the expansion's arrays cost a fifth more); a
-    ``retry`` row found indefinite with the DDP term is run again without it (a second
-    pass of the whole batch cost 4 % of a 64-scenario sweep)."""
+    ``retry`` row found indefinite with the DDP term is run again with the term times
+    each factor of ``damping`` in turn (its last 0: without it) until one is definite (a
+    second pass of the whole batch cost 4 % of a 64-scenario sweep)."""
     B, N, n = A.shape[0], A.shape[1], A.shape[2]
     nz, nj = n + 2, n + 4
     F, lj, ljj = np.zeros((1, N, nz, nj)), np.empty((1, N, nj)), np.zeros((1, N, nj, nj))
@@ -502,11 +507,14 @@ def _lq(A, Bm, x, u, cost, mu, free, Czz, retry):
     ddp = Czz.shape[0] > 0
     for b in range(B):
         _lq_parts(A, Bm, x, u, cost, b, F, lj, ljj, vx, vxx)
-        _row(F, lj, ljj, vx, vxx, mu, free, Czz, 0, b, out, work, ddp)
-        if ddp and retry[b] and out[4][b]:
-            out[0][b] = 0.0                    # the gains of states inert only without it
-            out[4][b] = False
-            _row(F, lj, ljj, vx, vxx, mu, free, Czz, 0, b, out, work, False)
+        _row(F, lj, ljj, vx, vxx, mu, free, Czz, 0, b, out, work, 1.0 if ddp else 0.0)
+        if ddp and retry[b]:
+            for factor in damping:             # the term scaled down, last 0: Gauss-Newton
+                if not out[4][b]:
+                    break
+                out[0][b] = 0.0                # the gains of states inert only without it
+                out[4][b] = False
+                _row(F, lj, ljj, vx, vxx, mu, free, Czz, 0, b, out, work, factor)
     return _gains(out)
 
 
