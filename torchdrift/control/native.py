@@ -565,18 +565,25 @@ def _gains_converged(gain, previous, limit):
                              and gain * rate / (1.0 - rate) <= limit)
 
 
+def _candidate(x, u, k, K, a, row, base, dz, xs, us, b, cost):
+    """One line-search candidate of row ``b``: ``u + a k`` tracked with ``K`` from ``x``
+    (its rows ``x [N+1, n]``, ``u, k [N, 2]``, ``K``) rolled out into ``xs, us``; returns
+    its cost (``base``, ``dz``: scratch)."""
+    no_box = np.array([np.inf, np.inf])
+    for i in range(u.shape[0]):
+        for p in range(2):
+            base[i, p] = u[i, p] + a * k[i, p]
+    _closed_loop(x[0], x, u, base, K, -no_box, no_box, row, dz, xs, us)
+    return _trajectory_cost(xs, us, b, cost)
+
+
 def _extend(x, u, k, K, a, extensions, best_J, row, base, dz, xs, us, b, cost, x_out, u_out):
     """The extensions of one row's line search (``ILQRSettings.step_extensions``): the
     steps ``2 a, 4 a, ...`` rolled out in order while each improves on the last, the last
     that did into ``x_out, u_out``; returns its cost (``best_J`` where none did)."""
-    no_box = np.array([np.inf, np.inf])
     for _ in range(extensions):
         a = 2.0 * a
-        for i in range(u.shape[0]):
-            for p in range(2):
-                base[i, p] = u[i, p] + a * k[i, p]
-        _closed_loop(x[0], x, u, base, K, -no_box, no_box, row, dz, xs, us)
-        Jn = _trajectory_cost(xs, us, b, cost)
+        Jn = _candidate(x, u, k, K, a, row, base, dz, xs, us, b, cost)
         if not (math.isfinite(Jn) and Jn < best_J):
             break
         best_J = Jn
@@ -596,7 +603,6 @@ def _line_search(x, u, J, k, K, dV1, dV2, bad, mu, delta, gain, converged, faile
     conv_out, failed_out, near_out = converged.copy(), failed.copy(), near.copy()
     xs, us = np.empty((N + 1, n)), np.empty((N, 2))
     base, dz = np.empty((N, 2)), np.empty(n + 2)
-    no_box = np.array([np.inf, np.inf])
     for b in range(B):
         row = model_row(model, b)
         scale = _at_least(abs(J[b]), 1e-12)
@@ -605,11 +611,7 @@ def _line_search(x, u, J, k, K, dV1, dV2, bad, mu, delta, gain, converged, faile
         best, best_J = -1, np.inf
         for s in range(0 if bad[b] or flat else alphas.shape[0]):   # no step: no rollout
             a = alphas[s]
-            for i in range(N):
-                for p in range(2):
-                    base[i, p] = u[b, i, p] + a * k[b, i, p]
-            _closed_loop(x[b, 0], x[b], u[b], base, K[b], -no_box, no_box, row, dz, xs, us)
-            Jn = _trajectory_cost(xs, us, b, cost)
+            Jn = _candidate(x[b], u[b], k[b], K[b], a, row, base, dz, xs, us, b, cost)
             expected = _at_least(-(a * dV1[b] + a * a * dV2[b]), 1e-300)
             ok = math.isfinite(Jn) and Jn < J[b] and (J[b] - Jn) / expected > accept
             if ok and Jn < best_J:
@@ -644,7 +646,8 @@ if AVAILABLE:
     _at_least = numba.njit(cache=True)(_at_least)
     _fit_prefers = numba.njit(cache=True)(fit_prefers)
     _gains_converged = numba.njit(cache=True)(_gains_converged)
-    _extend = numba.njit(cache=True, error_model="numpy")(_extend)
+    _candidate, _extend = (numba.njit(cache=True, error_model="numpy")(f)
+                           for f in (_candidate, _extend))
     _line_search_kernel = numba.njit(cache=True, error_model="numpy")(_line_search)
     _lq_parts = numba.njit(cache=True)(_lq_parts)
     _lq_kernel = numba.njit(cache=True)(_lq)
