@@ -1,4 +1,5 @@
 import dataclasses
+import math
 
 import pytest
 import torch
@@ -80,7 +81,8 @@ def test_a_relative_band_runs_a_fraction_of_the_estimate_above_it():
 
 def test_above_the_nominal_friction_the_controller_takes_the_estimate_itself():
     # With an upper bound above the nominal friction, a grippier road's estimate is the
-    # controller's friction (no band added above mu0); below mu0 the band acts as before.
+    # controller's friction (no band added above mu0); below mu0 the band acts as before;
+    # with band_above_nominal the band is added there too.
     truth = torch.tensor([1.2, 0.95, 0.7], dtype=torch.float64)
     est = FrictionEstimator(FrictionEstimatorSettings(enabled=True, dead_band=0.1,
                                                       bounds=(0.3, 1.3)),
@@ -90,6 +92,15 @@ def test_above_the_nominal_friction_the_controller_takes_the_estimate_itself():
     torch.testing.assert_close(est.mu, truth, rtol=0, atol=1e-3)
     torch.testing.assert_close(est.applied, torch.stack((est.mu[0], torch.tensor(1.0,
                                dtype=torch.float64), est.mu[2] + 0.1)), rtol=0, atol=1e-15)
+    # band_above_nominal: the band everywhere, up to the upper bound (1.3 for 1.2 + 0.1)
+    banded = FrictionEstimator(dataclasses.replace(est.settings, band_above_nominal=True),
+                               torch.ones(3, dtype=torch.float64))
+    for x, u, x_next in zip(*_transitions(truth, 60)):
+        banded.update(NominalModel(), x, u, x_next)
+    assert torch.equal(banded.mu, est.mu)
+    torch.testing.assert_close(banded.applied, (est.mu + 0.1).clamp(max=1.3), rtol=0,
+                               atol=1e-15)
+    assert abs(banded.applied[0] - 1.3) < 2e-3 and banded.applied[1] > 1.04
 
 
 def test_the_estimators_own_rear_ellipse_reads_a_coupled_cars_friction():
@@ -218,9 +229,40 @@ def test_a_gp_that_replaces_the_band_learns_the_estimates_model_and_holds_the_es
     assert est.learned[1] == est.mu[1]
     plain = FrictionEstimator(dataclasses.replace(settings, gp_replaces_band=False),
                               torch.ones(2, dtype=torch.float64))
-    assert plain.learned is plain.applied
+    assert torch.equal(plain.learned, plain.applied)     # without a reserve
     with pytest.raises(ConfigError, match="gp_replaces_band"):
         FrictionEstimatorSettings(gp_replaces_band=True)
+
+
+def test_a_reserve_plans_with_a_share_of_the_believed_friction_and_the_gp_learns_it():
+    # reserve: the controller's friction (the tensor a shared model reads) is 0.9 times
+    # the believed one (the estimate with its band; a held row's hold, itself taken at the
+    # believed friction), the GP's model reads the believed friction; the filter runs as
+    # without it.
+    settings = FrictionEstimatorSettings(enabled=True, dead_band=0.1, adapt_with_gp=True,
+                                         follow_drop_with_gp=True)
+    mu0 = torch.ones(2, dtype=torch.float64)
+    plain = FrictionEstimator(settings, mu0)
+    kept = FrictionEstimator(dataclasses.replace(settings, reserve=0.1), mu0)
+    shared = kept.share_with(NominalModel())
+    learner = NominalModel(kept.shared_params(NominalParams(), learned=True))
+    for road, seed in ((0.7, 0), (0.6, 1)):
+        for x, u, x_next in zip(*_transitions(torch.full((2,), road, dtype=torch.float64),
+                                              60, seed=seed)):
+            for est in (plain, kept):
+                est.update(NominalModel(), x, u, x_next)
+                est.hold(torch.tensor([road == 0.6, False]))
+    assert torch.equal(kept.mu, plain.mu) and not torch.isnan(kept.held[0])
+    torch.testing.assert_close(kept.held, plain.held, rtol=0, atol=0, equal_nan=True)
+    assert torch.equal(kept.learned, plain.applied)
+    torch.testing.assert_close(kept.applied, 0.9 * plain.applied, rtol=0, atol=1e-15)
+    # row 0 held at 0.8 (0.7 + the band) and followed 0.1 down, row 1 0.6 + the band
+    assert ((plain.applied - 0.7).abs() < 2e-2).all()
+    assert shared.params.mu.data_ptr() == kept.applied.data_ptr()
+    assert learner.params.mu.data_ptr() == kept.learned.data_ptr()
+    for bad in (1.0, -0.1, math.nan):
+        with pytest.raises(ConfigError, match="reserve"):
+            FrictionEstimatorSettings(reserve=bad)
 
 
 def test_a_rise_the_gp_absorbed_is_not_read_as_a_fall():
@@ -349,7 +391,7 @@ def test_the_closed_loop_learns_the_roads_friction_and_freezes_it_for_the_gp(tmp
 
 def test_with_adapt_with_gp_the_gp_arms_keep_estimating():
     # Once the GP drives, its arm's estimate follows the error of nominal model + GP mean;
-    # the trainer's model reads the controller's friction tensor (its next refit: the newer
+    # the trainer's model reads the believed friction tensor (its next refit: the newer
     # model's residual).
     cfg = small_config(mu=[0.9], protocol={"laps": 2, "max_steps": 110, "nominal_arm": False},
                        friction={"enabled": True, "adapt_with_gp": True})
@@ -358,7 +400,28 @@ def test_with_adapt_with_gp_the_gp_arms_keep_estimating():
     lap2 = (rec["lap"][:, 0] == 2).nonzero().flatten()
     assert loop.gp_enabled.all() and len(lap2) > 5
     assert (rec["mu_estimate"][lap2, 0] != rec["mu_estimate"][lap2[0], 0]).any()
-    assert loop.trainer.nominal.params.mu.data_ptr() == loop.friction.applied.data_ptr()
+    assert loop.trainer.nominal.params.mu.data_ptr() == loop.friction.learned.data_ptr()
+
+
+def test_a_closed_loop_with_a_reserve_plans_below_its_belief_and_learns_at_it():
+    # friction.reserve in the loop: the MPC's model reads 0.8 of the believed friction,
+    # the GP's targets and every row's recorded model error the model at the belief.
+    cfg = small_config(mu=[0.9], protocol={"laps": 2, "max_steps": 110, "nominal_arm": True},
+                       friction={"enabled": True, "adapt_with_gp": True,
+                                 "follow_drop_with_gp": True, "dead_band": 0.1,
+                                 "reserve": 0.2})
+    loop = ClosedLoop(cfg, progress=False)
+    rec = loop.run().records
+    believed = loop.friction.learned
+    assert loop.gp_enabled.all() and (believed > 0.5).all()
+    torch.testing.assert_close(loop.mpc.nominal.params.mu, 0.8 * believed, rtol=0, atol=1e-15)
+    assert loop.trainer.nominal.params.mu.data_ptr() == believed[:1].data_ptr()
+    # (the last step's error, against this step's belief: the filter moved it by < 1e-4)
+    x, u, x_next = (rec[k][-1] for k in ("x", "u", "x_next"))
+    learned = NominalModel(loop.friction.shared_params(loop.nominal.params, learned=True))
+    error = rec["model_error"][-1]
+    assert (error - (x_next - learned.step(x, u))).abs().max() < 1e-4
+    assert (error - (x_next - loop.nominal.step(x, u))).abs().max() > 1e-3
 
 
 def test_with_follow_drop_with_gp_a_gp_arm_follows_a_friction_step_down(monkeypatch):

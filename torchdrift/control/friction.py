@@ -91,6 +91,23 @@ class FrictionEstimatorSettings:
             slipperier in a drift (0.9 on a road of 1.0 in the first seconds of a drift,
             docs/results.md, twenty-third session), and a controller believing that loses
             the drift.
+        band_above_nominal: The band also where the estimate is near or above ``mu0``:
+            the believed friction is ``min(estimate + dead_band mu0, bounds[1] mu0)``, the
+            estimator's low reading of a drift corrected on a grippier road too (without
+            it a road of 1.15 was believed 1.07-1.09; with a ``reserve`` the controller
+            then planned too far below the road; forty-seventh session).
+        reserve: The controller plans and predicts with ``(1 - reserve)`` times the
+            friction it believes (the estimate with its ``dead_band``, or a GP arm's held
+            friction), a share of the road's grip kept for correcting the path: a drift
+            planned at the grip the car has leaves none for it, and the car follows the
+            path's curvature late (at mu 1.0 on the default track the lateral error's part
+            that follows the curvature was 0.8-1.2 m, with the controller at 0.9 of the
+            road's friction 0.2-0.5 m). A learning arm's GP learns the residual against
+            the believed friction (:attr:`FrictionEstimator.learned`), so its correction
+            of the references does not learn the reserve away. 0 by default: 0.12 helps
+            on the clothoid tracks of 20-45 m and cars near the model, but not on wider
+            tracks, heavier cars or general paths (``configs/grip_reserve.toml``;
+            docs/results.md, forty-seventh session).
         relative_band: The band is ``dead_band`` times the estimate instead of ``mu0``
             (``max(min(estimate (1 + dead_band), mu0), estimate)``): the same near ``mu0``,
             less above a slippery road's estimate (an estimator's relative error; 0.64
@@ -119,17 +136,22 @@ class FrictionEstimatorSettings:
     rear_ellipse_ratio: float | None = None
     dead_band: float = 0.0
     relative_band: bool = False
+    band_above_nominal: bool = False
+    reserve: float = 0.0
     estimate_mass: bool = False
     mass_initial_std: float = 0.2
     mass_process_std: float = 1e-4
     mass_bounds: tuple[float, float] = (0.5, 2.0)
 
     def __post_init__(self):
-        for name in ("initial_std", "process_std", "dead_band", "mass_initial_std",
-                     "mass_process_std"):
+        for name in ("initial_std", "process_std", "dead_band", "reserve",
+                     "mass_initial_std", "mass_process_std"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ConfigError(f"friction.{name} must be a finite number >= 0, got {value!r}")
+        if not self.reserve < 1:
+            raise ConfigError(f"friction.reserve is a share of the believed friction, "
+                              f"0 <= reserve < 1, got {self.reserve!r}")
         if len(self.measurement_std) != 3 or not all(
                 math.isfinite(s) and s > 0 for s in self.measurement_std):
             raise ConfigError("friction.measurement_std needs 3 finite entries > 0 "
@@ -164,10 +186,11 @@ class FrictionEstimator:
 
     Attributes:
         mu, variance: ``[B]`` friction estimate and its variance.
-        applied: ``[B]`` the controller's friction (see ``dead_band``).
+        applied: ``[B]`` the controller's friction: ``(1 - reserve)`` times the believed
+            one (see ``dead_band`` and ``reserve``).
         learned: ``[B]`` the friction of the model whose residual a learning arm's GP
-            learns: :attr:`applied` itself (the same tensor), or with ``gp_replaces_band``
-            the estimate until the row is held, then :attr:`applied`.
+            learns: the believed friction, or with ``gp_replaces_band`` the estimate until
+            the row is held, then the believed friction.
         held, peak: ``[B]`` the controller's friction at :meth:`hold` and the highest
             estimate since (``nan`` where not held; :meth:`absorb_rises` lowers the
             estimate and its highest value to the held friction).
@@ -185,8 +208,9 @@ class FrictionEstimator:
         self._mu0 = mu0.clone()
         self.peak = torch.full_like(self.mu, math.nan)
         self.held = torch.full_like(self.mu, math.nan)
-        self.applied = self._controller_friction(self.mu)
-        self.learned = self.mu.clone() if settings.gp_replaces_band else self.applied
+        believed = self._believed_friction(self.mu)
+        self.applied = (1.0 - settings.reserve) * believed
+        self.learned = self.mu.clone() if settings.gp_replaces_band else believed
         self.variance = torch.full_like(self.mu, settings.initial_std ** 2)
         self._noise_precision = torch.tensor(settings.measurement_std,
                                              dtype=torch.float64) ** -2
@@ -201,22 +225,25 @@ class FrictionEstimator:
             self._cov = torch.diag_embed(torch.stack(
                 (self.variance, (settings.mass_initial_std * self._m0) ** 2), -1))
 
-    def _controller_friction(self, mu: torch.Tensor) -> torch.Tensor:
-        """The controller's friction ``[B]`` for the estimate ``mu [B]`` (``dead_band``
-        below the nominal friction, the estimate itself above it; a held row's
-        :meth:`hold`)."""
+    def _believed_friction(self, mu: torch.Tensor) -> torch.Tensor:
+        """The friction ``[B]`` the controller believes for the estimate ``mu [B]``
+        (``dead_band`` below the nominal friction, the estimate itself above it, or the
+        band everywhere with ``band_above_nominal``; a held row's :meth:`hold`), before
+        its ``reserve``."""
         band = self.settings.dead_band * (mu if self.settings.relative_band else self._mu0)
-        applied = torch.maximum(torch.minimum(mu + band, self._mu0), mu)
+        if self.settings.band_above_nominal:
+            banded = torch.minimum(mu + band, self._bounds[1])
+        else:
+            banded = torch.maximum(torch.minimum(mu + band, self._mu0), mu)
         held = (self.held - (self.peak - mu)).clamp(min=self._bounds[0])
-        return torch.where(torch.isnan(self.held), applied, held)
+        return torch.where(torch.isnan(self.held), banded, held)
 
     def hold(self, rows: torch.Tensor) -> None:
         """From now on the controller's friction of the ``rows [B]`` (bool) is its present
         value (``gp_replaces_band``: the estimate) less the estimate's fall below its
         highest value since (``follow_drop_with_gp``; rows already held keep their hold)."""
         new = rows & torch.isnan(self.held)
-        start = self.mu if self.settings.gp_replaces_band else self.applied
-        self.held.copy_(torch.where(new, start, self.held))
+        self.held.copy_(torch.where(new, self.learned, self.held))
         self.peak.copy_(torch.where(new, self.mu, self.peak))
         if self.settings.gp_replaces_band:
             self._follow()
@@ -237,14 +264,16 @@ class FrictionEstimator:
         self._set_controller_friction()
 
     def _set_controller_friction(self) -> None:
-        """:attr:`applied` (and :attr:`learned`) from the estimate and the holds."""
-        self.applied.copy_(self._controller_friction(self.mu))
+        """:attr:`applied` and :attr:`learned` from the estimate and the holds."""
+        believed = self._believed_friction(self.mu)
+        self.applied.copy_((1.0 - self.settings.reserve) * believed)
         if self.settings.gp_replaces_band:
-            self.learned.copy_(torch.where(torch.isnan(self.held), self.mu, self.applied))
+            believed = torch.where(torch.isnan(self.held), self.mu, believed)
+        self.learned.copy_(believed)
 
     def share_with(self, model: NominalModel) -> NominalModel:
         """``model`` (``B`` rows, or one car for all) whose friction is the controller's,
-        :attr:`applied` (the estimate, or above it by the ``dead_band``): the returned
+        :attr:`applied` (the believed friction less its ``reserve``): the returned
         model reads it at every call, updates included."""
         return NominalModel(self.shared_params(model.params))
 

@@ -292,6 +292,10 @@ class ClosedLoop:
                     [c.nominal.mu for c in row_scenarios],
                     [c.nominal.vehicle.m for c in row_scenarios])))
             self.nominal = self.friction.share_with(self.nominal)
+        # the model whose residual a GP learns (the believed friction, before the
+        # controller's friction.reserve): every row's model error is read against it
+        self._learned_model = self.nominal if self.friction is None else NominalModel(
+            self.friction.shared_params(self.nominal.params, learned=True))
         tracks = list(dict.fromkeys(c.track for c in self.batch.scenarios))
         self.track = TrackSet([t.build() for t in tracks],
                               torch.tensor([tracks.index(c.track) for c in row_scenarios]))
@@ -586,7 +590,7 @@ class ClosedLoop:
         s.meas = self._measure(s.state)
         x_next = s.meas.x
         gm, gv = (self._recorded or _zero)(x_safe, u)
-        model_error = x_next - self.nominal.step(x_safe, u)
+        model_error = x_next - self._learned_model.step(x_safe, u)
         if self.friction is not None:
             self._estimate_friction(x_safe, u, x_next, gm, driving)
         if cfg.protocol.gp_trust_steps > 0:
