@@ -225,6 +225,13 @@ def test_the_low_friction_config_is_the_default_without_the_dead_band():
     assert base["friction.enabled"] and base["friction.dead_band"] == 0.1
 
 
+def test_the_grip_reserve_config_is_the_default_with_a_reserve_and_the_band_above():
+    changed, base, _ = _settings_changed(None, "grip_reserve")
+    assert changed == {"friction.reserve": 0.12, "friction.band_above_nominal": True,
+                       "friction.bounds": (0.1, 1.2)}
+    assert base["friction.reserve"] == 0.0 and not base["friction.band_above_nominal"]
+
+
 def test_the_uncoupled_config_is_the_default_before_the_coupled_rear_tire():
     # "none" switches an optional setting off (TOML has no null)
     changed, base, _ = _settings_changed(None, "uncoupled")
