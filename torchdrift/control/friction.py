@@ -98,11 +98,11 @@ class FrictionEstimatorSettings:
             then planned too far below the road; forty-seventh session).
         reserve: The controller plans and predicts with ``(1 - reserve)`` times the
             friction it believes (the estimate with its ``dead_band``, or a GP arm's held
-            friction), a share of the road's grip kept for correcting the path: a drift
-            planned at the grip the car has leaves none for it, and the car follows the
-            path's curvature late (at mu 1.0 on the default track the lateral error's part
-            that follows the curvature was 0.8-1.2 m, with the controller at 0.9 of the
-            road's friction 0.2-0.5 m). A learning arm's GP learns the residual against
+            friction), a share of the road's grip kept in reserve (for the default car on
+            the default track at mu 1.0 the lateral error's part that follows the
+            curvature was 0.8-1.2 m, with the controller at 0.9 of the road's friction
+            0.2-0.5 m; on a 35-45 m track and for a 1450 kg car the road's own friction
+            tracked best). A learning arm's GP learns the residual against
             the believed friction (:attr:`FrictionEstimator.learned`), so its correction
             of the references does not learn the reserve away. 0 by default: 0.12 helps
             on the clothoid tracks of 20-45 m and cars near the model, but not on wider
