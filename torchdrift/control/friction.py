@@ -95,7 +95,8 @@ class FrictionEstimatorSettings:
             the believed friction is ``min(estimate + dead_band mu0, bounds[1] mu0)``, the
             estimator's low reading of a drift corrected on a grippier road too (without
             it a road of 1.15 was believed 1.07-1.09; with a ``reserve`` the controller
-            then planned too far below the road; forty-seventh session).
+            then planned too far below the road; forty-seventh session). The prior too:
+            before any data the believed friction is ``mu0`` plus the band.
         reserve: The controller plans and predicts with ``(1 - reserve)`` times the
             friction it believes (the estimate with its ``dead_band``, or a GP arm's held
             friction), a share of the road's grip kept in reserve (for the default car on
@@ -191,7 +192,7 @@ class FrictionEstimator:
         learned: ``[B]`` the friction of the model whose residual a learning arm's GP
             learns: the believed friction, or with ``gp_replaces_band`` the estimate until
             the row is held, then the believed friction.
-        held, peak: ``[B]`` the controller's friction at :meth:`hold` and the highest
+        held, peak: ``[B]`` the believed friction at :meth:`hold` and the highest
             estimate since (``nan`` where not held; :meth:`absorb_rises` lowers the
             estimate and its highest value to the held friction).
         mass: ``[B]`` mass estimate in kg (``None`` without ``estimate_mass``).
@@ -239,7 +240,7 @@ class FrictionEstimator:
         return torch.where(torch.isnan(self.held), banded, held)
 
     def hold(self, rows: torch.Tensor) -> None:
-        """From now on the controller's friction of the ``rows [B]`` (bool) is its present
+        """From now on the believed friction of the ``rows [B]`` (bool) is its present
         value (``gp_replaces_band``: the estimate) less the estimate's fall below its
         highest value since (``follow_drop_with_gp``; rows already held keep their hold)."""
         new = rows & torch.isnan(self.held)
