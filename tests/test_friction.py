@@ -155,6 +155,23 @@ def test_the_mass_estimate_finds_a_heavier_cars_mass_and_its_friction_beside_it(
         bounded.update(NominalModel(car), xk, uk, xn)
     assert (bounded.mass <= 1.1 * m0 + 1e-9).all() and (bounded.mass >= 0.9 * m0 - 1e-9).all()
     assert FrictionEstimator(FrictionEstimatorSettings(enabled=True), m0 / m0).mass is None
+    # mass_band: the models read the estimate 0.1 m0 (114 kg) closer to m0, the filter's
+    # own estimate the same; a car within the band reads m0 itself
+    banded = FrictionEstimator(dataclasses.replace(settings, mass_band=0.1),
+                               torch.ones(2, dtype=torch.float64), m0)
+    near = FrictionEstimator(dataclasses.replace(settings, mass_band=0.3),
+                             torch.ones(2, dtype=torch.float64), m0)
+    shared_banded = banded.share_with(NominalModel(car))
+    for xk, uk, xn in zip(x, u, x_next):
+        banded.update(shared, xk, uk, xn)
+        near.update(shared, xk, uk, xn)
+    assert torch.equal(banded.mass, est.mass) and est.model_mass is est.mass
+    torch.testing.assert_close(banded.model_mass, est.mass - torch.sign(est.mass - m0) * 114.0,
+                               rtol=0, atol=1e-9)
+    assert (near.model_mass == 1140.0).all() and (near.mass != 1140.0).all()  # within 342 kg
+    assert shared_banded.params.vehicle.m.data_ptr() == banded.model_mass.data_ptr()
+    with pytest.raises(ConfigError, match="mass_band"):
+        FrictionEstimatorSettings(mass_band=-0.1)
     with pytest.raises(ShapeError, match="m0"):
         FrictionEstimator(settings, torch.ones(2, dtype=torch.float64))
     with pytest.raises(ConfigError, match="mass_bounds"):

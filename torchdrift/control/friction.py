@@ -123,6 +123,13 @@ class FrictionEstimatorSettings:
         mass_initial_std, mass_process_std: Prior standard deviation and random walk per
             control step of the mass, as fractions of the nominal mass.
         mass_bounds: Lowest and highest mass, as multiples of the nominal mass.
+        mass_band: The models read the mass estimate less this fraction of the nominal
+            mass towards it (:attr:`FrictionEstimator.model_mass`: the nominal mass
+            while the estimate is within the band): the estimate reads the nominal
+            model's missing drag and rolling resistance as mass (1166-1181 kg for the
+            model's own 1140 kg car), and a model that believed it tracked worse; a car
+            much heavier than the model still gets most of its mass (forty-seventh
+            session).
     """
 
     enabled: bool = False
@@ -143,10 +150,11 @@ class FrictionEstimatorSettings:
     mass_initial_std: float = 0.2
     mass_process_std: float = 1e-4
     mass_bounds: tuple[float, float] = (0.5, 2.0)
+    mass_band: float = 0.0
 
     def __post_init__(self):
         for name in ("initial_std", "process_std", "dead_band", "reserve",
-                     "mass_initial_std", "mass_process_std"):
+                     "mass_initial_std", "mass_process_std", "mass_band"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ConfigError(f"friction.{name} must be a finite number >= 0, got {value!r}")
@@ -196,6 +204,9 @@ class FrictionEstimator:
             estimate since (``nan`` where not held; :meth:`absorb_rises` lowers the
             estimate and its highest value to the held friction).
         mass: ``[B]`` mass estimate in kg (``None`` without ``estimate_mass``).
+        model_mass: ``[B]`` the mass the shared models read (kg): :attr:`mass` less
+            ``mass_band`` towards the nominal mass (:attr:`mass` itself without a band;
+            ``None`` without ``estimate_mass``).
     """
 
     _STEP = 1e-3          # central-difference step of df_n/dmu (and, relative, of df_n/dm)
@@ -222,6 +233,7 @@ class FrictionEstimator:
                                  f"{mu0.shape[0]}], got {None if m0 is None else list(m0.shape)}")
             self._m0 = m0.to(torch.float64).clone()
             self.mass = self._m0.clone()
+            self.model_mass = self.mass if settings.mass_band == 0 else self._m0.clone()
             self._mass_bounds = tuple(self._m0 * b for b in settings.mass_bounds)
             self._cov = torch.diag_embed(torch.stack(
                 (self.variance, (settings.mass_initial_std * self._m0) ** 2), -1))
@@ -281,13 +293,13 @@ class FrictionEstimator:
     def shared_params(self, params, rows: slice = slice(None), learned: bool = False):
         """``params`` (of the scenarios ``rows`` of this estimator) with their friction the
         controller's (``learned``: :attr:`learned`, for a GP's targets) and, with
-        ``estimate_mass``, their mass the estimate: views of the estimator's tensors, so
+        ``estimate_mass``, their mass :attr:`model_mass`: views of the estimator's tensors, so
         every update is seen."""
         params = replace_tensor_fields(params, mu=(self.learned if learned else
                                                    self.applied)[rows])
         if self.mass is not None:
             params = replace_fields(params, {"vehicle": replace_tensor_fields(
-                params.vehicle, m=self.mass[rows])})
+                params.vehicle, m=self.model_mass[rows])})
         return params
 
     def update(self, model: NominalModel, x: torch.Tensor, u: torch.Tensor,
@@ -358,6 +370,10 @@ class FrictionEstimator:
         self.mu.copy_(torch.where(ok, new_mu.clamp(*self._bounds), mu))
         mass_ok = ok if mass_active is None else ok & mass_active
         self.mass.copy_(torch.where(mass_ok, new_m.clamp(*self._mass_bounds), m))
+        if self.model_mass is not self.mass:
+            excess = self.mass - self._m0
+            self.model_mass.copy_(self._m0 + torch.sign(excess) * (
+                excess.abs() - self.settings.mass_band * self._m0).clamp(min=0.0))
         self._follow()
         self._cov.copy_(torch.where(ok[:, None, None], cov, self._cov))
         self.variance.copy_(self._cov[:, 0, 0])
