@@ -154,7 +154,8 @@ def test_the_mass_estimate_finds_a_heavier_cars_mass_and_its_friction_beside_it(
     for xk, uk, xn in zip(x[:20], u[:20], x_next[:20]):
         bounded.update(NominalModel(car), xk, uk, xn)
     assert (bounded.mass <= 1.1 * m0 + 1e-9).all() and (bounded.mass >= 0.9 * m0 - 1e-9).all()
-    assert FrictionEstimator(FrictionEstimatorSettings(enabled=True), m0 / m0).mass is None
+    plain = FrictionEstimator(FrictionEstimatorSettings(enabled=True), m0 / m0)
+    assert plain.mass is None and plain.model_mass is None
     # mass_band: the models read the estimate 0.1 m0 (114 kg) closer to m0, the filter's
     # own estimate the same; a car within the band reads m0 itself
     banded = FrictionEstimator(dataclasses.replace(settings, mass_band=0.1),

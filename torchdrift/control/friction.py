@@ -226,7 +226,7 @@ class FrictionEstimator:
         self.variance = torch.full_like(self.mu, settings.initial_std ** 2)
         self._noise_precision = torch.tensor(settings.measurement_std,
                                              dtype=torch.float64) ** -2
-        self.mass = None
+        self.mass = self.model_mass = None
         if settings.estimate_mass:
             if m0 is None or m0.shape != mu0.shape:
                 raise ShapeError(f"friction.estimate_mass needs the nominal masses m0 [B = "
