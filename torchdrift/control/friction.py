@@ -220,9 +220,8 @@ class FrictionEstimator:
         self._mu0 = mu0.clone()
         self.peak = torch.full_like(self.mu, math.nan)
         self.held = torch.full_like(self.mu, math.nan)
-        believed = self._believed_friction(self.mu)
-        self.applied = (1.0 - settings.reserve) * believed
-        self.learned = self.mu.clone() if settings.gp_replaces_band else believed
+        self.applied, self.learned = torch.empty_like(self.mu), torch.empty_like(self.mu)
+        self._set_controller_friction()
         self.variance = torch.full_like(self.mu, settings.initial_std ** 2)
         self._noise_precision = torch.tensor(settings.measurement_std,
                                              dtype=torch.float64) ** -2
